@@ -1,0 +1,106 @@
+"""In-process, one-direction channel for lockstep runs, driven by a :class:`DelayModel`.
+
+``send`` schedules each sample at ``t_send + delay``; ``receive`` hands back what a
+newest-only subscriber (Zenoh ``RingChannel(1)``) would hold at that instant. With the
+constant model of N periods, sending and then receiving at every tick ``k * period``
+reproduces :class:`~common.delay_line.DelayLine` of N samples exactly.
+"""
+
+from __future__ import annotations
+
+import heapq
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+from channel.models import DelayModel
+
+T = TypeVar("T")
+
+
+class Link(Generic[T]):
+    """Delayed, lossy, newest-only link from one station to the other.
+
+    Counters: ``sent``, ``lost``, ``delivered`` (returned by :meth:`receive`),
+    ``superseded`` (released but overwritten by a newer arrival before being read),
+    ``reordered`` (arrived with a lower seq than an earlier arrival) and
+    ``log_dropped`` (samples past the log capacity, not logged).
+    """
+
+    def __init__(self, model: DelayModel, log_capacity: int = 1_000_000) -> None:
+        if log_capacity < 0:
+            raise ValueError(f"log_capacity must be >= 0, got {log_capacity!r}")
+        self.model = model
+        self.sent = 0
+        self.lost = 0
+        self.delivered = 0
+        self.superseded = 0
+        self.reordered = 0
+        self.log_dropped = 0
+        # Entries are (release_ns, send_index, seq, msg): the send index breaks ties so
+        # equal release times come out in send order and messages are never compared.
+        self._heap: list[tuple[int, int, int, Any]] = []
+        self._last_release_ns = -(2**63)
+        self._max_seq_arrived = -1
+        self._log_seq = np.empty(log_capacity, dtype=np.int64)
+        self._log_t_send_ns = np.empty(log_capacity, dtype=np.int64)
+        self._log_delay_ns = np.empty(log_capacity, dtype=np.int64)
+        self._log_n = 0
+
+    @property
+    def pending(self) -> int:
+        """Samples scheduled but not yet released."""
+        return len(self._heap)
+
+    def send(self, t_ns: int, msg: T, seq: int | None = None) -> None:
+        """Hand ``msg`` to the link at time ``t_ns``; ``seq`` defaults to ``msg.seq``."""
+        if seq is None:
+            seq = msg.seq  # type: ignore[attr-defined]
+        delay_ns = self.model.next_delay_ns()
+        n = self._log_n
+        if n < self._log_seq.shape[0]:
+            self._log_seq[n] = seq
+            self._log_t_send_ns[n] = t_ns
+            self._log_delay_ns[n] = -1 if delay_ns is None else delay_ns
+            self._log_n = n + 1
+        else:
+            self.log_dropped += 1
+        index = self.sent
+        self.sent = index + 1
+        if delay_ns is None:
+            self.lost += 1
+            return
+        release_ns = t_ns + delay_ns
+        if not self.model.reorder:
+            # A FIFO network: a sample never overtakes the one sent before it.
+            if release_ns < self._last_release_ns:
+                release_ns = self._last_release_ns
+            self._last_release_ns = release_ns
+        heapq.heappush(self._heap, (release_ns, index, seq, msg))
+
+    def receive(self, t_ns: int) -> T | None:
+        """Newest message released at or before ``t_ns``, or ``None`` if none since last call."""
+        heap = self._heap
+        if not heap or heap[0][0] > t_ns:
+            return None
+        newest: Any = None
+        count = 0
+        while heap and heap[0][0] <= t_ns:
+            _, _, seq, newest = heapq.heappop(heap)
+            count += 1
+            if seq < self._max_seq_arrived:
+                self.reordered += 1
+            else:
+                self._max_seq_arrived = seq
+        self.superseded += count - 1
+        self.delivered += 1
+        return newest
+
+    def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Copies of the per-sample log: ``(seq, t_send_ns, delay_ns)``, -1 delay = lost."""
+        n = self._log_n
+        return (
+            self._log_seq[:n].copy(),
+            self._log_t_send_ns[:n].copy(),
+            self._log_delay_ns[:n].copy(),
+        )

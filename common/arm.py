@@ -1,0 +1,226 @@
+"""Yaw-pitch-pitch serial arms in Pinocchio: the structure shared by both robots.
+
+The Phantom Premium 1.0 (master) and the first three joints of the Catalyst-5 (slave)
+are both a waist rotating about the base z axis, then a shoulder and an elbow pitching
+about their local y axis. Each station builds its own model from its own parameters;
+this module only holds the geometry-independent code: the Pinocchio model builder, a
+kinematics/dynamics workspace (one ``pin.Data`` per owner), closed-form inverse
+kinematics, and a semi-implicit Euler integrator of the rigid-body dynamics.
+
+Frames: base frame z up; with all joints at zero both links point along +x. A positive
+pitch turns a link from +x towards -z. Cartesian quantities are the end-effector
+position in the base frame (m); Jacobians are the translational rows in the
+LOCAL_WORLD_ALIGNED convention, so J qd is the end-effector velocity in the base frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from common.errors import SingularityError
+
+GRAVITY_M_S2 = 9.81
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+@dataclass(frozen=True)
+class LinkParameters:
+    """One rigid link: mass (kg), centre of mass in the joint frame (m), inertia at the CoM."""
+
+    mass_kg: float
+    com_m: tuple[float, float, float]
+    inertia_kg_m2: tuple[float, float, float]  # principal moments about x, y, z at the CoM
+
+
+@dataclass(frozen=True)
+class ArmParameters:
+    """Geometry and inertia of a yaw-pitch-pitch arm.
+
+    ``shoulder_height_m`` is the height of the shoulder axis above the waist joint;
+    ``upper_arm_m`` and ``forearm_m`` are the shoulder-elbow and elbow-tool distances.
+    ``armature_kg_m2`` is the reflected rotor inertia of each joint's motor.
+    """
+
+    name: str
+    shoulder_height_m: float
+    upper_arm_m: float
+    forearm_m: float
+    links: tuple[LinkParameters, LinkParameters, LinkParameters]
+    armature_kg_m2: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def uniform_rod(mass_kg: float, length_m: float, radius_m: float, axis: str) -> LinkParameters:
+    """A solid cylinder of the given length along ``axis`` ("x" or "z"), CoM at mid-length."""
+    along = mass_kg * radius_m**2 / 2.0
+    across = mass_kg * (3.0 * radius_m**2 + length_m**2) / 12.0
+    if axis == "x":
+        return LinkParameters(mass_kg, (length_m / 2.0, 0.0, 0.0), (along, across, across))
+    if axis == "z":
+        return LinkParameters(mass_kg, (0.0, 0.0, length_m / 2.0), (across, across, along))
+    raise ValueError(f"axis must be 'x' or 'z', got {axis!r}")
+
+
+def build_model(params: ArmParameters) -> tuple[pin.Model, int]:
+    """Pinocchio model of the arm and the id of its end-effector frame ``tool``."""
+    model = pin.Model()
+    model.name = params.name
+    model.gravity = pin.Motion(np.array([0.0, 0.0, -GRAVITY_M_S2]), np.zeros(3))
+    placements = (
+        np.zeros(3),
+        np.array([0.0, 0.0, params.shoulder_height_m]),
+        np.array([params.upper_arm_m, 0.0, 0.0]),
+    )
+    joint_types = (pin.JointModelRZ, pin.JointModelRY, pin.JointModelRY)
+    names = ("waist", "shoulder", "elbow")
+    parent = 0
+    for name, joint_type, offset, link in zip(names, joint_types, placements, params.links):
+        parent = model.addJoint(parent, joint_type(), pin.SE3(np.eye(3), offset), name)
+        inertia = pin.Inertia(link.mass_kg, np.array(link.com_m), np.diag(link.inertia_kg_m2))
+        model.appendBodyToJoint(parent, inertia, pin.SE3.Identity())
+    tool = pin.SE3(np.eye(3), np.array([params.forearm_m, 0.0, 0.0]))
+    frame = model.addFrame(pin.Frame("tool", parent, 0, tool, pin.FrameType.OP_FRAME))
+    model.armature = np.array(params.armature_kg_m2, dtype=float)
+    return model, frame
+
+
+class ArmWorkspace:
+    """Kinematics and dynamics of one arm, with its own ``pin.Data`` (one owner each).
+
+    The model is shared and read-only; every method writes only into this workspace.
+    """
+
+    def __init__(self, params: ArmParameters, min_abs_det: float = 1e-4) -> None:
+        self.params = params
+        self.model, self.tool = build_model(params)
+        self.data = self.model.createData()
+        self._min_abs_det = min_abs_det
+
+    def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """End-effector position x (m) and translational Jacobian J (3x3) at ``q``."""
+        pin.computeJointJacobians(self.model, self.data, q)
+        x = pin.updateFramePlacement(self.model, self.data, self.tool).translation
+        jac = pin.getFrameJacobian(self.model, self.data, self.tool, _LWA)[:3]
+        return x, jac
+
+    def position(self, q: np.ndarray) -> np.ndarray:
+        """End-effector position (m) at ``q``."""
+        pin.forwardKinematics(self.model, self.data, q)
+        return pin.updateFramePlacement(self.model, self.data, self.tool).translation.copy()
+
+    def jacobian_dot(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Time derivative of the translational Jacobian along (q, qd)."""
+        pin.computeJointJacobiansTimeVariation(self.model, self.data, q, qd)
+        return pin.getFrameJacobianTimeVariation(self.model, self.data, self.tool, _LWA)[:3]
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """Joint-space inertia matrix H(q) (symmetric, armature included)."""
+        upper = pin.crba(self.model, self.data, q)
+        return np.triu(upper) + np.triu(upper, 1).T
+
+    def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
+        """Coriolis matrix C(q, qd) with H' - 2C skew-symmetric (Christoffel symbols)."""
+        return pin.computeCoriolisMatrix(self.model, self.data, q, qd)
+
+    def gravity(self, q: np.ndarray) -> np.ndarray:
+        """Gravity torques g(q)."""
+        return pin.computeGeneralizedGravity(self.model, self.data, q)
+
+    def inverse_dynamics(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> np.ndarray:
+        """H(q) qdd + C(q, qd) qd + g(q) (recursive Newton-Euler)."""
+        return pin.rnea(self.model, self.data, q, qd, qdd)
+
+    def forward_dynamics(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """Joint accelerations under ``tau`` (articulated-body algorithm)."""
+        return pin.aba(self.model, self.data, q, qd, tau)
+
+    def solve(self, jac: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """J^-1 v for a 3x3 Jacobian, in closed form; raises near a singularity."""
+        return solve3(jac, v, self._min_abs_det)
+
+    def kinetic_energy(self, q: np.ndarray, qd: np.ndarray) -> float:
+        """0.5 qd^T H qd (J)."""
+        return float(0.5 * qd @ self.mass_matrix(q) @ qd)
+
+    def inverse_kinematics(self, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
+        """Joint angles placing the tool at ``x`` (closed form; see :func:`ik_yaw_pitch_pitch`)."""
+        return ik_yaw_pitch_pitch(self.params, np.asarray(x, dtype=float)[None, :], elbow_up)[0]
+
+
+def ik_yaw_pitch_pitch(params: ArmParameters, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
+    """Closed-form inverse kinematics for positions ``x`` of shape (N, 3); returns (N, 3).
+
+    Waist yaw = atan2(y, x). In the arm's vertical plane, with r the horizontal reach and
+    h the height above the shoulder, the shoulder-elbow-tool triangle gives the elbow
+    from the law of cosines. ``elbow_up`` selects the branch with the elbow above the
+    line shoulder-tool (positive elbow angle in this frame). Unreachable points are
+    clipped to the workspace boundary.
+    """
+    x = np.asarray(x, dtype=float)
+    l1, l2 = params.upper_arm_m, params.forearm_m
+    yaw = np.arctan2(x[:, 1], x[:, 0])
+    r = np.hypot(x[:, 0], x[:, 1])
+    h = x[:, 2] - params.shoulder_height_m
+    cos_elbow = np.clip((r * r + h * h - l1 * l1 - l2 * l2) / (2.0 * l1 * l2), -1.0, 1.0)
+    # In the (r, h) plane angles grow from +r towards +h, i.e. minus the pitch angles.
+    psi = -np.arccos(cos_elbow) if elbow_up else np.arccos(cos_elbow)
+    phi = np.arctan2(h, r) - np.arctan2(l2 * np.sin(psi), l1 + l2 * np.cos(psi))
+    return np.stack([yaw, -phi, -psi], axis=1)
+
+
+def solve3(a: np.ndarray, b: np.ndarray, min_abs_det: float = 1e-12) -> np.ndarray:
+    """Solve the 3x3 system a x = b by Cramer's rule (about 10x cheaper than LAPACK here)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
+    b0, b1, b2 = b.tolist()
+    c00 = a11 * a22 - a12 * a21
+    c01 = a12 * a20 - a10 * a22
+    c02 = a10 * a21 - a11 * a20
+    det = a00 * c00 + a01 * c01 + a02 * c02
+    if not abs(det) > min_abs_det:
+        raise SingularityError(f"3x3 system is singular (det = {det:.3g})")
+    inv = 1.0 / det
+    x0 = (b0 * c00 + b1 * (a02 * a21 - a01 * a22) + b2 * (a01 * a12 - a02 * a11)) * inv
+    x1 = (b0 * c01 + b1 * (a00 * a22 - a02 * a20) + b2 * (a02 * a10 - a00 * a12)) * inv
+    x2 = (b0 * c02 + b1 * (a01 * a20 - a00 * a21) + b2 * (a00 * a11 - a01 * a10)) * inv
+    return np.array((x0, x1, x2))
+
+
+def manipulability(jac: np.ndarray) -> float:
+    """|det J|: zero at a singularity (m^3 for a translational 3x3 Jacobian)."""
+    return abs(float(np.linalg.det(jac)))
+
+
+def wrap_angle(a: float) -> float:
+    """Angle wrapped to (-pi, pi]."""
+    return math.atan2(math.sin(a), math.cos(a))
+
+
+class ArmSimulator:
+    """Rigid-body plant of an arm: H qdd + C qd + g = tau + J^T f_tool.
+
+    Integrated by semi-implicit (symplectic) Euler at the loop period: qd += dt qdd,
+    then q += dt qd, with the torque held over the step (zero-order hold, as a motor
+    driver does) and the tool force evaluated at the start of the step. Its energy
+    error stays bounded instead of drifting (tested), and one ``aba`` call a step keeps
+    it cheap enough for faster-than-real-time runs.
+    """
+
+    def __init__(self, params: ArmParameters, q0: np.ndarray, qd0: np.ndarray | None = None):
+        self.arm = ArmWorkspace(params)
+        self.q = np.array(q0, dtype=float)
+        self.qd = np.zeros(3) if qd0 is None else np.array(qd0, dtype=float)
+        self.qdd = np.zeros(3)
+
+    def tool_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """True tool position (m), velocity (m/s) and Jacobian at the current state."""
+        x, jac = self.arm.forward(self.q)
+        return x.copy(), jac @ self.qd, jac.copy()
+
+    def step(self, tau: np.ndarray, f_tool: np.ndarray, jac: np.ndarray, dt: float) -> None:
+        """Advance by ``dt`` under joint torques ``tau`` and a world force on the tool."""
+        self.qdd = self.arm.forward_dynamics(self.q, self.qd, tau + jac.T @ f_tool)
+        self.qd = self.qd + dt * self.qdd
+        self.q = self.q + dt * self.qd

@@ -1,0 +1,333 @@
+"""Frozen configuration of every part, loaded from TOML with strict validation.
+
+Defaults are the paper's Tables 1-2 and its experimental section. Overrides apply in
+order: defaults, file, command line. Every key is checked: an unknown key, a wrong type
+or a value outside its domain raises :class:`ConfigError` naming the file and the key,
+before anything runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from common.errors import ConfigError
+
+Vec3 = tuple[float, float, float]
+
+# Field checks, attached as dataclass field metadata and enforced by the loader and by
+# `validate` for configs built in code.
+_POSITIVE = "positive"
+_NONNEGATIVE = "nonnegative"
+_UNIT = "unit interval"
+
+
+def positive(default: Any) -> Any:
+    """Declare a field whose value (each component for a vector) must be > 0."""
+    return field(default=default, metadata={"check": _POSITIVE})
+
+
+def nonnegative(default: Any) -> Any:
+    """Declare a field whose value (each component for a vector) must be >= 0."""
+    return field(default=default, metadata={"check": _NONNEGATIVE})
+
+
+def unit_interval(default: Any) -> Any:
+    """Declare a probability-like field in [0, 1]."""
+    return field(default=default, metadata={"check": _UNIT})
+
+
+# --------------------------------------------------------------------------- parts
+
+
+@dataclass(frozen=True)
+class DifferentiatorConfig:
+    """Levant's second-order exact differentiator, eq. (11), one set of gains per axis."""
+
+    lambda0: Vec3 = positive((45.0, 45.0, 45.0))
+    lambda1: Vec3 = positive((35.0, 35.0, 35.0))
+    lambda2: Vec3 = positive((120.0, 120.0, 120.0))
+    # "euler": explicit Euler at the loop period, as the paper ran it.
+    # "taylor": Livne & Levant's proper discretisation (Taylor terms on the lower states).
+    method: Literal["euler", "taylor"] = "euler"
+
+
+@dataclass(frozen=True)
+class MasterConfig:
+    """Master impedance (12), Table 1, and the force scale k_f."""
+
+    mass_kg: Vec3 = positive((0.01, 0.01, 0.01))
+    damping_n_s_per_m: Vec3 = positive((1.0, 1.0, 1.0))
+    stiffness_n_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
+    force_scale: float = positive(1.0)
+    differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
+
+
+@dataclass(frozen=True)
+class SlaveConfig:
+    """Slave impedance (16) and SOSM gains (18)-(25), Table 2, and the position scale k_p."""
+
+    mass_kg: Vec3 = positive((10.0, 10.0, 10.0))
+    damping_n_s_per_m: Vec3 = positive((500.0, 150.0, 180.0))
+    stiffness_n_per_m: Vec3 = positive((300.0, 300.0, 300.0))
+    kg: Vec3 = positive((7.0, 1.0, 5.0))
+    ki: Vec3 = positive((10.0, 10.5, 10.7))
+    kappa_per_s: float = positive(6.0)
+    position_scale: float = positive(2.7)
+    # Initial joint angles of the slave arm (rad): waist yaw, shoulder pitch, elbow pitch.
+    q0_rad: Vec3 = (0.193, -0.799, 1.85)
+    differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
+
+
+@dataclass(frozen=True)
+class EnvironmentConfig:
+    """The virtual plane z = z_e of the slave's base frame, a spring on z."""
+
+    plane_z_m: float = 0.1
+    stiffness_n_per_m: float = positive(360.0)
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Sample loss on one direction of the channel.
+
+    ``random``: independent drops with ``probability``. ``bursty``: a two-state
+    Gilbert-Elliott chain whose long-run loss rate is ``probability`` and whose bursts
+    last ``mean_burst`` samples on average.
+    """
+
+    model: Literal["none", "random", "bursty"] = "none"
+    probability: float = unit_interval(0.0)
+    mean_burst: float = positive(5.0)
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """Delay model of one direction of the channel.
+
+    ``constant``: every sample waits ``delay_s`` (the paper's FIFO, N = delay_s / period).
+    ``unknown``: a constant drawn once, with the channel seed, uniformly from ``range_s``;
+    only the channel knows it. ``varying``: ``delay_s`` plus a jitter uniform in
+    [0, ``jitter_s``]; order is kept unless ``reorder`` is true.
+    """
+
+    model: Literal["constant", "unknown", "varying"] = "constant"
+    delay_s: float = nonnegative(0.0)
+    range_s: tuple[float, float] = nonnegative((0.0, 0.0))
+    jitter_s: float = nonnegative(0.0)
+    reorder: bool = False
+    loss: LossConfig = field(default_factory=LossConfig)
+
+
+@dataclass(frozen=True)
+class ChannelConfig:
+    """Both directions of the communication channel, eq. (6)-(7)."""
+
+    m2s: LinkConfig = field(default_factory=LinkConfig)
+    s2m: LinkConfig = field(default_factory=LinkConfig)
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """The simulated human: a hand impedance following the task of the paper's Figure 3.
+
+    Positions are in the master's base frame (m). The operator does not know the delay;
+    it is only told, through ``speed_scale``, to move slower, as the paper's operator did.
+    """
+
+    hand_stiffness_n_per_m: Vec3 = positive((800.0, 800.0, 800.0))
+    hand_damping_n_s_per_m: Vec3 = positive((6.0, 6.0, 6.0))
+    start_m: Vec3 = (0.105, 0.025, 0.075)
+    circle_center_m: tuple[float, float] = (0.115, 0.0)
+    circle_radius_m: float = positive(0.018)
+    circle_period_s: float = positive(8.0)
+    segment_length_m: float = positive(0.025)
+    segment_speed_m_per_s: float = positive(0.008)
+    approach_speed_m_per_s: float = positive(0.02)
+    press_force_n: float = positive(2.5)
+    contact_threshold_n: float = positive(0.3)
+    force_gain_m_per_n_s: float = positive(0.004)
+    release_height_m: float = positive(0.006)
+    release_dwell_s: float = positive(1.0)
+    settle_s: float = positive(1.0)
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    """One experiment: every part's config plus run length, loop period and seed."""
+
+    name: str = "paper-td0"
+    duration_s: float = positive(20.0)
+    period_s: float = positive(0.001)
+    seed: int = 0
+    master: MasterConfig = field(default_factory=MasterConfig)
+    slave: SlaveConfig = field(default_factory=SlaveConfig)
+    environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
+    channel: ChannelConfig = field(default_factory=ChannelConfig)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def load_toml(path: str | Path, cls: type = ScenarioConfig) -> Any:
+    """Load a config of type ``cls`` from a TOML file, strictly (see module docstring)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(str(path), "<file>", f"cannot read: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(str(path), "<file>", f"not valid TOML: {exc}") from None
+    return from_mapping(cls, data, source=str(path))
+
+
+def from_mapping(cls: type, data: Mapping[str, Any], source: str, prefix: str = "") -> Any:
+    """Build dataclass ``cls`` from a nested mapping; unset fields keep their defaults."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(source, prefix or "<root>", f"expected a table, got {_kind(data)}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    values: dict[str, Any] = {}
+    for key, raw in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in fields:
+            known = ", ".join(sorted(fields))
+            raise ConfigError(source, dotted, f"unknown key (known here: {known})")
+        values[key] = _coerce(hints[key], raw, source, dotted)
+        _check(fields[key], values[key], source, dotted)
+    return cls(**values)
+
+
+def replace_path(config: Any, dotted: str, value: Any, source: str = "<command line>") -> Any:
+    """Return ``config`` with the field at ``dotted`` (e.g. ``channel.m2s.delay_s``) set."""
+    head, _, rest = dotted.partition(".")
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    if head not in fields:
+        raise ConfigError(source, dotted, "unknown key")
+    if rest:
+        new = replace_path(getattr(config, head), rest, value, source)
+    else:
+        new = _coerce(typing.get_type_hints(type(config))[head], value, source, dotted)
+        _check(fields[head], new, source, dotted)
+    return dataclasses.replace(config, **{head: new})
+
+
+def validate(config: Any, source: str = "<code>", prefix: str = "") -> None:
+    """Check every field of a config built in code, recursively."""
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            validate(value, source, f"{prefix}{f.name}.")
+        else:
+            _check(f, value, source, f"{prefix}{f.name}")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """Plain nested dict of a config (tuples as lists), ready for TOML or JSON."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if dataclasses.is_dataclass(value):
+            out[f.name] = to_dict(value)
+        elif isinstance(value, tuple):
+            out[f.name] = list(value)
+        else:
+            out[f.name] = value
+    return out
+
+
+def to_toml(config: Any) -> str:
+    """Serialise a config to TOML that :func:`load_toml` reads back to an equal config."""
+    lines: list[str] = []
+
+    def emit(table: dict[str, Any], name: str) -> None:
+        scalars = {k: v for k, v in table.items() if not isinstance(v, dict)}
+        if name:
+            lines.append(f"\n[{name}]")
+        for key, value in scalars.items():
+            lines.append(f"{key} = {_toml_value(value)}")
+        for key, value in table.items():
+            if isinstance(value, dict):
+                emit(value, f"{name}.{key}" if name else key)
+
+    emit(to_dict(config), "")
+    return "\n".join(lines).lstrip() + "\n"
+
+
+# --------------------------------------------------------------------------- internals
+
+
+def _kind(value: Any) -> str:
+    return type(value).__name__
+
+
+def _coerce(hint: Any, raw: Any, source: str, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    if dataclasses.is_dataclass(hint):
+        return from_mapping(hint, raw, source, prefix=f"{key}.")
+    if origin is Literal:
+        allowed = typing.get_args(hint)
+        if raw not in allowed:
+            raise ConfigError(source, key, f"must be one of {list(allowed)}, got {raw!r}")
+        return raw
+    if origin is tuple:
+        args = typing.get_args(hint)
+        if not isinstance(raw, list | tuple) or len(raw) != len(args):
+            raise ConfigError(source, key, f"expected a list of {len(args)} numbers, got {raw!r}")
+        return tuple(_coerce(a, r, source, f"{key}[{i}]") for i, (a, r) in enumerate(zip(args, raw)))
+    if hint is float:
+        if isinstance(raw, bool) or not isinstance(raw, int | float):
+            raise ConfigError(source, key, f"expected a number, got {_kind(raw)} {raw!r}")
+        if not math.isfinite(raw):
+            raise ConfigError(source, key, f"must be finite, got {raw!r}")
+        return float(raw)
+    if hint is int:
+        if isinstance(raw, bool) or not isinstance(raw, int):
+            raise ConfigError(source, key, f"expected an integer, got {_kind(raw)} {raw!r}")
+        return raw
+    if hint is bool:
+        if not isinstance(raw, bool):
+            raise ConfigError(source, key, f"expected true or false, got {_kind(raw)} {raw!r}")
+        return raw
+    if hint is str:
+        if not isinstance(raw, str):
+            raise ConfigError(source, key, f"expected a string, got {_kind(raw)} {raw!r}")
+        return raw
+    if isinstance(hint, types.UnionType):  # pragma: no cover - no such field today
+        raise TypeError(f"unsupported union in config field {key}")
+    raise TypeError(f"unsupported config type {hint!r} for {key}")
+
+
+def _check(f: dataclasses.Field, value: Any, source: str, key: str) -> None:
+    check = f.metadata.get("check")
+    if check is None:
+        return
+    components = value if isinstance(value, tuple) else (value,)
+    for component in components:
+        if check == _POSITIVE and not component > 0:
+            raise ConfigError(source, key, f"must be > 0, got {value!r}")
+        if check == _NONNEGATIVE and not component >= 0:
+            raise ConfigError(source, key, f"must be >= 0, got {value!r}")
+        if check == _UNIT and not 0 <= component <= 1:
+            raise ConfigError(source, key, f"must lie in [0, 1], got {value!r}")
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    return repr(value)

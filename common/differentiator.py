@@ -1,0 +1,102 @@
+"""Levant's robust exact differentiator of second order, eq. (11) of the paper.
+
+For each axis j, with input f (a measured position):
+
+    w0' = -lambda0 |w0 - f|^(2/3) sign(w0 - f) + w1            (v0)
+    w1' = -lambda1 |w1 - v0|^(1/2) sign(w1 - v0) + w2           (v1)
+    w2' = -lambda2 sign(w2 - v1)                                (v2)
+
+so that w0, w1, w2 converge in finite time to f, f', f'' provided |f'''| <= L with
+lambda2 > L (Levant 2003). The paper's gains (45, 35, 120) put L a little below 120.
+
+Two discretisations at the loop period tau:
+
+- ``euler`` (the paper's, and the default): w_i += tau * v_i. After convergence the
+  errors are of order L tau^3, L tau^2 and L tau (Levant 2003, Theorem 5): w2 chatters
+  with an amplitude of order lambda2 tau, which reaches the slave's torques through the
+  feed-forward of the reference acceleration.
+- ``taylor``: Livne & Levant (2014), "Proper discretization of homogeneous
+  differentiators": the same v_i, but w0 += tau v0 + tau^2/2 w2. The Taylor term makes
+  the discrete error system homogeneous of the right degree, so the same accuracy orders
+  hold with smaller constants and less chattering of w1 and w2.
+
+One object serves all axes of a station (per-axis gains, one call a cycle). Its per-axis
+arithmetic is written with scalar floats: for three axes numpy's per-call overhead (about
+1 us a ufunc here) exceeds the arithmetic several times over, and this runs on the 1 ms
+path of both stations.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from common.config import DifferentiatorConfig
+
+
+class LevantDifferentiator:
+    """Second-order exact differentiator over ``n`` independent axes with per-axis gains."""
+
+    __slots__ = ("_l0", "_l1", "_l2", "_taylor", "_w0", "_w1", "_w2", "_n", "_started")
+
+    def __init__(self, config: DifferentiatorConfig) -> None:
+        self._l0 = tuple(float(v) for v in config.lambda0)
+        self._l1 = tuple(float(v) for v in config.lambda1)
+        self._l2 = tuple(float(v) for v in config.lambda2)
+        if not len(self._l0) == len(self._l1) == len(self._l2):
+            raise ValueError("lambda0, lambda1 and lambda2 need one gain per axis")
+        self._taylor = config.method == "taylor"
+        self._n = len(self._l0)
+        self._w0 = [0.0] * self._n
+        self._w1 = [0.0] * self._n
+        self._w2 = [0.0] * self._n
+        self._started = False
+
+    def reset(
+        self,
+        f: Sequence[float] | None = None,
+        df: Sequence[float] | None = None,
+        ddf: Sequence[float] | None = None,
+    ) -> None:
+        """Forget the state; the next ``step`` starts from its input if ``f`` is None."""
+        self._started = f is not None
+        self._w0 = [float(v) for v in f] if f is not None else [0.0] * self._n
+        self._w1 = [float(v) for v in df] if df is not None else [0.0] * self._n
+        self._w2 = [float(v) for v in ddf] if ddf is not None else [0.0] * self._n
+
+    @property
+    def estimates(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Current (position, velocity, acceleration) estimates, one value per axis."""
+        return tuple(self._w0), tuple(self._w1), tuple(self._w2)
+
+    def step(
+        self, f: Sequence[float], dt: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """Feed one sample per axis, advance by ``dt``; return (w0, w1, w2) after the step.
+
+        The first sample after a reset initialises w0 on the signal (w1 = w2 = 0), which
+        removes the position part of the transient.
+        """
+        w0, w1, w2 = self._w0, self._w1, self._w2
+        if not self._started:
+            for j in range(self._n):
+                w0[j] = float(f[j])
+            self._started = True
+        half_dt2 = 0.5 * dt * dt
+        copysign, sqrt, cbrt = math.copysign, math.sqrt, math.cbrt
+        for j in range(self._n):
+            e0 = w0[j] - f[j]
+            c = cbrt(e0)
+            v0 = w1[j] - self._l0[j] * c * abs(c)  # lambda0 |e0|^(2/3) sign(e0)
+            e1 = w1[j] - v0
+            v1 = w2[j] - self._l1[j] * copysign(sqrt(abs(e1)), e1)
+            e2 = w2[j] - v1
+            v2 = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
+            if self._taylor:
+                w0[j] += dt * v0 + half_dt2 * w2[j]
+            else:
+                w0[j] += dt * v0
+            w1[j] += dt * v1
+            w2[j] += dt * v2
+        return tuple(w0), tuple(w1), tuple(w2)
+

@@ -1,0 +1,36 @@
+"""One exception hierarchy for the whole stack, each with the payload a user needs."""
+
+from __future__ import annotations
+
+
+class TeleopError(Exception):
+    """Base of every error this project raises on purpose."""
+
+
+class ConfigError(TeleopError):
+    """A scenario or config file is wrong: names the file and the offending key.
+
+    The command line turns it into exit status 2 before anything is written.
+    """
+
+    def __init__(self, source: str, key: str, problem: str) -> None:
+        self.source = source
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+class DecodeError(TeleopError):
+    """A message on the wire is malformed, of the wrong version or out of range."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class PeerTimeout(TeleopError):
+    """A station waited longer than its timeout for a peer to appear."""
+
+
+class SingularityError(TeleopError):
+    """A Jacobian became (near) singular: the arm left its well-conditioned workspace."""

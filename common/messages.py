@@ -1,0 +1,183 @@
+"""Messages that cross the channel, eq. (6)-(7), and their msgpack codec.
+
+Wire format: one flat msgpack array, no maps and no strings, so that a message costs a
+few tens of bytes and decodes in microseconds::
+
+    [SCHEMA_VERSION, kind, seq, t_send_ns, v0, v1, ...]
+
+``kind`` is :data:`KIND_MASTER_STATE` (9 floats: x_m, xd_m, xdd_m) or
+:data:`KIND_SLAVE_FORCE` (3 floats: f_e). Floats travel as float64.
+
+Decoding never trusts its input: the buffer size is bounded before msgpack sees it,
+msgpack runs with explicit container limits, and every field is checked for type,
+finiteness and a physically plausible range. Whatever the bytes, the decoders either
+return a message or raise :class:`~common.errors.DecodeError`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Final
+
+import msgpack
+
+from common.errors import DecodeError
+
+Vec3 = tuple[float, float, float]
+
+SCHEMA_VERSION: Final = 1
+KIND_MASTER_STATE: Final = 1
+KIND_SLAVE_FORCE: Final = 2
+
+MAX_MESSAGE_BYTES: Final = 256
+"""Largest buffer a decoder accepts; a valid message is well under 100 bytes."""
+
+MAX_POSITION_M: Final = 10.0
+MAX_VELOCITY_M_PER_S: Final = 100.0
+MAX_ACCELERATION_M_PER_S2: Final = 1e5
+MAX_FORCE_N: Final = 1e4
+_MAX_INT64: Final = 2**63
+
+_HEADER_LEN: Final = 4
+_MASTER_STATE_LEN: Final = _HEADER_LEN + 9
+_SLAVE_FORCE_LEN: Final = _HEADER_LEN + 3
+# A little above the longest valid array, so that a too-long array reaches the length
+# check (with a useful reason) while a huge one is refused by msgpack itself.
+_MAX_ARRAY_LEN: Final = 32
+# (field name, bound) for every float after the header, in wire order.
+_MASTER_STATE_LIMITS: Final = (
+    (("x_m", MAX_POSITION_M),) * 3
+    + (("xd_m", MAX_VELOCITY_M_PER_S),) * 3
+    + (("xdd_m", MAX_ACCELERATION_M_PER_S2),) * 3
+)
+_SLAVE_FORCE_LIMITS: Final = (("f_e", MAX_FORCE_N),) * 3
+
+
+@dataclass(frozen=True, slots=True)
+class MasterState:
+    """Master -> slave sample, eq. (6): position and Levant estimates of its derivatives.
+
+    ``x_m`` (m), ``xd_m`` (m/s), ``xdd_m`` (m/s^2) are in the master's base frame;
+    ``seq`` counts samples from 0; ``t_send_ns`` is the sender's clock at send time.
+    """
+
+    seq: int
+    t_send_ns: int
+    x_m: Vec3
+    xd_m: Vec3
+    xdd_m: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class SlaveForce:
+    """Slave -> master sample, eq. (7): the environment force ``f_e`` (N) on the slave."""
+
+    seq: int
+    t_send_ns: int
+    f_e: Vec3
+
+
+def encode(msg: MasterState | SlaveForce) -> bytes:
+    """Serialise a message to its compact msgpack array (see the module docstring).
+
+    Components go through ``float()`` so that ints or numpy scalars encode as float64.
+    Raises ``TypeError`` for anything that is not one of the two message types.
+    """
+    if type(msg) is MasterState:
+        x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
+        return msgpack.packb(
+            [
+                SCHEMA_VERSION, KIND_MASTER_STATE, msg.seq, msg.t_send_ns,
+                float(x[0]), float(x[1]), float(x[2]),
+                float(xd[0]), float(xd[1]), float(xd[2]),
+                float(xdd[0]), float(xdd[1]), float(xdd[2]),
+            ]
+        )  # fmt: skip
+    if type(msg) is SlaveForce:
+        f = msg.f_e
+        return msgpack.packb(
+            [
+                SCHEMA_VERSION, KIND_SLAVE_FORCE, msg.seq, msg.t_send_ns,
+                float(f[0]), float(f[1]), float(f[2]),
+            ]
+        )  # fmt: skip
+    raise TypeError(f"cannot encode {type(msg).__name__}")
+
+
+def decode_master_state(buf: bytes) -> MasterState:
+    """Decode and validate a :class:`MasterState`; raise ``DecodeError`` on any fault."""
+    arr = _unpack(buf, KIND_MASTER_STATE, _MASTER_STATE_LEN)
+    _check_floats(arr, _MASTER_STATE_LIMITS)
+    return MasterState(arr[2], arr[3], arr[4:7], arr[7:10], arr[10:13])
+
+
+def decode_slave_force(buf: bytes) -> SlaveForce:
+    """Decode and validate a :class:`SlaveForce`; raise ``DecodeError`` on any fault."""
+    arr = _unpack(buf, KIND_SLAVE_FORCE, _SLAVE_FORCE_LEN)
+    _check_floats(arr, _SLAVE_FORCE_LIMITS)
+    return SlaveForce(arr[2], arr[3], arr[4:7])
+
+
+# --------------------------------------------------------------------------- internals
+
+
+def _unpack(buf: bytes, kind: int, length: int) -> tuple:
+    if type(buf) is not bytes:
+        # Zenoh hands out ZBytes, tests may hand out anything: accept the buffer types
+        # msgpack reads, refuse the rest with a DecodeError rather than a TypeError.
+        if not isinstance(buf, bytes | bytearray | memoryview):
+            raise DecodeError(f"expected bytes, got {type(buf).__name__}")
+    if len(buf) > MAX_MESSAGE_BYTES:
+        raise DecodeError(f"message too large: {len(buf)} > {MAX_MESSAGE_BYTES} bytes")
+    try:
+        arr = msgpack.unpackb(
+            buf,
+            use_list=False,
+            raw=True,
+            strict_map_key=True,
+            max_str_len=0,
+            max_bin_len=0,
+            max_ext_len=0,
+            max_map_len=0,
+            max_array_len=_MAX_ARRAY_LEN,
+        )
+    except Exception as exc:  # msgpack raises several unrelated types; all mean garbage
+        raise DecodeError(f"not valid msgpack: {type(exc).__name__}") from None
+    if type(arr) is not tuple:
+        raise DecodeError(f"expected an array, got {type(arr).__name__}")
+    if len(arr) < 2:
+        raise DecodeError(f"array too short: {len(arr)} items")
+    version = arr[0]
+    if type(version) is not int or version != SCHEMA_VERSION:
+        raise DecodeError(
+            f"unsupported schema version {_short(version)} (expected {SCHEMA_VERSION})"
+        )
+    if type(arr[1]) is not int or arr[1] != kind:
+        raise DecodeError(f"wrong message kind {_short(arr[1])} (expected {kind})")
+    if len(arr) != length:
+        raise DecodeError(f"wrong length: {len(arr)} items (expected {length})")
+    seq = arr[2]
+    t_send_ns = arr[3]
+    # `type(...) is int` refuses bools, which msgpack decodes as a distinct type.
+    if type(seq) is not int or not 0 <= seq < _MAX_INT64:
+        raise DecodeError(f"bad seq {_short(seq)}: expected an int in [0, 2**63)")
+    if type(t_send_ns) is not int or not 0 <= t_send_ns < _MAX_INT64:
+        raise DecodeError(f"bad t_send_ns {_short(t_send_ns)}: expected an int in [0, 2**63)")
+    return arr
+
+
+def _check_floats(arr: tuple, limits: tuple[tuple[str, float], ...]) -> None:
+    # One loop over the payload; a chained comparison rejects NaN and +-Inf as well as
+    # out-of-range values, and `type(v) is float` refuses ints, bools and containers.
+    i = _HEADER_LEN
+    for name, limit in limits:
+        v = arr[i]
+        if type(v) is not float or not -limit <= v <= limit:
+            raise DecodeError(f"bad {name} component {_short(v)}: expected a float in +-{limit:g}")
+        i += 1
+
+
+def _short(value: object) -> str:
+    # Reasons end up in logs and counters: keep them short whatever the junk was.
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."

@@ -1,0 +1,143 @@
+"""Rerun recording of a run: columns of the per-cycle tables sent in batches.
+
+Nothing here runs on the 1 ms path. A run's tables (or a chunk of rows, for live
+streaming) are sent with ``send_columns`` on the ``sim_time`` timeline, one entity per
+signal group, under ``/master``, ``/slave`` and ``/channel``; the 3D scene (plane, arm,
+both tool paths, contact force) lives under ``/world``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import rerun as rr
+
+from common.arm import ArmParameters, build_model
+
+TIMELINE = "sim_time"
+
+MASTER_SERIES = ("x_m", "xd_hat_m", "xd_true_m", "xdd_hat_m", "f_h", "f_e_delayed", "x_d")
+SLAVE_SERIES = ("x_s", "x_ref", "xd_hat_s", "xd_true_s", "xdd_hat_s", "f_e", "iq", "omega")
+SCENE_STRIDE = 20  # 3D scene every 20 cycles (50 Hz) keeps the recording small
+
+
+def open_recording(path: str, application_id: str = "teleop") -> rr.RecordingStream:
+    """A recording stream writing to ``path`` (.rrd)."""
+    rec = rr.RecordingStream(application_id)
+    rec.save(path)
+    return rec
+
+
+def log_static_scene(rec: rr.RecordingStream, plane_z_m: float) -> None:
+    """The virtual plane, a translucent slab under z = plane_z_m."""
+    rec.log(
+        "/world/plane",
+        rr.Boxes3D(centers=[[0.3, 0.0, plane_z_m - 0.005]], half_sizes=[[0.25, 0.25, 0.005]],
+                   colors=[[120, 160, 220, 80]]),
+        static=True,
+    )
+
+
+def _vectors(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    return np.stack([table[f"{name}_{a}"] for a in "xyz"], axis=1)
+
+
+def _joints(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    return np.stack([table[f"{name}_{i}"] for i in (1, 2, 3)], axis=1)
+
+
+def send_series(
+    rec: rr.RecordingStream, prefix: str, table: Mapping[str, np.ndarray], groups: Sequence[str]
+) -> None:
+    """Send each 3-vector group (``name_x/_y/_z``) as a 3-series Scalars entity."""
+    index = [rr.TimeColumn(TIMELINE, duration=table["t"])]
+    for name in groups:
+        if f"{name}_x" in table:
+            rec.send_columns(f"{prefix}/{name}", indexes=index,
+                             columns=rr.Scalars.columns(scalars=_vectors(table, name)))
+
+
+def send_joint_series(
+    rec: rr.RecordingStream, path: str, table: Mapping[str, np.ndarray], name: str
+) -> None:
+    """Send joint quantities ``name_1..3`` as a 3-series Scalars entity."""
+    index = [rr.TimeColumn(TIMELINE, duration=table["t"])]
+    rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=_joints(table, name)))
+
+
+def send_scalar(rec: rr.RecordingStream, path: str, t: np.ndarray, values: np.ndarray) -> None:
+    """One scalar series."""
+    rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)],
+                     columns=rr.Scalars.columns(scalars=values))
+
+
+def arm_points(params: ArmParameters, q: np.ndarray) -> np.ndarray:
+    """Base, shoulder, elbow and tool positions for joint angles ``q`` (N, 3) -> (N, 4, 3)."""
+    import pinocchio as pin
+
+    model, tool = build_model(params)
+    data = model.createData()
+    out = np.empty((len(q), 4, 3))
+    for i, qi in enumerate(q):
+        pin.forwardKinematics(model, data, qi)
+        pin.updateFramePlacement(model, data, tool)
+        out[i, 0] = data.oMi[1].translation
+        out[i, 1] = data.oMi[2].translation
+        out[i, 2] = data.oMi[3].translation
+        out[i, 3] = data.oMf[tool].translation
+    return out
+
+
+def send_scene(
+    rec: rr.RecordingStream,
+    master: Mapping[str, np.ndarray],
+    slave: Mapping[str, np.ndarray],
+    slave_params: ArmParameters,
+    position_scale: float,
+) -> None:
+    """3D scene: slave arm, both tool paths (master scaled by k_p) and the contact force."""
+    s = slice(None, None, SCENE_STRIDE)
+    t_s = slave["t"][s]
+    idx = [rr.TimeColumn(TIMELINE, duration=t_s)]
+    pts = arm_points(slave_params, _joints(slave, "q_s")[s])
+    rec.send_columns("/world/slave/arm", indexes=idx,
+                     columns=rr.LineStrips3D.columns(strips=list(pts)))
+    rec.send_columns("/world/slave/tool", indexes=idx,
+                     columns=rr.Points3D.columns(positions=_vectors(slave, "x_s")[s]))
+    x_m = _vectors(master, "x_m")[s] * position_scale
+    rec.send_columns("/world/master/tool_scaled", indexes=[rr.TimeColumn(TIMELINE, duration=master["t"][s])],
+                     columns=rr.Points3D.columns(positions=x_m))
+    rec.send_columns("/world/slave/contact_force", indexes=idx,
+                     columns=rr.Arrows3D.columns(origins=_vectors(slave, "x_s")[s],
+                                                 vectors=-_vectors(slave, "f_e")[s] * 0.01))
+    # Whole paths, static, for the overview.
+    rec.log("/world/slave/path", rr.LineStrips3D([_vectors(slave, "x_s")[s]], colors=[[230, 120, 40]]), static=True)
+    rec.log("/world/master/path_scaled", rr.LineStrips3D([x_m], colors=[[40, 120, 230]]), static=True)
+
+
+def write_recording(
+    path: str,
+    master: Mapping[str, np.ndarray],
+    slave: Mapping[str, np.ndarray],
+    channel: Mapping[str, np.ndarray],
+    slave_params: ArmParameters,
+    position_scale: float,
+    plane_z_m: float,
+) -> None:
+    """A whole run into one .rrd: /master, /slave, /channel series and the /world scene."""
+    rec = open_recording(path)
+    log_static_scene(rec, plane_z_m)
+    send_series(rec, "/master", master, MASTER_SERIES)
+    send_joint_series(rec, "/master/tau_m", master, "tau_m")
+    send_scalar(rec, "/master/phase", master["t"], master["phase"])
+    send_series(rec, "/slave", slave, SLAVE_SERIES)
+    send_joint_series(rec, "/slave/tau", slave, "tau")
+    send_joint_series(rec, "/slave/q_s", slave, "q_s")
+    for direction in ("m2s", "s2m"):
+        t = channel.get(f"{direction}_t")
+        if t is not None and len(t):
+            send_scalar(rec, f"/channel/{direction}/delay_s", t, channel[f"{direction}_delay_s"])
+    send_scene(rec, master, slave, slave_params, position_scale)
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,329 @@
+"""The real-time runner: one owner of time for a 1 kHz loop, plus the process scaffolding
+the three real-time processes share (arguments, scenario loading, stop signals, start
+barrier, Parquet output).
+
+Timing discipline (upkie's ``SynchronousClock``): deadlines are absolute points of a grid
+``start + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC on Linux, so one grid
+is shared by every process of a host). The loop sleeps until ``spin_us`` before the
+deadline, then spins. After an overrun the loop does not burst to catch up: it resumes at
+the first grid point after "now" (at most one period away) and counts the grid points it
+skipped. Keeping to the grid, rather than re-arming from "now", keeps ``t`` a multiple of
+the period and keeps the master's and the slave's clocks on the same grid, so the
+``t_send_ns`` stamps of the messages stay comparable across processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from common.config import ScenarioConfig, load_toml
+
+PR_SET_TIMERSLACK = 29
+_DEFAULT_CAPACITY = 600_000  # 10 min at 1 kHz of timing samples; older ones are overwritten
+
+StopCondition = threading.Event | Callable[[], bool] | None
+
+
+def _percentiles(values: np.ndarray, scale: float) -> dict[str, float | None]:
+    if values.size == 0:
+        return {"p50": None, "p99": None, "p999": None, "max": None}
+    p = np.percentile(values, [50.0, 99.0, 99.9]) * scale
+    return {
+        "p50": float(p[0]),
+        "p99": float(p[1]),
+        "p999": float(p[2]),
+        "max": float(values.max() * scale),
+    }
+
+
+class RealtimeRunner:
+    """Calls ``tick(t_ns)`` on an absolute grid of ``period_s`` deadlines.
+
+    ``t_ns`` is the scheduled time relative to the grid origin (0, 1e6, 2e6, ... at
+    1 kHz, as in lockstep). ``fifo_priority`` and ``cpu`` are requested at :meth:`run`
+    and quietly skipped where the OS refuses; :attr:`obtained` says what was granted.
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        tick: Callable[[int], None],
+        *,
+        spin_us: float = 200.0,
+        fifo_priority: int | None = None,
+        cpu: int | None = None,
+        capacity: int = _DEFAULT_CAPACITY,
+        name: str = "loop",
+    ) -> None:
+        if not period_s > 0:
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.period_ns = round(period_s * 1e9)
+        self.tick = tick
+        self.spin_ns = round(spin_us * 1e3)
+        self.fifo_priority = fifo_priority
+        self.cpu = cpu
+        self.name = name
+        self._period = np.zeros(max(1, capacity), dtype=np.int64)
+        self._step = np.zeros(max(1, capacity), dtype=np.int64)
+        self.cycles = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.first_index = 0
+        self.last_index = -1
+        self.obtained: dict[str, Any] = {}
+        self.wall_s = 0.0
+
+    def setup_os(self) -> dict[str, Any]:
+        """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity; return what was granted."""
+        got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None}
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0:
+                got["timerslack_ns"] = 1
+        except (OSError, AttributeError):
+            pass
+        if self.fifo_priority is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
+                got["sched_fifo"] = self.fifo_priority
+            except (OSError, AttributeError) as exc:
+                got["sched_fifo"] = f"refused: {exc.__class__.__name__}"
+        if self.cpu is not None:
+            try:
+                os.sched_setaffinity(0, {self.cpu})
+                got["cpu"] = self.cpu
+            except (OSError, AttributeError, ValueError) as exc:
+                got["cpu"] = f"refused: {exc.__class__.__name__}"
+        self.obtained = got
+        return got
+
+    def run(
+        self,
+        stop: StopCondition = None,
+        max_cycles: int | None = None,
+        start_ns: int | None = None,
+    ) -> int:
+        """Run until ``stop`` is set/true or grid index ``max_cycles`` is reached.
+
+        ``start_ns`` is the absolute ``perf_counter_ns`` of grid point 0 (default: now).
+        A start in the past joins the grid at its next point. Returns cycles run.
+        """
+        if isinstance(stop, threading.Event):
+            should_stop: Callable[[], bool] = stop.is_set
+        elif stop is None:
+            def should_stop() -> bool:
+                return False
+        else:
+            should_stop = stop
+        limit = max_cycles if max_cycles is not None else 2**62
+        period, spin = self.period_ns, self.spin_ns
+        clock, sleep, tick = time.perf_counter_ns, time.sleep, self.tick
+        per_buf, step_buf = self._period, self._step
+        cap = per_buf.shape[0]
+
+        now = clock()
+        origin = now if start_ns is None else start_ns
+        k = 0 if now <= origin else -(-(now - origin) // period)
+        self.first_index = k
+        deadline = origin + k * period
+        prev_start = 0
+        n = 0
+        t_wall = time.perf_counter()
+        while k < limit and not should_stop():
+            remaining = deadline - clock()
+            if remaining > spin:
+                sleep((remaining - spin) * 1e-9)
+            while clock() < deadline:
+                pass
+            t0 = clock()
+            tick(deadline - origin)
+            t1 = clock()
+            i = n % cap
+            per_buf[i] = t0 - prev_start if n else period
+            step_buf[i] = t1 - t0
+            prev_start = t0
+            n += 1
+            self.last_index = k
+            k += 1
+            deadline += period
+            if t1 > deadline:
+                # Missed the next deadline: join the grid again after now, no burst.
+                behind = (t1 - deadline) // period + 1
+                self.overruns += 1
+                self.skipped += behind
+                k += behind
+                deadline += behind * period
+        self.wall_s = time.perf_counter() - t_wall
+        self.cycles = n
+        return n
+
+    def timing_summary(self) -> dict[str, Any]:
+        """Measured periods (ms), tick durations (us), overruns, from the recorded cycles."""
+        n = min(self.cycles, self._period.shape[0])
+        # The first period is a placeholder (no previous cycle).
+        per = self._period[1:n] if n > 1 else self._period[:0]
+        step = self._step[:n]
+        over = int(np.count_nonzero(per > 2_000_000))
+        return {
+            "cycles": int(self.cycles),
+            "period_ms": _percentiles(per, 1e-6),
+            "mean_rate_hz": float(1e9 / per.mean()) if per.size else None,
+            "over_2ms": over,
+            "over_2ms_fraction": over / per.size if per.size else 0.0,
+            "step_us": {
+                "p50": float(np.percentile(step, 50) / 1e3) if n else None,
+                "p99": float(np.percentile(step, 99) / 1e3) if n else None,
+                "max": float(step.max() / 1e3) if n else None,
+            },
+            "overruns": int(self.overruns),
+            "skipped": int(self.skipped),
+            "first_index": int(self.first_index),
+            "wall_s": self.wall_s,
+            "os": self.obtained,
+        }
+
+
+# ----------------------------------------------------------------- process scaffolding
+
+START_KEY = "control/start"
+"""Channel -> stations: ``[1, 99, remaining_ns, period_ns]`` = start the grid in remaining_ns."""
+_START_KIND = 99
+START_LEAD_S = 0.3
+
+
+def add_process_args(parser: argparse.ArgumentParser) -> None:
+    """Arguments every real-time process takes."""
+    parser.add_argument("--scenario", default="paper-td0", help="name or TOML path")
+    parser.add_argument("--id", default="default", help="teleop id (key prefix)")
+    parser.add_argument("--listen", action="append", default=[], help="Zenoh listen endpoint")
+    parser.add_argument("--connect", action="append", default=[], help="Zenoh endpoint")
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 config file")
+    parser.add_argument("--duration", type=float, default=None, help="run length (s)")
+    parser.add_argument("--out", default=None, help="write this process's output here")
+    parser.add_argument("--peer-timeout", type=float, default=10.0, help="seconds")
+    parser.add_argument("--fifo", type=int, default=None, help="SCHED_FIFO priority")
+    parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    parser.add_argument("--quiet", action="store_true")
+
+
+def load_scenario(name_or_path: str) -> ScenarioConfig:
+    """A shipped scenario by name, or a TOML file; ``paper-td0`` falls back to defaults."""
+    try:
+        from deploy import scenarios  # type: ignore[attr-defined]
+
+        resolve = getattr(scenarios, "resolve", None)
+    except ImportError:
+        resolve = None
+    if resolve is not None:
+        return resolve(name_or_path)
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.exists():
+        return load_toml(path)
+    shipped = Path(__file__).resolve().parent.parent / "deploy" / "scenarios"
+    candidate = shipped / f"{name_or_path}.toml"
+    if candidate.exists():
+        return load_toml(candidate)
+    if name_or_path == ScenarioConfig().name:
+        return ScenarioConfig()
+    from common.errors import ConfigError
+
+    raise ConfigError(name_or_path, "<scenario>", "no such scenario name or file")
+
+
+def stop_event_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the loop polls it every cycle)."""
+    stop = threading.Event()
+
+    def handler(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def encode_start(remaining_ns: int, period_ns: int) -> bytes:
+    """Start announcement: the grid origin lies ``remaining_ns`` after receipt."""
+    return msgpack.packb([1, _START_KIND, int(remaining_ns), int(period_ns)])
+
+
+def decode_start(buf: bytes) -> tuple[int, int] | None:
+    """``(remaining_ns, period_ns)`` of a start announcement, or None if it is not one."""
+    try:
+        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=0, max_bin_len=0, max_map_len=0)
+    except Exception:  # garbage on the control key: ignore it
+        return None
+    if (
+        isinstance(arr, list)
+        and len(arr) == 4
+        and arr[:2] == [1, _START_KIND]
+        and all(type(v) is int for v in arr[2:])
+        and -(10**10) < arr[2] < 10**10
+        and arr[3] > 0
+    ):
+        return arr[2], arr[3]
+    return None
+
+
+def wait_for_start(sub: Any, timeout_s: float, stop: threading.Event) -> int | None:
+    """Station side of the barrier: absolute ``perf_counter_ns`` of grid point 0, or None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and not stop.is_set():
+        buf = sub.try_take()
+        if buf is not None:
+            got = decode_start(buf)
+            if got is not None:
+                return time.perf_counter_ns() + got[0]
+        time.sleep(0.002)
+    return None
+
+
+def log(quiet: bool, role: str, text: str) -> None:
+    """One status line on stderr (start-up and shutdown only, never in the loop)."""
+    if not quiet:
+        print(f"[{role}] {text}", file=sys.stderr, flush=True)
+
+
+def write_parquet(path: Path, table: dict[str, np.ndarray]) -> None:
+    """Write one column table as Parquet (atomically: temp file then rename)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    pq.write_table(pa.table({k: np.ascontiguousarray(v) for k, v in table.items()}), tmp)
+    os.replace(tmp, path)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON (NaN/inf become null), atomically."""
+
+    def clean(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {str(k): clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        if isinstance(v, float | np.floating):
+            return float(v) if math.isfinite(v) else None
+        if isinstance(v, np.integer):
+            return int(v)
+        return v
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(clean(data), indent=2))
+    os.replace(tmp, path)

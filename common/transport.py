@@ -1,0 +1,157 @@
+"""Zenoh helpers shared by every process: session config, key names, QoS, newest-only input.
+
+Traffic path (``<id>`` is the teleop id)::
+
+    master --teleop/<id>/master/state-->        channel --teleop/<id>/slave/master_state--> slave
+    master <--teleop/<id>/master/slave_force--  channel <--teleop/<id>/slave/force--        slave
+
+Stations only ever see their own ``out`` and ``in`` keys; the channel owns the mapping.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import socket
+import time
+from typing import Final
+
+import zenoh
+
+from common.errors import ConfigError
+
+MASTER_STATE: Final = "master/state"
+"""Master -> channel: eq. (6) as the master sent it."""
+SLAVE_MASTER_STATE: Final = "slave/master_state"
+"""Channel -> slave: eq. (6) after the channel's delay."""
+SLAVE_FORCE: Final = "slave/force"
+"""Slave -> channel: eq. (7) as the slave sent it."""
+MASTER_SLAVE_FORCE: Final = "master/slave_force"
+"""Channel -> master: eq. (7) after the channel's delay."""
+
+KEY_PREFIX: Final = "teleop"
+_MODES: Final = ("peer", "client", "router")
+_ID_RE: Final = re.compile(r"[A-Za-z0-9_-]+")
+_NAME_RE: Final = re.compile(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*")
+
+
+def session_config(
+    config_file: str | None,
+    listen: list[str],
+    connect: list[str],
+    mode: str | None = "peer",
+    multicast_scouting: bool | None = False,
+) -> zenoh.Config:
+    """Build a Zenoh config: the JSON5 file if given, then these overrides on top.
+
+    Empty ``listen``/``connect`` lists and ``None`` for ``mode``/``multicast_scouting``
+    leave the file's (or Zenoh's default) value alone. Raises ``ConfigError`` for an
+    unreadable file or a value Zenoh refuses (bad endpoint, unknown mode).
+    """
+    source = config_file or "<zenoh overrides>"
+    if config_file:
+        try:
+            cfg = zenoh.Config.from_file(config_file)
+        except zenoh.ZError as exc:
+            raise ConfigError(config_file, "<file>", f"not a usable Zenoh config: {exc}") from None
+    else:
+        cfg = zenoh.Config()
+    if mode is not None and mode not in _MODES:
+        raise ConfigError(source, "mode", f"must be one of {list(_MODES)}, got {mode!r}")
+    overrides: list[tuple[str, object]] = []
+    if mode is not None:
+        overrides.append(("mode", mode))
+    if listen:
+        overrides.append(("listen/endpoints", list(listen)))
+    if connect:
+        overrides.append(("connect/endpoints", list(connect)))
+    if multicast_scouting is not None:
+        overrides.append(("scouting/multicast/enabled", bool(multicast_scouting)))
+    for path, value in overrides:
+        try:
+            cfg.insert_json5(path, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ConfigError(source, path, f"refused by Zenoh: {exc}") from None
+    return cfg
+
+
+def key(teleop_id: str, name: str) -> str:
+    """Full key expression of ``name`` (e.g. :data:`MASTER_STATE`) for one teleop pair."""
+    if not isinstance(teleop_id, str) or not _ID_RE.fullmatch(teleop_id):
+        raise ConfigError(
+            "<transport>", "teleop_id", f"must be non-empty [A-Za-z0-9_-], got {teleop_id!r}"
+        )
+    if not isinstance(name, str) or not _NAME_RE.fullmatch(name):
+        raise ConfigError("<transport>", "key name", f"not a plain key name: {name!r}")
+    return f"{KEY_PREFIX}/{teleop_id}/{name}"
+
+
+def control_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """Publisher for loop signals: express (no batching), drop when congested, top priority.
+
+    A stale control sample is worth less than none, hence DROP rather than BLOCK: the
+    loop must never wait on the network.
+    """
+    return session.declare_publisher(
+        key,
+        express=True,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.REAL_TIME,
+    )
+
+
+def wait_for_matching(publisher: zenoh.Publisher, timeout_s: float, poll_s: float = 0.01) -> bool:
+    """Wait (start-up only, it sleeps) until a subscriber matches; False on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        # In zenoh-python 1.x this is a MatchingStatus object, not a bool.
+        if publisher.matching_status.matching:
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """A ``tcp/<host>:<port>`` endpoint on a port that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        port = sock.getsockname()[1]
+    return f"tcp/{host}:{port}"
+
+
+class LatestSubscriber:
+    """Newest-only input for a loop: a Zenoh ``RingChannel(1)`` polled without blocking.
+
+    Zenoh's thread only overwrites the one-slot ring in Rust and never takes the GIL,
+    so a busy loop cannot stall the session. ``received`` counts samples taken; samples
+    overwritten in the ring between two takes are never seen (seq gaps reveal them).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.key_expr = key
+        self.received = 0
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._closed = False
+
+    def try_take(self) -> bytes | None:
+        """Payload of the newest sample not yet taken, or ``None``; never blocks."""
+        if self._closed:
+            return None
+        sample = self._sub.try_recv()
+        if sample is None:
+            return None
+        self.received += 1
+        return sample.payload.to_bytes()
+
+    def close(self) -> None:
+        """Undeclare the subscriber; later :meth:`try_take` calls return ``None``."""
+        if not self._closed:
+            self._closed = True
+            self._sub.undeclare()
+
+    def __enter__(self) -> LatestSubscriber:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()

@@ -1,0 +1,232 @@
+"""The ``teleop`` command line: the composition root of the whole stack.
+
+Subcommands:
+
+- ``teleop sim``: the paper's experiment in lockstep, faster than real time;
+- ``teleop report DIR``: redraw a run directory's figures;
+- ``teleop passivity``: conditions (34)-(37) per axis over frequency;
+- ``teleop master|slave|channel|demo``: the distributed real-time runtime.
+
+Exit status: 0 success, 1 a run failed, 2 bad input (config, scenario, arguments), with
+a message naming the file and key; nothing is written on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from common.config import ScenarioConfig, replace_path, validate
+from common.errors import ConfigError, TeleopError
+
+EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
+    """The scenario named by ``--scenario`` with ``--td``, ``--duration``, ``--seed`` applied."""
+    from deploy.scenarios import resolve
+
+    config = resolve(args.scenario)
+    if getattr(args, "td", None) is not None:
+        if args.td < 0:
+            raise ConfigError("<command line>", "--td", f"must be >= 0, got {args.td}")
+        for direction in ("m2s", "s2m"):
+            config = replace_path(config, f"channel.{direction}.model", "constant")
+            config = replace_path(config, f"channel.{direction}.delay_s", float(args.td))
+    if getattr(args, "duration", None) is not None:
+        config = replace_path(config, "duration_s", float(args.duration), "--duration")
+    if getattr(args, "seed", None) is not None:
+        config = replace_path(config, "seed", int(args.seed), "--seed")
+        config = replace_path(config, "channel.seed", int(args.seed), "--seed")
+    validate(config, "<command line>")
+    return config
+
+
+class Progress:
+    """A one-line progress bar on stderr: simulated time, share done, speed."""
+
+    def __init__(self, label: str, stream=sys.stderr) -> None:
+        self.label = label
+        self.stream = stream
+        self.tty = stream.isatty()
+        self.t0 = time.perf_counter()
+        self._last_decile = -1
+
+    def __call__(self, done_s: float, total_s: float) -> None:
+        """Report ``done_s`` of ``total_s`` simulated seconds."""
+        share = done_s / total_s if total_s > 0 else 1.0
+        wall = max(time.perf_counter() - self.t0, 1e-9)
+        line = (
+            f"{self.label} [{'#' * int(30 * share):<30}] {done_s:7.1f}/{total_s:.1f} s "
+            f"simulated, {done_s / wall:5.1f}x real time"
+        )
+        if self.tty:
+            self.stream.write("\r" + line + ("\n" if share >= 1.0 else ""))
+            self.stream.flush()
+        elif int(share * 10) != self._last_decile:  # logs and CI: one line per 10 %
+            self._last_decile = int(share * 10)
+            self.stream.write(line + "\n")
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Lockstep run of a scenario into a run directory."""
+    from deploy.lockstep import run_lockstep
+    from deploy.rundir import write_run_dir
+
+    config = scenario_from_args(args)
+    out = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    print(f"teleop sim: scenario {config.name}, {config.duration_s:g} s, "
+          f"Td m2s {config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s "
+          f"({config.channel.m2s.model}), out {out}", file=sys.stderr)
+    result = run_lockstep(config, progress=Progress("sim"))
+    run_metrics = {
+        "scenario": config.name,
+        "mode": "lockstep",
+        "td_s": {"m2s": result.m2s.model.nominal_delay_s, "s2m": result.s2m.model.nominal_delay_s},
+        "duration_s": config.duration_s,
+        "wall_s": result.wall_s,
+        "startup_s": result.startup_s,
+        "realtime_factor": config.duration_s / result.wall_s if result.wall_s > 0 else None,
+        "cycles": {"master": result.cycles, "slave": result.cycles},
+        "differentiator_method": {
+            "master": config.master.differentiator.method,
+            "slave": config.slave.differentiator.method,
+        },
+        "link": {name: _link_counters(link) for name, link in (("m2s", result.m2s), ("s2m", result.s2m))},
+    }
+    t_write = time.perf_counter()
+    write_run_dir(out, config, result.master, result.slave, run_metrics,
+                  channel=_channel_table(result), figures=not args.no_figures)
+    metrics = json.loads((out / "metrics.json").read_text())
+    print(f"wrote {out} in {time.perf_counter() - t_write:.1f} s", file=sys.stderr)
+    print(json.dumps(_summary(metrics), indent=2))
+    return EXIT_OK
+
+
+def _link_counters(link) -> dict:
+    return {"sent": link.sent, "lost": link.lost, "delivered": link.delivered,
+            "superseded": link.superseded, "reordered": link.reordered}
+
+
+def _channel_table(result) -> dict:
+    """Per-sample delay logs of both links, for the recording's /channel entities."""
+    out = {}
+    for name, link in (("m2s", result.m2s), ("s2m", result.s2m)):
+        _, t_send_ns, delay_ns = link.log_arrays()
+        keep = delay_ns >= 0
+        out[f"{name}_t"] = t_send_ns[keep] * 1e-9
+        out[f"{name}_delay_s"] = delay_ns[keep] * 1e-9
+    return out
+
+
+def _summary(metrics: dict) -> dict:
+    keys = ("scenario", "td_s", "duration_s", "wall_s", "realtime_factor", "tracking",
+            "contact", "transparency", "differentiator")
+    return {k: metrics.get(k) for k in keys}
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    """Redraw the figures of a run directory."""
+    from deploy.report import make_figures
+
+    run_dir = Path(args.run_dir)
+    if not (run_dir / "slave.parquet").is_file():
+        raise ConfigError(str(run_dir), "<run directory>", "no slave.parquet here: not a run directory")
+    for path in make_figures(run_dir):
+        print(path)
+    return EXIT_OK
+
+
+def cmd_passivity(args: argparse.Namespace) -> int:
+    """Conditions (34)-(37) per axis; a table and a plot, or JSON."""
+    from common import passivity
+
+    config = scenario_from_args(args)
+    results = passivity.analyse(config)
+    if args.json:
+        print(json.dumps(passivity.to_json(results), indent=2))
+        return EXIT_OK
+    print(f"Passivity of the two-port (eq. 34-37), scenario {config.name}:")
+    print(passivity.format_table(results))
+    out = Path(args.out) if args.out else Path("runs") / f"passivity-{config.name}.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    print(f"plot: {passivity.plot(results, config, out)}")
+    return EXIT_OK
+
+
+# Real-time processes live in their packages; the CLI only forwards their arguments.
+_FORWARDED = {
+    "master": ("master_station.process", "main"),
+    "slave": ("slave_station.process", "main"),
+    "channel": ("channel.relay", "main"),
+    "demo": ("deploy.realtime", "main_demo"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``teleop``."""
+    parser = argparse.ArgumentParser(prog="teleop", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> None:
+        p.add_argument("--scenario", default=default,
+                       help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path")
+        p.add_argument("--td", type=float, help="constant one-way delay in both directions, s")
+        p.add_argument("--duration", type=float, help="simulated duration, s")
+        p.add_argument("--seed", type=int, help="seed of every random source")
+
+    p = sub.add_parser("sim", help="lockstep run of a scenario, faster than real time")
+    scenario_args(p)
+    p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
+    p.add_argument("--no-figures", action="store_true", help="skip drawing figures")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("report", help="redraw the figures of a run directory")
+    p.add_argument("run_dir")
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("passivity", help="passivity conditions (34)-(37) per axis")
+    scenario_args(p)
+    p.add_argument("--json", action="store_true", help="print JSON per axis")
+    p.add_argument("--out", help="plot path (default runs/passivity-<scenario>.png)")
+    p.set_defaults(func=cmd_passivity)
+
+    for name in _FORWARDED:
+        p = sub.add_parser(name, help=f"real-time {name} (see `teleop {name} -h`)", add_help=False)
+        p.add_argument("rest", nargs=argparse.REMAINDER)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``teleop`` console script."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _FORWARDED:
+        module_name, func = _FORWARDED[argv[0]]
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:
+            print(f"teleop {argv[0]}: not available in this build ({exc})", file=sys.stderr)
+            return EXIT_FAILED
+        return getattr(module, func)(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f"teleop {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except TeleopError as exc:
+        print(f"teleop {args.command}: failed: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    except KeyboardInterrupt:
+        print(f"teleop {args.command}: interrupted; nothing written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+

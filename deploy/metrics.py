@@ -1,0 +1,289 @@
+"""Scalar metrics of one run, computed from its ``master.parquet`` and ``slave.parquet``.
+
+Post-processing only: nothing here runs inside the control loop. Every value is a plain
+``float`` (or a list of them) or ``None`` where the set it is computed over is empty or
+the data are not finite, so the result goes to ``metrics.json`` without NaN.
+
+Column contract (one row per 1 ms cycle, vectors ``_x,_y,_z``, joints ``_1,_2,_3``):
+see ``MASTER_COLUMNS`` / ``SLAVE_COLUMNS`` below and DESIGN.md "Run output (contract)".
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.errors import TeleopError
+
+AXES = ("x", "y", "z")
+JOINTS = ("1", "2", "3")
+
+CHATTER_WINDOW_S = 0.021
+"""Length of the centred moving average whose residual is the torque "chatter"."""
+
+
+def vec(name: str) -> tuple[str, str, str]:
+    """Column names of a Cartesian vector: ``vec("x_m") == ("x_m_x", "x_m_y", "x_m_z")``."""
+    return tuple(f"{name}_{a}" for a in AXES)  # type: ignore[return-value]
+
+
+def joints(name: str) -> tuple[str, str, str]:
+    """Column names of a joint vector: ``joints("tau") == ("tau_1", "tau_2", "tau_3")``."""
+    return tuple(f"{name}_{j}" for j in JOINTS)  # type: ignore[return-value]
+
+
+# Columns compute_metrics needs; load_tables checks these by default.
+MASTER_COLUMNS: tuple[str, ...] = (
+    "t", *vec("x_m"), *vec("xd_hat_m"), *vec("xd_true_m"), *vec("f_h"), *vec("f_e_delayed"),
+)
+SLAVE_COLUMNS: tuple[str, ...] = (
+    "t", *vec("x_s"), *vec("x_ref"), *vec("xd_hat_s"), *vec("xd_true_s"), *vec("f_e"),
+    *vec("iq"), *vec("omega"), *joints("tau"),
+)
+
+
+class RunTableError(TeleopError):
+    """A run table is missing, unreadable, or lacks a column; names the file and columns."""
+
+    def __init__(self, path: str | Path, problem: str, columns: Sequence[str] = ()) -> None:
+        self.path = str(path)
+        self.columns = tuple(columns)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def read_table(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
+    """Read one parquet file into ``{column: 1-D numpy array}``, checking ``required``."""
+    import pyarrow.parquet as pq
+
+    path = Path(path)
+    if not path.is_file():
+        raise RunTableError(path, "run table not found")
+    try:
+        table = pq.read_table(path)
+    except Exception as exc:  # pyarrow raises several types for a corrupt file
+        raise RunTableError(path, f"cannot read parquet: {exc}") from None
+    missing = [c for c in required if c not in table.column_names]
+    if missing:
+        raise RunTableError(
+            path, f"missing required column(s): {', '.join(missing)}", columns=missing
+        )
+    return {
+        name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names
+    }
+
+
+def load_tables(
+    run_dir: str | Path,
+    *,
+    master_columns: Iterable[str] = MASTER_COLUMNS,
+    slave_columns: Iterable[str] = SLAVE_COLUMNS,
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Load ``(master, slave)`` tables of a run directory.
+
+    Raises :class:`RunTableError` (a :class:`TeleopError`) naming the file and the column
+    when a file is absent or unreadable or a required column is missing.
+    """
+    run_dir = Path(run_dir)
+    master = read_table(run_dir / "master.parquet", master_columns)
+    slave = read_table(run_dir / "slave.parquet", slave_columns)
+    return master, slave
+
+
+def stack(table: dict[str, np.ndarray], names: Sequence[str]) -> np.ndarray:
+    """Columns ``names`` of ``table`` as one float64 array of shape (N, len(names))."""
+    return np.column_stack([np.asarray(table[n], dtype=np.float64) for n in names])
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _num(value: Any) -> float | None:
+    """A finite float, or None (empty set, NaN or inf never reach metrics.json)."""
+    if value is None:
+        return None
+    value = float(value)
+    return value if math.isfinite(value) else None
+
+
+def _rms(values: np.ndarray) -> float | None:
+    return _num(np.sqrt(np.mean(np.square(values)))) if values.size else None
+
+
+def _norm_rms(rows: np.ndarray) -> float | None:
+    """RMS over rows of the Euclidean norm of each row (rows: (N, 3))."""
+    return _num(np.sqrt(np.mean(np.sum(np.square(rows), axis=1)))) if len(rows) else None
+
+
+def _period(t: np.ndarray, default: float = 1e-3) -> float:
+    if len(t) < 2:
+        return default
+    dt = float(np.median(np.diff(np.asarray(t, dtype=np.float64))))
+    return dt if math.isfinite(dt) and dt > 0 else default
+
+
+# --------------------------------------------------------------------------- chatter
+
+
+def torque_chatter(tau: np.ndarray, period_s: float) -> dict[str, Any]:
+    """High-frequency content of joint torques.
+
+    Per joint, the residual of ``tau`` after a centred moving average over
+    ``CHATTER_WINDOW_S`` (21 ms: 21 samples at 1 ms, made odd; first zero of its response
+    at 1/21 ms ~ 48 Hz, so the residual is the content above ~50 Hz), evaluated where the
+    full window fits (edges excluded). Returns ``hf_rms_nm`` (RMS of that residual, N m),
+    ``hf_ratio`` (the same over the joint's RMS torque over all samples) and
+    ``definition``. Values are None when the run is shorter than one window (or a
+    joint's RMS torque is zero, for its ratio).
+    """
+    tau = np.asarray(tau, dtype=np.float64)
+    if tau.ndim == 1:
+        tau = tau[:, None]
+    if tau.ndim != 2:
+        raise ValueError(f"tau must be (N, joints), got shape {tau.shape}")
+    if not (period_s > 0 and math.isfinite(period_s)):
+        raise ValueError(f"period_s must be positive, got {period_s!r}")
+    n, n_joints = tau.shape
+    half = max(1, int(round(CHATTER_WINDOW_S / period_s)) // 2)
+    window = 2 * half + 1
+    definition = (
+        f"per joint RMS of tau minus its centred {window}-sample "
+        f"({window * period_s * 1e3:.0f} ms) moving average, edges excluded "
+        f"(content above ~{1.0 / (window * period_s):.0f} Hz), N m; ratio = that / RMS(tau)"
+    )
+    if n < window:
+        return {"hf_rms_nm": None, "hf_ratio": None, "definition": definition}
+    # Remove the mean first: the residual is unchanged and the running sum stays small.
+    centred = tau - tau.mean(axis=0)
+    csum = np.concatenate([np.zeros((1, n_joints)), np.cumsum(centred, axis=0)])
+    moving = (csum[window:] - csum[:-window]) / window  # centred on samples half..n-half-1
+    residual = centred[half : n - half] - moving
+    hf = np.sqrt(np.mean(np.square(residual), axis=0))
+    total = np.sqrt(np.mean(np.square(tau), axis=0))
+    ratio = [(_num(h / r) if r > 0 else None) for h, r in zip(hf, total)]
+    return {
+        "hf_rms_nm": [_num(h) for h in hf],
+        "hf_ratio": ratio,
+        "definition": definition,
+    }
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def compute_metrics(
+    master: dict[str, np.ndarray],
+    slave: dict[str, np.ndarray],
+    *,
+    force_scale: float,
+    plane_z_m: float,
+    settle_s: float = 1.0,
+    transient_s: float = 0.5,
+    period_s: float | None = None,
+) -> dict[str, Any]:
+    """Metrics blocks ``tracking, contact, transparency, differentiator, sliding, chatter``.
+
+    - tracking: RMS / max of |x_s - x_ref| over slave samples with f_e == 0 (all axes)
+      and t > ``settle_s`` (free motion).
+    - contact: fraction of slave samples with f_e_z != 0; mean |f_e| and the maximal
+      penetration ``plane_z_m - z_s`` over them (penetration 0 if never in contact).
+    - transparency: RMS of |f_h - force_scale * f_e_delayed| over master samples where
+      f_e_delayed != 0 (the operator feels the contact).
+    - differentiator: RMS of |xd_hat - xd_true| for t > ``transient_s``, master and slave.
+    - sliding: per-axis RMS of I_q and Omega_r over the whole run.
+    - chatter: :func:`torque_chatter` of tau_1..3 (period from ``t`` unless given).
+
+    None marks an empty set; NaN never appears.
+    """
+    t_s = np.asarray(slave["t"], dtype=np.float64)
+    t_m = np.asarray(master["t"], dtype=np.float64)
+    x_s, x_ref = stack(slave, vec("x_s")), stack(slave, vec("x_ref"))
+    f_e = stack(slave, vec("f_e"))
+
+    # tracking, free motion after settling
+    free = np.all(f_e == 0.0, axis=1) & (t_s > settle_s)
+    err = np.linalg.norm(x_s[free] - x_ref[free], axis=1)
+    tracking = {
+        "rmse_free_m": _rms(err),
+        "max_free_m": _num(err.max()) if err.size else None,
+    }
+
+    # contact
+    in_contact = f_e[:, 2] != 0.0
+    n_contact = int(in_contact.sum())
+    contact = {
+        "fraction": _num(n_contact / len(t_s)) if len(t_s) else None,
+        "mean_force_n": (
+            _num(np.mean(np.linalg.norm(f_e[in_contact], axis=1))) if n_contact else None
+        ),
+        "max_penetration_m": (
+            _num(np.max(plane_z_m - x_s[in_contact, 2])) if n_contact else 0.0
+        ),
+    }
+
+    # transparency: what the operator pushes against what it is shown
+    f_h, f_ed = stack(master, vec("f_h")), stack(master, vec("f_e_delayed"))
+    felt = np.any(f_ed != 0.0, axis=1)
+    transparency = {"rmse_fh_minus_kf_fe_n": _norm_rms(f_h[felt] - force_scale * f_ed[felt])}
+
+    # differentiator
+    after_m, after_s = t_m > transient_s, t_s > transient_s
+    differentiator = {
+        "master_vel_rmse_mps": _norm_rms(
+            stack(master, vec("xd_hat_m"))[after_m] - stack(master, vec("xd_true_m"))[after_m]
+        ),
+        "slave_vel_rmse_mps": _norm_rms(
+            stack(slave, vec("xd_hat_s"))[after_s] - stack(slave, vec("xd_true_s"))[after_s]
+        ),
+    }
+
+    # sliding surfaces
+    iq, omega = stack(slave, vec("iq")), stack(slave, vec("omega"))
+    sliding = {
+        "iq_rms": [_rms(iq[:, k]) for k in range(3)],
+        "omega_rms": [_rms(omega[:, k]) for k in range(3)],
+    }
+
+    chatter = torque_chatter(stack(slave, joints("tau")), period_s or _period(t_s))
+
+    return {
+        "tracking": tracking,
+        "contact": contact,
+        "transparency": transparency,
+        "differentiator": differentiator,
+        "sliding": sliding,
+        "chatter": chatter,
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m deploy.metrics RUN_DIR [--force-scale K] [--plane-z Z]``: print metrics."""
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--force-scale", type=float, default=1.0)
+    parser.add_argument("--plane-z", type=float, default=0.1)
+    args = parser.parse_args(argv)
+    try:
+        master, slave = load_tables(args.run_dir)
+    except TeleopError as exc:
+        print(f"error: {exc}")
+        return 2
+    metrics = compute_metrics(
+        master, slave, force_scale=args.force_scale, plane_z_m=args.plane_z
+    )
+    print(json.dumps(metrics, indent=2, allow_nan=False))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,471 @@
+"""The paper's figures (Figs. 5-12) and a few diagnostic ones, drawn from a run directory.
+
+Post-processing only, with matplotlib's Agg canvas (no pyplot, no display, no global
+state): call :func:`make_figures` after a run, never from inside the loop. Long runs are
+decimated per bucket to their min and max (so chatter envelopes survive) before drawing.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import tomllib
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.metrics import (
+    MASTER_COLUMNS,
+    SLAVE_COLUMNS,
+    joints,
+    load_tables,
+    stack,
+    vec,
+)
+
+MAX_POINTS = 20_000
+"""Largest number of points drawn per line."""
+
+DPI = 110
+
+FIGURE_NAMES = (
+    "paths_3d.png",
+    "joint_tracking.png",
+    "joint_error.png",
+    "forces.png",
+    "differentiator.png",
+    "sliding.png",
+    "torques.png",
+    "cartesian_tracking.png",
+)
+
+REPORT_MASTER_COLUMNS: tuple[str, ...] = (
+    *MASTER_COLUMNS, *vec("x_d"), *joints("tau_m"),
+)
+REPORT_SLAVE_COLUMNS: tuple[str, ...] = (
+    *SLAVE_COLUMNS, *joints("q_s"), *joints("q_ref"),
+)
+
+AXIS_LABELS = ("x", "y", "z")
+
+
+# --------------------------------------------------------------------------- run info
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError):
+        return {}
+
+
+def _get(data: dict[str, Any], dotted: str) -> Any:
+    node: Any = data
+    for key in dotted.split("."):
+        if not isinstance(node, dict) or key not in node:
+            return None
+        node = node[key]
+    return node
+
+
+def _first(*values: Any) -> Any:
+    return next((v for v in values if v is not None), None)
+
+
+def _fmt_s(value: float) -> str:
+    return f"{value:g}"
+
+
+def _td_label(metrics: dict[str, Any], config: dict[str, Any]) -> str | None:
+    """``"1 s"``; ``"0.5 s / 1 s"`` (m2s / s2m) when they differ; a range when unknown."""
+    direct = _first(_get(metrics, "td_s"), _get(metrics, "scenario.td_s"),
+                    _get(metrics, "delay_s"), _get(metrics, "run.td_s"))
+    if isinstance(direct, int | float):
+        return f"{_fmt_s(direct)} s"
+    if isinstance(direct, str):
+        return direct
+
+    def link(name: str) -> str | None:
+        model = _get(config, f"channel.{name}.model") or "constant"
+        if model == "unknown":
+            rng = _get(config, f"channel.{name}.range_s")
+            if isinstance(rng, list) and len(rng) == 2:
+                return f"U[{_fmt_s(rng[0])}, {_fmt_s(rng[1])}] s"
+        delay = _get(config, f"channel.{name}.delay_s")
+        if isinstance(delay, int | float):
+            jitter = _get(config, f"channel.{name}.jitter_s")
+            extra = f" + jitter {_fmt_s(jitter)}" if model == "varying" and jitter else ""
+            return f"{_fmt_s(delay)}{extra} s"
+        return None
+
+    if not isinstance(config.get("channel"), dict):
+        return None
+    m2s, s2m = link("m2s") or "0 s", link("s2m") or "0 s"
+    return m2s if m2s == s2m else f"{m2s} (m→s) / {s2m} (s→m)"
+
+
+def run_info(run_dir: str | Path) -> dict[str, Any]:
+    """Scenario name, T_d label, plane z_e, k_f, K_ez of a run, from metrics.json/config.toml.
+
+    Missing entries are None; :func:`make_figures` falls back to its arguments and to
+    what the tables show.
+    """
+    run_dir = Path(run_dir)
+    metrics = _read_json(run_dir / "metrics.json")
+    config = _read_toml(run_dir / "config.toml")
+    scenario = metrics.get("scenario")
+    name = _first(
+        scenario if isinstance(scenario, str) else None,
+        _get(metrics, "scenario.name"),
+        metrics.get("name"),
+        config.get("name"),
+    )
+    return {
+        "name": name,
+        "td": _td_label(metrics, config),
+        "plane_z_m": _first(_get(metrics, "plane_z_m"), _get(config, "environment.plane_z_m")),
+        "force_scale": _first(_get(metrics, "force_scale"), _get(config, "master.force_scale")),
+        "stiffness_n_per_m": _get(config, "environment.stiffness_n_per_m"),
+    }
+
+
+def heading(run_dir: str | Path, title: str | None = None, info: dict | None = None) -> str:
+    """The figures' heading: ``title`` if given, else "scenario, T_d = ..." of the run."""
+    if title is not None:
+        return title
+    info = run_info(run_dir) if info is None else info
+    name = info["name"] or Path(run_dir).name
+    return f"{name}, $T_d$ = {info['td']}" if info["td"] else name
+
+
+def infer_plane_z(slave: dict[str, np.ndarray]) -> float | None:
+    """Plane height from contact samples: fit f_e_z = K (z_s - z_e), z_e = -intercept / K."""
+    f = np.asarray(slave["f_e_z"], dtype=np.float64)
+    z = np.asarray(slave["x_s_z"], dtype=np.float64)
+    mask = (f != 0.0) & np.isfinite(f) & np.isfinite(z)
+    if mask.sum() < 2 or np.ptp(z[mask]) <= 0:
+        return None
+    slope, intercept = np.polyfit(z[mask], f[mask], 1)
+    if not slope > 0:
+        return None
+    z_e = -intercept / slope
+    return float(z_e) if math.isfinite(z_e) else None
+
+
+# --------------------------------------------------------------------------- decimation
+
+
+def decimate(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tuple:
+    """``(t, y)`` reduced to at most ``max_points`` points: each bucket's min and max.
+
+    ``y`` is 1-D or (N, k); every column is decimated on its own and returned as
+    ``(t_k, y_k)`` pairs per column when 2-D (a list), or a single pair when 1-D. The
+    first and last samples are always kept.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if y.ndim == 2:
+        return [decimate(t, y[:, k], max_points) for k in range(y.shape[1])]
+    n = len(t)
+    if n <= max_points:
+        return t, y
+    bucket = int(math.ceil(2 * n / max(2, max_points - 2)))
+    nb = n // bucket
+    body = y[: nb * bucket].reshape(nb, bucket)
+    # NaN samples are passed over (they would not draw anyway); inf stays an extreme.
+    nan = np.isnan(body)
+    lo = np.argmin(np.where(nan, np.inf, body), axis=1)
+    hi = np.argmax(np.where(nan, -np.inf, body), axis=1)
+    first = np.minimum(lo, hi)
+    second = np.maximum(lo, hi)
+    base = np.arange(nb) * bucket
+    idx = np.empty(2 * nb, dtype=np.int64)
+    idx[0::2] = base + first
+    idx[1::2] = base + second
+    idx = np.unique(np.concatenate([[0], idx, [n - 1]]))  # ends kept, time order
+    return t[idx], y[idx]
+
+
+def _stride(n: int, max_points: int = MAX_POINTS) -> slice:
+    return slice(None, None, max(1, int(math.ceil(n / max_points))))
+
+
+# --------------------------------------------------------------------------- drawing
+
+
+def _new_figure(figsize: tuple[float, float], **margins: float):
+    """A bare Agg-ready Figure with fixed margins (constrained layout costs ~0.5 s each)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=figsize, dpi=DPI)
+    fig.subplots_adjust(**{"left": 0.08, "right": 0.98, "bottom": 0.07, "top": 0.92,
+                           "wspace": 0.3, "hspace": 0.35, **margins})
+    return fig
+
+
+def _save(fig, path: Path) -> Path:
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _line(ax, t, y, **kw) -> None:
+    td, yd = decimate(t, y)
+    ax.plot(td, yd, **kw)
+
+
+def _suptitle(fig, what: str, head: str) -> None:
+    fig.suptitle(f"{what} — {head}")
+
+
+def _paths_3d(path, master, slave, head, plane_z):
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = _new_figure((8.0, 7.0), left=0.0, right=0.95, bottom=0.02, top=0.93)
+    ax = fig.add_subplot(projection="3d")
+    x_m, x_s = stack(master, vec("x_m")), stack(slave, vec("x_s"))
+    sm, ss = _stride(len(x_m)), _stride(len(x_s))
+    ax.plot(*x_m[sm].T, color="tab:blue", lw=1.2, label="master $x_m$")
+    ax.plot(*x_s[ss].T, color="tab:red", lw=1.2, label="slave $x_s$")
+    for pts, color in ((x_m, "tab:blue"), (x_s, "tab:red")):
+        if len(pts):
+            ax.scatter(*pts[0], color=color, marker="o", s=25)
+    f_z = np.asarray(slave["f_e_z"])
+    touch = np.flatnonzero(f_z != 0.0)
+    if touch.size:
+        ax.scatter(*x_s[touch[0]], color="k", marker="x", s=40, label="first contact")
+    if plane_z is not None and len(x_s):
+        both = np.concatenate([x_m, x_s])
+        finite = both[np.all(np.isfinite(both), axis=1)]
+        if len(finite):
+            lo, hi = finite[:, :2].min(axis=0), finite[:, :2].max(axis=0)
+            pad = 0.1 * max(float(np.max(hi - lo)), 1e-3)
+            (x0, y0), (x1, y1) = lo - pad, hi + pad
+            quad = [[(x0, y0, plane_z), (x1, y0, plane_z), (x1, y1, plane_z), (x0, y1, plane_z)]]
+            ax.add_collection3d(
+                Poly3DCollection(quad, facecolor="tab:green", alpha=0.18, edgecolor="tab:green")
+            )
+            ax.plot([], [], color="tab:green", alpha=0.4, lw=6,
+                    label=f"plane $z_e$ = {plane_z:g} m (slave frame)")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")
+    ax.legend(loc="upper left")
+    _suptitle(fig, "Cartesian master and slave paths (paper Fig. 5/9)", head)
+    return _save(fig, path)
+
+
+def _stacked_joints(path, slave, head, error: bool):
+    fig = _new_figure((10.0, 8.0), left=0.1, hspace=0.15)
+    axes = fig.subplots(3, 1, sharex=True)
+    t = slave["t"]
+    for i, ax in enumerate(axes):
+        q_s = np.asarray(slave[f"q_s_{i + 1}"], dtype=np.float64)
+        q_ref = np.asarray(slave[f"q_ref_{i + 1}"], dtype=np.float64)
+        if error:
+            _line(ax, t, q_s - q_ref, color="tab:purple", lw=0.9,
+                  label=f"$q_{{s,{i + 1}}} - q_{{ref,{i + 1}}}$")
+            ax.axhline(0.0, color="0.5", lw=0.6)
+            ax.set_ylabel(f"error joint {i + 1} (rad)")
+        else:
+            _line(ax, t, q_ref, color="tab:blue", lw=1.4, label=f"reference $q_{{ref,{i + 1}}}$")
+            _line(ax, t, q_s, color="tab:red", lw=0.9, ls="--", label=f"slave $q_{{s,{i + 1}}}$")
+            ax.set_ylabel(f"joint {i + 1} (rad)")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    what = ("Joint position tracking error, slave (paper Fig. 7/11)" if error
+            else "Joint position tracking, slave (paper Fig. 6/10)")
+    _suptitle(fig, what, head)
+    return _save(fig, path)
+
+
+def _forces(path, master, slave, head, k_f):
+    fig = _new_figure((10.0, 7.0), left=0.09, hspace=0.12)
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
+    t_m, t_s = master["t"], slave["t"]
+    _line(top, t_m, master["f_h_z"], color="tab:blue", lw=1.2,
+          label="$f_{h,z}$: human force, measured at the master")
+    _line(top, t_m, k_f * np.asarray(master["f_e_delayed_z"], dtype=np.float64),
+          color="tab:red", lw=1.0, ls="--",
+          label=f"$k_f f_{{e,z}}$ delayed: received at the master (k_f = {k_f:g})")
+    _line(top, t_s, slave["f_e_z"], color="tab:green", lw=0.9, alpha=0.8,
+          label="$f_{e,z}$: environment force at the slave")
+    top.set_ylabel("force z (N)")
+    top.grid(alpha=0.3)
+    top.legend(loc="lower right")
+    for axis, color in (("x", "tab:orange"), ("y", "tab:cyan")):
+        _line(bottom, t_m, master[f"f_h_{axis}"], color=color, lw=0.9, label=f"$f_{{h,{axis}}}$")
+    bottom.set_ylabel("human force x, y (N)")
+    bottom.set_xlabel("t (s)")
+    bottom.grid(alpha=0.3)
+    bottom.legend(loc="upper right")
+    _suptitle(fig, "Human force versus environment force (paper Fig. 8/12)", head)
+    return _save(fig, path)
+
+
+def _differentiator(path, master, slave, head, transient_s):
+    fig = _new_figure((14.0, 12.0), left=0.06, bottom=0.05, top=0.93, hspace=0.5, wspace=0.28)
+    axes = fig.subplots(4, 3)
+    rows = (
+        ("master", master, "xd_hat_m", "xd_true_m"),
+        ("slave", slave, "xd_hat_s", "xd_true_s"),
+    )
+    for r, (side, table, hat, true) in enumerate(rows):
+        t = np.asarray(table["t"], dtype=np.float64)
+        early = (t - t[0] <= transient_s) if len(t) else np.zeros(0, dtype=bool)
+        for k, axis in enumerate(AXIS_LABELS):
+            y_hat = np.asarray(table[f"{hat}_{axis}"], dtype=np.float64)
+            y_true = np.asarray(table[f"{true}_{axis}"], dtype=np.float64)
+            full, zoom = axes[2 * r, k], axes[2 * r + 1, k]
+            _line(full, t, y_true, color="tab:blue", lw=1.3, label="true")
+            _line(full, t, y_hat, color="tab:red", lw=0.8, ls="--", label="Levant estimate")
+            zoom.plot(t[early], y_true[early], color="tab:blue", lw=1.3, label="true")
+            zoom.plot(t[early], y_hat[early], color="tab:red", lw=0.8, ls="--",
+                      label="Levant estimate")
+            # The transient has its own row: scale the full-run panel to what follows it.
+            steady = np.concatenate([y_hat[~early], y_true[~early]])
+            steady = steady[np.isfinite(steady)]
+            if steady.size:
+                lo, hi = float(steady.min()), float(steady.max())
+                pad = 0.08 * (hi - lo) or 1e-6
+                full.set_ylim(lo - pad, hi + pad)
+            full.set_title(f"{side} velocity {axis} (scaled to t > {transient_s:g} s)")
+            zoom.set_title(f"{side} velocity {axis}, first {transient_s:g} s")
+            for ax in (full, zoom):
+                ax.set_xlabel("t (s)")
+                ax.set_ylabel(f"$\\dot x_{axis}$ (m/s)")
+                ax.grid(alpha=0.3)
+            if k == 0:
+                full.legend(loc="upper right")
+    _suptitle(fig, "Differentiator: estimated vs true velocity", head)
+    return _save(fig, path)
+
+
+def _grid_2x3(path, rows, head, what):
+    """rows: [(table, [(column, label, kwargs)...] per axis/joint, ylabel fmt, title fmt)]."""
+    fig = _new_figure((14.0, 7.5), left=0.06, top=0.89, wspace=0.28, hspace=0.3)
+    axes = fig.subplots(len(rows), 3, sharex=True)
+    for r, (table, series, ylabel, title) in enumerate(rows):
+        t = table["t"]
+        for k in range(3):
+            ax = axes[r, k]
+            for fmt, label, kw in series:
+                _line(ax, t, table[fmt.format(k=k, a=AXIS_LABELS[k], j=k + 1)],
+                      label=label.format(k=k, a=AXIS_LABELS[k], j=k + 1), **kw)
+            ax.set_ylabel(ylabel.format(a=AXIS_LABELS[k], j=k + 1))
+            ax.set_title(title.format(a=AXIS_LABELS[k], j=k + 1))
+            ax.grid(alpha=0.3)
+            ax.legend(loc="upper right")
+            if r == len(rows) - 1:
+                ax.set_xlabel("t (s)")
+    _suptitle(fig, what, head)
+    return _save(fig, path)
+
+
+def make_figures(
+    run_dir: str | Path,
+    *,
+    title: str | None = None,
+    plane_z_m: float | None = None,
+    force_scale: float | None = None,
+    transient_s: float = 0.5,
+) -> list[Path]:
+    """Draw the run's figures into ``run_dir/figures/`` and return their paths.
+
+    ``title`` replaces the "scenario, T_d" heading otherwise built from metrics.json /
+    config.toml. ``plane_z_m`` and ``force_scale`` default to the run's config, then to
+    a fit of the contact samples and to 1.0. Raises :class:`RunTableError` naming the
+    file and column when a table or a column the figures need is missing.
+    """
+    run_dir = Path(run_dir)
+    master, slave = load_tables(
+        run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
+    )
+    info = run_info(run_dir)
+    title = heading(run_dir, title, info)
+    plane = _first(plane_z_m, info["plane_z_m"])
+    if plane is None:
+        plane = infer_plane_z(slave)
+    k_f = float(_first(force_scale, info["force_scale"], 1.0))
+
+    out = run_dir / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [
+        _paths_3d(out / "paths_3d.png", master, slave, title, plane),
+        _stacked_joints(out / "joint_tracking.png", slave, title, error=False),
+        _stacked_joints(out / "joint_error.png", slave, title, error=True),
+        _forces(out / "forces.png", master, slave, title, k_f),
+        _differentiator(out / "differentiator.png", master, slave, title, transient_s),
+        _grid_2x3(
+            out / "sliding.png",
+            [
+                (slave, [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
+                 "$I_{{q,{a}}}$ (N)", "sliding variable $I_q$, {a}"),
+                (slave, [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
+                 "$\\Omega_{{r,{a}}}$ (m/s)", "extended error $\\Omega_r$, {a}"),
+            ],
+            title, "Sliding surfaces, slave",
+        ),
+        _grid_2x3(
+            out / "torques.png",
+            [
+                (slave, [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
+                 "$\\tau_{{{j}}}$ (N m)", "slave joint {j} torque"),
+                (master, [("tau_m_{j}", "master $\\tau_{{m,{j}}}$",
+                           {"color": "tab:blue", "lw": 0.7})],
+                 "$\\tau_{{m,{j}}}$ (N m)", "master joint {j} torque"),
+            ],
+            title, "Joint torques (min/max envelope when decimated)",
+        ),
+        _grid_2x3(
+            out / "cartesian_tracking.png",
+            [
+                (slave, [("x_ref_{a}", "$x_{{ref,{a}}} = k_p x_m$ delayed",
+                          {"color": "tab:blue", "lw": 1.4}),
+                         ("x_s_{a}", "slave $x_{{s,{a}}}$",
+                          {"color": "tab:red", "lw": 0.9, "ls": "--"})],
+                 "{a} (m)", "slave {a}: $x_s$ vs $x_{{ref}}$"),
+                (master, [("x_d_{a}", "intended $x_{{d,{a}}}$",
+                           {"color": "tab:green", "lw": 1.4}),
+                          ("x_m_{a}", "master $x_{{m,{a}}}$",
+                           {"color": "tab:purple", "lw": 0.9, "ls": "--"})],
+                 "{a} (m)", "master {a}: $x_m$ vs operator's $x_d$"),
+            ],
+            title, "Cartesian tracking",
+        ),
+    ]
+    return paths
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m deploy.report RUN_DIR [--title T]``: (re)draw a run's figures."""
+    import argparse
+
+    from common.errors import TeleopError
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--title", default=None)
+    parser.add_argument("--plane-z", type=float, default=None)
+    args = parser.parse_args(argv)
+    try:
+        for p in make_figures(args.run_dir, title=args.title, plane_z_m=args.plane_z):
+            print(p)
+    except TeleopError as exc:
+        print(f"error: {exc}")
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

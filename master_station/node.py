@@ -1,0 +1,50 @@
+"""The master side as one unit a driver ticks: station cycle + simulated device + operator.
+
+A tick is what one 1 ms period of the real system does: the operator's hand pushes on
+the device, the station senses and computes, the device moves under the torque. The
+same ``tick`` runs under the lockstep clock and under the real-time runner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import ScenarioConfig
+from common.messages import MasterState, SlaveForce
+from common.telemetry import vector_columns
+from master_station import station
+from master_station.operator import Operator
+from master_station.phantom import SimulatedPhantom
+
+COLUMNS = (
+    list(station.COLUMNS) + vector_columns("x_d") + vector_columns("xd_true_m") + ["phase"]
+)
+
+
+class MasterNode:
+    """Master station driving a simulated Phantom held by a simulated operator."""
+
+    def __init__(self, config: ScenarioConfig) -> None:
+        self.config = config
+        self.station = station.MasterStation(config)
+        self.operator = Operator(config.operator)
+        q0 = self.station.arm.inverse_kinematics(np.array(config.operator.start_m))
+        self.device = SimulatedPhantom(q0)
+        self.record = np.zeros(len(COLUMNS))
+        self._n = len(station.COLUMNS)
+
+    def tick(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
+        """One period: hand force, station cycle, device motion, operator intention."""
+        dt = self.config.period_s
+        x_true, xd_true, jac = self.device.plant.tool_state()
+        f_h = self.operator.hand_force(x_true, xd_true)
+        tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
+        self.device.plant.step(tau, f_h, jac, dt)
+        self.operator.step(f_h, dt)
+
+        r, n = self.record, self._n
+        r[:n] = self.station.record
+        r[n : n + 3] = self.operator.x_d
+        r[n + 3 : n + 6] = xd_true
+        r[n + 6] = int(self.operator.phase)
+        return msg

@@ -1,0 +1,144 @@
+"""Simulated human operator: a hand impedance following the task of the paper's Figure 3.
+
+The hand is a spring-damper between an intended position x_d(t) and the device's tool:
+F_h = K_h (x_d - x_m) + B_h (xd_d - xd_m). The intention follows the task in phases:
+
+0. reach: move from the start pose to above the start point (the "red point");
+1. descend: lower the hand until the contact is felt (|F_h,z| above a threshold);
+2. press: build up the target force and let it settle;
+3. circle: one full circle on the plane under sustained force;
+4. segment: a straight segment, still pressing;
+5. release: stop exerting force, lift by a few millimetres, dwell;
+6. press again while moving along the last straight segment;
+7. hold: stay on the plane at the end point.
+
+In contact the operator regulates the force it feels towards its target by moving its
+intended height slowly (an integral action, ``force_gain_m_per_n_s``): it never knows the
+delay, but a slower task (a longer circle period in the scenario) lets it keep contact
+under delay, as the paper's operator did. The operator is deterministic.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+
+import numpy as np
+
+from common.config import OperatorConfig
+
+
+class Phase(enum.IntEnum):
+    """Task phase of the operator, logged with every master cycle."""
+
+    REACH = 0
+    DESCEND = 1
+    PRESS = 2
+    CIRCLE = 3
+    SEGMENT = 4
+    RELEASE = 5
+    PRESS_SEGMENT = 6
+    HOLD = 7
+
+
+class Operator:
+    """Hand impedance plus the task state machine of Figure 3."""
+
+    def __init__(self, config: OperatorConfig) -> None:
+        self.config = config
+        self._k = np.array(config.hand_stiffness_n_per_m)
+        self._b = np.array(config.hand_damping_n_s_per_m)
+        cx, cy = config.circle_center_m
+        self._start_point = np.array([cx + config.circle_radius_m, cy])
+        self._segment_end = self._start_point + np.array([config.segment_length_m, 0.0])
+        self._final_end = self._segment_end + np.array([0.0, config.segment_length_m])
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the start pose, phase REACH."""
+        self.phase = Phase.REACH
+        self.x_d = np.array(self.config.start_m, dtype=float)
+        self.xd_d = np.zeros(3)
+        self._phase_t = 0.0
+        self._from_xy = self.x_d[:2].copy()
+        self._lift_z = 0.0
+
+    @property
+    def done(self) -> bool:
+        """True once the whole task has been performed."""
+        return self.phase is Phase.HOLD
+
+    def hand_force(self, x_m: np.ndarray, xd_m: np.ndarray) -> np.ndarray:
+        """Force of the hand on the tool (N) for the device's true tool state."""
+        return self._k * (self.x_d - x_m) + self._b * (self.xd_d - xd_m)
+
+    def step(self, f_h: np.ndarray, dt: float) -> None:
+        """Advance the intention by ``dt`` given the force the hand currently applies."""
+        c = self.config
+        self._phase_t += dt
+        pressing_z = -f_h[2]  # downward push felt by the hand, N
+        previous = self.x_d.copy()
+        if self.phase is Phase.REACH:
+            target = np.array([*self._start_point, c.start_m[2]])
+            if self._move_towards(target, c.approach_speed_m_per_s, dt):
+                self._enter(Phase.DESCEND)
+        elif self.phase is Phase.DESCEND:
+            self.x_d[2] -= c.approach_speed_m_per_s * dt
+            if pressing_z > c.contact_threshold_n:
+                self._enter(Phase.PRESS)
+        elif self.phase is Phase.PRESS:
+            self._regulate_force(pressing_z, dt)
+            if self._phase_t >= c.settle_s:
+                self._enter(Phase.CIRCLE)
+        elif self.phase is Phase.CIRCLE:
+            self._regulate_force(pressing_z, dt)
+            angle = 2.0 * math.pi * min(self._phase_t / c.circle_period_s, 1.0)
+            cx, cy = c.circle_center_m
+            self.x_d[0] = cx + c.circle_radius_m * math.cos(angle)
+            self.x_d[1] = cy + c.circle_radius_m * math.sin(angle)
+            if self._phase_t >= c.circle_period_s:
+                self._enter(Phase.SEGMENT)
+        elif self.phase is Phase.SEGMENT:
+            self._regulate_force(pressing_z, dt)
+            if self._move_xy(self._segment_end, c.segment_speed_m_per_s, dt):
+                self._lift_z = self.x_d[2] + c.release_height_m + pressing_z / self._k[2]
+                self._enter(Phase.RELEASE)
+        elif self.phase is Phase.RELEASE:
+            self.x_d[2] = min(self.x_d[2] + c.approach_speed_m_per_s * dt, self._lift_z)
+            if self.x_d[2] >= self._lift_z and self._phase_t >= c.release_dwell_s:
+                self._enter(Phase.PRESS_SEGMENT)
+        elif self.phase is Phase.PRESS_SEGMENT:
+            if pressing_z > c.contact_threshold_n:
+                self._regulate_force(pressing_z, dt)
+                if self._move_xy(self._final_end, c.segment_speed_m_per_s, dt):
+                    self._enter(Phase.HOLD)
+            else:
+                self.x_d[2] -= c.approach_speed_m_per_s * dt
+        else:  # HOLD
+            self._regulate_force(pressing_z, dt)
+        self.xd_d = (self.x_d - previous) / dt
+
+    # ------------------------------------------------------------------ internals
+
+    def _enter(self, phase: Phase) -> None:
+        self.phase = phase
+        self._phase_t = 0.0
+        self._from_xy = self.x_d[:2].copy()
+
+    def _regulate_force(self, pressing_z: float, dt: float) -> None:
+        """Integral force regulation: lower the hand while it presses less than its target."""
+        error_n = self.config.press_force_n - pressing_z
+        self.x_d[2] -= self.config.force_gain_m_per_n_s * error_n * dt
+
+    def _move_towards(self, target: np.ndarray, speed: float, dt: float) -> bool:
+        delta = target - self.x_d
+        dist = float(np.linalg.norm(delta))
+        if dist <= speed * dt:
+            self.x_d[:] = target
+            return True
+        self.x_d += delta * (speed * dt / dist)
+        return False
+
+    def _move_xy(self, target_xy: np.ndarray, speed: float, dt: float) -> bool:
+        target = np.array([target_xy[0], target_xy[1], self.x_d[2]])
+        return self._move_towards(target, speed, dt)

@@ -1,0 +1,56 @@
+"""Simulated Phantom Premium 1.0: the master haptic device, eq. (1).
+
+Modelled as a 3-DOF yaw-pitch-pitch serial arm (the real device's parallelogram drive
+only changes how the motors reach the joints). Assumed parameters, chosen to match the
+published figures of the Premium 1.0 (work space about 13 x 18 x 25 cm, apparent tip
+mass under 75 g, nominal links of about 14 cm):
+
+- base turret: 0.12 kg, treated as a cylinder of radius 3 cm, height 5 cm, on the yaw axis;
+- upper arm: 0.14 m, 35 g, a rod of radius 5 mm;
+- forearm (with the gimbal and the force sensor): 0.14 m, 25 g, a rod of radius 5 mm;
+- reflected motor inertia 5e-5 kg m^2 per joint (capstan-driven Maxon motors).
+
+The shoulder axis sits at the base origin (shoulder height 0), so master coordinates
+are centred on the device.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.arm import ArmParameters, ArmSimulator, uniform_rod
+
+PHANTOM_PREMIUM_1_0 = ArmParameters(
+    name="phantom_premium_1_0",
+    shoulder_height_m=0.0,
+    upper_arm_m=0.14,
+    forearm_m=0.14,
+    links=(
+        uniform_rod(0.12, 0.05, 0.03, axis="z"),
+        uniform_rod(0.035, 0.14, 0.005, axis="x"),
+        uniform_rod(0.025, 0.14, 0.005, axis="x"),
+    ),
+    armature_kg_m2=(5e-5, 5e-5, 5e-5),
+)
+
+
+class SimulatedPhantom:
+    """The device behind the master station's hardware interface.
+
+    ``sense`` returns what the real device's encoders and its tool force sensor (a NANO17
+    in the paper) would report; ``actuate`` applies the joint torques for one period,
+    with the operator's hand force acting on the tool. A real driver replaces this class
+    with the same two methods.
+    """
+
+    def __init__(self, q0: np.ndarray) -> None:
+        self.plant = ArmSimulator(PHANTOM_PREMIUM_1_0, q0)
+
+    def sense(self) -> np.ndarray:
+        """Joint angles (rad)."""
+        return self.plant.q.copy()
+
+    def actuate(self, tau: np.ndarray, f_hand: np.ndarray, dt: float) -> None:
+        """Hold ``tau`` (N m) for ``dt`` with the hand pushing on the tool with ``f_hand`` (N)."""
+        _, _, jac = self.plant.tool_state()
+        self.plant.step(tau, f_hand, jac, dt)

@@ -1,0 +1,84 @@
+"""Master station cycle: sense, estimate, control, publish. Pure: no clock, no I/O.
+
+One cycle, given the time, the device's joint angles, the force sensor's F_h and the
+newest slave force received (or None):
+
+1. forward kinematics x_m = f(q_m) and the Jacobian;
+2. Levant differentiator (11) on x_m: xd_hat_m, xdd_hat_m;
+3. impedance law (14)-(15) with the last good F_e^Td (zero before the first one);
+4. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m.
+
+The cycle fills ``record`` (columns ``COLUMNS``) for telemetry.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.arm import ArmWorkspace
+from common.config import ScenarioConfig
+from common.differentiator import LevantDifferentiator
+from common.messages import MasterState, SlaveForce
+from common.telemetry import joint_columns, vector_columns
+from master_station.controller import MasterImpedanceController
+from master_station.phantom import PHANTOM_PREMIUM_1_0
+
+COLUMNS = (
+    ["t"]
+    + vector_columns("x_m")
+    + vector_columns("xd_hat_m")
+    + vector_columns("xdd_hat_m")
+    + vector_columns("f_h")
+    + vector_columns("f_e_delayed")
+    + joint_columns("q_m")
+    + joint_columns("tau_m")
+    + ["rx_delay_s"]
+)
+
+
+class MasterStation:
+    """The master's control cycle around a Phantom Premium 1.0 (real or simulated)."""
+
+    def __init__(self, config: ScenarioConfig) -> None:
+        self.config = config
+        self.period_s = config.period_s
+        self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
+        self.differentiator = LevantDifferentiator(config.master.differentiator)
+        self.controller = MasterImpedanceController(config.master, self.arm)
+        self.record = np.zeros(len(COLUMNS))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every estimate and the last force received."""
+        self.differentiator.reset()
+        self.controller.reset()
+        self.f_e_delayed = np.zeros(3)
+        self.rx_delay_s = float("nan")
+        self.seq = 0
+
+    def cycle(
+        self, t_ns: int, q_m: np.ndarray, f_h: np.ndarray, inbox: SlaveForce | None
+    ) -> tuple[np.ndarray, MasterState]:
+        """One control period: joint torques for the device and the sample for the slave."""
+        if inbox is not None:
+            self.f_e_delayed = np.array(inbox.f_e)
+            self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+        x_m, jac = self.arm.forward(q_m)
+        w0, w1, w2 = self.differentiator.step(x_m, self.period_s)
+        xd_hat = np.array(w1)
+        tau = self.controller.step(q_m, x_m, jac, xd_hat, f_h, self.f_e_delayed)
+        x = tuple(x_m.tolist())
+        msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
+        self.seq += 1
+
+        r = self.record
+        r[0] = t_ns * 1e-9
+        r[1:4] = x
+        r[4:7] = w1
+        r[7:10] = w2
+        r[10:13] = f_h
+        r[13:16] = self.f_e_delayed
+        r[16:19] = q_m
+        r[19:22] = tau
+        r[22] = self.rx_delay_s
+        return tau, msg

@@ -1,0 +1,57 @@
+"""Catalyst-5 (Thermo Fisher Scientific), first three joints: the slave arm, eq. (2).
+
+Table 3 of the paper gives the masses (9, 2, 1 kg) and lengths (0.2504 m each) of the
+waist, upper arm and forearm; the wrist pitch and roll are fixed. Assumed here, since the
+paper gives no more: each link is a uniform solid cylinder (waist column radius 8 cm,
+upper arm 4 cm, forearm 3 cm) with its centre of mass at mid-length, and no motor
+armature. The slave's dynamics are integrated online (common.arm.ArmSimulator:
+semi-implicit Euler at the 1 ms loop period, torque held over the step).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.arm import ArmParameters, ArmSimulator, uniform_rod
+from slave_station.environment import VirtualPlane
+
+LINK_M = 0.2504
+
+CATALYST_5 = ArmParameters(
+    name="catalyst_5",
+    shoulder_height_m=LINK_M,
+    upper_arm_m=LINK_M,
+    forearm_m=LINK_M,
+    links=(
+        uniform_rod(9.0, LINK_M, 0.08, axis="z"),
+        uniform_rod(2.0, LINK_M, 0.04, axis="x"),
+        uniform_rod(1.0, LINK_M, 0.03, axis="x"),
+    ),
+)
+
+
+class SimulatedCatalyst:
+    """The robot behind the slave station's hardware interface, touching a virtual plane.
+
+    ``sense`` returns the encoder angles and the wrist force sensor's reading F_e (the
+    force the tool exerts on the environment, eq. 2/4); ``actuate`` holds the joint
+    torques for one period while the plane pushes back with -F_e.
+    """
+
+    def __init__(self, q0: np.ndarray, plane: VirtualPlane) -> None:
+        self.plant = ArmSimulator(CATALYST_5, q0)
+        self.plane = plane
+        self._x, self._xd, self._jac = self.plant.tool_state()
+
+    def sense(self) -> tuple[np.ndarray, np.ndarray]:
+        """Joint angles (rad) and the measured environment force F_e (N)."""
+        return self.plant.q.copy(), self.plane.force(self._x)
+
+    def true_tool(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth tool position and velocity, for telemetry only."""
+        return self._x, self._xd
+
+    def actuate(self, tau: np.ndarray, dt: float) -> None:
+        """Hold ``tau`` (N m) for ``dt``; the environment's reaction is -F_e."""
+        self.plant.step(tau, -self.plane.force(self._x), self._jac, dt)
+        self._x, self._xd, self._jac = self.plant.tool_state()

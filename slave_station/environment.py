@@ -1,0 +1,20 @@
+"""The virtual environment of the paper's experiment: a plane z = z_e, a spring on z."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import EnvironmentConfig
+
+
+class VirtualPlane:
+    """F_e = K_ez (z - z_e) on z while z < z_e (negative: the tool pushes down), else 0."""
+
+    def __init__(self, config: EnvironmentConfig) -> None:
+        self.z_e = config.plane_z_m
+        self.k_ez = config.stiffness_n_per_m
+
+    def force(self, x: np.ndarray) -> np.ndarray:
+        """Force the tool at ``x`` exerts on the plane (N), in the base frame."""
+        depth = float(x[2]) - self.z_e
+        return np.array((0.0, 0.0, self.k_ez * depth if depth < 0.0 else 0.0))

@@ -1,0 +1,38 @@
+"""The slave side as one unit a driver ticks: station cycle + simulated Catalyst-5 + plane.
+
+The same ``tick`` runs under the lockstep clock and under the real-time runner.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.config import ScenarioConfig
+from common.messages import MasterState, SlaveForce
+from common.telemetry import vector_columns
+from slave_station import station
+from slave_station.catalyst import SimulatedCatalyst
+from slave_station.environment import VirtualPlane
+
+COLUMNS = list(station.COLUMNS) + vector_columns("xd_true_s")
+
+
+class SlaveNode:
+    """Slave station driving a simulated Catalyst-5 against the virtual plane."""
+
+    def __init__(self, config: ScenarioConfig) -> None:
+        self.config = config
+        self.station = station.SlaveStation(config)
+        self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), VirtualPlane(config.environment))
+        self.record = np.zeros(len(COLUMNS))
+        self._n = len(station.COLUMNS)
+
+    def tick(self, t_ns: int, inbox: MasterState | None) -> SlaveForce:
+        """One period: sense, station cycle, robot motion."""
+        q, f_e = self.robot.sense()
+        tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
+        _, xd_true = self.robot.true_tool()
+        self.record[: self._n] = self.station.record
+        self.record[self._n :] = xd_true
+        self.robot.actuate(tau, self.config.period_s)
+        return msg

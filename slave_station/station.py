@@ -1,0 +1,108 @@
+"""Slave station cycle: sense, estimate, control, publish. Pure: no clock, no I/O.
+
+One cycle, given the time, the encoder angles, the wrist force F_e and the newest master
+sample received (or None):
+
+1. forward kinematics x_s = f(q_s) and the Jacobian;
+2. Levant differentiator (11) on x_s: xd_hat_s, xdd_hat_s;
+3. references k_p x_m^Td, k_p xd_m^Td, k_p xdd_m^Td from the last good master sample
+   (before the first one: hold the pose the slave had when it started);
+4. SOSM impedance law (18)-(25);
+5. the outgoing sample (7) for the master: F_e.
+
+The cycle fills ``record`` (columns ``COLUMNS``) for telemetry.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from common.arm import ArmWorkspace
+from common.config import ScenarioConfig
+from common.differentiator import LevantDifferentiator
+from common.messages import MasterState, SlaveForce
+from common.telemetry import joint_columns, vector_columns
+from slave_station.catalyst import CATALYST_5
+from slave_station.controller import SosmImpedanceController
+
+COLUMNS = (
+    ["t"]
+    + vector_columns("x_s")
+    + vector_columns("x_ref")
+    + vector_columns("xd_ref")
+    + vector_columns("xd_hat_s")
+    + vector_columns("xdd_hat_s")
+    + vector_columns("f_e")
+    + vector_columns("iq")
+    + vector_columns("omega")
+    + joint_columns("tau")
+    + joint_columns("q_s")
+    + ["rx_delay_s", "engaged"]
+)
+
+
+class SlaveStation:
+    """The slave's control cycle around a Catalyst-5 (real or simulated)."""
+
+    def __init__(self, config: ScenarioConfig) -> None:
+        self.config = config
+        self.period_s = config.period_s
+        self.kp = config.slave.position_scale
+        self.arm = ArmWorkspace(CATALYST_5)
+        self.differentiator = LevantDifferentiator(config.slave.differentiator)
+        self.controller = SosmImpedanceController(config.slave, self.arm)
+        self.record = np.zeros(len(COLUMNS))
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every estimate, the references and the sliding-mode state."""
+        self.differentiator.reset()
+        self.controller.reset()
+        self.x_ref: np.ndarray | None = None
+        self.xd_ref = np.zeros(3)
+        self.xdd_ref = np.zeros(3)
+        self.have_master = False
+        self.rx_delay_s = float("nan")
+        self.seq = 0
+
+    def cycle(
+        self, t_ns: int, q_s: np.ndarray, f_e: np.ndarray, inbox: MasterState | None
+    ) -> tuple[np.ndarray, SlaveForce]:
+        """One control period: joint torques for the robot and the sample for the master."""
+        t_s = t_ns * 1e-9
+        x_s, jac = self.arm.forward(q_s)
+        _, w1, w2 = self.differentiator.step(x_s, self.period_s)
+        if inbox is not None:
+            kp = self.kp
+            self.x_ref = np.array(inbox.x_m) * kp
+            self.xd_ref = np.array(inbox.xd_m) * kp
+            self.xdd_ref = np.array(inbox.xdd_m) * kp
+            self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+            if not self.have_master:  # engage on the first master sample
+                self.have_master = True
+                self.controller.reset()
+        elif self.x_ref is None:  # no master yet: hold the initial pose
+            self.x_ref = x_s.copy()
+        xd_s = np.array(w1)
+        tau = self.controller.step(
+            t_s, q_s, x_s, jac, xd_s, np.array(w2),
+            self.x_ref, self.xd_ref, self.xdd_ref, f_e, self.period_s,
+        )
+        msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f_e.tolist()))
+        self.seq += 1
+
+        r = self.record
+        r[0] = t_s
+        r[1:4] = x_s
+        r[4:7] = self.x_ref
+        r[7:10] = self.xd_ref
+        r[10:13] = w1
+        r[13:16] = w2
+        r[16:19] = f_e
+        r[19:22] = self.controller.iq
+        r[22:25] = self.controller.omega
+        r[25:28] = tau
+        r[28:31] = q_s
+        r[31] = self.rx_delay_s
+        r[32] = 1.0 if self.have_master else 0.0
+        return tau, msg

@@ -1,0 +1,281 @@
+"""Delay and loss models and the lockstep Link, against their statistical definitions."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from channel.link import Link
+from channel.models import make_delay_model
+from common.config import LinkConfig, LossConfig
+from common.delay_line import DelayLine
+from common.errors import ConfigError
+
+PERIOD_S = 0.001
+PERIOD_NS = 1_000_000
+
+
+@dataclass(frozen=True)
+class Msg:
+    """Stand-in for a wire message: only ``seq`` matters to a link."""
+
+    seq: int
+
+
+def _delays(cfg: LinkConfig, n: int, seed: int = 0, direction: str = "m2s") -> list[int | None]:
+    model = make_delay_model(cfg, PERIOD_S, seed, direction)
+    return [model.next_delay_ns() for _ in range(n)]
+
+
+def _burst_lengths(lost: np.ndarray) -> np.ndarray:
+    """Lengths of the runs of True in a boolean sequence."""
+    padded = np.concatenate(([False], lost, [False])).astype(np.int8)
+    edges = np.diff(padded)
+    return np.flatnonzero(edges == -1) - np.flatnonzero(edges == 1)
+
+
+# --------------------------------------------------------------------------- delay models
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.001, 0.05, 0.3333])
+def test_constant_is_exact(delay_s: float) -> None:
+    cfg = LinkConfig(model="constant", delay_s=delay_s)
+    model = make_delay_model(cfg, PERIOD_S, 3, "m2s")
+    expected_ns = round(delay_s * 1e9)
+    assert all(model.next_delay_ns() == expected_ns for _ in range(2000))
+    assert model.nominal_delay_s == delay_s
+    assert model.drawn_delay_s is None
+    assert model.nominal_delay_samples == pytest.approx(delay_s / PERIOD_S)
+
+
+def test_unknown_is_drawn_in_range_and_constant() -> None:
+    cfg = LinkConfig(model="unknown", range_s=(0.02, 0.2))
+    for seed in range(20):
+        model = make_delay_model(cfg, PERIOD_S, seed, "m2s")
+        drawn = model.drawn_delay_s
+        assert drawn is not None and 0.02 <= drawn <= 0.2
+        assert model.nominal_delay_s == drawn
+        assert {model.next_delay_ns() for _ in range(500)} == {round(drawn * 1e9)}
+
+
+def test_unknown_reproducible_and_seed_dependent() -> None:
+    cfg = LinkConfig(model="unknown", range_s=(0.0, 1.0))
+
+    def draw(seed: int, direction: str) -> float:
+        drawn = make_delay_model(cfg, PERIOD_S, seed, direction).drawn_delay_s
+        assert drawn is not None
+        return drawn
+
+    assert draw(7, "m2s") == draw(7, "m2s")
+    assert len({draw(seed, "m2s") for seed in range(10)}) == 10
+    assert draw(7, "m2s") != draw(7, "s2m")  # directions are independent streams
+    # Uniform on [0, 1): the mean of 200 draws lies within 5 standard errors of 0.5.
+    draws = np.array([draw(seed, "m2s") for seed in range(200)])
+    assert abs(draws.mean() - 0.5) < 5 * math.sqrt(1 / 12 / 200)
+
+
+def test_unknown_degenerate_and_inverted_range() -> None:
+    model = make_delay_model(LinkConfig(model="unknown", range_s=(0.04, 0.04)), PERIOD_S, 1, "s2m")
+    assert model.drawn_delay_s == 0.04
+    with pytest.raises(ConfigError) as info:
+        make_delay_model(LinkConfig(model="unknown", range_s=(0.2, 0.1)), PERIOD_S, 1, "m2s")
+    assert "range_s" in info.value.key
+
+
+def test_varying_within_jitter_bounds_and_uniform() -> None:
+    delay_s, jitter_s, n = 0.01, 0.004, 20_000
+    cfg = LinkConfig(model="varying", delay_s=delay_s, jitter_s=jitter_s)
+    d = np.array(_delays(cfg, n, seed=5))
+    lo_ns, hi_ns = round(delay_s * 1e9), round((delay_s + jitter_s) * 1e9)
+    assert d.min() >= lo_ns and d.max() <= hi_ns
+    # The whole range is used, not a sliver of it.
+    assert d.min() < lo_ns + 0.01 * jitter_s * 1e9 and d.max() > hi_ns - 0.01 * jitter_s * 1e9
+    mean_s = d.mean() / 1e9
+    assert abs(mean_s - (delay_s + jitter_s / 2)) < 5 * jitter_s / math.sqrt(12 * n)
+    assert len(np.unique(d)) > n // 2
+
+
+def test_same_seed_same_sequence_other_seed_or_direction_differs() -> None:
+    cfg = LinkConfig(
+        model="varying",
+        delay_s=0.005,
+        jitter_s=0.01,
+        loss=LossConfig(model="random", probability=0.2),
+    )
+    a = _delays(cfg, 3000, seed=11, direction="m2s")
+    assert a == _delays(cfg, 3000, seed=11, direction="m2s")
+    assert a != _delays(cfg, 3000, seed=12, direction="m2s")
+    assert a != _delays(cfg, 3000, seed=11, direction="s2m")
+
+
+def test_loss_does_not_change_jitter_of_survivors() -> None:
+    base = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.003)
+    lossy = LinkConfig(
+        model="varying",
+        delay_s=0.002,
+        jitter_s=0.003,
+        loss=LossConfig(model="bursty", probability=0.3, mean_burst=4.0),
+    )
+    clean = _delays(base, 5000, seed=2)
+    with_loss = _delays(lossy, 5000, seed=2)
+    assert any(d is None for d in with_loss)
+    assert all(w == c for w, c in zip(with_loss, clean, strict=True) if w is not None)
+
+
+# --------------------------------------------------------------------------- loss models
+
+
+@pytest.mark.parametrize("p", [0.01, 0.1, 0.5])
+def test_random_loss_rate_binomial(p: float) -> None:
+    n = 20_000
+    d = _delays(LinkConfig(loss=LossConfig(model="random", probability=p)), n, seed=21)
+    lost = sum(x is None for x in d)
+    assert abs(lost - n * p) <= 4 * math.sqrt(n * p * (1 - p))
+
+
+@pytest.mark.parametrize("model", ["random", "bursty"])
+def test_loss_extremes(model: str) -> None:
+    never = _delays(LinkConfig(loss=LossConfig(model=model, probability=0.0)), 3000)
+    always = _delays(LinkConfig(loss=LossConfig(model=model, probability=1.0)), 3000)
+    assert None not in never
+    assert all(x is None for x in always)
+
+
+@pytest.mark.parametrize(("p", "mean_burst"), [(0.2, 5.0), (0.05, 3.0), (0.5, 10.0)])
+def test_bursty_rate_and_mean_burst(p: float, mean_burst: float) -> None:
+    n = 200_000
+    cfg = LinkConfig(loss=LossConfig(model="bursty", probability=p, mean_burst=mean_burst))
+    lost = np.array([x is None for x in _delays(cfg, n, seed=8)])
+    # A two-state chain's sample mean has variance p(1-p)/n * (1+lam)/(1-lam), with lam
+    # its second eigenvalue 1 - p_leave - p_enter.
+    p_leave = 1 / mean_burst
+    lam = 1 - p_leave - p * p_leave / (1 - p)
+    sd_rate = math.sqrt(p * (1 - p) / n * (1 + lam) / (1 - lam))
+    assert abs(lost.mean() - p) < 5 * sd_rate
+    bursts = _burst_lengths(lost)
+    # Geometric lengths: sd sqrt(1 - p_leave) / p_leave per burst.
+    sd_burst = math.sqrt(1 - p_leave) / p_leave / math.sqrt(len(bursts))
+    assert abs(bursts.mean() - mean_burst) < 5 * sd_burst
+
+
+def test_random_loss_is_not_bursty() -> None:
+    # The contrast the bursty model exists for: with p = 0.2, independent drops come in
+    # runs of mean 1/(1-p) = 1.25, far from the 5 asked of the bursty model.
+    n = 50_000
+    cfg = LinkConfig(loss=LossConfig(model="random", probability=0.2))
+    lost = np.array([x is None for x in _delays(cfg, n)])
+    assert abs(_burst_lengths(lost).mean() - 1.25) < 0.05
+
+
+@pytest.mark.parametrize(
+    ("p", "mean_burst", "bad_key"), [(0.9, 2.0, "probability"), (0.1, 0.5, "mean_burst")]
+)
+def test_bursty_rejects_unreachable(p: float, mean_burst: float, bad_key: str) -> None:
+    cfg = LinkConfig(loss=LossConfig(model="bursty", probability=p, mean_burst=mean_burst))
+    with pytest.raises(ConfigError) as info:
+        make_delay_model(cfg, PERIOD_S, 0, "m2s")
+    assert info.value.key.endswith(bad_key)
+
+
+def test_rejects_bad_period_and_seed() -> None:
+    with pytest.raises(ConfigError):
+        make_delay_model(LinkConfig(), 0.0, 0, "m2s")
+    with pytest.raises(ConfigError):
+        make_delay_model(LinkConfig(), PERIOD_S, -1, "m2s")
+
+
+# --------------------------------------------------------------------------- link
+
+
+def _run_lockstep(link: Link, n: int, initial: Msg) -> list[Msg]:
+    """Send then receive at every tick; a station holds the last message it received."""
+    held = initial
+    out = []
+    for k in range(n):
+        link.send(k * PERIOD_NS, Msg(k))
+        got = link.receive(k * PERIOD_NS)
+        if got is not None:
+            held = got
+        out.append(held)
+    return out
+
+
+@pytest.mark.parametrize("n_samples", [0, 1, 5, 37])
+def test_link_constant_equals_delay_line(n_samples: int) -> None:
+    cfg = LinkConfig(model="constant", delay_s=n_samples * PERIOD_S)
+    link = Link(make_delay_model(cfg, PERIOD_S, 0, "m2s"))
+    initial = Msg(-1)
+    line = DelayLine(n_samples, initial)
+    n = 500
+    assert _run_lockstep(link, n, initial) == [line.push(Msg(k)) for k in range(n)]
+    assert link.sent == n and link.lost == 0 and link.superseded == 0
+    assert link.delivered == n - n_samples and link.pending == n_samples
+
+
+def test_link_varying_keeps_order_unless_reorder() -> None:
+    # Jitter of 20 periods makes overtaking certain if the link let it happen.
+    def run(reorder: bool) -> tuple[Link, list[int]]:
+        cfg = LinkConfig(model="varying", delay_s=0.005, jitter_s=0.02, reorder=reorder)
+        link = Link(make_delay_model(cfg, PERIOD_S, 4, "s2m"))
+        seqs = [m.seq for m in _run_lockstep(link, 3000, Msg(-1))]
+        return link, seqs
+
+    ordered, seqs = run(False)
+    assert all(b >= a for a, b in zip(seqs, seqs[1:]))
+    assert ordered.reordered == 0 and ordered.superseded > 0
+    reordered, seqs = run(True)
+    assert reordered.reordered > 0
+    assert any(b < a for a, b in zip(seqs, seqs[1:]))
+
+
+def test_link_ordered_delays_never_below_model() -> None:
+    cfg = LinkConfig(model="varying", delay_s=0.003, jitter_s=0.004)
+    link = Link(make_delay_model(cfg, PERIOD_S, 9, "m2s"))
+    release: dict[int, int] = {}
+    for k in range(2000):
+        t = k * PERIOD_NS
+        link.send(t, Msg(k))
+        got = link.receive(t)
+        if got is not None:
+            release[got.seq] = t
+    seq, t_send, delay = link.log_arrays()
+    for s, ts, d in zip(seq, t_send, delay):
+        if s in release:  # held back by order, never released early
+            assert release[s] >= ts + d
+
+
+def test_link_newest_only_and_counters() -> None:
+    link = Link(make_delay_model(LinkConfig(), PERIOD_S, 0, "m2s"))
+    assert link.receive(0) is None
+    for k in range(3):
+        link.send(0, Msg(k))
+    assert link.receive(0) == Msg(2)
+    assert link.receive(0) is None  # nothing new since the last call
+    assert (link.sent, link.delivered, link.superseded) == (3, 1, 2)
+
+
+def test_link_loss_log_and_conservation() -> None:
+    cfg = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.002,
+                     loss=LossConfig(model="random", probability=0.25))  # fmt: skip
+    link = Link(make_delay_model(cfg, PERIOD_S, 13, "m2s"), log_capacity=10_000)
+    _run_lockstep(link, 4000, Msg(-1))
+    seq, t_send, delay = link.log_arrays()
+    assert len(seq) == 4000 and np.array_equal(seq, np.arange(4000))
+    assert np.array_equal(t_send, np.arange(4000) * PERIOD_NS)
+    assert link.lost == int((delay == -1).sum()) > 0
+    kept = delay[delay >= 0]
+    assert kept.min() >= 2_000_000 and kept.max() <= 4_000_000
+    assert link.sent == link.lost + link.delivered + link.superseded + link.pending
+
+
+def test_link_log_is_bounded() -> None:
+    link = Link(make_delay_model(LinkConfig(), PERIOD_S, 0, "m2s"), log_capacity=10)
+    for k in range(25):
+        link.send(k, Msg(k))
+    seq, _, _ = link.log_arrays()
+    assert list(seq) == list(range(10))
+    assert link.log_dropped == 15
+    assert link.sent == 25

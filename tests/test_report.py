@@ -1,0 +1,188 @@
+"""deploy.report: every figure is drawn from a synthetic run, and a bad run fails clearly."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from common.errors import TeleopError
+from deploy.report import (
+    FIGURE_NAMES,
+    MAX_POINTS,
+    decimate,
+    heading,
+    infer_plane_z,
+    make_figures,
+    run_info,
+)
+
+PERIOD = 1e-3
+KP, KF, PLANE_Z, K_EZ = 2.7, 1.0, 0.1, 360.0
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def synthetic_run(duration_s: float = 4.0, delay_s: float = 0.2, seed: int = 0):
+    """A task-like run: approach, a circle pressed into the plane, lift off."""
+    rng = np.random.default_rng(seed)
+    n = int(round(duration_s / PERIOD))
+    t = np.arange(n) * PERIOD
+    lag = int(round(delay_s / PERIOD))
+    phase_angle = 2 * np.pi * t / duration_s
+    x_d = np.column_stack([
+        0.115 + 0.018 * np.cos(phase_angle),
+        0.018 * np.sin(phase_angle),
+        0.040 - 0.004 * np.sin(np.pi * t / duration_s),  # dips under 0.1 / 2.7 m
+    ])
+    x_m = x_d - 0.0005
+    x_ref = KP * np.concatenate([np.repeat(x_m[:1], lag, axis=0), x_m[: n - lag]])
+    x_s = x_ref + 1e-4 * np.sin(7 * t)[:, None]
+    f_e = np.zeros((n, 3))
+    below = x_s[:, 2] < PLANE_Z
+    f_e[below, 2] = K_EZ * (x_s[below, 2] - PLANE_Z)
+    f_e_delayed = np.concatenate([np.zeros((lag, 3)), f_e[: n - lag]])
+    f_h = KF * f_e_delayed + 0.05 * rng.standard_normal((n, 3))
+    v_m = np.gradient(x_m, PERIOD, axis=0)
+    v_s = np.gradient(x_s, PERIOD, axis=0)
+    decay = np.exp(-t / 0.1)[:, None]
+    q_ref = np.column_stack([np.arctan2(x_ref[:, 1], x_ref[:, 0]),
+                             -0.35 + x_ref[:, 2], 1.75 - x_ref[:, 0]])
+    q_s = q_ref + 1e-3 * decay
+    tau = np.column_stack([np.sin(t), 20 + np.cos(t), 5 + 0.1 * np.sin(2 * np.pi * 200 * t)])
+
+    master = {"t": t, "phase": np.minimum(6, (t // (duration_s / 7))).astype(np.int8)}
+    slave = {"t": t.copy(), "rx_delay_s": np.full(n, delay_s)}
+
+    def put(table, name, arr, suffixes=("x", "y", "z")):
+        for k, s in enumerate(suffixes):
+            table[f"{name}_{s}"] = np.ascontiguousarray(arr[:, k], dtype=np.float64)
+
+    put(master, "x_m", x_m)
+    put(master, "x_d", x_d)
+    put(master, "xd_hat_m", v_m + 0.2 * decay)
+    put(master, "xdd_hat_m", np.gradient(v_m, PERIOD, axis=0))
+    put(master, "xd_true_m", v_m)
+    put(master, "f_h", f_h)
+    put(master, "f_e_delayed", f_e_delayed)
+    put(master, "q_m", x_m * 10, ("1", "2", "3"))
+    put(master, "tau_m", 0.01 * f_h, ("1", "2", "3"))
+    put(slave, "x_s", x_s)
+    put(slave, "x_ref", x_ref)
+    put(slave, "xd_ref", np.gradient(x_ref, PERIOD, axis=0))
+    put(slave, "xd_hat_s", v_s - 0.1 * decay)
+    put(slave, "xdd_hat_s", np.gradient(v_s, PERIOD, axis=0))
+    put(slave, "xd_true_s", v_s)
+    put(slave, "f_e", f_e)
+    put(slave, "iq", 0.1 * np.sin(3 * t)[:, None].repeat(3, axis=1))
+    put(slave, "omega", (x_s - x_ref) * 5)
+    put(slave, "tau", tau, ("1", "2", "3"))
+    put(slave, "q_s", q_s, ("1", "2", "3"))
+    put(slave, "q_ref", q_ref, ("1", "2", "3"))
+    return master, slave
+
+
+def write_run(run_dir, master, slave, *, name="paper-td1", delay_s=1.0, metrics=True):
+    run_dir.mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.table(master), run_dir / "master.parquet")
+    pq.write_table(pa.table(slave), run_dir / "slave.parquet")
+    (run_dir / "config.toml").write_text(
+        f'name = "{name}"\n\n[environment]\nplane_z_m = {PLANE_Z}\n'
+        f"\n[channel.m2s]\ndelay_s = {delay_s}\n\n[channel.s2m]\ndelay_s = {delay_s}\n",
+        encoding="utf-8",
+    )
+    if metrics:
+        (run_dir / "metrics.json").write_text(json.dumps({"scenario": name}), encoding="utf-8")
+    return run_dir
+
+
+def png_size(path) -> tuple[int, int]:
+    data = path.read_bytes()
+    assert data[:8] == PNG_MAGIC, f"{path.name} is not a PNG"
+    assert data[12:16] == b"IHDR"
+    assert data[-8:-4] == b"IEND", f"{path.name} is truncated"
+    return struct.unpack(">II", data[16:24])
+
+
+@pytest.fixture(scope="module")
+def drawn(tmp_path_factory):
+    run_dir = write_run(tmp_path_factory.mktemp("run") / "r", *synthetic_run())
+    return run_dir, make_figures(run_dir)
+
+
+def test_every_figure_is_a_valid_png(drawn):
+    run_dir, paths = drawn
+    assert [p.name for p in paths] == list(FIGURE_NAMES)
+    for p in paths:
+        assert p.parent == run_dir / "figures" and p.is_file()
+        width, height = png_size(p)
+        assert width >= 600 and height >= 500, (p.name, width, height)
+        # A blank or nearly empty canvas compresses to a few kB.
+        assert p.stat().st_size > 30_000, (p.name, p.stat().st_size)
+
+
+def test_title_names_scenario_and_delay(tmp_path):
+    run_dir = write_run(tmp_path / "r", *synthetic_run(1.0), name="paper-td1", delay_s=1.0)
+    info = run_info(run_dir)
+    assert info["name"] == "paper-td1"
+    assert info["td"] == "1 s"
+    assert info["plane_z_m"] == pytest.approx(PLANE_Z)
+    (run_dir / "config.toml").write_text(
+        "[channel.m2s]\ndelay_s = 0.5\n[channel.s2m]\ndelay_s = 1.0\n", encoding="utf-8"
+    )
+    assert "0.5 s" in run_info(run_dir)["td"] and "1 s" in run_info(run_dir)["td"]
+
+
+def test_heading_without_metadata_and_explicit_title(tmp_path):
+    master, slave = synthetic_run(1.0)
+    run_dir = tmp_path / "bare-run"
+    run_dir.mkdir()
+    pq.write_table(pa.table(master), run_dir / "master.parquet")
+    pq.write_table(pa.table(slave), run_dir / "slave.parquet")
+    assert run_info(run_dir)["name"] is None and run_info(run_dir)["td"] is None
+    assert heading(run_dir) == "bare-run"
+    assert heading(run_dir, "custom") == "custom"
+    write_run(run_dir, master, slave, name="paper-td0", delay_s=0.0)
+    assert heading(run_dir) == "paper-td0, $T_d$ = 0 s"
+
+
+def test_missing_column_fails_naming_it(tmp_path):
+    master, slave = synthetic_run(0.5)
+    del slave["q_ref_2"]
+    run_dir = write_run(tmp_path / "r", master, slave)
+    with pytest.raises(TeleopError, match=r"slave\.parquet.*q_ref_2"):
+        make_figures(run_dir)
+    assert not (run_dir / "figures").exists() or not any((run_dir / "figures").iterdir())
+
+
+def test_missing_table_fails_naming_it(tmp_path):
+    master, slave = synthetic_run(0.5)
+    run_dir = write_run(tmp_path / "r", master, slave)
+    (run_dir / "master.parquet").unlink()
+    with pytest.raises(TeleopError, match=r"master\.parquet"):
+        make_figures(run_dir)
+
+
+def test_decimate_bounds_points_and_keeps_extremes():
+    n = 200_000
+    t = np.arange(n) * PERIOD
+    y = np.sin(t)
+    y[123_457] = 50.0  # a one-sample spike must survive decimation
+    y[77_777] = -40.0
+    td, yd = decimate(t, y)
+    assert len(td) <= MAX_POINTS and len(td) == len(yd)
+    assert yd.max() == 50.0 and yd.min() == -40.0
+    assert np.all(np.diff(td) >= 0)  # still in time order
+    assert td[0] == t[0] and td[-1] == t[-1]
+    short_t, short_y = decimate(t[:100], y[:100])
+    np.testing.assert_array_equal(short_y, y[:100])
+
+
+def test_plane_height_is_inferred_from_contact():
+    _, slave = synthetic_run(4.0)
+    assert infer_plane_z(slave) == pytest.approx(PLANE_Z, abs=1e-9)
+    slave["f_e_z"][:] = 0.0
+    assert infer_plane_z(slave) is None

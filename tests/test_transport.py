@@ -1,0 +1,247 @@
+"""Zenoh helpers over real sessions on loopback TCP, in one process and across two."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import zenoh
+
+from common.errors import ConfigError, DecodeError
+from common.messages import MasterState, decode_master_state, encode
+from common.transport import (
+    MASTER_SLAVE_FORCE,
+    MASTER_STATE,
+    SLAVE_FORCE,
+    SLAVE_MASTER_STATE,
+    LatestSubscriber,
+    control_publisher,
+    free_tcp_endpoint,
+    key,
+    session_config,
+    wait_for_matching,
+)
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 10.0
+
+
+def _poll(fn, timeout_s: float = TIMEOUT_S, poll_s: float = 0.002):
+    """Call ``fn`` until it returns something truthy; the value, or None on timeout."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = fn()
+        if value:
+            return value
+        time.sleep(poll_s)
+    return None
+
+
+@pytest.fixture
+def pair() -> Iterator[tuple[zenoh.Session, zenoh.Session]]:
+    """Two peer sessions joined by one explicit loopback TCP link."""
+    endpoint = free_tcp_endpoint()
+    with zenoh.open(session_config(None, [endpoint], [])) as listener:
+        with zenoh.open(session_config(None, [], [endpoint])) as dialer:
+            yield listener, dialer
+
+
+# --------------------------------------------------------------------------- config, keys
+
+
+def test_session_config_overrides_apply() -> None:
+    cfg = session_config(None, ["tcp/127.0.0.1:7001"], ["tcp/127.0.0.1:7002"], mode="client")
+    assert json.loads(cfg.get_json("mode")) == "client"
+    assert json.loads(cfg.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7001"]
+    assert json.loads(cfg.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7002"]
+    assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+
+
+def test_session_config_file_then_overrides(tmp_path: Path) -> None:
+    path = tmp_path / "zenoh.json5"
+    path.write_text(
+        "{ mode: 'router', listen: { endpoints: ['tcp/127.0.0.1:7100'] },"
+        "  connect: { endpoints: ['tcp/127.0.0.1:7101'] },"
+        "  scouting: { multicast: { enabled: true } } }"
+    )
+    kept = session_config(str(path), [], [], mode=None, multicast_scouting=None)
+    assert json.loads(kept.get_json("mode")) == "router"
+    assert json.loads(kept.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7100"]
+    assert json.loads(kept.get_json("scouting/multicast/enabled")) is True
+    over = session_config(str(path), ["tcp/127.0.0.1:7200"], [])
+    assert json.loads(over.get_json("mode")) == "peer"
+    assert json.loads(over.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7200"]
+    assert json.loads(over.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7101"]
+    assert json.loads(over.get_json("scouting/multicast/enabled")) is False
+
+
+def test_session_config_errors(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as info:
+        session_config(str(tmp_path / "missing.json5"), [], [])
+    assert info.value.key == "<file>"
+    with pytest.raises(ConfigError) as info:
+        session_config(None, ["not-an-endpoint"], [])
+    assert info.value.key == "listen/endpoints"
+    with pytest.raises(ConfigError) as info:
+        session_config(None, [], [], mode="broker")
+    assert info.value.key == "mode"
+
+
+def test_keys() -> None:
+    assert key("lab-1", MASTER_STATE) == "teleop/lab-1/master/state"
+    assert key("a_B", SLAVE_MASTER_STATE) == "teleop/a_B/slave/master_state"
+    assert key("x", SLAVE_FORCE) == "teleop/x/slave/force"
+    assert key("x", MASTER_SLAVE_FORCE) == "teleop/x/master/slave_force"
+    assert len({MASTER_STATE, SLAVE_MASTER_STATE, SLAVE_FORCE, MASTER_SLAVE_FORCE}) == 4
+    for bad_id in ["", "a/b", "a b", "*", "**", "a$", "é"]:
+        with pytest.raises(ConfigError):
+            key(bad_id, MASTER_STATE)
+    for bad_name in ["", "/x", "x/", "a//b", "a/*"]:
+        with pytest.raises(ConfigError):
+            key("ok", bad_name)
+
+
+# --------------------------------------------------------------------------- one process
+
+
+def test_control_publisher_qos(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    _, dialer = pair
+    pub = control_publisher(dialer, key("qos", MASTER_STATE))
+    assert pub.congestion_control == zenoh.CongestionControl.DROP
+    assert pub.priority == zenoh.Priority.REAL_TIME
+    pub.undeclare()
+
+
+def test_express_flag_reaches_subscriber(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    listener, dialer = pair
+    k = key("qos", SLAVE_FORCE)
+    sub = listener.declare_subscriber(k, zenoh.handlers.RingChannel(1))
+    pub = control_publisher(dialer, k)
+    assert wait_for_matching(pub, TIMEOUT_S)
+    sample = _poll(lambda: (pub.put(b"x"), sub.try_recv())[1])
+    assert sample is not None
+    assert sample.express is True
+    assert sample.priority == zenoh.Priority.REAL_TIME
+
+
+def test_latest_subscriber_keeps_newest_only(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    listener, dialer = pair
+    k = key("newest", SLAVE_MASTER_STATE)
+    with LatestSubscriber(listener, k) as sub:
+        assert sub.try_take() is None  # nothing yet, and it returns at once
+        pub = control_publisher(dialer, k)
+        assert wait_for_matching(pub, TIMEOUT_S)
+        # Far more samples than any FIFO would hold while nobody takes them: if Zenoh's
+        # thread blocked on a full handler, the last sample would never arrive.
+        n = 3000
+        zero = (0.0, 0.0, 0.0)
+        for seq in range(n):
+            pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
+
+        def newest() -> MasterState | None:
+            buf = sub.try_take()
+            return None if buf is None else decode_master_state(buf)
+
+        last = None
+        deadline = time.monotonic() + TIMEOUT_S
+        while time.monotonic() < deadline and (last is None or last.seq < n - 1):
+            got = newest()
+            last = got or last
+            time.sleep(0.005)
+        assert last is not None and last.seq == n - 1
+        assert sub.try_take() is None  # taken once, not again
+        assert 1 <= sub.received < n  # the ring overwrote most of them
+    assert sub.try_take() is None  # closed
+
+
+def test_two_peers_both_directions(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
+    listener, dialer = pair
+    k_out, k_in = key("duplex", MASTER_STATE), key("duplex", MASTER_SLAVE_FORCE)
+    with (
+        LatestSubscriber(dialer, k_out) as at_dialer,
+        LatestSubscriber(listener, k_in) as at_listener,
+    ):
+        pub_a = control_publisher(listener, k_out)
+        pub_b = control_publisher(dialer, k_in)
+        assert wait_for_matching(pub_a, TIMEOUT_S) and wait_for_matching(pub_b, TIMEOUT_S)
+        assert _poll(lambda: (pub_a.put(b"a"), at_dialer.try_take())[1]) == b"a"
+        assert _poll(lambda: (pub_b.put(b"b"), at_listener.try_take())[1]) == b"b"
+
+
+# --------------------------------------------------------------------------- two processes
+
+_PUBLISHER = textwrap.dedent(
+    """
+    import sys, time
+    import zenoh
+    from common.messages import MasterState, encode
+    from common.transport import control_publisher, session_config, wait_for_matching
+
+    endpoint, key_expr, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    with zenoh.open(session_config(None, [], [endpoint])) as session:
+        pub = control_publisher(session, key_expr)
+        if not wait_for_matching(pub, 10.0):
+            sys.exit(3)
+        period_ns = 1_000_000
+        next_ns = time.perf_counter_ns()
+        for seq in range(n):
+            x = (0.001 * seq % 1.0, 0.0, 0.1)
+            zero = (0.0, 0.0, 0.0)
+            pub.put(encode(MasterState(seq, time.perf_counter_ns(), x, zero, zero)))
+            next_ns += period_ns
+            time.sleep(max(0.0, (next_ns - time.perf_counter_ns()) / 1e9))
+        # Give the last express samples time to leave before the session closes.
+        time.sleep(0.2)
+    """
+)
+
+
+def test_across_two_processes(tmp_path: Path) -> None:
+    script = tmp_path / "publisher.py"
+    script.write_text(_PUBLISHER)
+    endpoint = free_tcp_endpoint()
+    k = key("proc", SLAVE_MASTER_STATE)
+    n = 1000
+    env = dict(os.environ, PYTHONPATH=str(REPO_ROOT))
+    with (
+        zenoh.open(session_config(None, [endpoint], [])) as session,
+        LatestSubscriber(session, k) as sub,
+    ):
+        proc = subprocess.Popen(
+            [sys.executable, str(script), endpoint, k, str(n)],
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+        )
+        seqs: list[int] = []
+        bad = 0
+        try:
+            deadline = time.monotonic() + 3 * TIMEOUT_S
+            while time.monotonic() < deadline and (not seqs or seqs[-1] < n - 1):
+                buf = sub.try_take()
+                if buf is None:
+                    time.sleep(0.0005)
+                    continue
+                try:
+                    seqs.append(decode_master_state(buf).seq)
+                except DecodeError:
+                    bad += 1
+            _, stderr = proc.communicate(timeout=TIMEOUT_S)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert proc.returncode == 0, stderr.decode(errors="replace")[-2000:]
+    assert bad == 0
+    assert seqs and seqs[-1] == n - 1
+    assert seqs == sorted(set(seqs))  # one publisher, one TCP link: never out of order
+    # Paced at 1 kHz and polled faster than that, most samples are seen even on a busy VM.
+    assert len(seqs) > n // 4
+    assert sub.received == len(seqs)
