@@ -117,9 +117,11 @@ class ArmWorkspace:
         return pin.getFrameJacobianTimeVariation(self.model, self.data, self.tool, _LWA)[:3]
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
-        """Joint-space inertia matrix H(q) (symmetric, armature included)."""
-        upper = pin.crba(self.model, self.data, q)
-        return np.triu(upper) + np.triu(upper, 1).T
+        """Joint-space inertia matrix H(q) (symmetric, armature included).
+
+        Pinocchio 4 fills the whole matrix (older releases filled only its upper triangle).
+        """
+        return pin.crba(self.model, self.data, q).copy()
 
     def coriolis(self, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """Coriolis matrix C(q, qd) with H' - 2C skew-symmetric (Christoffel symbols)."""

@@ -195,7 +195,7 @@ def load_toml(path: str | Path, cls: type = ScenarioConfig) -> Any:
 def from_mapping(cls: type, data: Mapping[str, Any], source: str, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from a nested mapping; unset fields keep their defaults."""
     if not isinstance(data, Mapping):
-        raise ConfigError(source, prefix or "<root>", f"expected a table, got {_kind(data)}")
+        raise ConfigError(source, prefix.rstrip(".") or "<root>", f"expected a table, got {_kind(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}

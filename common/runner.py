@@ -327,3 +327,136 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(clean(data), indent=2))
     os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------ station process
+
+EXIT_PEER_TIMEOUT = 3
+
+
+def run_station_process(
+    role: str,
+    argv: list[str] | None,
+    make_node: Callable[[ScenarioConfig], Any],
+    columns: list[str],
+    out_name: str,
+    in_name: str,
+    decode: Callable[[bytes], Any],
+) -> int:
+    """Entry point body shared by both stations: one node, one loop, one Zenoh session.
+
+    Receives newest-only on ``in_name``, publishes on ``out_name`` every cycle. A message
+    that fails ``decode`` (``DecodeError``) or is older than the last accepted one is
+    counted and dropped; the last good one stays in force. Exit 0 on SIGINT/SIGTERM or at
+    the end of the duration, 3 when the channel does not show up within --peer-timeout.
+    """
+    import zenoh
+
+    from common.errors import DecodeError, TeleopError
+    from common.messages import encode
+    from common.telemetry import CycleLog
+    from common.transport import LatestSubscriber, control_publisher, key, session_config
+
+    parser = argparse.ArgumentParser(prog=f"python -m {role}_station", description=__doc__)
+    add_process_args(parser)
+    args = parser.parse_args(argv)
+    stop = stop_event_on_signals()
+    try:
+        config = load_scenario(args.scenario)
+        zcfg = session_config(args.zenoh_config, args.listen, args.connect)
+        out_key, in_key, start_key = (key(args.id, n) for n in (out_name, in_name, START_KEY))
+    except TeleopError as exc:
+        print(f"[{role}] error: {exc}", file=sys.stderr)
+        return 2
+    duration_s = args.duration if args.duration is not None else config.duration_s
+    n_cycles = max(1, round(duration_s / config.period_s))
+    node = make_node(config)
+    cycle_log = CycleLog(columns, n_cycles)
+    counters = {"received": 0, "accepted": 0, "rejected": 0, "stale": 0, "published": 0}
+    reasons: dict[str, int] = {}
+
+    with zenoh.open(zcfg) as session:
+        start_sub = LatestSubscriber(session, start_key)
+        sub = LatestSubscriber(session, in_key)
+        pub = control_publisher(session, out_key)
+        log(args.quiet, role, f"waiting for the channel on {out_key} / {in_key}")
+        deadline = time.monotonic() + args.peer_timeout
+        origin_ns = None
+        while origin_ns is None:
+            if stop.is_set():
+                return 0
+            if time.monotonic() > deadline:
+                print(
+                    f"[{role}] error: no channel within {args.peer_timeout:g} s "
+                    f"(publisher {out_key} unmatched={not pub.matching_status.matching}); "
+                    "is `python -m channel` running with matching --id and endpoints?",
+                    file=sys.stderr,
+                )
+                return EXIT_PEER_TIMEOUT
+            buf = start_sub.try_take()
+            if buf is not None and pub.matching_status.matching:
+                got = decode_start(buf)
+                if got is not None:
+                    origin_ns = time.perf_counter_ns() + got[0]
+            time.sleep(0.001)
+        start_sub.close()
+
+        last_seq = -1
+
+        def tick(t_ns: int) -> None:
+            nonlocal last_seq
+            inbox = None
+            raw = sub.try_take()
+            if raw is not None:
+                counters["received"] += 1
+                try:
+                    msg = decode(raw)
+                except DecodeError as exc:
+                    counters["rejected"] += 1
+                    r = exc.reason.split(":")[0][:60]
+                    reasons[r] = reasons.get(r, 0) + 1
+                else:
+                    # Older than the last accepted (reordered): keep the newer one. A big
+                    # jump back means the peer restarted, accept it.
+                    if last_seq - 10_000 < msg.seq <= last_seq:
+                        counters["stale"] += 1
+                    else:
+                        last_seq = msg.seq
+                        counters["accepted"] += 1
+                        inbox = msg
+            out = node.tick(t_ns, inbox)
+            pub.put(encode(out))
+            counters["published"] += 1
+            cycle_log.append(node.record)
+
+        runner = RealtimeRunner(
+            config.period_s, tick, fifo_priority=args.fifo, cpu=args.cpu, name=role
+        )
+        got = runner.setup_os()
+        wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
+        log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
+        runner.run(stop, n_cycles, start_ns=origin_ns)
+        sub.close()
+        pub.undeclare()
+    summary = runner.timing_summary()
+    log(
+        args.quiet,
+        role,
+        f"stopped after {runner.cycles} cycles: period p99 "
+        f"{summary['period_ms']['p99']} ms, overruns {runner.overruns}, "
+        f"rejected {counters['rejected']}",
+    )
+    if args.out:
+        out_dir = Path(args.out)
+        write_parquet(out_dir / f"{role}.parquet", cycle_log.table())
+        write_json(
+            out_dir / f"{role}.json",
+            {
+                "role": role,
+                "timing": summary,
+                "link": {**counters, "reject_reasons": reasons},
+                "telemetry_dropped": cycle_log.dropped,
+                "cycles": runner.cycles,
+            },
+        )
+    return 0

@@ -1,0 +1,264 @@
+"""``teleop demo``: master, channel and slave as three OS processes over loopback Zenoh.
+
+The channel listens on a free loopback TCP port, the stations connect to it; each
+process runs its own real-time loop and writes its own output at exit. This module then
+gathers those outputs into one run directory (see DESIGN.md, "Run output") and adds the
+real-time facts to ``metrics.json``: ``mode: "realtime"``, per-station ``timing``, per
+direction ``link`` (measured one-way delay vs configured, lost, reordered, rejected) and
+``telemetry_dropped``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import ScenarioConfig, replace_path
+from common.errors import TeleopError
+from common.runner import load_scenario
+from common.transport import free_tcp_endpoint
+
+ROLES = ("channel", "slave", "master")
+MODULES = {"channel": "channel", "slave": "slave_station", "master": "master_station"}
+
+
+def process_command(role: str, *args: str) -> list[str]:
+    """Command line that starts one real-time process with this interpreter."""
+    return [sys.executable, "-m", MODULES[role], *args]
+
+
+def spawn(role: str, args: list[str], log_dir: Path) -> subprocess.Popen:
+    """Start one process; its stdout+stderr go to ``log_dir/<role>.log``."""
+    log_dir.mkdir(parents=True, exist_ok=True)
+    log = open(log_dir / f"{role}.log", "wb")  # noqa: SIM115 - closed with the process
+    root = Path(__file__).resolve().parent.parent
+    return subprocess.Popen(
+        process_command(role, *args), stdout=log, stderr=subprocess.STDOUT, cwd=root
+    )
+
+
+def launch(
+    scenario: str,
+    work_dir: Path,
+    *,
+    td_s: float | None = None,
+    duration_s: float | None = None,
+    teleop_id: str = "demo",
+    order: tuple[str, ...] = ROLES,
+    peer_timeout_s: float = 10.0,
+    endpoint: str | None = None,
+    extra: dict[str, list[str]] | None = None,
+) -> dict[str, subprocess.Popen]:
+    """Start the three processes (in ``order``) writing into ``work_dir``."""
+    endpoint = endpoint or free_tcp_endpoint()
+    common = ["--scenario", scenario, "--id", teleop_id, "--out", str(work_dir),
+              "--peer-timeout", str(peer_timeout_s)]  # fmt: skip
+    if duration_s is not None:
+        common += ["--duration", str(duration_s)]
+    per_role = {
+        "channel": ["--listen", endpoint] + (["--td", str(td_s)] if td_s is not None else []),
+        "slave": ["--connect", endpoint],
+        "master": ["--connect", endpoint],
+    }
+    procs: dict[str, subprocess.Popen] = {}
+    try:
+        for role in order:
+            procs[role] = spawn(role, common + per_role[role] + (extra or {}).get(role, []),
+                                work_dir / "logs")  # fmt: skip
+    except BaseException:
+        terminate(procs)
+        raise
+    return procs
+
+
+def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int]:
+    """SIGINT every live process, wait, SIGKILL what is left; returns exit codes."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    codes = {}
+    deadline = time.monotonic() + timeout_s
+    for role, p in procs.items():
+        try:
+            codes[role] = p.wait(max(0.01, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[role] = p.wait()
+    return codes
+
+
+def effective_config(scenario: str, td_s: float | None, duration_s: float | None
+                     ) -> ScenarioConfig:  # fmt: skip
+    """The scenario with the demo's overrides, as the processes apply them."""
+    config = load_scenario(scenario)
+    if td_s is not None:
+        for d in ("m2s", "s2m"):
+            config = replace_path(config, f"channel.{d}.model", "constant")
+            config = replace_path(config, f"channel.{d}.delay_s", float(td_s))
+    if duration_s is not None:
+        config = replace_path(config, "duration_s", float(duration_s))
+    return config
+
+
+def read_table(path: Path) -> dict[str, np.ndarray]:
+    """A Parquet file as column name -> float array."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(path)
+    return {c: t.column(c).to_numpy() for c in t.column_names}
+
+
+def _e2e(table: dict[str, np.ndarray]) -> dict[str, float | None]:
+    d = table.get("rx_delay_s")
+    d = d[np.isfinite(d)] * 1e3 if d is not None else np.empty(0)
+    if not d.size:
+        return {"p50": None, "p99": None, "max": None}
+    p = np.percentile(d, [50, 99])
+    return {"p50": float(p[0]), "p99": float(p[1]), "max": float(d.max())}
+
+
+def gather(work_dir: Path) -> dict[str, Any]:
+    """Read every process's output: tables and the real-time metrics block."""
+    info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
+    master = read_table(work_dir / "master.parquet")
+    slave = read_table(work_dir / "slave.parquet")
+    chan = {d: read_table(work_dir / f"channel_{d}.parquet") for d in ("m2s", "s2m")}
+    link = {}
+    for d, receiver, table in (("m2s", "slave", slave), ("s2m", "master", master)):
+        block = dict(info["channel"]["link"][d])
+        block["rejected_by_channel"] = block.pop("rejected")
+        block["rejected_by_station"] = info[receiver]["link"]["rejected"]
+        block["rejected"] = block["rejected_by_channel"] + block["rejected_by_station"]
+        block["stale_at_station"] = info[receiver]["link"]["stale"]
+        # Station stamp to station use: network + channel + waiting for the next tick.
+        block["end_to_end_delay_ms"] = _e2e(table)
+        link[d] = block
+    channel_table = {}
+    for d, t in chan.items():
+        keep = np.isfinite(t["delay_s"])
+        channel_table[f"{d}_t"] = t["t_in_s"][keep]
+        channel_table[f"{d}_delay_s"] = t["delay_s"][keep]
+    return {
+        "master": master,
+        "slave": slave,
+        "channel": channel_table,
+        "metrics": {
+            "mode": "realtime",
+            "timing": {r: info[r]["timing"] for r in ROLES},
+            "link": link,
+            "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ("master", "slave")},
+            "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
+        },
+    }
+
+
+def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -> Path:
+    """Gather ``work_dir`` into the run directory ``out`` (processes' raw files kept)."""
+    got = gather(work_dir)
+    run_metrics = {
+        "scenario": config.name,
+        "td_s": {"m2s": config.channel.m2s.delay_s, "s2m": config.channel.s2m.delay_s},
+        "duration_s": config.duration_s,
+        **got["metrics"],
+    }
+    try:
+        from deploy.rundir import write_run_dir
+    except ImportError:  # minimal fallback: tables and metrics only
+        from common.runner import write_json, write_parquet
+
+        out.mkdir(parents=True, exist_ok=True)
+        write_parquet(out / "master.parquet", got["master"])
+        write_parquet(out / "slave.parquet", got["slave"])
+        write_json(out / "metrics.json", run_metrics)
+    else:
+        write_run_dir(out, config, got["master"], got["slave"], run_metrics,
+                      channel=got["channel"], figures=figures)  # fmt: skip
+    raw = out / "processes"
+    raw.mkdir(exist_ok=True)
+    for f in work_dir.iterdir():
+        if f.is_file():
+            shutil.copy2(f, raw / f.name)
+        elif f.name == "logs":
+            shutil.copytree(f, raw / "logs", dirs_exist_ok=True)
+    return out
+
+
+def main_demo(argv: list[str] | None = None) -> int:
+    """``teleop demo``: run the three processes locally, write one run directory."""
+    parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--td", type=float, default=None, help="constant delay both ways, s")
+    parser.add_argument("--duration", type=float, default=None, help="seconds")
+    parser.add_argument("--out", default=None, help="run directory (default runs/demo-<time>)")
+    parser.add_argument("--id", default="demo", help="teleop id")
+    parser.add_argument("--viewer", choices=("none", "web", "native"), default="none")
+    parser.add_argument("--no-figures", action="store_true")
+    parser.add_argument("--peer-timeout", type=float, default=10.0)
+    args = parser.parse_args(argv)
+    try:
+        config = effective_config(args.scenario, args.td, args.duration)
+    except TeleopError as exc:
+        print(f"teleop demo: error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+    work = Path(tempfile.mkdtemp(prefix="teleop-demo-"))
+    duration = config.duration_s
+    print(f"teleop demo: {config.name}, {duration:g} s real time, Td m2s "
+          f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
+          f"out {out}", file=sys.stderr)  # fmt: skip
+    procs = launch(args.scenario, work, td_s=args.td, duration_s=duration,
+                   teleop_id=args.id, peer_timeout_s=args.peer_timeout)  # fmt: skip
+    interrupted = False
+    codes: dict[str, int] = {}
+    try:
+        t0 = time.monotonic()
+        last = -1
+        limit = duration + args.peer_timeout + 10.0
+        while any(procs[r].poll() is None for r in ("master", "slave")):
+            el = time.monotonic() - t0
+            if el > limit:
+                print("teleop demo: stations did not stop in time", file=sys.stderr)
+                break
+            if int(el) != last:
+                last = int(el)
+                print(f"\r  elapsed {el:5.0f} s of ~{duration:g} s", end="", file=sys.stderr)
+            time.sleep(0.1)
+        print(file=sys.stderr)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        codes = terminate(procs)
+    bad = {r: c for r, c in codes.items() if c != 0}
+    if bad:
+        print(f"teleop demo: processes failed {bad}; logs in {work / 'logs'}", file=sys.stderr)
+        return 1
+    write_outputs(out, config, work, figures=not args.no_figures)
+    shutil.rmtree(work, ignore_errors=True)
+    metrics = json.loads((out / "metrics.json").read_text())
+    short = {
+        "timing": {r: {"period_ms": t["period_ms"], "over_2ms": t["over_2ms"],
+                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()},
+        "link": {d: {"configured_delay_ms": b["configured_delay_ms"],
+                     "measured_delay_ms": b["measured_delay_ms"], "lost": b["lost"],
+                     "rejected": b["rejected"]} for d, b in metrics["link"].items()},
+    }  # fmt: skip
+    print(json.dumps(short, indent=2))
+    print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
+    if args.viewer != "none":
+        flag = ["--web-viewer"] if args.viewer == "web" else []
+        subprocess.Popen([sys.executable, "-m", "rerun", *flag, str(out / "recording.rrd")])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_demo())

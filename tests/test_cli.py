@@ -1,0 +1,78 @@
+"""The `teleop` entry point on bad input: exit status 2, a message naming file and key,
+nothing written."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.conftest import run_cli
+
+
+@pytest.mark.parametrize(
+    ("toml", "key"),
+    [
+        ("[slave]\nbogus_gain = 1.0\n", "slave.bogus_gain"),
+        ("[slave]\nkg = \"seven\"\n", "slave.kg"),
+        ("[master]\ndamping_n_s_per_m = [1.0, 0.0, 1.0]\n", "master.damping_n_s_per_m"),
+    ],
+)
+def test_sim_rejects_bad_scenario_file(tmp_path, toml, key):
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(toml)
+    out = tmp_path / "run"
+    proc = run_cli("sim", "--scenario", str(scenario), "--duration", "0.5", "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert str(scenario) in proc.stderr and key in proc.stderr
+    assert not out.exists() and not out.with_name("run.partial").exists()
+
+
+def test_sim_rejects_unknown_scenario_and_negative_delay(tmp_path):
+    proc = run_cli("sim", "--scenario", "no-such-scenario", "--out", str(tmp_path / "a"))
+    assert proc.returncode == 2 and "unknown scenario" in proc.stderr
+    proc = run_cli("sim", "--td", "-0.5", "--out", str(tmp_path / "b"))
+    assert proc.returncode == 2 and "--td" in proc.stderr
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_sim_short_run_writes_the_run_directory(tmp_path):
+    out = tmp_path / "short"
+    proc = run_cli("sim", "--duration", "1.0", "--td", "0.05", "--seed", "3", "--out", str(out),
+                   "--no-figures")
+    assert proc.returncode == 0, proc.stderr
+    for name in ("metrics.json", "master.parquet", "slave.parquet", "recording.rrd", "config.toml"):
+        assert (out / name).is_file(), name
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["td_s"] == {"m2s": 0.05, "s2m": 0.05}
+    assert metrics["cycles"] == {"master": 1000, "slave": 1000}
+    assert "simulated" in proc.stderr  # progress was shown
+
+
+def test_passivity_json_reports_each_axis():
+    proc = run_cli("passivity", "--json")
+    assert proc.returncode == 0, proc.stderr
+    data = json.loads(proc.stdout)
+    assert set(data) == {"x", "y", "z"}
+    for axis, (bs,) in zip("xyz", [(500.0,), (150.0,), (180.0,)]):
+        # Closed form of the peak of (37)'s left side: 4 Bm / Bs at sqrt(Ks / Ms).
+        assert data[axis]["max_lhs"] == pytest.approx(4 * 1.0 / bs, rel=1e-6)
+        assert data[axis]["required"] == pytest.approx((1.0 + 2.7) ** 2)
+        assert data[axis]["holds"] is False
+
+
+def test_passivity_table_and_plot(tmp_path):
+    plot = tmp_path / "p.png"
+    proc = run_cli("passivity", "--scenario", "paper-td1", "--out", str(plot))
+    assert proc.returncode == 0, proc.stderr
+    assert "required" in proc.stdout.lower() and plot.stat().st_size > 10_000
+
+
+def test_report_redraws_figures_and_rejects_non_run_dirs(tmp_path):
+    out = tmp_path / "r"
+    assert run_cli("sim", "--duration", "0.6", "--out", str(out), "--no-figures").returncode == 0
+    proc = run_cli("report", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "figures" / "forces.png").is_file()
+    proc = run_cli("report", str(tmp_path))
+    assert proc.returncode == 2 and "not a run directory" in proc.stderr
