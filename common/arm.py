@@ -97,7 +97,7 @@ class ArmWorkspace:
         self.params = params
         self.model, self.tool = build_model(params)
         self.data = self.model.createData()
-        self._min_abs_det = min_abs_det
+        self.min_abs_det = min_abs_det
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position x (m) and translational Jacobian J (3x3) at ``q``."""
@@ -141,7 +141,7 @@ class ArmWorkspace:
 
     def solve(self, jac: np.ndarray, v: np.ndarray) -> np.ndarray:
         """J^-1 v for a 3x3 Jacobian, in closed form; raises near a singularity."""
-        return solve3(jac, v, self._min_abs_det)
+        return solve3(jac, v, self.min_abs_det)
 
     def kinetic_energy(self, q: np.ndarray, qd: np.ndarray) -> float:
         """0.5 qd^T H qd (J)."""

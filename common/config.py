@@ -143,10 +143,10 @@ class OperatorConfig:
     it is only told, through ``speed_scale``, to move slower, as the paper's operator did.
     """
 
-    hand_stiffness_n_per_m: Vec3 = positive((800.0, 800.0, 800.0))
+    hand_stiffness_n_per_m: Vec3 = positive((1500.0, 1500.0, 1500.0))
     hand_damping_n_s_per_m: Vec3 = positive((6.0, 6.0, 6.0))
     start_m: Vec3 = (0.105, 0.025, 0.075)
-    circle_center_m: tuple[float, float] = (0.115, 0.0)
+    circle_center_m: tuple[float, float] = (0.100, 0.0)
     circle_radius_m: float = positive(0.018)
     circle_period_s: float = positive(8.0)
     segment_length_m: float = positive(0.025)

@@ -436,6 +436,12 @@ def run_station_process(
         wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
         log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
         runner.run(stop, n_cycles, start_ns=origin_ns)
+        # The channel may still be relaying in real time: write the output at a lower
+        # priority so that this burst of work does not delay its releases.
+        try:
+            os.nice(10)
+        except OSError:
+            pass
         sub.close()
         pub.undeclare()
     summary = runner.timing_summary()

@@ -16,8 +16,11 @@ which is one recursive Newton-Euler call, rnea(q, qd_hat, J^-1 (a_d - Jd qd_hat)
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
+from common import vec3 as v
 from common.arm import ArmWorkspace
 from common.config import MasterConfig
 
@@ -28,9 +31,9 @@ class MasterImpedanceController:
     def __init__(self, config: MasterConfig, arm: ArmWorkspace) -> None:
         self.arm = arm
         self.kf = config.force_scale
-        self.inv_mass = 1.0 / np.array(config.mass_kg)
-        self.damping = np.array(config.damping_n_s_per_m)
-        self.stiffness = np.array(config.stiffness_n_per_m)
+        self.inv_mass = tuple(1.0 / m for m in config.mass_kg)
+        self.damping = tuple(config.damping_n_s_per_m)
+        self.stiffness = tuple(config.stiffness_n_per_m)
 
     def reset(self) -> None:
         """The controller is static: nothing to forget."""
@@ -38,17 +41,22 @@ class MasterImpedanceController:
     def step(
         self,
         q: np.ndarray,
-        x_m: np.ndarray,
+        x_m: Sequence[float],
         jac: np.ndarray,
-        xd_hat: np.ndarray,
-        f_h: np.ndarray,
-        f_e_delayed: np.ndarray,
+        xd_hat: Sequence[float],
+        f_h: Sequence[float],
+        f_e_delayed: Sequence[float],
     ) -> np.ndarray:
         """Joint torques tau_m (N m) for one cycle."""
-        accel_d = self.inv_mass * (
-            f_h - self.kf * f_e_delayed - self.damping * xd_hat - self.stiffness * x_m
+        force_error = v.sub(f_h, v.scale(self.kf, f_e_delayed))
+        accel_d = v.mul(
+            self.inv_mass,
+            v.sub(force_error, v.add(v.mul(self.damping, xd_hat), v.mul(self.stiffness, x_m))),
         )
-        qd_hat = self.arm.solve(jac, xd_hat)
-        jdot_qd = self.arm.jacobian_dot(q, qd_hat) @ qd_hat
-        qdd_d = self.arm.solve(jac, accel_d - jdot_qd)
-        return self.arm.inverse_dynamics(q, qd_hat, qdd_d) - jac.T @ f_h
+        j = jac.tolist()
+        j_inv = v.inv(j, self.arm.min_abs_det)
+        qd_hat = np.array(v.matvec(j_inv, xd_hat))
+        jdot_qd = v.matvec(self.arm.jacobian_dot(q, qd_hat).tolist(), qd_hat.tolist())
+        qdd_d = np.array(v.matvec(j_inv, v.sub(accel_d, jdot_qd)))
+        tau = self.arm.inverse_dynamics(q, qd_hat, qdd_d)
+        return tau - np.array(v.matTvec(j, f_h))

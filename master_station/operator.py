@@ -7,9 +7,9 @@ F_h = K_h (x_d - x_m) + B_h (xd_d - xd_m). The intention follows the task in pha
 1. descend: lower the hand until the contact is felt (|F_h,z| above a threshold);
 2. press: build up the target force and let it settle;
 3. circle: one full circle on the plane under sustained force;
-4. segment: a straight segment, still pressing;
+4. segment: a straight segment towards the robot (-x), still pressing;
 5. release: stop exerting force, lift by a few millimetres, dwell;
-6. press again while moving along the last straight segment;
+6. press again while moving along the last straight segment (+y);
 7. hold: stay on the plane at the end point.
 
 In contact the operator regulates the force it feels towards its target by moving its
@@ -50,7 +50,7 @@ class Operator:
         self._b = np.array(config.hand_damping_n_s_per_m)
         cx, cy = config.circle_center_m
         self._start_point = np.array([cx + config.circle_radius_m, cy])
-        self._segment_end = self._start_point + np.array([config.segment_length_m, 0.0])
+        self._segment_end = self._start_point - np.array([config.segment_length_m, 0.0])
         self._final_end = self._segment_end + np.array([0.0, config.segment_length_m])
         self.reset()
 

@@ -52,7 +52,7 @@ class MasterStation:
         """Forget every estimate and the last force received."""
         self.differentiator.reset()
         self.controller.reset()
-        self.f_e_delayed = np.zeros(3)
+        self.f_e_delayed: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.rx_delay_s = float("nan")
         self.seq = 0
 
@@ -61,13 +61,13 @@ class MasterStation:
     ) -> tuple[np.ndarray, MasterState]:
         """One control period: joint torques for the device and the sample for the slave."""
         if inbox is not None:
-            self.f_e_delayed = np.array(inbox.f_e)
+            self.f_e_delayed = inbox.f_e
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
-        x_m, jac = self.arm.forward(q_m)
-        w0, w1, w2 = self.differentiator.step(x_m, self.period_s)
-        xd_hat = np.array(w1)
-        tau = self.controller.step(q_m, x_m, jac, xd_hat, f_h, self.f_e_delayed)
-        x = tuple(x_m.tolist())
+        x_np, jac = self.arm.forward(q_m)
+        x = tuple(x_np.tolist())
+        f = f_h.tolist() if isinstance(f_h, np.ndarray) else f_h
+        _, w1, w2 = self.differentiator.step(x, self.period_s)
+        tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed)
         msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
         self.seq += 1
 
@@ -76,7 +76,7 @@ class MasterStation:
         r[1:4] = x
         r[4:7] = w1
         r[7:10] = w2
-        r[10:13] = f_h
+        r[10:13] = f
         r[13:16] = self.f_e_delayed
         r[16:19] = q_m
         r[19:22] = tau

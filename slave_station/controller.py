@@ -17,21 +17,27 @@ and in joint space, with qd_r = J^-1 xd_r, qdd_r = J^-1 (xdd_r - Jd qd_r):
     tau_s = H qdd_r + C(q, qd_hat) qd_r + g + J^T (F_e - Kg Omega)
 
 Velocities and accelerations are the slave's own Levant estimates (eq. 11). The
-controller does not know the delay. Before the first master sample arrives the
-controller holds the slave where it is (the reference is its own pose at rest); on the
-first sample it engages: t0 is set, I_ep(t0) computed and the integrals cleared, so
-that I_q(t0) = F_e(t0) (= 0 off contact) by construction and no reaching phase remains.
-The integrals advance by explicit Euler at the loop period, after their use.
+controller does not know the delay. It engages on its first step, or again whenever
+``reset`` is called (the station does so when the first master sample arrives): t0 is
+set, I_ep(t0) computed and the integrals cleared, so that I_q(t0) = F_e(t0) (zero off
+contact) by construction and no reaching phase remains. The integrals advance by
+explicit Euler at the loop period, after their use.
+
+Cartesian arithmetic uses :mod:`common.vec3` (tuples); numpy only crosses into Pinocchio.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
+from common import vec3 as v
 from common.arm import ArmWorkspace
 from common.config import SlaveConfig
+
+_ZERO = (0.0, 0.0, 0.0)
 
 
 class SosmImpedanceController:
@@ -40,78 +46,79 @@ class SosmImpedanceController:
     def __init__(self, config: SlaveConfig, arm: ArmWorkspace) -> None:
         self.arm = arm
         self.kp = config.position_scale
-        self.ms = np.array(config.mass_kg)
-        self.inv_ms = 1.0 / self.ms
-        self.bs = np.array(config.damping_n_s_per_m)
-        self.ks = np.array(config.stiffness_n_per_m)
-        self.kg = np.array(config.kg)
-        self.ki = np.array(config.ki)
+        self.ms = tuple(config.mass_kg)
+        self.inv_ms = tuple(1.0 / m for m in config.mass_kg)
+        self.bs = tuple(config.damping_n_s_per_m)
+        self.ks = tuple(config.stiffness_n_per_m)
+        self.kg = tuple(config.kg)
+        self.ki = tuple(config.ki)
         self.kappa = config.kappa_per_s
         self.reset()
 
     def reset(self) -> None:
-        """Disengage: clear the integrals and forget t0."""
+        """Disengage: clear the integrals and forget t0; the next step engages."""
         self.engaged = False
         self.t0_s = 0.0
-        self.i_ep0 = np.zeros(3)
-        self.int_f = np.zeros(3)
-        self.int_sign = np.zeros(3)
-        self.int2_sign = np.zeros(3)
+        self.i_ep0 = _ZERO
+        self.int_f = _ZERO
+        self.int_sign = _ZERO
+        self.int2_sign = _ZERO
         # Outputs of the last step, for telemetry.
-        self.iq = np.zeros(3)
-        self.omega = np.zeros(3)
+        self.iq = _ZERO
+        self.omega = _ZERO
 
-    def engage(
-        self, t_s: float, e: np.ndarray, ed: np.ndarray, edd: np.ndarray
-    ) -> None:
+    def engage(self, t_s: float, e: Sequence[float], ed: Sequence[float], edd: Sequence[float]) -> None:
         """Start the sliding mode at ``t_s`` from the current errors: I_q(t0) = F_e(t0)."""
         self.reset()
         self.engaged = True
         self.t0_s = t_s
-        self.i_ep0 = self.ms * edd + self.bs * ed + self.ks * e
+        self.i_ep0 = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), v.mul(self.ks, e))
 
     def step(
         self,
         t_s: float,
         q: np.ndarray,
-        x_s: np.ndarray,
+        x_s: Sequence[float],
         jac: np.ndarray,
-        xd_s: np.ndarray,
-        xdd_s: np.ndarray,
-        x_ref: np.ndarray,
-        xd_ref: np.ndarray,
-        xdd_ref: np.ndarray,
-        f_e: np.ndarray,
+        xd_s: Sequence[float],
+        xdd_s: Sequence[float],
+        x_ref: Sequence[float],
+        xd_ref: Sequence[float],
+        xdd_ref: Sequence[float],
+        f_e: Sequence[float],
         dt: float,
     ) -> np.ndarray:
         """Joint torques tau_s (N m) for one cycle; references are k_p times the master's."""
-        e = x_s - x_ref
-        ed = xd_s - xd_ref
-        edd = xdd_s - xdd_ref
+        e = v.sub(x_s, x_ref)
+        ed = v.sub(xd_s, xd_ref)
+        edd = v.sub(xdd_s, xdd_ref)
         if not self.engaged:
             self.engage(t_s, e, ed, edd)
-        vanishing = self.i_ep0 * math.exp(-self.kappa * (t_s - self.t0_s))
-        impedance = self.ms * edd + self.bs * ed + self.ks * e
-        self.iq = impedance + f_e - vanishing
-        f_t = self.ks * e + f_e - vanishing
-        sign_iq = np.sign(self.iq)
+        vanishing = v.scale(math.exp(-self.kappa * (t_s - self.t0_s)), self.i_ep0)
+        ks_e = v.mul(self.ks, e)
+        impedance = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), ks_e)
+        self.iq = v.sub(v.add(impedance, f_e), vanishing)  # (17) minus the vanishing term
+        f_t = v.sub(v.add(ks_e, f_e), vanishing)
+        ki_int2 = v.mul(self.ki, self.int2_sign)
+        ki_int1 = v.mul(self.ki, self.int_sign)
+        xd_r = v.sub(xd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, e), self.int_f, ki_int2)))
+        xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
+        self.omega = v.sub(xd_s, xd_r)
 
-        xd_r = xd_ref - self.inv_ms * (self.bs * e + self.int_f + self.ki * self.int2_sign)
-        xdd_r = xdd_ref - self.inv_ms * (self.bs * ed + f_t + self.ki * self.int_sign)
-        self.omega = xd_s - xd_r
+        # Cartesian -> joint space, eq. (24) with the terms of (5).
+        j = jac.tolist()
+        j_inv = v.inv(j, self.arm.min_abs_det)
+        qd_hat = np.array(v.matvec(j_inv, xd_s))
+        qd_r = v.matvec(j_inv, xd_r)
+        jdot = self.arm.jacobian_dot(q, qd_hat).tolist()
+        qdd_r = v.matvec(j_inv, v.sub(xdd_r, v.matvec(jdot, qd_r)))
+        h = self.arm.mass_matrix(q).tolist()
+        c = self.arm.coriolis(q, qd_hat).tolist()
+        g = self.arm.gravity(q).tolist()
+        wrench = v.sub(f_e, v.mul(self.kg, self.omega))
+        tau = v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
 
-        qd_hat = self.arm.solve(jac, xd_s)
-        qd_r = self.arm.solve(jac, xd_r)
-        jdot = self.arm.jacobian_dot(q, qd_hat)
-        qdd_r = self.arm.solve(jac, xdd_r - jdot @ qd_r)
-        tau = (
-            self.arm.mass_matrix(q) @ qdd_r
-            + self.arm.coriolis(q, qd_hat) @ qd_r
-            + self.arm.gravity(q)
-            + jac.T @ (f_e - self.kg * self.omega)
-        )
-
-        self.int_f += f_t * dt
-        self.int2_sign += self.int_sign * dt
-        self.int_sign += sign_iq * dt
-        return tau
+        self.int_f = v.add(self.int_f, v.scale(dt, f_t))
+        self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
+        self.int_sign = v.add(self.int_sign, v.scale(dt, v.sign(self.iq)))
+        return np.array(tau)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from common import vec3 as v
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
@@ -58,9 +59,9 @@ class SlaveStation:
         """Forget every estimate, the references and the sliding-mode state."""
         self.differentiator.reset()
         self.controller.reset()
-        self.x_ref: np.ndarray | None = None
-        self.xd_ref = np.zeros(3)
-        self.xdd_ref = np.zeros(3)
+        self.x_ref: tuple[float, float, float] | None = None
+        self.xd_ref = (0.0, 0.0, 0.0)
+        self.xdd_ref = (0.0, 0.0, 0.0)
         self.have_master = False
         self.rx_delay_s = float("nan")
         self.seq = 0
@@ -70,25 +71,24 @@ class SlaveStation:
     ) -> tuple[np.ndarray, SlaveForce]:
         """One control period: joint torques for the robot and the sample for the master."""
         t_s = t_ns * 1e-9
-        x_s, jac = self.arm.forward(q_s)
+        x_np, jac = self.arm.forward(q_s)
+        x_s = x_np.tolist()
+        f = f_e.tolist()
         _, w1, w2 = self.differentiator.step(x_s, self.period_s)
         if inbox is not None:
-            kp = self.kp
-            self.x_ref = np.array(inbox.x_m) * kp
-            self.xd_ref = np.array(inbox.xd_m) * kp
-            self.xdd_ref = np.array(inbox.xdd_m) * kp
+            self.x_ref = v.scale(self.kp, inbox.x_m)
+            self.xd_ref = v.scale(self.kp, inbox.xd_m)
+            self.xdd_ref = v.scale(self.kp, inbox.xdd_m)
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
             if not self.have_master:  # engage on the first master sample
                 self.have_master = True
                 self.controller.reset()
         elif self.x_ref is None:  # no master yet: hold the initial pose
-            self.x_ref = x_s.copy()
-        xd_s = np.array(w1)
+            self.x_ref = tuple(x_s)
         tau = self.controller.step(
-            t_s, q_s, x_s, jac, xd_s, np.array(w2),
-            self.x_ref, self.xd_ref, self.xdd_ref, f_e, self.period_s,
+            t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref, self.xdd_ref, f, self.period_s
         )
-        msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f_e.tolist()))
+        msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f))
         self.seq += 1
 
         r = self.record
@@ -98,7 +98,7 @@ class SlaveStation:
         r[7:10] = self.xd_ref
         r[10:13] = w1
         r[13:16] = w2
-        r[16:19] = f_e
+        r[16:19] = f
         r[19:22] = self.controller.iq
         r[22:25] = self.controller.omega
         r[25:28] = tau
