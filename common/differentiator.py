@@ -11,14 +11,16 @@ lambda2 > L (Levant 2003). The paper's gains (45, 35, 120) put L a little below 
 
 Two discretisations at the loop period tau:
 
-- ``euler`` (the paper's, and the default): w_i += tau * v_i. After convergence the
-  errors are of order L tau^3, L tau^2 and L tau (Levant 2003, Theorem 5): w2 chatters
-  with an amplitude of order lambda2 tau, which reaches the slave's torques through the
-  feed-forward of the reference acceleration.
+- ``euler`` (the paper's, and the default): w_i += tau * v_i. Without the Taylor term,
+  v0 tracks the forward difference (f(t + tau) - f(t)) / tau, so the velocity error is
+  about max|f''| tau / 2, O(tau) (Livne & Levant 2014), and w2 chatters with an
+  amplitude of order lambda2 tau. With the paper's lambda0 = 45 the discrete position
+  loop is far from homogeneous at tau = 1 ms: on a ramp the acceleration estimate is
+  biased by about 12 lambda2 tau (tests/test_differentiator.py), which reaches the
+  slave's sliding variable I_q through Ms x~''.
 - ``taylor``: Livne & Levant (2014), "Proper discretization of homogeneous
-  differentiators": the same v_i, but w0 += tau v0 + tau^2/2 w2. The Taylor term makes
-  the discrete error system homogeneous of the right degree, so the same accuracy orders
-  hold with smaller constants and less chattering of w1 and w2.
+  differentiators": the same v_i, but w0 += tau v0 + tau^2/2 w2. The errors then have
+  Levant's orders L tau^3, L tau^2, L tau (tested), with less chattering of w1 and w2.
 
 One object serves all axes of a station (per-axis gains, one call a cycle). Its per-axis
 arithmetic is written with scalar floats: for three axes numpy's per-call overhead (about
@@ -72,16 +74,20 @@ class LevantDifferentiator:
     def step(
         self, f: Sequence[float], dt: float
     ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """Feed one sample per axis, advance by ``dt``; return (w0, w1, w2) after the step.
+        """Feed the sample f(t_k) per axis; return the estimates at t_k, then advance to t_k + dt.
 
-        The first sample after a reset initialises w0 on the signal (w1 = w2 = 0), which
-        removes the position part of the transient.
+        The estimates returned are the state the differentiator had reached at the sample
+        instant t_k (what it knows of f', f'' at t_k); the sample then drives the state
+        over [t_k, t_k + dt]. Returning the advanced state instead would hand the cycle at
+        t_k the estimate for t_k + dt, one sample off. The first sample after a reset
+        initialises w0 on the signal (w1 = w2 = 0).
         """
         w0, w1, w2 = self._w0, self._w1, self._w2
         if not self._started:
             for j in range(self._n):
                 w0[j] = float(f[j])
             self._started = True
+        estimates = (tuple(w0), tuple(w1), tuple(w2))
         half_dt2 = 0.5 * dt * dt
         copysign, sqrt, cbrt = math.copysign, math.sqrt, math.cbrt
         for j in range(self._n):
@@ -98,5 +104,5 @@ class LevantDifferentiator:
                 w0[j] += dt * v0
             w1[j] += dt * v1
             w2[j] += dt * v2
-        return tuple(w0), tuple(w1), tuple(w2)
+        return estimates
 

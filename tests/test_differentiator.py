@@ -1,9 +1,9 @@
 """Levant's second-order exact differentiator, eq. (11): convergence, accuracy orders,
 noise sensitivity, per-axis gains, both discretisations, and the paper's gains at 1 ms.
 
-Timing convention (checked here): ``step(f(t_k), tau)`` advances the state from t_k to
-t_{k+1}, so its return value is the estimate of f, f', f'' at t_{k+1}. Errors are measured
-against the exact derivatives at t_{k+1}.
+Timing convention (checked here): ``step(f(t_k), tau)`` returns the estimate of f, f',
+f'' at t_k (the state reached at the sample instant), then advances the state to t_{k+1}.
+Errors are measured against the exact derivatives at t_k.
 
 Accuracy bounds have Levant's form |w_i - f^(i)| <= mu_i L tau^(3-i) with the stated mu.
 For the plain ``euler`` discretisation the velocity additionally carries the Euler
@@ -37,7 +37,7 @@ def make(gains, method="euler", n=1):
 
 
 def run(sig, T, tau=TAU, gains=LEVANT, method="euler", noise=0.0, seed=0):
-    """Feed samples of sig[0] (+ uniform noise in [-noise, noise]); return t_{k+1} and |errors|."""
+    """Feed samples of sig[0] (+ uniform noise in [-noise, noise]); return t_k and |errors|."""
     f, df, ddf = sig
     d = make(gains, method)
     n = int(round(T / tau))
@@ -48,7 +48,7 @@ def run(sig, T, tau=TAU, gains=LEVANT, method="euler", noise=0.0, seed=0):
     for k in range(n):
         w0, w1, w2 = d.step((float(samples[k]),), tau)
         w[k] = (w0[0], w1[0], w2[0])
-    tn = t[1:]
+    tn = t[:-1]
     exact = np.stack([f(tn), df(tn), ddf(tn)], axis=1)
     return tn, np.abs(w - exact), w
 
