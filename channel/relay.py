@@ -37,6 +37,7 @@ from common.runner import (
     encode_start,
     load_scenario,
     log,
+    start_live,
     stop_event_on_signals,
     write_json,
     write_parquet,
@@ -174,6 +175,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[channel] error: {exc}", file=sys.stderr)
         return 2
 
+    live = None
+    if args.rerun_url:
+        from common.live import ChannelFeed
+
+        live = start_live(args, "channel", ChannelFeed([m2s, s2m]))
+
     with zenoh.open(zcfg) as session:
         subs = [
             session.declare_subscriber(k[MASTER_STATE], m2s.on_sample),
@@ -186,8 +193,12 @@ def main(argv: list[str] | None = None) -> int:
         deadline = time.monotonic() + args.peer_timeout
         while not (m2s.pub.matching_status.matching and s2m.pub.matching_status.matching):
             if stop.is_set():
+                if live is not None:
+                    live.stop()
                 return 0
             if time.monotonic() > deadline:
+                if live is not None:
+                    live.stop()
                 missing = [n for n, d in (("slave", m2s), ("master", s2m))
                            if not d.pub.matching_status.matching]  # fmt: skip
                 print(f"[channel] error: no {' and no '.join(missing)} station within "
@@ -215,12 +226,15 @@ def main(argv: list[str] | None = None) -> int:
         log(args.quiet, "channel", f"stations present; m2s {m2s.model.nominal_delay_s * 1e3:g} ms,"
             f" s2m {s2m.model.nominal_delay_s * 1e3:g} ms, os={got}")  # fmt: skip
         runner.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
+        live_summary = live.stop() if live is not None else None
         for s in subs:
             s.undeclare()
     summary = {
         "role": "channel",
         "timing": runner.timing_summary(),
         "link": {"m2s": m2s.summary(0.0), "s2m": s2m.summary(0.0)},
+        "live": live_summary,
+        "telemetry_dropped": live_summary["dropped_rows"] if live_summary else 0,
     }
     log(args.quiet, "channel", "stopped: " + ", ".join(
         f"{d} p99 {summary['link'][d]['measured_delay_ms']['p99']} ms" for d in ("m2s", "s2m")))

@@ -134,6 +134,8 @@ def write_recording(
     send_series(rec, "/slave", slave, SLAVE_SERIES)
     send_joint_series(rec, "/slave/tau", slave, "tau")
     send_joint_series(rec, "/slave/q_s", slave, "q_s")
+    for prefix, table in (("/master", master), ("/slave", slave)):
+        _send_optional(rec, prefix, table, ("rx_delay_s", "period_ms"))
     for direction in ("m2s", "s2m"):
         t = channel.get(f"{direction}_t")
         if t is not None and len(t):
@@ -141,3 +143,74 @@ def write_recording(
     send_scene(rec, master, slave, slave_params, position_scale)
     rec.flush()
     rec.disconnect()
+
+
+# ----------------------------------------------------------- live (chunks of rows)
+
+
+def _send_optional(rec: rr.RecordingStream, prefix: str, table: Mapping[str, np.ndarray],
+                   names: Sequence[str]) -> None:  # fmt: skip
+    """Scalar columns sent only when the table has them (e.g. ``period_ms`` in real time)."""
+    for name in names:
+        values = table.get(name)
+        if values is not None and len(values):
+            keep = np.isfinite(values)
+            if keep.any():
+                send_scalar(rec, f"{prefix}/{name}", table["t"][keep], values[keep])
+
+
+def _stride_rows(first_row: int, n: int) -> np.ndarray:
+    """Indices (into a chunk starting at global row ``first_row``) on the scene stride."""
+    start = (-first_row) % SCENE_STRIDE
+    return np.arange(start, n, SCENE_STRIDE)
+
+
+def send_master_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
+                     position_scale: float, first_row: int = 0,
+                     path: list | None = None) -> None:  # fmt: skip
+    """A chunk of master rows: the /master series and the scaled tool in /world."""
+    send_series(rec, "/master", table, MASTER_SERIES)
+    send_joint_series(rec, "/master/tau_m", table, "tau_m")
+    send_scalar(rec, "/master/phase", table["t"], table["phase"])
+    _send_optional(rec, "/master", table, ("rx_delay_s", "period_ms"))
+    s = _stride_rows(first_row, len(table["t"]))
+    if s.size:
+        x_m = _vectors(table, "x_m")[s] * position_scale
+        rec.send_columns("/world/master/tool_scaled",
+                         indexes=[rr.TimeColumn(TIMELINE, duration=table["t"][s])],
+                         columns=rr.Points3D.columns(positions=x_m))  # fmt: skip
+        if path is not None:
+            path.append(x_m)
+
+
+def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
+                    slave_params: ArmParameters, first_row: int = 0,
+                    path: list | None = None) -> None:  # fmt: skip
+    """A chunk of slave rows: the /slave series and the arm, tool and force in /world."""
+    send_series(rec, "/slave", table, SLAVE_SERIES)
+    send_joint_series(rec, "/slave/tau", table, "tau")
+    send_joint_series(rec, "/slave/q_s", table, "q_s")
+    _send_optional(rec, "/slave", table, ("rx_delay_s", "period_ms"))
+    s = _stride_rows(first_row, len(table["t"]))
+    if s.size:
+        idx = [rr.TimeColumn(TIMELINE, duration=table["t"][s])]
+        pts = arm_points(slave_params, _joints(table, "q_s")[s])
+        x_s = _vectors(table, "x_s")[s]
+        rec.send_columns("/world/slave/arm", indexes=idx,
+                         columns=rr.LineStrips3D.columns(strips=list(pts)))
+        rec.send_columns("/world/slave/tool", indexes=idx,
+                         columns=rr.Points3D.columns(positions=x_s))
+        rec.send_columns("/world/slave/contact_force", indexes=idx,
+                         columns=rr.Arrows3D.columns(origins=x_s,
+                                                     vectors=-_vectors(table, "f_e")[s] * 0.01))
+        if path is not None:
+            path.append(x_s)
+
+
+def send_path(rec: rr.RecordingStream, role: str, t: float, points: np.ndarray,
+              position_scale: float = 1.0) -> None:  # fmt: skip
+    """The tool path so far as one strip at time ``t`` (live overview of the paths)."""
+    name, color = (("/world/master/path_scaled", [40, 120, 230]) if role == "master"
+                   else ("/world/slave/path", [230, 120, 40]))  # fmt: skip
+    rec.set_time(TIMELINE, duration=t)
+    rec.log(name, rr.LineStrips3D([points], colors=[color]))

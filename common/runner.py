@@ -218,6 +218,34 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fifo", type=int, default=None, help="SCHED_FIFO priority")
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     parser.add_argument("--quiet", action="store_true")
+    parser.add_argument("--rerun-url", default=None,
+                        help="stream live telemetry to this rerun gRPC URL (or a .rrd file)")
+    parser.add_argument("--recording-id", default=None,
+                        help="rerun recording id shared by the three processes")
+    parser.add_argument("--live-interval", type=float, default=0.1,
+                        help="seconds between live telemetry batches")
+
+
+def start_live(args: argparse.Namespace, role: str, feed: Any) -> Any:
+    """The live telemetry thread of one process, or None without ``--rerun-url``."""
+    if not args.rerun_url:
+        return None
+    from common.live import LiveTelemetry
+
+    rid = args.recording_id or f"teleop-{args.id}"
+    return LiveTelemetry(role, args.rerun_url, rid, feed, interval_s=args.live_interval).start()
+
+
+def period_column(runner: RealtimeRunner, n_rows: int) -> np.ndarray:
+    """Per-row loop period (ms) for a station table of ``n_rows`` rows (row j = cycle j).
+
+    Row 0 has no previous cycle: NaN. Rows beyond the recorded periods are NaN too.
+    """
+    out = np.full(n_rows, np.nan)
+    n = min(n_rows, runner.cycles, runner._period.shape[0])
+    if n > 1:
+        out[1:n] = runner._period[1:n] * 1e-6
+    return out
 
 
 def load_scenario(name_or_path: str) -> ScenarioConfig:
@@ -375,6 +403,14 @@ def run_station_process(
     counters = {"received": 0, "accepted": 0, "rejected": 0, "stale": 0, "published": 0}
     reasons: dict[str, int] = {}
 
+    # Live telemetry opens its stream now, not inside the short start lead.
+    feed = live = None
+    if args.rerun_url:
+        from common.live import StationFeed
+
+        feed = StationFeed(role, cycle_log, config)
+        live = start_live(args, role, feed)
+
     with zenoh.open(zcfg) as session:
         start_sub = LatestSubscriber(session, start_key)
         sub = LatestSubscriber(session, in_key)
@@ -384,8 +420,12 @@ def run_station_process(
         origin_ns = None
         while origin_ns is None:
             if stop.is_set():
+                if live is not None:
+                    live.stop()
                 return 0
             if time.monotonic() > deadline:
+                if live is not None:
+                    live.stop()
                 print(
                     f"[{role}] error: no channel within {args.peer_timeout:g} s "
                     f"(publisher {out_key} unmatched={not pub.matching_status.matching}); "
@@ -432,10 +472,13 @@ def run_station_process(
         runner = RealtimeRunner(
             config.period_s, tick, fifo_priority=args.fifo, cpu=args.cpu, name=role
         )
+        if feed is not None:
+            feed.runner = runner
         got = runner.setup_os()
         wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
         log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
         runner.run(stop, n_cycles, start_ns=origin_ns)
+        live_summary = live.stop() if live is not None else None
         # The channel may still be relaying in real time: write the output at a lower
         # priority so that this burst of work does not delay its releases.
         try:
@@ -454,14 +497,18 @@ def run_station_process(
     )
     if args.out:
         out_dir = Path(args.out)
-        write_parquet(out_dir / f"{role}.parquet", cycle_log.table())
+        table = dict(cycle_log.table())
+        table["period_ms"] = period_column(runner, cycle_log.size)
+        write_parquet(out_dir / f"{role}.parquet", table)
         write_json(
             out_dir / f"{role}.json",
             {
                 "role": role,
                 "timing": summary,
                 "link": {**counters, "reject_reasons": reasons},
-                "telemetry_dropped": cycle_log.dropped,
+                "telemetry_dropped": cycle_log.dropped
+                + (live_summary["dropped_rows"] if live_summary else 0),
+                "live": live_summary,
                 "cycles": runner.cycles,
             },
         )

@@ -58,11 +58,20 @@ def launch(
     peer_timeout_s: float = 10.0,
     endpoint: str | None = None,
     extra: dict[str, list[str]] | None = None,
+    rerun_url: str | None = None,
+    recording_id: str | None = None,
 ) -> dict[str, subprocess.Popen]:
-    """Start the three processes (in ``order``) writing into ``work_dir``."""
+    """Start the three processes (in ``order``) writing into ``work_dir``.
+
+    With ``rerun_url`` every process streams live telemetry there, all under one
+    ``recording_id`` (generated when not given).
+    """
     endpoint = endpoint or free_tcp_endpoint()
     common = ["--scenario", scenario, "--id", teleop_id, "--out", str(work_dir),
               "--peer-timeout", str(peer_timeout_s)]  # fmt: skip
+    if rerun_url:
+        common += ["--rerun-url", rerun_url,
+                   "--recording-id", recording_id or new_recording_id()]  # fmt: skip
     if duration_s is not None:
         common += ["--duration", str(duration_s)]
     per_role = {
@@ -79,6 +88,71 @@ def launch(
         terminate(procs)
         raise
     return procs
+
+
+def new_recording_id() -> str:
+    """A fresh rerun recording id for one demo run (shared by its three processes)."""
+    import uuid
+
+    return f"teleop-{uuid.uuid4()}"
+
+
+def _port_open(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.settimeout(0.2)
+        return sock.connect_ex((host, port)) == 0
+
+
+def _free_port() -> int:
+    return int(free_tcp_endpoint().rsplit(":", 1)[1])
+
+
+class ViewerError(RuntimeError):
+    """The requested viewer could not be started."""
+
+
+def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
+    """Start the live sink for ``--viewer``: returns ``(rerun_url, handle)``.
+
+    ``web``: a gRPC server in this process (kept alive by ``handle``, a recording
+    stream) and the web viewer served next to it; prints the viewer's URL.
+    ``native``: spawns the desktop viewer and connects to its proxy on port 9876;
+    raises :class:`ViewerError` when no ``rerun`` viewer can run here.
+    """
+    if kind == "none":
+        return None, None
+    import rerun as rr
+
+    if kind == "web":
+        rec = rr.RecordingStream("teleop", recording_id=recording_id)
+        url = rec.serve_grpc(grpc_port=_free_port())
+        web_port = _free_port()
+        rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
+        from urllib.parse import quote
+
+        print(f"teleop demo: web viewer at http://127.0.0.1:{web_port}/?url={quote(url, safe='')}"
+              f"  (gRPC {url})", file=sys.stderr, flush=True)  # fmt: skip
+        return url, rec
+    # native
+    exe = Path(sys.executable).with_name("rerun")
+    exe_path = str(exe) if exe.exists() else shutil.which("rerun")
+    if exe_path is None:
+        raise ViewerError("no `rerun` viewer binary found (pip install rerun-sdk provides it)")
+    if _port_open("127.0.0.1", 9876):
+        return "rerun+http://127.0.0.1:9876/proxy", None  # a viewer is already there
+    try:
+        rr.spawn(connect=False, executable_path=exe_path)
+    except Exception as exc:
+        raise ViewerError(f"could not spawn the rerun viewer: {exc}") from exc
+    deadline = time.monotonic() + 8.0
+    while time.monotonic() < deadline:
+        if _port_open("127.0.0.1", 9876):
+            return "rerun+http://127.0.0.1:9876/proxy", None
+        time.sleep(0.2)
+    raise ViewerError("the rerun viewer did not come up on port 9876 (no display? try "
+                      "--viewer web)")
 
 
 def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int]:
@@ -156,7 +230,8 @@ def gather(work_dir: Path) -> dict[str, Any]:
             "mode": "realtime",
             "timing": {r: info[r]["timing"] for r in ROLES},
             "link": link,
-            "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ("master", "slave")},
+            "telemetry_dropped": {r: info[r].get("telemetry_dropped", 0) for r in ROLES},
+            "live": {r: info[r].get("live") for r in ROLES},
             "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
         },
     }
@@ -204,6 +279,11 @@ def main_demo(argv: list[str] | None = None) -> int:
     parser.add_argument("--viewer", choices=("none", "web", "native"), default="none")
     parser.add_argument("--no-figures", action="store_true")
     parser.add_argument("--peer-timeout", type=float, default=10.0)
+    parser.add_argument("--rerun-url", default=None,
+                        help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
+    parser.add_argument("--linger", type=float, default=0.0,
+                        help="with --viewer web: keep serving this many seconds after the run "
+                             "(-1: until Ctrl-C)")
     args = parser.parse_args(argv)
     try:
         config = effective_config(args.scenario, args.td, args.duration)
@@ -216,8 +296,21 @@ def main_demo(argv: list[str] | None = None) -> int:
     print(f"teleop demo: {config.name}, {duration:g} s real time, Td m2s "
           f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
           f"out {out}", file=sys.stderr)  # fmt: skip
+    recording_id = new_recording_id()
+    rerun_url, viewer_handle = args.rerun_url, None
+    if rerun_url is None and args.viewer != "none":
+        try:
+            rerun_url, viewer_handle = start_viewer(args.viewer, recording_id)
+        except ViewerError as exc:
+            print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
+            return 1
+        except Exception as exc:  # web server failed: the demo still runs, no live view
+            print(f"teleop demo: warning: viewer not started ({exc}); running without it",
+                  file=sys.stderr)  # fmt: skip
+            rerun_url = None
     procs = launch(args.scenario, work, td_s=args.td, duration_s=duration,
-                   teleop_id=args.id, peer_timeout_s=args.peer_timeout)  # fmt: skip
+                   teleop_id=args.id, peer_timeout_s=args.peer_timeout,
+                   rerun_url=rerun_url, recording_id=recording_id)  # fmt: skip
     interrupted = False
     codes: dict[str, int] = {}
     try:
@@ -254,9 +347,17 @@ def main_demo(argv: list[str] | None = None) -> int:
     }  # fmt: skip
     print(json.dumps(short, indent=2))
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
-    if args.viewer != "none":
-        flag = ["--web-viewer"] if args.viewer == "web" else []
-        subprocess.Popen([sys.executable, "-m", "rerun", *flag, str(out / "recording.rrd")])
+    if viewer_handle is not None and args.linger:
+        print("teleop demo: still serving the web viewer"
+              + (" (Ctrl-C to stop)" if args.linger < 0 else f" for {args.linger:g} s"),
+              file=sys.stderr)  # fmt: skip
+        try:
+            end = time.monotonic() + (args.linger if args.linger > 0 else 1e12)
+            while time.monotonic() < end:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+    del viewer_handle
     return 0
 
 

@@ -1,0 +1,78 @@
+"""Speed and memory of `teleop sim` (lockstep, simulated clock), per shipped scenario.
+
+Runs each scenario in its own process through the real CLI and prints, per scenario:
+the real-time factor of the loop (simulated seconds per wall second, start-up and
+output writing excluded and reported apart), the per-cycle cost, and the peak resident
+memory of the whole process. Nothing is asserted: these are measurements.
+
+    .venv/bin/python benchmarks/lockstep.py [--scenario paper-td0 ...] [--repeat 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_once(scenario: str, out: Path) -> dict:
+    """One `teleop sim` in a child process; its metrics plus wall time and peak RSS."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile() as err:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
+        )
+        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak RSS
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        total_s = time.perf_counter() - t0
+        if proc.returncode != 0:
+            err.seek(0)
+            raise SystemExit(f"{scenario} failed:\n{err.read().decode()[-2000:]}")
+    peak_kib = usage.ru_maxrss
+    metrics = json.loads((out / "metrics.json").read_text())
+    return {
+        "realtime_factor": metrics["realtime_factor"],
+        "loop_s": metrics["wall_s"],
+        "startup_s": metrics["startup_s"],
+        "total_s": total_s,
+        "cycle_us": metrics["wall_s"] / metrics["cycles"]["master"] * 1e6,
+        "peak_rss_mb": peak_kib / 1024.0,
+        "duration_s": metrics["duration_s"],
+    }
+
+
+def main() -> None:
+    """Measure and print."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
+    parser.add_argument("--repeat", type=int, default=3)
+    args = parser.parse_args()
+    print(f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
+          f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11}")
+    with tempfile.TemporaryDirectory() as tmp:
+        for scenario in args.scenario:
+            runs = [run_once(scenario, Path(tmp) / f"{scenario}-{i}") for i in range(args.repeat)]
+            rtf = [r["realtime_factor"] for r in runs]
+            print(
+                f"{scenario:<12} {runs[0]['duration_s']:>6.0f} "
+                f"{statistics.median(rtf):>14.1f}x ({min(rtf):.1f}-{max(rtf):.1f}x)      "
+                f"{statistics.median(r['cycle_us'] for r in runs):>9.0f} "
+                f"{statistics.median(r['startup_s'] for r in runs):>10.2f} "
+                f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
+                f"{max(r['peak_rss_mb'] for r in runs):>11.0f}"
+            )
+    print("RT factor = simulated seconds per wall second of the loop (master + channel + slave "
+          "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures.")
+
+
+if __name__ == "__main__":
+    main()

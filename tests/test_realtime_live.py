@@ -1,0 +1,254 @@
+"""Real-time runs with rerun telemetry, start orders, unknown delay, real time vs lockstep.
+
+Real processes, real Zenoh on a fresh loopback port per test; every wait has a timeout
+and whatever is left is killed in ``finally``.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common.config import load_toml
+from deploy.realtime import gather, launch, main_demo, read_table, terminate
+
+pytestmark = pytest.mark.slow
+
+WAIT_S = 25.0
+RERUN = Path(sys.executable).with_name("rerun")
+
+
+def _wait_all(procs, timeout_s: float = WAIT_S) -> dict[str, int]:
+    deadline = time.monotonic() + timeout_s
+    return {r: p.wait(max(0.1, deadline - time.monotonic())) for r, p in procs.items()}
+
+
+def _rows_per_entity(path: Path) -> tuple[dict[str, int], list]:
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        reader = RrdReader(str(path))
+        rows: dict[str, int] = {}
+        for chunk in reader.stream():
+            if not chunk.is_static:
+                rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+            else:
+                rows.setdefault(chunk.entity_path, 0)
+        return rows, reader.recordings()
+
+
+EXPECTED = ["/master/x_m", "/master/f_h", "/master/f_e_delayed", "/master/period_ms",
+            "/slave/x_s", "/slave/x_ref", "/slave/f_e", "/slave/iq", "/slave/omega",
+            "/slave/tau", "/slave/xd_hat_s", "/slave/period_ms",
+            "/channel/m2s/delay_s", "/channel/s2m/delay_s"]  # fmt: skip
+SCENE = ["/world/plane", "/world/slave/arm", "/world/slave/tool",
+         "/world/master/tool_scaled", "/world/slave/contact_force"]  # fmt: skip
+
+
+def _check_entities(rows: dict[str, int], cycles: int, share: float = 0.95) -> None:
+    for name in EXPECTED:
+        assert rows.get(name, 0) >= share * cycles, (name, rows.get(name), cycles)
+    for name in SCENE:
+        assert name in rows, name
+
+
+def test_demo_recording_holds_every_signal(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code = main_demo(["--duration", "2.5", "--out", str(out), "--no-figures", "--id", "lv1"])
+    assert code == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    cycles = min(metrics["cycles"].values())
+    assert cycles >= 2000
+    rows, _ = _rows_per_entity(out / "recording.rrd")
+    _check_entities(rows, cycles)
+    assert "period_ms" in read_table(out / "slave.parquet")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _port_open(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+@pytest.mark.skipif(not RERUN.exists(), reason="no rerun CLI next to the interpreter")
+def test_live_stream_reaches_one_grpc_recording(tmp_path: Path) -> None:
+    """The live path: a rerun gRPC server (saving what it receives) gets all three."""
+    port = _free_port()
+    saved = tmp_path / "live.rrd"
+    server = subprocess.Popen([str(RERUN), "--port", str(port), "--save", str(saved)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    procs = {}
+    try:
+        deadline = time.monotonic() + 10
+        while not _port_open(port):
+            assert time.monotonic() < deadline, "rerun gRPC server did not start"
+            time.sleep(0.1)
+        procs = launch("paper-td0", tmp_path, duration_s=2.5, teleop_id="lv2",
+                       rerun_url=f"rerun+http://127.0.0.1:{port}/proxy",
+                       recording_id="rid-live-test")  # fmt: skip
+        codes = _wait_all(procs)
+        time.sleep(0.5)
+    finally:
+        terminate(procs)
+        server.send_signal(2)
+        try:
+            server.wait(10)
+        except subprocess.TimeoutExpired:
+            server.kill()
+    assert codes == {"channel": 0, "slave": 0, "master": 0}
+    infos = {r: json.loads((tmp_path / f"{r}.json").read_text()) for r in procs}
+    for info in infos.values():
+        assert info["live"]["dropped_rows"] == 0 and not info["live"]["errors"]
+        assert info["telemetry_dropped"] == 0
+    rows, recordings = _rows_per_entity(saved)
+    ids = {(r.application_id, r.recording_id) for r in recordings if r.kind == "recording"}
+    assert ids == {("teleop", "rid-live-test")}
+    cycles = min(infos["master"]["cycles"], infos["slave"]["cycles"])
+    _check_entities(rows, cycles)
+
+
+ORDERS = [("slave", "master", "channel"), ("master", "slave", "channel"),
+          ("channel", "slave", "master")]  # fmt: skip
+
+
+@pytest.mark.parametrize("order", ORDERS, ids=["-".join(o) for o in ORDERS])
+def test_any_start_order_runs(tmp_path: Path, order: tuple[str, ...]) -> None:
+    procs = {}
+    try:
+        procs = {}
+        for role in order:  # staggered, so the order really is the start order
+            procs.update(launch("paper-td0", tmp_path, duration_s=1.5, teleop_id="ord",
+                                order=(role,), endpoint=_endpoint(tmp_path)))  # fmt: skip
+            time.sleep(0.4)
+        codes = _wait_all(procs)
+    finally:
+        terminate(procs)
+    assert codes == {"channel": 0, "slave": 0, "master": 0}
+    for role in ("master", "slave"):
+        info = json.loads((tmp_path / f"{role}.json").read_text())
+        assert info["cycles"] >= 1400
+        t = read_table(tmp_path / f"{role}.parquet")["t"]
+        assert len(t) == info["cycles"] and t[0] < 0.05  # both joined the grid at its start
+
+
+def _endpoint(tmp_path: Path) -> str:
+    f = tmp_path / "endpoint"
+    if not f.exists():
+        f.write_text(f"tcp/127.0.0.1:{_free_port()}")
+    return f.read_text()
+
+
+def _scenario(tmp_path: Path, name: str, body: str) -> Path:
+    path = tmp_path / f"{name}.toml"
+    path.write_text(f'name = "{name}"\n' + body)
+    return path
+
+
+def _on_grid(table: dict, names: list[str], period_s: float) -> tuple[np.ndarray, np.ndarray]:
+    k = np.round(table["t"] / period_s).astype(np.int64)
+    return k, np.stack([table[n] for n in names], axis=1)
+
+
+def estimate_delay(master: dict, slave: dict, kp: float, period_s: float,
+                   max_lag_s: float = 0.3, skip_s: float = 0.5) -> float:  # fmt: skip
+    """Lag (s) that best maps k_p x_m onto the slave's x_ref: least squares over lags."""
+    km, xm = _on_grid(master, ["x_m_x", "x_m_y", "x_m_z"], period_s)
+    ks, xr = _on_grid(slave, ["x_ref_x", "x_ref_y", "x_ref_z"], period_s)
+    n = int(max(km.max(), ks.max())) + 1
+    gm = np.full((n, 3), np.nan)
+    gs = np.full((n, 3), np.nan)
+    gm[km] = kp * xm
+    gs[ks] = xr
+    start = round((max_lag_s + skip_s) / period_s)
+    best, best_lag = np.inf, -1
+    for lag in range(round(max_lag_s / period_s) + 1):
+        a = gs[start:]
+        b = gm[start - lag : n - lag]
+        ok = np.all(np.isfinite(a) & np.isfinite(b), axis=1)
+        d = a[ok] - b[ok]
+        err = float(np.mean(np.sum((d - d.mean(axis=0)) ** 2, axis=1)))
+        if err < best:
+            best, best_lag = err, lag
+    return best_lag * period_s
+
+
+def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
+    path = _scenario(tmp_path, "unknown-delay", """seed = 11
+[channel.m2s]
+model = "unknown"
+range_s = [0.05, 0.15]
+[channel.s2m]
+model = "unknown"
+range_s = [0.05, 0.15]
+""")
+    config = load_toml(path)
+    procs = launch(str(path), tmp_path, duration_s=4.0, teleop_id="unk")
+    try:
+        codes = _wait_all(procs)
+    finally:
+        terminate(procs)
+    assert codes == {"channel": 0, "slave": 0, "master": 0}
+    chan = json.loads((tmp_path / "channel.json").read_text())
+    drawn_s = chan["link"]["m2s"]["drawn_delay_ms"] * 1e-3
+    assert 0.05 <= drawn_s <= 0.15
+    # The stations are never told: only the channel draws (and records) the delay.
+    master = read_table(tmp_path / "master.parquet")
+    slave = read_table(tmp_path / "slave.parquet")
+    est = estimate_delay(master, slave, config.slave.position_scale, config.period_s)
+    assert abs(est - drawn_s) < 5e-3, (est, drawn_s)
+
+
+def test_realtime_agrees_with_lockstep(tmp_path: Path) -> None:
+    from deploy.lockstep import run_lockstep
+    from deploy.metrics import compute_metrics
+
+    path = _scenario(tmp_path, "rt-vs-ls", """duration_s = 8.0
+[channel.m2s]
+model = "constant"
+delay_s = 0.02
+[channel.s2m]
+model = "constant"
+delay_s = 0.02
+""")
+    config = load_toml(path)
+    kw = dict(force_scale=config.master.force_scale, plane_z_m=config.environment.plane_z_m,
+              period_s=config.period_s)  # fmt: skip
+    ls = run_lockstep(config)
+    m_ls = compute_metrics(ls.master, ls.slave, **kw)
+    work = tmp_path / "rt"
+    procs = launch(str(path), work, teleop_id="rtls")
+    try:
+        codes = _wait_all(procs, timeout_s=30.0)
+    finally:
+        terminate(procs)
+    assert codes == {"channel": 0, "slave": 0, "master": 0}
+    got = gather(work)
+    m_rt = compute_metrics(got["master"], got["slave"], **kw)
+    pairs = {
+        "tracking.rmse_free_m": (m_rt["tracking"]["rmse_free_m"], m_ls["tracking"]["rmse_free_m"]),
+        "contact.fraction": (m_rt["contact"]["fraction"], m_ls["contact"]["fraction"]),
+        "contact.mean_force_n": (m_rt["contact"]["mean_force_n"], m_ls["contact"]["mean_force_n"]),
+        "contact.max_penetration_m": (m_rt["contact"]["max_penetration_m"],
+                                      m_ls["contact"]["max_penetration_m"]),
+    }  # fmt: skip
+    (tmp_path / "compare.json").write_text(json.dumps(pairs, indent=2))
+    assert m_ls["contact"]["fraction"] > 0.1  # the scenario does include contact
+    bad = {k: (rt, l_, abs(rt - l_) / abs(l_)) for k, (rt, l_) in pairs.items()
+           if abs(rt - l_) > 0.10 * abs(l_)}  # fmt: skip
+    assert not bad, f"real time vs lockstep differ by more than 10%: {bad}"
