@@ -37,7 +37,8 @@ class MasterNode:
         """One period: hand force, station cycle, device motion, operator intention."""
         dt = self.config.period_s
         x_true, xd_true, jac = self.device.plant.tool_state()
-        f_h = self.operator.hand_force(x_true, xd_true)
+        xd_true = xd_true.tolist()
+        f_h = self.operator.hand_force(x_true.tolist(), xd_true)
         tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
         self.device.plant.step(tau, f_h, jac, dt)
         self.operator.step(f_h, dt)

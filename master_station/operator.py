@@ -23,8 +23,9 @@ from __future__ import annotations
 import enum
 import math
 
-import numpy as np
+from collections.abc import Sequence
 
+from common import vec3 as v
 from common.config import OperatorConfig
 
 
@@ -42,25 +43,27 @@ class Phase(enum.IntEnum):
 
 
 class Operator:
-    """Hand impedance plus the task state machine of Figure 3."""
+    """Hand impedance plus the task state machine of Figure 3.
+
+    Plain floats throughout: this runs every 1 ms period of the master side.
+    """
 
     def __init__(self, config: OperatorConfig) -> None:
         self.config = config
-        self._k = np.array(config.hand_stiffness_n_per_m)
-        self._b = np.array(config.hand_damping_n_s_per_m)
+        self._k = tuple(config.hand_stiffness_n_per_m)
+        self._b = tuple(config.hand_damping_n_s_per_m)
         cx, cy = config.circle_center_m
-        self._start_point = np.array([cx + config.circle_radius_m, cy])
-        self._segment_end = self._start_point - np.array([config.segment_length_m, 0.0])
-        self._final_end = self._segment_end + np.array([0.0, config.segment_length_m])
+        self._start_point = (cx + config.circle_radius_m, cy)
+        self._segment_end = (self._start_point[0] - config.segment_length_m, cy)
+        self._final_end = (self._segment_end[0], cy + config.segment_length_m)
         self.reset()
 
     def reset(self) -> None:
         """Back to the start pose, phase REACH."""
         self.phase = Phase.REACH
-        self.x_d = np.array(self.config.start_m, dtype=float)
-        self.xd_d = np.zeros(3)
+        self.x_d = list(self.config.start_m)
+        self.xd_d = (0.0, 0.0, 0.0)
         self._phase_t = 0.0
-        self._from_xy = self.x_d[:2].copy()
         self._lift_z = 0.0
 
     @property
@@ -68,22 +71,23 @@ class Operator:
         """True once the whole task has been performed."""
         return self.phase is Phase.HOLD
 
-    def hand_force(self, x_m: np.ndarray, xd_m: np.ndarray) -> np.ndarray:
+    def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
         """Force of the hand on the tool (N) for the device's true tool state."""
-        return self._k * (self.x_d - x_m) + self._b * (self.xd_d - xd_m)
+        return v.add(v.mul(self._k, v.sub(self.x_d, x_m)), v.mul(self._b, v.sub(self.xd_d, xd_m)))
 
-    def step(self, f_h: np.ndarray, dt: float) -> None:
+    def step(self, f_h: Sequence[float], dt: float) -> None:
         """Advance the intention by ``dt`` given the force the hand currently applies."""
         c = self.config
         self._phase_t += dt
         pressing_z = -f_h[2]  # downward push felt by the hand, N
-        previous = self.x_d.copy()
+        previous = tuple(self.x_d)
+        x_d = self.x_d
         if self.phase is Phase.REACH:
-            target = np.array([*self._start_point, c.start_m[2]])
+            target = (*self._start_point, c.start_m[2])
             if self._move_towards(target, c.approach_speed_m_per_s, dt):
                 self._enter(Phase.DESCEND)
         elif self.phase is Phase.DESCEND:
-            self.x_d[2] -= c.approach_speed_m_per_s * dt
+            x_d[2] -= c.approach_speed_m_per_s * dt
             if pressing_z > c.contact_threshold_n:
                 self._enter(Phase.PRESS)
         elif self.phase is Phase.PRESS:
@@ -94,18 +98,18 @@ class Operator:
             self._regulate_force(pressing_z, dt)
             angle = 2.0 * math.pi * min(self._phase_t / c.circle_period_s, 1.0)
             cx, cy = c.circle_center_m
-            self.x_d[0] = cx + c.circle_radius_m * math.cos(angle)
-            self.x_d[1] = cy + c.circle_radius_m * math.sin(angle)
+            x_d[0] = cx + c.circle_radius_m * math.cos(angle)
+            x_d[1] = cy + c.circle_radius_m * math.sin(angle)
             if self._phase_t >= c.circle_period_s:
                 self._enter(Phase.SEGMENT)
         elif self.phase is Phase.SEGMENT:
             self._regulate_force(pressing_z, dt)
             if self._move_xy(self._segment_end, c.segment_speed_m_per_s, dt):
-                self._lift_z = self.x_d[2] + c.release_height_m + pressing_z / self._k[2]
+                self._lift_z = x_d[2] + c.release_height_m + pressing_z / self._k[2]
                 self._enter(Phase.RELEASE)
         elif self.phase is Phase.RELEASE:
-            self.x_d[2] = min(self.x_d[2] + c.approach_speed_m_per_s * dt, self._lift_z)
-            if self.x_d[2] >= self._lift_z and self._phase_t >= c.release_dwell_s:
+            x_d[2] = min(x_d[2] + c.approach_speed_m_per_s * dt, self._lift_z)
+            if x_d[2] >= self._lift_z and self._phase_t >= c.release_dwell_s:
                 self._enter(Phase.PRESS_SEGMENT)
         elif self.phase is Phase.PRESS_SEGMENT:
             if pressing_z > c.contact_threshold_n:
@@ -113,32 +117,31 @@ class Operator:
                 if self._move_xy(self._final_end, c.segment_speed_m_per_s, dt):
                     self._enter(Phase.HOLD)
             else:
-                self.x_d[2] -= c.approach_speed_m_per_s * dt
+                x_d[2] -= c.approach_speed_m_per_s * dt
         else:  # HOLD
             self._regulate_force(pressing_z, dt)
-        self.xd_d = (self.x_d - previous) / dt
+        self.xd_d = v.scale(1.0 / dt, v.sub(x_d, previous))
 
     # ------------------------------------------------------------------ internals
 
     def _enter(self, phase: Phase) -> None:
         self.phase = phase
         self._phase_t = 0.0
-        self._from_xy = self.x_d[:2].copy()
 
     def _regulate_force(self, pressing_z: float, dt: float) -> None:
         """Integral force regulation: lower the hand while it presses less than its target."""
         error_n = self.config.press_force_n - pressing_z
         self.x_d[2] -= self.config.force_gain_m_per_n_s * error_n * dt
 
-    def _move_towards(self, target: np.ndarray, speed: float, dt: float) -> bool:
-        delta = target - self.x_d
-        dist = float(np.linalg.norm(delta))
+    def _move_towards(self, target: Sequence[float], speed: float, dt: float) -> bool:
+        """Step the intention straight towards ``target``; True once it is there."""
+        delta = v.sub(target, self.x_d)
+        dist = v.norm(delta)
         if dist <= speed * dt:
             self.x_d[:] = target
             return True
-        self.x_d += delta * (speed * dt / dist)
+        self.x_d[:] = v.add(self.x_d, v.scale(speed * dt / dist, delta))
         return False
 
-    def _move_xy(self, target_xy: np.ndarray, speed: float, dt: float) -> bool:
-        target = np.array([target_xy[0], target_xy[1], self.x_d[2]])
-        return self._move_towards(target, speed, dt)
+    def _move_xy(self, target_xy: Sequence[float], speed: float, dt: float) -> bool:
+        return self._move_towards((target_xy[0], target_xy[1], self.x_d[2]), speed, dt)
