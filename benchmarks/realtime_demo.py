@@ -26,9 +26,22 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--td", type=float, default=0.0)
     parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--no-live", action="store_true",
+                        help="no live telemetry (default: stream to a gRPC server here)")
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="teleop-bench-"))
-    procs = launch(args.scenario, work, td_s=args.td, duration_s=args.duration, teleop_id="bench")
+    url, server = None, None
+    if not args.no_live:
+        # The demo's --viewer web setup: a rerun gRPC server in this process.
+        import rerun as rr
+
+        from deploy.realtime import _free_port, new_recording_id
+
+        rid = new_recording_id()
+        server = rr.RecordingStream("teleop", recording_id=rid)
+        url = server.serve_grpc(grpc_port=_free_port())
+    procs = launch(args.scenario, work, td_s=args.td, duration_s=args.duration, teleop_id="bench",
+                   rerun_url=url, recording_id=rid if url else None)  # fmt: skip
     try:
         codes = {r: p.wait(args.duration + 30) for r, p in procs.items()}
     finally:
@@ -37,7 +50,8 @@ def main() -> int:
         print(f"process failed: {codes}; logs in {work / 'logs'}")
         return 1
     info = {r: json.loads((work / f"{r}.json").read_text()) for r in ("master", "slave", "channel")}
-    print(f"{args.duration:g} s, Td {args.td * 1e3:g} ms")
+    print(f"{args.duration:g} s, Td {args.td * 1e3:g} ms, live telemetry "
+          f"{'off' if url is None else 'on -> ' + url}")
     print(f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
           f" {'>2ms %':>7} {'step p99 us':>11} {'overruns':>8}")  # fmt: skip
     for r in ("master", "slave"):
@@ -52,6 +66,11 @@ def main() -> int:
         print(f"channel {d}: configured {link['configured_delay_ms']:.3f} ms, added delay p50 "
               f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
               f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}")
+    for r in ("master", "slave", "channel"):
+        live = info[r].get("live")
+        if live:
+            print(f"telemetry {r}: sent {live['sent_rows']} rows in {live['batches']} batches, "
+                  f"dropped {live['dropped_rows']}, sender busy {live.get('busy_s', 0):.2f} s")
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

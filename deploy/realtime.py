@@ -143,6 +143,7 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
     if _port_open("127.0.0.1", 9876):
         return "rerun+http://127.0.0.1:9876/proxy", None  # a viewer is already there
     try:
+        rr.init("teleop", recording_id=recording_id)
         rr.spawn(connect=False, executable_path=exe_path)
     except Exception as exc:
         raise ViewerError(f"could not spawn the rerun viewer: {exc}") from exc

@@ -214,41 +214,90 @@ range_s = [0.05, 0.15]
     assert abs(est - drawn_s) < 5e-3, (est, drawn_s)
 
 
-def test_realtime_agrees_with_lockstep(tmp_path: Path) -> None:
-    from deploy.lockstep import run_lockstep
-    from deploy.metrics import compute_metrics
-
-    path = _scenario(tmp_path, "rt-vs-ls", """duration_s = 8.0
+# The differentiator of the retuned scenarios: with the paper's gains the slave sits in a
+# 500 Hz limit cycle whose centimetre-level tracking error depends on sub-millisecond
+# delivery jitter, so two runs of *any* kind differ by ~20% (README, numerics).
+RT_VS_LS = """duration_s = 8.0
 [channel.m2s]
 model = "constant"
 delay_s = 0.02
 [channel.s2m]
 model = "constant"
 delay_s = 0.02
-""")
-    config = load_toml(path)
+[master.differentiator]
+lambda0 = [25.0, 25.0, 25.0]
+method = "taylor"
+[slave.differentiator]
+lambda0 = [25.0, 25.0, 25.0]
+method = "taylor"
+"""
+
+
+@pytest.fixture(scope="module")
+def rt_and_ls(tmp_path_factory) -> dict:
+    """One 8 s real-time run and the lockstep run of the same scenario (Td = 20 ms)."""
+    from deploy.lockstep import run_lockstep
+    from deploy.metrics import compute_metrics
+
+    tmp_path = tmp_path_factory.mktemp("rtls")
+    config = load_toml(_scenario(tmp_path, "rt-vs-ls", RT_VS_LS))
     kw = dict(force_scale=config.master.force_scale, plane_z_m=config.environment.plane_z_m,
               period_s=config.period_s)  # fmt: skip
     ls = run_lockstep(config)
-    m_ls = compute_metrics(ls.master, ls.slave, **kw)
     work = tmp_path / "rt"
-    procs = launch(str(path), work, teleop_id="rtls")
+    procs = launch(str(tmp_path / "rt-vs-ls.toml"), work, teleop_id="rtls")
     try:
         codes = _wait_all(procs, timeout_s=30.0)
     finally:
         terminate(procs)
     assert codes == {"channel": 0, "slave": 0, "master": 0}
-    got = gather(work)
-    m_rt = compute_metrics(got["master"], got["slave"], **kw)
-    pairs = {
-        "tracking.rmse_free_m": (m_rt["tracking"]["rmse_free_m"], m_ls["tracking"]["rmse_free_m"]),
-        "contact.fraction": (m_rt["contact"]["fraction"], m_ls["contact"]["fraction"]),
-        "contact.mean_force_n": (m_rt["contact"]["mean_force_n"], m_ls["contact"]["mean_force_n"]),
-        "contact.max_penetration_m": (m_rt["contact"]["max_penetration_m"],
-                                      m_ls["contact"]["max_penetration_m"]),
-    }  # fmt: skip
-    (tmp_path / "compare.json").write_text(json.dumps(pairs, indent=2))
-    assert m_ls["contact"]["fraction"] > 0.1  # the scenario does include contact
-    bad = {k: (rt, l_, abs(rt - l_) / abs(l_)) for k, (rt, l_) in pairs.items()
-           if abs(rt - l_) > 0.10 * abs(l_)}  # fmt: skip
+    rt = gather(work)
+    return {"ls": (ls.master, ls.slave, compute_metrics(ls.master, ls.slave, **kw)),
+            "rt": (rt["master"], rt["slave"], compute_metrics(rt["master"], rt["slave"], **kw)),
+            "dir": tmp_path}  # fmt: skip
+
+
+def _pairs(rt_and_ls: dict, names: list[str]) -> dict:
+    m_rt, m_ls = rt_and_ls["rt"][2], rt_and_ls["ls"][2]
+    out = {}
+    for name in names:
+        block, key_ = name.split(".")
+        out[name] = (m_rt[block][key_], m_ls[block][key_])
+    (rt_and_ls["dir"] / f"compare-{len(names)}.json").write_text(json.dumps(out, indent=2))
+    return {k: (a, b, abs(a - b) / abs(b)) for k, (a, b) in out.items()}
+
+
+def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:
+    """Same operator path, same reference: x_m and x_ref agree before contact (< 2 mm).
+
+    Real time delivers one tick (plus the network) later than lockstep, so x_ref is
+    compared with a lag of up to 2 ticks, from 0.1 s on (after the first delivery).
+    """
+    (m_ls, s_ls, met_ls), (m_rt, s_rt, _) = rt_and_ls["ls"], rt_and_ls["rt"]
+    n = min(len(m_ls["t"]), len(m_rt["t"]), 3000)  # free motion: the first 3 s
+    for table_ls, table_rt, name in ((m_ls, m_rt, "x_m"), (s_ls, s_rt, "x_ref")):
+        a = np.stack([table_ls[f"{name}_{c}"][:n] for c in "xyz"], axis=1)
+        b = np.stack([table_rt[f"{name}_{c}"][:n] for c in "xyz"], axis=1)
+        err = min(np.max(np.linalg.norm(a[100 : n - lag] - b[100 + lag :], axis=1))
+                  for lag in range(3))  # fmt: skip
+        assert err < 2e-3, (name, err)  # m, over a 6 cm path
+    assert met_ls["contact"]["fraction"] > 0.1  # the scenario does include contact
+    bad = {k: v for k, v in _pairs(rt_and_ls, ["contact.fraction"]).items()
+           if v[2] > 0.10}  # fmt: skip
+    assert not bad, f"real time vs lockstep differ by more than 10%: {bad}"
+
+
+def test_realtime_tracking_and_force_within_10_percent_of_lockstep(rt_and_ls: dict) -> None:
+    """Tracking and force metrics agree within 10%.
+
+    The free-motion tracking error is a couple of millimetres here, mostly the decay of
+    the initial offset; below 0.5 mm of difference the 10% is read against that floor
+    (one tick of extra delay in real time moves it by a few tenths of a millimetre).
+    """
+    pairs = _pairs(rt_and_ls, ["tracking.rmse_free_m", "contact.mean_force_n",
+                               "contact.max_penetration_m"])  # fmt: skip
+    bad = {k: v for k, v in pairs.items() if v[2] > 0.10}
+    rt_track, ls_track, _ = pairs["tracking.rmse_free_m"]
+    if abs(rt_track - ls_track) <= 0.1 * max(abs(ls_track), 5e-3):
+        bad.pop("tracking.rmse_free_m", None)
     assert not bad, f"real time vs lockstep differ by more than 10%: {bad}"
