@@ -39,7 +39,9 @@ from common.config import DifferentiatorConfig
 class LevantDifferentiator:
     """Second-order exact differentiator over ``n`` independent axes with per-axis gains."""
 
-    __slots__ = ("_l0", "_l1", "_l2", "_taylor", "_w0", "_w1", "_w2", "_n", "_started")
+    __slots__ = (
+        "_l0", "_l1", "_l2", "_taylor", "_w0", "_w1", "_w2", "_v0", "_v1", "_v2", "_n", "_started"
+    )
 
     def __init__(self, config: DifferentiatorConfig) -> None:
         self._l0 = tuple(float(v) for v in config.lambda0)
@@ -49,10 +51,7 @@ class LevantDifferentiator:
             raise ValueError("lambda0, lambda1 and lambda2 need one gain per axis")
         self._taylor = config.method == "taylor"
         self._n = len(self._l0)
-        self._w0 = [0.0] * self._n
-        self._w1 = [0.0] * self._n
-        self._w2 = [0.0] * self._n
-        self._started = False
+        self.reset()
 
     def reset(
         self,
@@ -65,6 +64,10 @@ class LevantDifferentiator:
         self._w0 = [float(v) for v in f] if f is not None else [0.0] * self._n
         self._w1 = [float(v) for v in df] if df is not None else [0.0] * self._n
         self._w2 = [float(v) for v in ddf] if ddf is not None else [0.0] * self._n
+        # Increments computed from the last sample, applied when the next one arrives.
+        self._v0 = [0.0] * self._n
+        self._v1 = [0.0] * self._n
+        self._v2 = [0.0] * self._n
 
     @property
     def estimates(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -74,35 +77,39 @@ class LevantDifferentiator:
     def step(
         self, f: Sequence[float], dt: float
     ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """Feed the sample f(t_k) per axis; return the estimates at t_k, then advance to t_k + dt.
+        """Feed the sample f(t_k), ``dt`` after the previous one; return the estimates at t_k.
 
-        The estimates returned are the state the differentiator had reached at the sample
-        instant t_k (what it knows of f', f'' at t_k); the sample then drives the state
-        over [t_k, t_k + dt]. Returning the advanced state instead would hand the cycle at
-        t_k the estimate for t_k + dt, one sample off. The first sample after a reset
-        initialises w0 on the signal (w1 = w2 = 0).
+        Explicit Euler, written causally: the increments computed from the previous
+        sample f(t_(k-1)) are applied over the interval that actually elapsed, ``dt``,
+        then the correction terms v_i are computed from f(t_k) and kept for the next call.
+        The estimates returned are the state at the sample instant t_k. With a constant
+        ``dt`` this is the textbook w(k+1) = w(k) + tau v(w(k), f(k)); when a real-time
+        loop skips a period, the state still advances by the time that passed. The first
+        sample after a reset initialises w0 on the signal (w1 = w2 = 0); its ``dt`` is
+        ignored.
         """
-        w0, w1, w2 = self._w0, self._w1, self._w2
+        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
+        n = self._n
         if not self._started:
-            for j in range(self._n):
+            for j in range(n):
                 w0[j] = float(f[j])
             self._started = True
+        else:
+            half_dt2 = 0.5 * dt * dt if self._taylor else 0.0
+            for j in range(n):
+                w0[j] += dt * v0s[j] + half_dt2 * w2[j]
+                w1[j] += dt * v1s[j]
+                w2[j] += dt * v2s[j]
         estimates = (tuple(w0), tuple(w1), tuple(w2))
-        half_dt2 = 0.5 * dt * dt
         copysign, sqrt, cbrt = math.copysign, math.sqrt, math.cbrt
-        for j in range(self._n):
+        for j in range(n):
             e0 = w0[j] - f[j]
             c = cbrt(e0)
             v0 = w1[j] - self._l0[j] * c * abs(c)  # lambda0 |e0|^(2/3) sign(e0)
             e1 = w1[j] - v0
             v1 = w2[j] - self._l1[j] * copysign(sqrt(abs(e1)), e1)
             e2 = w2[j] - v1
-            v2 = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
-            if self._taylor:
-                w0[j] += dt * v0 + half_dt2 * w2[j]
-            else:
-                w0[j] += dt * v0
-            w1[j] += dt * v1
-            w2[j] += dt * v2
+            v0s[j] = v0
+            v1s[j] = v1
+            v2s[j] = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
         return estimates
-

@@ -35,13 +35,15 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
     """A rerun recording stream for one process, connected to ``url`` (gRPC or file)."""
     import rerun as rr
 
+    from common.recording import blueprint
+
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     if url.startswith("file://"):
-        rec.save(url[len("file://"):])
+        rec.save(url[len("file://"):], default_blueprint=blueprint())
     elif url.endswith(".rrd"):
-        rec.save(url)
+        rec.save(url, default_blueprint=blueprint())
     else:
-        rec.connect_grpc(url)
+        rec.connect_grpc(url, default_blueprint=blueprint())
     return rec
 
 

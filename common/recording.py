@@ -23,10 +23,38 @@ SCENE_STRIDE = 20  # 3D scene every 20 cycles (50 Hz) keeps the recording small
 
 
 def open_recording(path: str, application_id: str = "teleop") -> rr.RecordingStream:
-    """A recording stream writing to ``path`` (.rrd)."""
+    """A recording stream writing to ``path`` (.rrd), with the default layout."""
     rec = rr.RecordingStream(application_id)
-    rec.save(path)
+    rec.save(path, default_blueprint=blueprint())
     return rec
+
+
+def blueprint():
+    """The viewer layout: the 3D scene on the left, the signals that matter on the right."""
+    import rerun.blueprint as rrb
+
+    def series(name: str, *paths: str) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(name="slave arm, plane, paths (master x k_p)", origin="/world"),
+            rrb.Grid(
+                series("slave x_s vs k_p x_m delayed (m)", "/slave/x_s", "/slave/x_ref"),
+                series("forces: F_h, F_e^Td, F_e (N)", "/master/f_h", "/master/f_e_delayed",
+                       "/slave/f_e"),
+                series("sliding variable I_q (N)", "/slave/iq"),
+                series("extended error Omega (m/s)", "/slave/omega"),
+                series("velocity: estimate vs truth (m/s)", "/slave/xd_hat_s", "/slave/xd_true_s"),
+                series("slave torques (N m)", "/slave/tau"),
+                series("delay each sample got (s)", "/channel/**", "/slave/rx_delay_s"),
+                series("loop periods (ms)", "/master/period_ms", "/slave/period_ms"),
+                grid_columns=2,
+            ),
+            column_shares=[2, 3],
+        ),
+        collapse_panels=True,
+    )
 
 
 def log_static_scene(rec: rr.RecordingStream, plane_z_m: float) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ScenarioConfig
+from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.telemetry import vector_columns
 from master_station import station
@@ -32,16 +33,22 @@ class MasterNode:
         self.device = SimulatedPhantom(q0)
         self.record = np.zeros(len(COLUMNS))
         self._n = len(station.COLUMNS)
+        self._interval = SampleInterval(config.period_s)
+        self._held: tuple | None = None  # (torque, hand force, Jacobian) since the last tick
 
     def tick(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
-        """One period: hand force, station cycle, device motion, operator intention."""
-        dt = self.config.period_s
+        """One period: the device and the operator move up to ``t_ns`` under the held
+        torque and hand force; then the hand force, the station cycle."""
+        dt = self._interval(t_ns)
+        if self._held is not None:
+            tau, f_h, jac = self._held
+            self.device.plant.step(tau, f_h, jac, dt)
+            self.operator.step(f_h, dt)
         x_true, xd_true, jac = self.device.plant.tool_state()
         xd_true = xd_true.tolist()
         f_h = self.operator.hand_force(x_true.tolist(), xd_true)
         tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
-        self.device.plant.step(tau, f_h, jac, dt)
-        self.operator.step(f_h, dt)
+        self._held = (tau, f_h, jac)
 
         r, n = self.record, self._n
         r[:n] = self.station.record

@@ -18,6 +18,7 @@ import numpy as np
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
+from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
@@ -42,6 +43,7 @@ class MasterStation:
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.period_s = config.period_s
+        self.interval = SampleInterval(config.period_s)
         self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
         self.differentiator = LevantDifferentiator(config.master.differentiator)
         self.controller = MasterImpedanceController(config.master, self.arm)
@@ -55,6 +57,7 @@ class MasterStation:
         self.f_e_delayed: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.rx_delay_s = float("nan")
         self.seq = 0
+        self.interval.reset()
 
     def cycle(
         self, t_ns: int, q_m: np.ndarray, f_h: np.ndarray, inbox: SlaveForce | None
@@ -63,10 +66,11 @@ class MasterStation:
         if inbox is not None:
             self.f_e_delayed = inbox.f_e
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+        dt = self.interval(t_ns)
         x_np, jac = self.arm.forward(q_m)
         x = tuple(x_np.tolist())
         f = f_h.tolist() if isinstance(f_h, np.ndarray) else f_h
-        _, w1, w2 = self.differentiator.step(x, self.period_s)
+        _, w1, w2 = self.differentiator.step(x, dt)
         tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed)
         msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
         self.seq += 1

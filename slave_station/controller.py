@@ -21,7 +21,7 @@ controller does not know the delay. It engages on its first step, or again whene
 ``reset`` is called (the station does so when the first master sample arrives): t0 is
 set, I_ep(t0) computed and the integrals cleared, so that I_q(t0) = F_e(t0) (zero off
 contact) by construction and no reaching phase remains. The integrals advance by
-explicit Euler at the loop period, after their use.
+explicit Euler over the time that actually elapsed between steps.
 
 Cartesian arithmetic uses :mod:`common.vec3` (tuples); numpy only crosses into Pinocchio.
 """
@@ -63,6 +63,9 @@ class SosmImpedanceController:
         self.int_f = _ZERO
         self.int_sign = _ZERO
         self.int2_sign = _ZERO
+        # Integrands of the last step, integrated over the interval to the next one.
+        self._last_f = _ZERO
+        self._last_sign = _ZERO
         # Outputs of the last step, for telemetry.
         self.iq = _ZERO
         self.omega = _ZERO
@@ -88,7 +91,15 @@ class SosmImpedanceController:
         f_e: Sequence[float],
         dt: float,
     ) -> np.ndarray:
-        """Joint torques tau_s (N m) for one cycle; references are k_p times the master's."""
+        """Joint torques tau_s (N m) for one cycle; references are k_p times the master's.
+
+        ``dt`` is the time since the previous step: the integrals first advance over it
+        (explicit Euler, with the integrands of that step), then the law is evaluated.
+        """
+        if self.engaged:
+            self.int_f = v.add(self.int_f, v.scale(dt, self._last_f))
+            self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
+            self.int_sign = v.add(self.int_sign, v.scale(dt, self._last_sign))
         e = v.sub(x_s, x_ref)
         ed = v.sub(xd_s, xd_ref)
         edd = v.sub(xdd_s, xdd_ref)
@@ -118,7 +129,6 @@ class SosmImpedanceController:
         wrench = v.sub(f_e, v.mul(self.kg, self.omega))
         tau = v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
 
-        self.int_f = v.add(self.int_f, v.scale(dt, f_t))
-        self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
-        self.int_sign = v.add(self.int_sign, v.scale(dt, v.sign(self.iq)))
+        self._last_f = f_t
+        self._last_sign = v.sign(self.iq)
         return np.array(tau)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ScenarioConfig
+from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.telemetry import vector_columns
 from slave_station import station
@@ -26,13 +27,18 @@ class SlaveNode:
         self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), VirtualPlane(config.environment))
         self.record = np.zeros(len(COLUMNS))
         self._n = len(station.COLUMNS)
+        self._interval = SampleInterval(config.period_s)
+        self._tau: np.ndarray | None = None  # torque held since the previous tick
 
     def tick(self, t_ns: int, inbox: MasterState | None) -> SlaveForce:
-        """One period: sense, station cycle, robot motion."""
+        """One period: the robot moves under the held torque up to ``t_ns``, then the
+        station senses and computes the next torque."""
+        dt = self._interval(t_ns)
+        if self._tau is not None:
+            self.robot.actuate(self._tau, dt)
         q, f_e = self.robot.sense()
-        tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
+        self._tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
         _, xd_true = self.robot.true_tool()
         self.record[: self._n] = self.station.record
         self.record[self._n :] = xd_true
-        self.robot.actuate(tau, self.config.period_s)
         return msg

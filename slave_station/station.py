@@ -21,6 +21,7 @@ from common import vec3 as v
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
+from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.telemetry import joint_columns, vector_columns
 from slave_station.catalyst import CATALYST_5
@@ -48,6 +49,7 @@ class SlaveStation:
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.period_s = config.period_s
+        self.interval = SampleInterval(config.period_s)
         self.kp = config.slave.position_scale
         self.arm = ArmWorkspace(CATALYST_5)
         self.differentiator = LevantDifferentiator(config.slave.differentiator)
@@ -65,16 +67,18 @@ class SlaveStation:
         self.have_master = False
         self.rx_delay_s = float("nan")
         self.seq = 0
+        self.interval.reset()
 
     def cycle(
         self, t_ns: int, q_s: np.ndarray, f_e: np.ndarray, inbox: MasterState | None
     ) -> tuple[np.ndarray, SlaveForce]:
         """One control period: joint torques for the robot and the sample for the master."""
         t_s = t_ns * 1e-9
+        dt = self.interval(t_ns)
         x_np, jac = self.arm.forward(q_s)
         x_s = x_np.tolist()
         f = f_e.tolist()
-        _, w1, w2 = self.differentiator.step(x_s, self.period_s)
+        _, w1, w2 = self.differentiator.step(x_s, dt)
         if inbox is not None:
             self.x_ref = v.scale(self.kp, inbox.x_m)
             self.xd_ref = v.scale(self.kp, inbox.xd_m)
@@ -86,7 +90,7 @@ class SlaveStation:
         elif self.x_ref is None:  # no master yet: hold the initial pose
             self.x_ref = tuple(x_s)
         tau = self.controller.step(
-            t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref, self.xdd_ref, f, self.period_s
+            t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref, self.xdd_ref, f, dt
         )
         msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f))
         self.seq += 1
