@@ -15,13 +15,11 @@ LOCAL_WORLD_ALIGNED convention, so J qd is the end-effector velocity in the base
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
 
-from common.errors import SingularityError
 
 GRAVITY_M_S2 = 9.81
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -91,6 +89,8 @@ class ArmWorkspace:
     """Kinematics and dynamics of one arm, with its own ``pin.Data`` (one owner each).
 
     The model is shared and read-only; every method writes only into this workspace.
+    ``min_abs_det`` (m^3) is the smallest |det J| a controller accepts before it stops
+    with :class:`~common.errors.SingularityError`: the arm has left its workspace.
     """
 
     def __init__(self, params: ArmParameters, min_abs_det: float = 1e-4) -> None:
@@ -139,10 +139,6 @@ class ArmWorkspace:
         """Joint accelerations under ``tau`` (articulated-body algorithm)."""
         return pin.aba(self.model, self.data, q, qd, tau)
 
-    def solve(self, jac: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """J^-1 v for a 3x3 Jacobian, in closed form; raises near a singularity."""
-        return solve3(jac, v, self.min_abs_det)
-
     def kinetic_energy(self, q: np.ndarray, qd: np.ndarray) -> float:
         """0.5 qd^T H qd (J)."""
         return float(0.5 * qd @ self.mass_matrix(q) @ qd)
@@ -171,33 +167,6 @@ def ik_yaw_pitch_pitch(params: ArmParameters, x: np.ndarray, elbow_up: bool = Tr
     psi = -np.arccos(cos_elbow) if elbow_up else np.arccos(cos_elbow)
     phi = np.arctan2(h, r) - np.arctan2(l2 * np.sin(psi), l1 + l2 * np.cos(psi))
     return np.stack([yaw, -phi, -psi], axis=1)
-
-
-def solve3(a: np.ndarray, b: np.ndarray, min_abs_det: float = 1e-12) -> np.ndarray:
-    """Solve the 3x3 system a x = b by Cramer's rule (about 10x cheaper than LAPACK here)."""
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a.tolist()
-    b0, b1, b2 = b.tolist()
-    c00 = a11 * a22 - a12 * a21
-    c01 = a12 * a20 - a10 * a22
-    c02 = a10 * a21 - a11 * a20
-    det = a00 * c00 + a01 * c01 + a02 * c02
-    if not abs(det) > min_abs_det:
-        raise SingularityError(f"3x3 system is singular (det = {det:.3g})")
-    inv = 1.0 / det
-    x0 = (b0 * c00 + b1 * (a02 * a21 - a01 * a22) + b2 * (a01 * a12 - a02 * a11)) * inv
-    x1 = (b0 * c01 + b1 * (a00 * a22 - a02 * a20) + b2 * (a02 * a10 - a00 * a12)) * inv
-    x2 = (b0 * c02 + b1 * (a01 * a20 - a00 * a21) + b2 * (a00 * a11 - a01 * a10)) * inv
-    return np.array((x0, x1, x2))
-
-
-def manipulability(jac: np.ndarray) -> float:
-    """|det J|: zero at a singularity (m^3 for a translational 3x3 Jacobian)."""
-    return abs(float(np.linalg.det(jac)))
-
-
-def wrap_angle(a: float) -> float:
-    """Angle wrapped to (-pi, pi]."""
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 class ArmSimulator:

@@ -86,7 +86,7 @@ class StationFeed:
         a = self.cursor
         sent = 0
         if n > a:
-            rows = self.log._rows[a:n].copy()
+            rows = self.log.rows(a, n)
             table = {c: rows[:, i] for i, c in enumerate(self.log.columns)}
             self.cursor = n
             if self.role == "master":
@@ -117,7 +117,7 @@ class StationFeed:
 
         buf = runner._period
         idx = np.arange(a, b) % buf.shape[0]
-        t = self.log._rows[a:b, self.log.index["t"]].copy()
+        t = self.log.column("t", a, b)
         R.send_scalar(rec, f"/{self.role}/period_ms", t, buf[idx] * 1e-6)
         self.period_cursor = b
 

@@ -153,24 +153,35 @@ def write_recording(
     position_scale: float,
     plane_z_m: float,
 ) -> None:
-    """A whole run into one .rrd: /master, /slave, /channel series and the /world scene."""
+    """A whole run into one .rrd: /master, /slave, /channel series and the /world scene.
+
+    Each group is flushed to the file before the next is sent, so that a long run does
+    not hold the whole recording in rerun's buffers (it would add ~1 kB per cycle).
+    """
     rec = open_recording(path)
-    log_static_scene(rec, plane_z_m)
-    send_series(rec, "/master", master, MASTER_SERIES)
-    send_joint_series(rec, "/master/tau_m", master, "tau_m")
-    send_scalar(rec, "/master/phase", master["t"], master["phase"])
-    send_series(rec, "/slave", slave, SLAVE_SERIES)
-    send_joint_series(rec, "/slave/tau", slave, "tau")
-    send_joint_series(rec, "/slave/q_s", slave, "q_s")
-    for prefix, table in (("/master", master), ("/slave", slave)):
-        _send_optional(rec, prefix, table, ("rx_delay_s", "period_ms"))
-    for direction in ("m2s", "s2m"):
-        t = channel.get(f"{direction}_t")
-        if t is not None and len(t):
-            send_scalar(rec, f"/channel/{direction}/delay_s", t, channel[f"{direction}_delay_s"])
-    send_scene(rec, master, slave, slave_params, position_scale)
-    rec.flush()
+    steps = [
+        lambda: log_static_scene(rec, plane_z_m),
+        *(lambda g=g: send_series(rec, "/master", master, (g,)) for g in MASTER_SERIES),
+        lambda: send_joint_series(rec, "/master/tau_m", master, "tau_m"),
+        lambda: send_scalar(rec, "/master/phase", master["t"], master["phase"]),
+        *(lambda g=g: send_series(rec, "/slave", slave, (g,)) for g in SLAVE_SERIES),
+        lambda: send_joint_series(rec, "/slave/tau", slave, "tau"),
+        lambda: send_joint_series(rec, "/slave/q_s", slave, "q_s"),
+        *(lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms"))
+          for p, t in (("/master", master), ("/slave", slave))),
+        *(lambda d=d: _send_channel(rec, channel, d) for d in ("m2s", "s2m")),
+        lambda: send_scene(rec, master, slave, slave_params, position_scale),
+    ]
+    for step in steps:
+        step()
+        rec.flush()
     rec.disconnect()
+
+
+def _send_channel(rec: rr.RecordingStream, channel: Mapping[str, np.ndarray], direction: str) -> None:
+    t = channel.get(f"{direction}_t")
+    if t is not None and len(t):
+        send_scalar(rec, f"/channel/{direction}/delay_s", t, channel[f"{direction}_delay_s"])
 
 
 # ----------------------------------------------------------- live (chunks of rows)

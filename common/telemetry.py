@@ -33,7 +33,9 @@ class CycleLog:
             raise ValueError("duplicate telemetry column names")
         self.columns = tuple(columns)
         self.index = {name: i for i, name in enumerate(self.columns)}
-        self._rows = np.zeros((capacity, len(self.columns)))
+        # Column-major, so that each column of the table is one contiguous array that
+        # Parquet and rerun take without a copy; appending a row stays one assignment.
+        self._rows = np.zeros((capacity, len(self.columns)), order="F")
         self.size = 0
         self.dropped = 0
 
@@ -50,6 +52,14 @@ class CycleLog:
         self._rows[self.size] = row
         self.size += 1
         return True
+
+    def rows(self, start: int, stop: int) -> np.ndarray:
+        """A copy of rows ``start:stop`` (rows below ``size`` are complete)."""
+        return self._rows[start:stop].copy()
+
+    def column(self, name: str, start: int, stop: int) -> np.ndarray:
+        """A copy of one column over rows ``start:stop``."""
+        return self._rows[start:stop, self.index[name]].copy()
 
     def table(self) -> dict[str, np.ndarray]:
         """Column name -> array of the rows logged so far (views, no copy)."""

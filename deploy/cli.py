@@ -23,6 +23,7 @@ from pathlib import Path
 
 from common.config import ScenarioConfig, replace_path, validate
 from common.errors import ConfigError, TeleopError
+from deploy.progress import Progress
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -45,32 +46,6 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
         config = replace_path(config, "channel.seed", int(args.seed), "--seed")
     validate(config, "<command line>")
     return config
-
-
-class Progress:
-    """A one-line progress bar on stderr: simulated time, share done, speed."""
-
-    def __init__(self, label: str, stream=sys.stderr) -> None:
-        self.label = label
-        self.stream = stream
-        self.tty = stream.isatty()
-        self.t0 = time.perf_counter()
-        self._last_decile = -1
-
-    def __call__(self, done_s: float, total_s: float) -> None:
-        """Report ``done_s`` of ``total_s`` simulated seconds."""
-        share = done_s / total_s if total_s > 0 else 1.0
-        wall = max(time.perf_counter() - self.t0, 1e-9)
-        line = (
-            f"{self.label} [{'#' * int(30 * share):<30}] {done_s:7.1f}/{total_s:.1f} s "
-            f"simulated, {done_s / wall:5.1f}x real time"
-        )
-        if self.tty:
-            self.stream.write("\r" + line + ("\n" if share >= 1.0 else ""))
-            self.stream.flush()
-        elif int(share * 10) != self._last_decile:  # logs and CI: one line per 10 %
-            self._last_decile = int(share * 10)
-            self.stream.write(line + "\n")
 
 
 def cmd_sim(args: argparse.Namespace) -> int:

@@ -67,17 +67,22 @@ def read_table(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.n
     if not path.is_file():
         raise RunTableError(path, "run table not found")
     try:
-        table = pq.read_table(path)
+        names = pq.read_schema(path).names
     except Exception as exc:  # pyarrow raises several types for a corrupt file
         raise RunTableError(path, f"cannot read parquet: {exc}") from None
-    missing = [c for c in required if c not in table.column_names]
+    missing = [c for c in required if c not in names]
     if missing:
         raise RunTableError(
             path, f"missing required column(s): {', '.join(missing)}", columns=missing
         )
-    return {
-        name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names
-    }
+    try:
+        parquet = pq.ParquetFile(path)
+        # One column at a time: peak memory is the table plus one column, not twice it.
+        return {
+            name: parquet.read(columns=[name]).column(0).to_numpy() for name in names
+        }
+    except Exception as exc:
+        raise RunTableError(path, f"cannot read parquet: {exc}") from None
 
 
 def load_tables(

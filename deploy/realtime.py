@@ -27,6 +27,7 @@ from common.config import ScenarioConfig, replace_path
 from common.errors import TeleopError
 from common.runner import load_scenario
 from common.transport import free_tcp_endpoint
+from deploy.progress import Progress
 
 ROLES = ("channel", "slave", "master")
 MODULES = {"channel": "channel", "slave": "slave_station", "master": "master_station"}
@@ -316,18 +317,16 @@ def main_demo(argv: list[str] | None = None) -> int:
     codes: dict[str, int] = {}
     try:
         t0 = time.monotonic()
-        last = -1
+        progress = Progress("demo", unit="run")
         limit = duration + args.peer_timeout + 10.0
         while any(procs[r].poll() is None for r in ("master", "slave")):
             el = time.monotonic() - t0
             if el > limit:
                 print("teleop demo: stations did not stop in time", file=sys.stderr)
                 break
-            if int(el) != last:
-                last = int(el)
-                print(f"\r  elapsed {el:5.0f} s of ~{duration:g} s", end="", file=sys.stderr)
-            time.sleep(0.1)
-        print(file=sys.stderr)
+            progress(min(el, duration), duration)
+            time.sleep(0.25)
+        progress(duration, duration)
     except KeyboardInterrupt:
         interrupted = True
     finally:

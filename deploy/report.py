@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from deploy.metrics import (
+    RunTableError,
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
     joints,
@@ -379,8 +380,13 @@ def make_figures(
     plane_z_m: float | None = None,
     force_scale: float | None = None,
     transient_s: float = 0.5,
+    tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
 ) -> list[Path]:
     """Draw the run's figures into ``run_dir/figures/`` and return their paths.
+
+    ``tables`` (master, slave) are the run's tables when the caller still holds them
+    (a run writing its own directory): they are drawn without reading the Parquet
+    files back, which would double the memory of a long run.
 
     ``title`` replaces the "scenario, T_d" heading otherwise built from metrics.json /
     config.toml. ``plane_z_m`` and ``force_scale`` default to the run's config, then to
@@ -388,9 +394,19 @@ def make_figures(
     file and column when a table or a column the figures need is missing.
     """
     run_dir = Path(run_dir)
-    master, slave = load_tables(
-        run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
-    )
+    if tables is None:
+        master, slave = load_tables(
+            run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
+        )
+    else:
+        master, slave = tables
+        for name, table, needed in (("master", master, REPORT_MASTER_COLUMNS),
+                                    ("slave", slave, REPORT_SLAVE_COLUMNS)):  # fmt: skip
+            missing = [c for c in needed if c not in table]
+            if missing:
+                raise RunTableError(run_dir / f"{name}.parquet",
+                                    f"missing required column(s): {', '.join(missing)}",
+                                    columns=missing)  # fmt: skip
     info = run_info(run_dir)
     title = heading(run_dir, title, info)
     plane = _first(plane_z_m, info["plane_z_m"])

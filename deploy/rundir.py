@@ -30,6 +30,7 @@ def write_table(path: Path, table: Mapping[str, np.ndarray]) -> None:
     """One Parquet file; ``phase`` stays an integer column."""
     arrays = {}
     for name, values in table.items():
+        # Contiguous float64 columns (CycleLog is column-major) are wrapped, not copied.
         arrays[name] = values.astype(np.int8) if name == "phase" else np.ascontiguousarray(values)
     pq.write_table(pa.table(arrays), path, compression="zstd")
 
@@ -65,6 +66,7 @@ def write_run_dir(
         slave = with_joint_reference(slave)
         write_table(partial / "master.parquet", master)
         write_table(partial / "slave.parquet", slave)
+        pa.default_memory_pool().release_unused()  # the encoder's buffers, ~70 MB on 180 s
         (partial / "config.toml").write_text(to_toml(config), encoding="utf-8")
         metrics = dict(run_metrics)
         metrics.update(
@@ -83,7 +85,7 @@ def write_run_dir(
             CATALYST_5, config.slave.position_scale, config.environment.plane_z_m,
         )
         if figures:
-            make_figures(partial)
+            make_figures(partial, tables=(master, slave))
     except BaseException:
         shutil.rmtree(partial, ignore_errors=True)
         raise

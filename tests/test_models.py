@@ -8,7 +8,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 
-from common.arm import ArmSimulator, ArmWorkspace, ik_yaw_pitch_pitch, solve3
+from common import vec3
+from common.arm import ArmSimulator, ArmWorkspace, ik_yaw_pitch_pitch
 from common.config import EnvironmentConfig
 from common.errors import SingularityError
 from master_station.phantom import PHANTOM_PREMIUM_1_0
@@ -130,21 +131,24 @@ def test_ik_vectorised_matches_single():
         np.testing.assert_allclose(ik_yaw_pitch_pitch(params, xs), qs, atol=1e-9)
 
 
-def test_solve3_matches_numpy_and_raises_on_singular():
+def test_vec3_inverse_matches_numpy_and_raises_on_singular():
     rng = np.random.default_rng(42)
     for _ in range(50):
         a = rng.standard_normal((3, 3))
         b = rng.standard_normal(3)
-        np.testing.assert_allclose(solve3(a, b), np.linalg.solve(a, b), rtol=1e-9, atol=1e-9)
-    sing = np.array([[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]])
+        inv = np.array(vec3.inv(a.tolist()))
+        np.testing.assert_allclose(inv, np.linalg.inv(a), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(vec3.matvec(inv, b), np.linalg.solve(a, b), rtol=1e-9, atol=1e-9)
+        np.testing.assert_allclose(vec3.matTvec(a, b), a.T @ b, rtol=1e-12, atol=1e-12)
+    sing = [[1.0, 2.0, 3.0], [2.0, 4.0, 6.0], [0.0, 1.0, 1.0]]
     with pytest.raises(SingularityError):
-        solve3(sing, np.ones(3))
+        vec3.inv(sing)
     with pytest.raises(SingularityError):
-        solve3(np.zeros((3, 3)), np.ones(3))
+        vec3.inv([[0.0] * 3] * 3)
     ws = ArmWorkspace(CATALYST_5)
     _, jac = ws.forward(np.array([0.0, -0.5, 0.0]))  # elbow straight: singular
     with pytest.raises(SingularityError):
-        ws.solve(jac.copy(), np.ones(3))
+        vec3.inv(jac.tolist(), ws.min_abs_det)
 
 
 def simulate_energy(params, q0, qd0, dt, T, gravity):
