@@ -48,13 +48,19 @@ def main() -> None:
     if args.duration:
         base = replace_path(base, "duration_s", args.duration)
     print(f"scenario {base.name}, {base.duration_s:g} s")
-    print(f"{'variant':<32} {'vel err m/s (m, s)':>20} {'track rmse mm':>13} "
-          f"{'|Iq| rms N (x,y,z)':>20} {'torque HF rms N m (1,2,3)':>27} {'HF/RMS':>18}")
+    print(
+        f"{'variant':<32} {'vel err m/s (m, s)':>20} {'track rmse mm':>13} "
+        f"{'|Iq| rms N (x,y,z)':>20} {'torque HF rms N m (1,2,3)':>27} {'HF/RMS':>18}"
+    )
     for label, (gains, method) in VARIANTS.items():
         config = with_differentiator(base, gains, method)
         r = run_lockstep(config)
-        m = compute_metrics(r.master, r.slave, force_scale=config.master.force_scale,
-                            plane_z_m=config.environment.plane_z_m)
+        m = compute_metrics(
+            r.master,
+            r.slave,
+            force_scale=config.master.force_scale,
+            plane_z_m=config.environment.plane_z_m,
+        )
         d, c = m["differentiator"], m["chatter"]
         print(
             f"{label:<32} {d['master_vel_rmse_mps']:>9.4f} {d['slave_vel_rmse_mps']:>9.4f} "

@@ -29,7 +29,9 @@ def run_once(scenario: str, out: Path) -> dict:
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(
             [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)],
-            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
         )
         _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak RSS
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -56,8 +58,10 @@ def main() -> None:
     parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
     parser.add_argument("--repeat", type=int, default=3)
     args = parser.parse_args()
-    print(f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
-          f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11}")
+    print(
+        f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
+        f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11}"
+    )
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenario:
             runs = [run_once(scenario, Path(tmp) / f"{scenario}-{i}") for i in range(args.repeat)]
@@ -70,8 +74,10 @@ def main() -> None:
                 f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
                 f"{max(r['peak_rss_mb'] for r in runs):>11.0f}"
             )
-    print("RT factor = simulated seconds per wall second of the loop (master + channel + slave "
-          "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures.")
+    print(
+        "RT factor = simulated seconds per wall second of the loop (master + channel + slave "
+        "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures."
+    )
 
 
 if __name__ == "__main__":

@@ -26,8 +26,11 @@ def main() -> int:
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--td", type=float, default=0.0)
     parser.add_argument("--scenario", default="paper-td0")
-    parser.add_argument("--no-live", action="store_true",
-                        help="no live telemetry (default: stream to a gRPC server here)")
+    parser.add_argument(
+        "--no-live",
+        action="store_true",
+        help="no live telemetry (default: stream to a gRPC server here)",
+    )
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="teleop-bench-"))
     url, server = None, None
@@ -50,8 +53,10 @@ def main() -> int:
         print(f"process failed: {codes}; logs in {work / 'logs'}")
         return 1
     info = {r: json.loads((work / f"{r}.json").read_text()) for r in ("master", "slave", "channel")}
-    print(f"{args.duration:g} s, Td {args.td * 1e3:g} ms, live telemetry "
-          f"{'off' if url is None else 'on -> ' + url}")
+    print(
+        f"{args.duration:g} s, Td {args.td * 1e3:g} ms, live telemetry "
+        f"{'off' if url is None else 'on -> ' + url}"
+    )
     print(f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
           f" {'>2ms %':>7} {'step p99 us':>11} {'overruns':>8}")  # fmt: skip
     for r in ("master", "slave"):
@@ -63,14 +68,18 @@ def main() -> int:
     for d in ("m2s", "s2m"):
         link = info["channel"]["link"][d]
         m = link["measured_delay_ms"]
-        print(f"channel {d}: configured {link['configured_delay_ms']:.3f} ms, added delay p50 "
-              f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
-              f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}")
+        print(
+            f"channel {d}: configured {link['configured_delay_ms']:.3f} ms, added delay p50 "
+            f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
+            f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}"
+        )
     for r in ("master", "slave", "channel"):
         live = info[r].get("live")
         if live:
-            print(f"telemetry {r}: sent {live['sent_rows']} rows in {live['batches']} batches, "
-                  f"dropped {live['dropped_rows']}, sender busy {live.get('busy_s', 0):.2f} s")
+            print(
+                f"telemetry {r}: sent {live['sent_rows']} rows in {live['batches']} batches, "
+                f"dropped {live['dropped_rows']}, sender busy {live.get('busy_s', 0):.2f} s"
+            )
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

@@ -141,7 +141,8 @@ class Direction:
             "model": self.model.kind,
             "configured_delay_ms": self.model.nominal_delay_s * 1e3,
             "configured_jitter_ms": self.model.jitter_s * 1e3,
-            "drawn_delay_ms": None if self.model.drawn_delay_s is None
+            "drawn_delay_ms": None
+            if self.model.drawn_delay_s is None
             else self.model.drawn_delay_s * 1e3,
             "measured_delay_ms": meas,
             **self.counts,
@@ -208,8 +209,9 @@ def main(argv: list[str] | None = None) -> int:
         origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
         period_ns = round(config.period_s * 1e9)
         announce_until = origin + 1_000_000_000
-        end_ns = origin + round((duration_s + max(m2s.model.max_delay_s,
-                                                  s2m.model.max_delay_s) + 1.0) * 1e9)
+        end_ns = origin + round(
+            (duration_s + max(m2s.model.max_delay_s, s2m.model.max_delay_s) + 1.0) * 1e9
+        )
         state = {"next_announce": 0}
 
         def tick(_t_ns: int) -> None:
@@ -236,8 +238,14 @@ def main(argv: list[str] | None = None) -> int:
         "live": live_summary,
         "telemetry_dropped": live_summary["dropped_rows"] if live_summary else 0,
     }
-    log(args.quiet, "channel", "stopped: " + ", ".join(
-        f"{d} p99 {summary['link'][d]['measured_delay_ms']['p99']} ms" for d in ("m2s", "s2m")))
+    log(
+        args.quiet,
+        "channel",
+        "stopped: "
+        + ", ".join(
+            f"{d} p99 {summary['link'][d]['measured_delay_ms']['p99']} ms" for d in ("m2s", "s2m")
+        ),
+    )
     if args.out:
         out = Path(args.out)
         for d in (m2s, s2m):

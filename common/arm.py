@@ -20,7 +20,6 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-
 GRAVITY_M_S2 = 9.81
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -75,7 +74,9 @@ def build_model(params: ArmParameters) -> tuple[pin.Model, int]:
     joint_types = (pin.JointModelRZ, pin.JointModelRY, pin.JointModelRY)
     names = ("waist", "shoulder", "elbow")
     parent = 0
-    for name, joint_type, offset, link in zip(names, joint_types, placements, params.links):
+    for name, joint_type, offset, link in zip(
+        names, joint_types, placements, params.links, strict=True
+    ):
         parent = model.addJoint(parent, joint_type(), pin.SE3(np.eye(3), offset), name)
         inertia = pin.Inertia(link.mass_kg, np.array(link.com_m), np.diag(link.inertia_kg_m2))
         model.appendBodyToJoint(parent, inertia, pin.SE3.Identity())

@@ -195,7 +195,8 @@ def load_toml(path: str | Path, cls: type = ScenarioConfig) -> Any:
 def from_mapping(cls: type, data: Mapping[str, Any], source: str, prefix: str = "") -> Any:
     """Build dataclass ``cls`` from a nested mapping; unset fields keep their defaults."""
     if not isinstance(data, Mapping):
-        raise ConfigError(source, prefix.rstrip(".") or "<root>", f"expected a table, got {_kind(data)}")
+        where = prefix.rstrip(".") or "<root>"
+        raise ConfigError(source, where, f"expected a table, got {_kind(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
     values: dict[str, Any] = {}
@@ -285,7 +286,8 @@ def _coerce(hint: Any, raw: Any, source: str, key: str) -> Any:
         args = typing.get_args(hint)
         if not isinstance(raw, list | tuple) or len(raw) != len(args):
             raise ConfigError(source, key, f"expected a list of {len(args)} numbers, got {raw!r}")
-        return tuple(_coerce(a, r, source, f"{key}[{i}]") for i, (a, r) in enumerate(zip(args, raw)))
+        pairs = enumerate(zip(args, raw, strict=True))
+        return tuple(_coerce(a, r, source, f"{key}[{i}]") for i, (a, r) in pairs)
     if hint is float:
         if isinstance(raw, bool) or not isinstance(raw, int | float):
             raise ConfigError(source, key, f"expected a number, got {_kind(raw)} {raw!r}")

@@ -40,7 +40,18 @@ class LevantDifferentiator:
     """Second-order exact differentiator over ``n`` independent axes with per-axis gains."""
 
     __slots__ = (
-        "_l0", "_l1", "_l2", "_taylor", "_w0", "_w1", "_w2", "_v0", "_v1", "_v2", "_n", "_started"
+        "_l0",
+        "_l1",
+        "_l2",
+        "_taylor",
+        "_w0",
+        "_w1",
+        "_w2",
+        "_v0",
+        "_v1",
+        "_v2",
+        "_n",
+        "_started",
     )
 
     def __init__(self, config: DifferentiatorConfig) -> None:

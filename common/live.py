@@ -39,7 +39,7 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
 
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     if url.startswith("file://"):
-        rec.save(url[len("file://"):], default_blueprint=blueprint())
+        rec.save(url[len("file://") :], default_blueprint=blueprint())
     elif url.endswith(".rrd"):
         rec.save(url, default_blueprint=blueprint())
     else:
@@ -130,14 +130,17 @@ class ChannelFeed:
         self.cursors = [0 for _ in directions]
 
     def pending(self) -> int:
+        """Delay-log rows not sent yet, over both directions."""
         return sum(d.n_log - c for d, c in zip(self.dirs, self.cursors, strict=True))
 
     def skip(self) -> int:
+        """Give up the pending rows (counted as dropped by the caller); return how many."""
         n = self.pending()
         self.cursors = [d.n_log for d in self.dirs]
         return n
 
     def poll(self, rec: Any) -> int:
+        """Send the new delay-log rows of both directions; return how many were sent."""
         from common import recording as R
 
         sent = 0
@@ -225,6 +228,7 @@ class LiveTelemetry:
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
+        """What this sender did: where, how much, what it dropped, its errors."""
         return {
             "url": self.url,
             "recording_id": self.recording_id,

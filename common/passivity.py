@@ -120,8 +120,17 @@ def hybrid_matrix(
     """Hybrid matrix of one axis on the imaginary axis, s = j omega, shape (n, 2, 2)."""
     omega = np.atleast_1d(np.asarray(omega_rad_s, dtype=float))
     return hybrid_matrix_s(
-        1j * omega, mm_kg, bm_n_s_per_m, km_n_per_m, ms_kg, bs_n_s_per_m, ks_n_per_m,
-        kf, kp, td_s, td_s2m_s,
+        1j * omega,
+        mm_kg,
+        bm_n_s_per_m,
+        km_n_per_m,
+        ms_kg,
+        bs_n_s_per_m,
+        ks_n_per_m,
+        kf,
+        kp,
+        td_s,
+        td_s2m_s,
     )
 
 
@@ -292,9 +301,7 @@ def default_grid(td_s: float = 0.0) -> np.ndarray:
     return omega
 
 
-def bands(
-    omega_rad_s: np.ndarray, func: Callable[[np.ndarray], np.ndarray]
-) -> list[list[float]]:
+def bands(omega_rad_s: np.ndarray, func: Callable[[np.ndarray], np.ndarray]) -> list[list[float]]:
     """Intervals [lo, hi] of the grid where ``func >= 0``, edges refined by bisection.
 
     An interval touching an end of the grid keeps that grid end as its edge. A sign change
@@ -316,7 +323,7 @@ def bands(
     fall = ends < omega.size - 1
     if fall.any():
         hi[fall] = _bisect(func, omega[ends[fall] + 1], omega[ends[fall]])
-    return [[float(a), float(b)] for a, b in zip(lo, hi)]
+    return [[float(a), float(b)] for a, b in zip(lo, hi, strict=True)]
 
 
 def _bisect(
@@ -348,17 +355,23 @@ def analyse_axis(
 
     def direct(w: np.ndarray) -> np.ndarray:
         h = hybrid_matrix(
-            w, p.mm_kg, p.bm_n_s_per_m, p.km_n_per_m, p.ms_kg, p.bs_n_s_per_m,
-            p.ks_n_per_m, p.kf, p.kp, td_s,
+            w,
+            p.mm_kg,
+            p.bm_n_s_per_m,
+            p.km_n_per_m,
+            p.ms_kg,
+            p.bs_n_s_per_m,
+            p.ks_n_per_m,
+            p.kf,
+            p.kp,
+            td_s,
         )
         return hermitian_minors(h)[2]
 
     return AxisPassivity(
         axis=axis,
         bm_positive=p.bm_n_s_per_m > 0,
-        cond35_holds=bool(
-            np.all(condition_35(omega, p.ms_kg, p.bs_n_s_per_m, p.ks_n_per_m) >= 0)
-        ),
+        cond35_holds=bool(np.all(condition_35(omega, p.ms_kg, p.bs_n_s_per_m, p.ks_n_per_m) >= 0)),
         max_lhs=peak,
         argmax_rad_s=at,
         required=required,
@@ -441,9 +454,10 @@ def plot(results: Sequence[AxisPassivity], config: ScenarioConfig, path: str | P
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig, axes = plt.subplots(len(results), 1, figsize=(8, 2.8 * len(results)), sharex=True,
-                             squeeze=False)
-    for ax, r in zip(axes[:, 0], results):
+    fig, axes = plt.subplots(
+        len(results), 1, figsize=(8, 2.8 * len(results)), sharex=True, squeeze=False
+    )
+    for ax, r in zip(axes[:, 0], results, strict=True):
         p = r.params if r.params is not None else axis_parameters(config, AXES.index(r.axis))
         w = r.omega_rad_s if r.omega_rad_s.size else default_grid(r.td_s)
         lhs = lhs_37(w, p.bm_n_s_per_m, p.ms_kg, p.bs_n_s_per_m, p.ks_n_per_m)

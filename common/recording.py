@@ -41,8 +41,12 @@ def blueprint():
             rrb.Spatial3DView(name="slave arm, plane, paths (master x k_p)", origin="/world"),
             rrb.Grid(
                 series("slave x_s vs k_p x_m delayed (m)", "/slave/x_s", "/slave/x_ref"),
-                series("forces: F_h, F_e^Td, F_e (N)", "/master/f_h", "/master/f_e_delayed",
-                       "/slave/f_e"),
+                series(
+                    "forces: F_h, F_e^Td, F_e (N)",
+                    "/master/f_h",
+                    "/master/f_e_delayed",
+                    "/slave/f_e",
+                ),
                 series("sliding variable I_q (N)", "/slave/iq"),
                 series("extended error Omega (m/s)", "/slave/omega"),
                 series("velocity: estimate vs truth (m/s)", "/slave/xd_hat_s", "/slave/xd_true_s"),
@@ -61,8 +65,11 @@ def log_static_scene(rec: rr.RecordingStream, plane_z_m: float) -> None:
     """The virtual plane, a translucent slab under z = plane_z_m."""
     rec.log(
         "/world/plane",
-        rr.Boxes3D(centers=[[0.3, 0.0, plane_z_m - 0.005]], half_sizes=[[0.25, 0.25, 0.005]],
-                   colors=[[120, 160, 220, 80]]),
+        rr.Boxes3D(
+            centers=[[0.3, 0.0, plane_z_m - 0.005]],
+            half_sizes=[[0.25, 0.25, 0.005]],
+            colors=[[120, 160, 220, 80]],
+        ),
         static=True,
     )
 
@@ -82,8 +89,11 @@ def send_series(
     index = [rr.TimeColumn(TIMELINE, duration=table["t"])]
     for name in groups:
         if f"{name}_x" in table:
-            rec.send_columns(f"{prefix}/{name}", indexes=index,
-                             columns=rr.Scalars.columns(scalars=_vectors(table, name)))
+            rec.send_columns(
+                f"{prefix}/{name}",
+                indexes=index,
+                columns=rr.Scalars.columns(scalars=_vectors(table, name)),
+            )
 
 
 def send_joint_series(
@@ -96,8 +106,11 @@ def send_joint_series(
 
 def send_scalar(rec: rr.RecordingStream, path: str, t: np.ndarray, values: np.ndarray) -> None:
     """One scalar series."""
-    rec.send_columns(path, indexes=[rr.TimeColumn(TIMELINE, duration=t)],
-                     columns=rr.Scalars.columns(scalars=values))
+    rec.send_columns(
+        path,
+        indexes=[rr.TimeColumn(TIMELINE, duration=t)],
+        columns=rr.Scalars.columns(scalars=values),
+    )
 
 
 def arm_points(params: ArmParameters, q: np.ndarray) -> np.ndarray:
@@ -129,19 +142,33 @@ def send_scene(
     t_s = slave["t"][s]
     idx = [rr.TimeColumn(TIMELINE, duration=t_s)]
     pts = arm_points(slave_params, _joints(slave, "q_s")[s])
-    rec.send_columns("/world/slave/arm", indexes=idx,
-                     columns=rr.LineStrips3D.columns(strips=list(pts)))
-    rec.send_columns("/world/slave/tool", indexes=idx,
-                     columns=rr.Points3D.columns(positions=_vectors(slave, "x_s")[s]))
+    rec.send_columns(
+        "/world/slave/arm", indexes=idx, columns=rr.LineStrips3D.columns(strips=list(pts))
+    )
+    rec.send_columns(
+        "/world/slave/tool",
+        indexes=idx,
+        columns=rr.Points3D.columns(positions=_vectors(slave, "x_s")[s]),
+    )
     x_m = _vectors(master, "x_m")[s] * position_scale
-    rec.send_columns("/world/master/tool_scaled", indexes=[rr.TimeColumn(TIMELINE, duration=master["t"][s])],
-                     columns=rr.Points3D.columns(positions=x_m))
-    rec.send_columns("/world/slave/contact_force", indexes=idx,
-                     columns=rr.Arrows3D.columns(origins=_vectors(slave, "x_s")[s],
-                                                 vectors=-_vectors(slave, "f_e")[s] * 0.01))
+    master_index = [rr.TimeColumn(TIMELINE, duration=master["t"][s])]
+    rec.send_columns(
+        "/world/master/tool_scaled",
+        indexes=master_index,
+        columns=rr.Points3D.columns(positions=x_m),
+    )
+    rec.send_columns(
+        "/world/slave/contact_force",
+        indexes=idx,
+        columns=rr.Arrows3D.columns(
+            origins=_vectors(slave, "x_s")[s], vectors=-_vectors(slave, "f_e")[s] * 0.01
+        ),
+    )
     # Whole paths, static, for the overview.
-    rec.log("/world/slave/path", rr.LineStrips3D([_vectors(slave, "x_s")[s]], colors=[[230, 120, 40]]), static=True)
-    rec.log("/world/master/path_scaled", rr.LineStrips3D([x_m], colors=[[40, 120, 230]]), static=True)
+    slave_path = rr.LineStrips3D([_vectors(slave, "x_s")[s]], colors=[[230, 120, 40]])
+    rec.log("/world/slave/path", slave_path, static=True)
+    master_path = rr.LineStrips3D([x_m], colors=[[40, 120, 230]])
+    rec.log("/world/master/path_scaled", master_path, static=True)
 
 
 def write_recording(
@@ -167,8 +194,10 @@ def write_recording(
         *(lambda g=g: send_series(rec, "/slave", slave, (g,)) for g in SLAVE_SERIES),
         lambda: send_joint_series(rec, "/slave/tau", slave, "tau"),
         lambda: send_joint_series(rec, "/slave/q_s", slave, "q_s"),
-        *(lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms"))
-          for p, t in (("/master", master), ("/slave", slave))),
+        *(
+            lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms"))
+            for p, t in (("/master", master), ("/slave", slave))
+        ),
         *(lambda d=d: _send_channel(rec, channel, d) for d in ("m2s", "s2m")),
         lambda: send_scene(rec, master, slave, slave_params, position_scale),
     ]
@@ -178,7 +207,9 @@ def write_recording(
     rec.disconnect()
 
 
-def _send_channel(rec: rr.RecordingStream, channel: Mapping[str, np.ndarray], direction: str) -> None:
+def _send_channel(
+    rec: rr.RecordingStream, channel: Mapping[str, np.ndarray], direction: str
+) -> None:
     t = channel.get(f"{direction}_t")
     if t is not None and len(t):
         send_scalar(rec, f"/channel/{direction}/delay_s", t, channel[f"{direction}_delay_s"])
@@ -235,13 +266,17 @@ def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
         idx = [rr.TimeColumn(TIMELINE, duration=table["t"][s])]
         pts = arm_points(slave_params, _joints(table, "q_s")[s])
         x_s = _vectors(table, "x_s")[s]
-        rec.send_columns("/world/slave/arm", indexes=idx,
-                         columns=rr.LineStrips3D.columns(strips=list(pts)))
-        rec.send_columns("/world/slave/tool", indexes=idx,
-                         columns=rr.Points3D.columns(positions=x_s))
-        rec.send_columns("/world/slave/contact_force", indexes=idx,
-                         columns=rr.Arrows3D.columns(origins=x_s,
-                                                     vectors=-_vectors(table, "f_e")[s] * 0.01))
+        rec.send_columns(
+            "/world/slave/arm", indexes=idx, columns=rr.LineStrips3D.columns(strips=list(pts))
+        )
+        rec.send_columns(
+            "/world/slave/tool", indexes=idx, columns=rr.Points3D.columns(positions=x_s)
+        )
+        rec.send_columns(
+            "/world/slave/contact_force",
+            indexes=idx,
+            columns=rr.Arrows3D.columns(origins=x_s, vectors=-_vectors(table, "f_e")[s] * 0.01),
+        )
         if path is not None:
             path.append(x_s)
 

@@ -1,6 +1,7 @@
-"""The real-time runner: one owner of time for a 1 kHz loop, plus the process scaffolding
-the three real-time processes share (arguments, scenario loading, stop signals, start
-barrier, Parquet output).
+"""The real-time runner: one owner of time for a 1 kHz loop, and the process scaffolding.
+
+The scaffolding is what the three real-time processes share: arguments, scenario
+loading, stop signals, start barrier, Parquet output.
 
 Timing discipline (upkie's ``SynchronousClock``): deadlines are absolute points of a grid
 ``start + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC on Linux, so one grid
@@ -125,6 +126,7 @@ class RealtimeRunner:
         if isinstance(stop, threading.Event):
             should_stop: Callable[[], bool] = stop.is_set
         elif stop is None:
+
             def should_stop() -> bool:
                 return False
         else:
@@ -218,12 +220,17 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fifo", type=int, default=None, help="SCHED_FIFO priority")
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     parser.add_argument("--quiet", action="store_true")
-    parser.add_argument("--rerun-url", default=None,
-                        help="stream live telemetry to this rerun gRPC URL (or a .rrd file)")
-    parser.add_argument("--recording-id", default=None,
-                        help="rerun recording id shared by the three processes")
-    parser.add_argument("--live-interval", type=float, default=0.1,
-                        help="seconds between live telemetry batches")
+    parser.add_argument(
+        "--rerun-url",
+        default=None,
+        help="stream live telemetry to this rerun gRPC URL (or a .rrd file)",
+    )
+    parser.add_argument(
+        "--recording-id", default=None, help="rerun recording id shared by the three processes"
+    )
+    parser.add_argument(
+        "--live-interval", type=float, default=0.1, help="seconds between live telemetry batches"
+    )
 
 
 def start_live(args: argparse.Namespace, role: str, feed: Any) -> Any:

@@ -19,22 +19,22 @@ M3 = tuple[V3, V3, V3]
 
 
 def add(a: Sequence[float], b: Sequence[float]) -> V3:
-    """a + b."""
+    """A + b."""
     return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
 
 
 def sub(a: Sequence[float], b: Sequence[float]) -> V3:
-    """a - b."""
+    """A - b."""
     return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
 
 
 def scale(s: float, a: Sequence[float]) -> V3:
-    """s a for a scalar s."""
+    """S a for a scalar s."""
     return (s * a[0], s * a[1], s * a[2])
 
 
 def add3(a: Sequence[float], b: Sequence[float], c: Sequence[float]) -> V3:
-    """a + b + c."""
+    """A + b + c."""
     return (a[0] + b[0] + c[0], a[1] + b[1] + c[1], a[2] + b[2] + c[2])
 
 
@@ -44,7 +44,7 @@ def mul(a: Sequence[float], b: Sequence[float]) -> V3:
 
 
 def sign(a: Sequence[float]) -> V3:
-    """Element-wise sign, with sign(0) = 0."""
+    """Element-wise signum, zero at zero."""
     return (_sgn(a[0]), _sgn(a[1]), _sgn(a[2]))
 
 
@@ -58,7 +58,7 @@ def norm(a: Sequence[float]) -> float:
 
 
 def matvec(m: Sequence[Sequence[float]], v: Sequence[float]) -> V3:
-    """m v."""
+    """M v."""
     r0, r1, r2 = m
     return (
         r0[0] * v[0] + r0[1] * v[1] + r0[2] * v[2],

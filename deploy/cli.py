@@ -54,10 +54,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from deploy.rundir import write_run_dir
 
     config = scenario_from_args(args)
-    out = Path(args.out) if args.out else Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
-    print(f"teleop sim: scenario {config.name}, {config.duration_s:g} s, "
-          f"Td m2s {config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s "
-          f"({config.channel.m2s.model}), out {out}", file=sys.stderr)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"{config.name}-{stamp}"
+    print(
+        f"teleop sim: scenario {config.name}, {config.duration_s:g} s, "
+        f"Td m2s {config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s "
+        f"({config.channel.m2s.model}), out {out}",
+        file=sys.stderr,
+    )
     result = run_lockstep(config, progress=Progress("sim"))
     run_metrics = {
         "scenario": config.name,
@@ -72,11 +76,18 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "master": config.master.differentiator.method,
             "slave": config.slave.differentiator.method,
         },
-        "link": {name: _link_counters(link) for name, link in (("m2s", result.m2s), ("s2m", result.s2m))},
+        "link": {"m2s": _link_counters(result.m2s), "s2m": _link_counters(result.s2m)},
     }
     t_write = time.perf_counter()
-    write_run_dir(out, config, result.master, result.slave, run_metrics,
-                  channel=_channel_table(result), figures=not args.no_figures)
+    write_run_dir(
+        out,
+        config,
+        result.master,
+        result.slave,
+        run_metrics,
+        channel=_channel_table(result),
+        figures=not args.no_figures,
+    )
     metrics = json.loads((out / "metrics.json").read_text())
     print(f"wrote {out} in {time.perf_counter() - t_write:.1f} s", file=sys.stderr)
     print(json.dumps(_summary(metrics), indent=2))
@@ -84,8 +95,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def _link_counters(link) -> dict:
-    return {"sent": link.sent, "lost": link.lost, "delivered": link.delivered,
-            "superseded": link.superseded, "reordered": link.reordered}
+    return {
+        "sent": link.sent,
+        "lost": link.lost,
+        "delivered": link.delivered,
+        "superseded": link.superseded,
+        "reordered": link.reordered,
+    }
 
 
 def _channel_table(result) -> dict:
@@ -100,8 +116,17 @@ def _channel_table(result) -> dict:
 
 
 def _summary(metrics: dict) -> dict:
-    keys = ("scenario", "td_s", "duration_s", "wall_s", "realtime_factor", "tracking",
-            "contact", "transparency", "differentiator")
+    keys = (
+        "scenario",
+        "td_s",
+        "duration_s",
+        "wall_s",
+        "realtime_factor",
+        "tracking",
+        "contact",
+        "transparency",
+        "differentiator",
+    )
     return {k: metrics.get(k) for k in keys}
 
 
@@ -111,7 +136,9 @@ def cmd_report(args: argparse.Namespace) -> int:
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "slave.parquet").is_file():
-        raise ConfigError(str(run_dir), "<run directory>", "no slave.parquet here: not a run directory")
+        raise ConfigError(
+            str(run_dir), "<run directory>", "no slave.parquet here: not a run directory"
+        )
     for path in make_figures(run_dir):
         print(path)
     return EXIT_OK
@@ -149,8 +176,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> None:
-        p.add_argument("--scenario", default=default,
-                       help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path")
+        p.add_argument(
+            "--scenario",
+            default=default,
+            help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path",
+        )
         p.add_argument("--td", type=float, help="constant one-way delay in both directions, s")
         p.add_argument("--duration", type=float, help="simulated duration, s")
         p.add_argument("--seed", type=int, help="seed of every random source")
@@ -204,4 +234,3 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

@@ -38,11 +38,23 @@ def joints(name: str) -> tuple[str, str, str]:
 
 # Columns compute_metrics needs; load_tables checks these by default.
 MASTER_COLUMNS: tuple[str, ...] = (
-    "t", *vec("x_m"), *vec("xd_hat_m"), *vec("xd_true_m"), *vec("f_h"), *vec("f_e_delayed"),
+    "t",
+    *vec("x_m"),
+    *vec("xd_hat_m"),
+    *vec("xd_true_m"),
+    *vec("f_h"),
+    *vec("f_e_delayed"),
 )
 SLAVE_COLUMNS: tuple[str, ...] = (
-    "t", *vec("x_s"), *vec("x_ref"), *vec("xd_hat_s"), *vec("xd_true_s"), *vec("f_e"),
-    *vec("iq"), *vec("omega"), *joints("tau"),
+    "t",
+    *vec("x_s"),
+    *vec("x_ref"),
+    *vec("xd_hat_s"),
+    *vec("xd_true_s"),
+    *vec("f_e"),
+    *vec("iq"),
+    *vec("omega"),
+    *joints("tau"),
 )
 
 
@@ -78,9 +90,7 @@ def read_table(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.n
     try:
         parquet = pq.ParquetFile(path)
         # One column at a time: peak memory is the table plus one column, not twice it.
-        return {
-            name: parquet.read(columns=[name]).column(0).to_numpy() for name in names
-        }
+        return {name: parquet.read(columns=[name]).column(0).to_numpy() for name in names}
     except Exception as exc:
         raise RunTableError(path, f"cannot read parquet: {exc}") from None
 
@@ -172,7 +182,7 @@ def torque_chatter(tau: np.ndarray, period_s: float) -> dict[str, Any]:
     residual = centred[half : n - half] - moving
     hf = np.sqrt(np.mean(np.square(residual), axis=0))
     total = np.sqrt(np.mean(np.square(tau), axis=0))
-    ratio = [(_num(h / r) if r > 0 else None) for h, r in zip(hf, total)]
+    ratio = [(_num(h / r) if r > 0 else None) for h, r in zip(hf, total, strict=True)]
     return {
         "hf_rms_nm": [_num(h) for h in hf],
         "hf_ratio": ratio,
@@ -228,9 +238,7 @@ def compute_metrics(
         "mean_force_n": (
             _num(np.mean(np.linalg.norm(f_e[in_contact], axis=1))) if n_contact else None
         ),
-        "max_penetration_m": (
-            _num(np.max(plane_z_m - x_s[in_contact, 2])) if n_contact else 0.0
-        ),
+        "max_penetration_m": (_num(np.max(plane_z_m - x_s[in_contact, 2])) if n_contact else 0.0),
     }
 
     # transparency: what the operator pushes against what it is shown
@@ -283,9 +291,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TeleopError as exc:
         print(f"error: {exc}")
         return 2
-    metrics = compute_metrics(
-        master, slave, force_scale=args.force_scale, plane_z_m=args.plane_z
-    )
+    metrics = compute_metrics(master, slave, force_scale=args.force_scale, plane_z_m=args.plane_z)
     print(json.dumps(metrics, indent=2, allow_nan=False))
     return 0
 

@@ -153,8 +153,9 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
         if _port_open("127.0.0.1", 9876):
             return "rerun+http://127.0.0.1:9876/proxy", None
         time.sleep(0.2)
-    raise ViewerError("the rerun viewer did not come up on port 9876 (no display? try "
-                      "--viewer web)")
+    raise ViewerError(
+        "the rerun viewer did not come up on port 9876 (no display? try --viewer web)"
+    )
 
 
 def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int]:
@@ -281,11 +282,17 @@ def main_demo(argv: list[str] | None = None) -> int:
     parser.add_argument("--viewer", choices=("none", "web", "native"), default="none")
     parser.add_argument("--no-figures", action="store_true")
     parser.add_argument("--peer-timeout", type=float, default=10.0)
-    parser.add_argument("--rerun-url", default=None,
-                        help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
-    parser.add_argument("--linger", type=float, default=0.0,
-                        help="with --viewer web: keep serving this many seconds after the run "
-                             "(-1: until Ctrl-C)")
+    parser.add_argument(
+        "--rerun-url",
+        default=None,
+        help="stream live telemetry to this rerun gRPC URL (overrides --viewer)",
+    )
+    parser.add_argument(
+        "--linger",
+        type=float,
+        default=0.0,
+        help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C)",
+    )
     args = parser.parse_args(argv)
     try:
         config = effective_config(args.scenario, args.td, args.duration)

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 
 from deploy.metrics import (
-    RunTableError,
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
+    RunTableError,
     joints,
     load_tables,
     stack,
@@ -43,10 +43,14 @@ FIGURE_NAMES = (
 )
 
 REPORT_MASTER_COLUMNS: tuple[str, ...] = (
-    *MASTER_COLUMNS, *vec("x_d"), *joints("tau_m"),
+    *MASTER_COLUMNS,
+    *vec("x_d"),
+    *joints("tau_m"),
 )
 REPORT_SLAVE_COLUMNS: tuple[str, ...] = (
-    *SLAVE_COLUMNS, *joints("q_s"), *joints("q_ref"),
+    *SLAVE_COLUMNS,
+    *joints("q_s"),
+    *joints("q_ref"),
 )
 
 AXIS_LABELS = ("x", "y", "z")
@@ -89,8 +93,12 @@ def _fmt_s(value: float) -> str:
 
 def _td_label(metrics: dict[str, Any], config: dict[str, Any]) -> str | None:
     """``"1 s"``; ``"0.5 s / 1 s"`` (m2s / s2m) when they differ; a range when unknown."""
-    direct = _first(_get(metrics, "td_s"), _get(metrics, "scenario.td_s"),
-                    _get(metrics, "delay_s"), _get(metrics, "run.td_s"))
+    direct = _first(
+        _get(metrics, "td_s"),
+        _get(metrics, "scenario.td_s"),
+        _get(metrics, "delay_s"),
+        _get(metrics, "run.td_s"),
+    )
     if isinstance(direct, int | float):
         return f"{_fmt_s(direct)} s"
     if isinstance(direct, str):
@@ -209,8 +217,17 @@ def _new_figure(figsize: tuple[float, float], **margins: float):
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=figsize, dpi=DPI)
-    fig.subplots_adjust(**{"left": 0.08, "right": 0.98, "bottom": 0.07, "top": 0.92,
-                           "wspace": 0.3, "hspace": 0.35, **margins})
+    fig.subplots_adjust(
+        **{
+            "left": 0.08,
+            "right": 0.98,
+            "bottom": 0.07,
+            "top": 0.92,
+            "wspace": 0.3,
+            "hspace": 0.35,
+            **margins,
+        }
+    )
     return fig
 
 
@@ -255,8 +272,14 @@ def _paths_3d(path, master, slave, head, plane_z):
             ax.add_collection3d(
                 Poly3DCollection(quad, facecolor="tab:green", alpha=0.18, edgecolor="tab:green")
             )
-            ax.plot([], [], color="tab:green", alpha=0.4, lw=6,
-                    label=f"plane $z_e$ = {plane_z:g} m (slave frame)")
+            ax.plot(
+                [],
+                [],
+                color="tab:green",
+                alpha=0.4,
+                lw=6,
+                label=f"plane $z_e$ = {plane_z:g} m (slave frame)",
+            )
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     ax.set_zlabel("z (m)")
@@ -273,8 +296,14 @@ def _stacked_joints(path, slave, head, error: bool):
         q_s = np.asarray(slave[f"q_s_{i + 1}"], dtype=np.float64)
         q_ref = np.asarray(slave[f"q_ref_{i + 1}"], dtype=np.float64)
         if error:
-            _line(ax, t, q_s - q_ref, color="tab:purple", lw=0.9,
-                  label=f"$q_{{s,{i + 1}}} - q_{{ref,{i + 1}}}$")
+            _line(
+                ax,
+                t,
+                q_s - q_ref,
+                color="tab:purple",
+                lw=0.9,
+                label=f"$q_{{s,{i + 1}}} - q_{{ref,{i + 1}}}$",
+            )
             ax.axhline(0.0, color="0.5", lw=0.6)
             ax.set_ylabel(f"error joint {i + 1} (rad)")
         else:
@@ -284,8 +313,11 @@ def _stacked_joints(path, slave, head, error: bool):
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right")
     axes[-1].set_xlabel("t (s)")
-    what = ("Joint position tracking error, slave (paper Fig. 7/11)" if error
-            else "Joint position tracking, slave (paper Fig. 6/10)")
+    what = (
+        "Joint position tracking error, slave (paper Fig. 7/11)"
+        if error
+        else "Joint position tracking, slave (paper Fig. 6/10)"
+    )
     _suptitle(fig, what, head)
     return _save(fig, path)
 
@@ -294,13 +326,32 @@ def _forces(path, master, slave, head, k_f):
     fig = _new_figure((10.0, 7.0), left=0.09, hspace=0.12)
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2, 1))
     t_m, t_s = master["t"], slave["t"]
-    _line(top, t_m, master["f_h_z"], color="tab:blue", lw=1.2,
-          label="$f_{h,z}$: human force, measured at the master")
-    _line(top, t_m, k_f * np.asarray(master["f_e_delayed_z"], dtype=np.float64),
-          color="tab:red", lw=1.0, ls="--",
-          label=f"$k_f f_{{e,z}}$ delayed: received at the master (k_f = {k_f:g})")
-    _line(top, t_s, slave["f_e_z"], color="tab:green", lw=0.9, alpha=0.8,
-          label="$f_{e,z}$: environment force at the slave")
+    _line(
+        top,
+        t_m,
+        master["f_h_z"],
+        color="tab:blue",
+        lw=1.2,
+        label="$f_{h,z}$: human force, measured at the master",
+    )
+    _line(
+        top,
+        t_m,
+        k_f * np.asarray(master["f_e_delayed_z"], dtype=np.float64),
+        color="tab:red",
+        lw=1.0,
+        ls="--",
+        label=f"$k_f f_{{e,z}}$ delayed: received at the master (k_f = {k_f:g})",
+    )
+    _line(
+        top,
+        t_s,
+        slave["f_e_z"],
+        color="tab:green",
+        lw=0.9,
+        alpha=0.8,
+        label="$f_{e,z}$: environment force at the slave",
+    )
     top.set_ylabel("force z (N)")
     top.grid(alpha=0.3)
     top.legend(loc="lower right")
@@ -331,8 +382,9 @@ def _differentiator(path, master, slave, head, transient_s):
             _line(full, t, y_true, color="tab:blue", lw=1.3, label="true")
             _line(full, t, y_hat, color="tab:red", lw=0.8, ls="--", label="Levant estimate")
             zoom.plot(t[early], y_true[early], color="tab:blue", lw=1.3, label="true")
-            zoom.plot(t[early], y_hat[early], color="tab:red", lw=0.8, ls="--",
-                      label="Levant estimate")
+            zoom.plot(
+                t[early], y_hat[early], color="tab:red", lw=0.8, ls="--", label="Levant estimate"
+            )
             # The transient has its own row: scale the full-run panel to what follows it.
             steady = np.concatenate([y_hat[~early], y_true[~early]])
             steady = steady[np.isfinite(steady)]
@@ -361,8 +413,13 @@ def _grid_2x3(path, rows, head, what):
         for k in range(3):
             ax = axes[r, k]
             for fmt, label, kw in series:
-                _line(ax, t, table[fmt.format(k=k, a=AXIS_LABELS[k], j=k + 1)],
-                      label=label.format(k=k, a=AXIS_LABELS[k], j=k + 1), **kw)
+                _line(
+                    ax,
+                    t,
+                    table[fmt.format(k=k, a=AXIS_LABELS[k], j=k + 1)],
+                    label=label.format(k=k, a=AXIS_LABELS[k], j=k + 1),
+                    **kw,
+                )
             ax.set_ylabel(ylabel.format(a=AXIS_LABELS[k], j=k + 1))
             ax.set_title(title.format(a=AXIS_LABELS[k], j=k + 1))
             ax.grid(alpha=0.3)
@@ -425,39 +482,77 @@ def make_figures(
         _grid_2x3(
             out / "sliding.png",
             [
-                (slave, [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
-                 "$I_{{q,{a}}}$ (N)", "sliding variable $I_q$, {a}"),
-                (slave, [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
-                 "$\\Omega_{{r,{a}}}$ (m/s)", "extended error $\\Omega_r$, {a}"),
+                (
+                    slave,
+                    [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
+                    "$I_{{q,{a}}}$ (N)",
+                    "sliding variable $I_q$, {a}",
+                ),
+                (
+                    slave,
+                    [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
+                    "$\\Omega_{{r,{a}}}$ (m/s)",
+                    "extended error $\\Omega_r$, {a}",
+                ),
             ],
-            title, "Sliding surfaces, slave",
+            title,
+            "Sliding surfaces, slave",
         ),
         _grid_2x3(
             out / "torques.png",
             [
-                (slave, [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
-                 "$\\tau_{{{j}}}$ (N m)", "slave joint {j} torque"),
-                (master, [("tau_m_{j}", "master $\\tau_{{m,{j}}}$",
-                           {"color": "tab:blue", "lw": 0.7})],
-                 "$\\tau_{{m,{j}}}$ (N m)", "master joint {j} torque"),
+                (
+                    slave,
+                    [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
+                    "$\\tau_{{{j}}}$ (N m)",
+                    "slave joint {j} torque",
+                ),
+                (
+                    master,
+                    [("tau_m_{j}", "master $\\tau_{{m,{j}}}$", {"color": "tab:blue", "lw": 0.7})],
+                    "$\\tau_{{m,{j}}}$ (N m)",
+                    "master joint {j} torque",
+                ),
             ],
-            title, "Joint torques (min/max envelope when decimated)",
+            title,
+            "Joint torques (min/max envelope when decimated)",
         ),
         _grid_2x3(
             out / "cartesian_tracking.png",
             [
-                (slave, [("x_ref_{a}", "$x_{{ref,{a}}} = k_p x_m$ delayed",
-                          {"color": "tab:blue", "lw": 1.4}),
-                         ("x_s_{a}", "slave $x_{{s,{a}}}$",
-                          {"color": "tab:red", "lw": 0.9, "ls": "--"})],
-                 "{a} (m)", "slave {a}: $x_s$ vs $x_{{ref}}$"),
-                (master, [("x_d_{a}", "intended $x_{{d,{a}}}$",
-                           {"color": "tab:green", "lw": 1.4}),
-                          ("x_m_{a}", "master $x_{{m,{a}}}$",
-                           {"color": "tab:purple", "lw": 0.9, "ls": "--"})],
-                 "{a} (m)", "master {a}: $x_m$ vs operator's $x_d$"),
+                (
+                    slave,
+                    [
+                        (
+                            "x_ref_{a}",
+                            "$x_{{ref,{a}}} = k_p x_m$ delayed",
+                            {"color": "tab:blue", "lw": 1.4},
+                        ),
+                        (
+                            "x_s_{a}",
+                            "slave $x_{{s,{a}}}$",
+                            {"color": "tab:red", "lw": 0.9, "ls": "--"},
+                        ),
+                    ],
+                    "{a} (m)",
+                    "slave {a}: $x_s$ vs $x_{{ref}}$",
+                ),
+                (
+                    master,
+                    [
+                        ("x_d_{a}", "intended $x_{{d,{a}}}$", {"color": "tab:green", "lw": 1.4}),
+                        (
+                            "x_m_{a}",
+                            "master $x_{{m,{a}}}$",
+                            {"color": "tab:purple", "lw": 0.9, "ls": "--"},
+                        ),
+                    ],
+                    "{a} (m)",
+                    "master {a}: $x_m$ vs operator's $x_d$",
+                ),
             ],
-            title, "Cartesian tracking",
+            title,
+            "Cartesian tracking",
         ),
     ]
     return paths

@@ -54,8 +54,10 @@ def write_run_dir(
     channel: Mapping[str, np.ndarray] | None = None,
     figures: bool = True,
 ) -> Path:
-    """Write the whole run directory; returns its path. ``run_metrics`` holds the run's
-    own facts (scenario, mode, td_s, wall_s, ...); the data-derived blocks are added here.
+    """Write the whole run directory and return its path.
+
+    ``run_metrics`` holds the run's own facts (scenario, mode, td_s, wall_s, ...); the
+    data-derived blocks are added here.
     """
     final = Path(out_dir)
     partial = final.with_name(final.name + ".partial")
@@ -71,7 +73,8 @@ def write_run_dir(
         metrics = dict(run_metrics)
         metrics.update(
             compute_metrics(
-                master, slave,
+                master,
+                slave,
                 force_scale=config.master.force_scale,
                 plane_z_m=config.environment.plane_z_m,
                 period_s=config.period_s,
@@ -79,10 +82,16 @@ def write_run_dir(
         )
         metrics["plane_z_m"] = config.environment.plane_z_m
         metrics["force_scale"] = config.master.force_scale
-        (partial / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n", encoding="utf-8")
+        text = json.dumps(metrics, indent=2) + "\n"
+        (partial / "metrics.json").write_text(text, encoding="utf-8")
         write_recording(
-            str(partial / "recording.rrd"), master, slave, channel or {},
-            CATALYST_5, config.slave.position_scale, config.environment.plane_z_m,
+            str(partial / "recording.rrd"),
+            master,
+            slave,
+            channel or {},
+            CATALYST_5,
+            config.slave.position_scale,
+            config.environment.plane_z_m,
         )
         if figures:
             make_figures(partial, tables=(master, slave))

@@ -17,9 +17,7 @@ from master_station import station
 from master_station.operator import Operator
 from master_station.phantom import SimulatedPhantom
 
-COLUMNS = (
-    list(station.COLUMNS) + vector_columns("x_d") + vector_columns("xd_true_m") + ["phase"]
-)
+COLUMNS = list(station.COLUMNS) + vector_columns("x_d") + vector_columns("xd_true_m") + ["phase"]
 
 
 class MasterNode:
@@ -37,8 +35,10 @@ class MasterNode:
         self._held: tuple | None = None  # (torque, hand force, Jacobian) since the last tick
 
     def tick(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
-        """One period: the device and the operator move up to ``t_ns`` under the held
-        torque and hand force; then the hand force, the station cycle."""
+        """One period: move device and operator to ``t_ns``, then hand force and cycle.
+
+        The torque and hand force of the previous tick are held over the interval.
+        """
         dt = self._interval(t_ns)
         if self._held is not None:
             tau, f_h, jac = self._held

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import enum
 import math
-
 from collections.abc import Sequence
 
 from common import vec3 as v

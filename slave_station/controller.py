@@ -70,7 +70,9 @@ class SosmImpedanceController:
         self.iq = _ZERO
         self.omega = _ZERO
 
-    def engage(self, t_s: float, e: Sequence[float], ed: Sequence[float], edd: Sequence[float]) -> None:
+    def engage(
+        self, t_s: float, e: Sequence[float], ed: Sequence[float], edd: Sequence[float]
+    ) -> None:
         """Start the sliding mode at ``t_s`` from the current errors: I_q(t0) = F_e(t0)."""
         self.reset()
         self.engaged = True

@@ -24,15 +24,18 @@ class SlaveNode:
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.station = station.SlaveStation(config)
-        self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), VirtualPlane(config.environment))
+        plane = VirtualPlane(config.environment)
+        self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), plane)
         self.record = np.zeros(len(COLUMNS))
         self._n = len(station.COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._tau: np.ndarray | None = None  # torque held since the previous tick
 
     def tick(self, t_ns: int, inbox: MasterState | None) -> SlaveForce:
-        """One period: the robot moves under the held torque up to ``t_ns``, then the
-        station senses and computes the next torque."""
+        """One period: move the robot to ``t_ns`` under the held torque, then cycle.
+
+        The station senses and computes the torque held until the next tick.
+        """
         dt = self._interval(t_ns)
         if self._tau is not None:
             self.robot.actuate(self._tau, dt)

@@ -12,11 +12,16 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_cli(*args: str, cwd: Path | None = None, timeout: float = 900) -> subprocess.CompletedProcess:
+def run_cli(
+    *args: str, cwd: Path | None = None, timeout: float = 900
+) -> subprocess.CompletedProcess:
     """Run ``teleop ARGS`` as a separate process, exactly as a user would."""
     return subprocess.run(
         [sys.executable, "-m", "deploy.cli", *args],
-        cwd=cwd or ROOT, capture_output=True, text=True, timeout=timeout,
+        cwd=cwd or ROOT,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
     )
 
 

@@ -1,5 +1,6 @@
 """The `teleop` entry point on bad input: exit status 2, a message naming file and key,
-nothing written."""
+nothing written.
+"""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from tests.conftest import run_cli
     ("toml", "key"),
     [
         ("[slave]\nbogus_gain = 1.0\n", "slave.bogus_gain"),
-        ("[slave]\nkg = \"seven\"\n", "slave.kg"),
+        ('[slave]\nkg = "seven"\n', "slave.kg"),
         ("[master]\ndamping_n_s_per_m = [1.0, 0.0, 1.0]\n", "master.damping_n_s_per_m"),
     ],
 )
@@ -38,8 +39,9 @@ def test_sim_rejects_unknown_scenario_and_negative_delay(tmp_path):
 
 def test_sim_short_run_writes_the_run_directory(tmp_path):
     out = tmp_path / "short"
-    proc = run_cli("sim", "--duration", "1.0", "--td", "0.05", "--seed", "3", "--out", str(out),
-                   "--no-figures")
+    proc = run_cli(
+        "sim", "--duration", "1.0", "--td", "0.05", "--seed", "3", "--out", str(out), "--no-figures"
+    )
     assert proc.returncode == 0, proc.stderr
     for name in ("metrics.json", "master.parquet", "slave.parquet", "recording.rrd", "config.toml"):
         assert (out / name).is_file(), name

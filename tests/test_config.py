@@ -50,11 +50,11 @@ def test_shipped_scenarios_load():
     ("text", "key", "words"),
     [
         ("[slave]\nkg = [7, 1, 5]\nbogus = 3\n", "slave.bogus", "unknown key"),
-        ("[master]\nforce_scale = \"one\"\n", "master.force_scale", "expected a number"),
+        ('[master]\nforce_scale = "one"\n', "master.force_scale", "expected a number"),
         ("[slave]\nki = [10, -1, 10]\n", "slave.ki", "must be > 0"),
         ("[slave]\nkg = [7, 1]\n", "slave.kg", "list of 3"),
         ("duration_s = 0\n", "duration_s", "must be > 0"),
-        ("[slave.differentiator]\nmethod = \"rk4\"\n", "slave.differentiator.method", "one of"),
+        ('[slave.differentiator]\nmethod = "rk4"\n', "slave.differentiator.method", "one of"),
         ("[channel.m2s]\ndelay_s = -1.0\n", "channel.m2s.delay_s", ">= 0"),
         ("[channel.m2s.loss]\nprobability = 1.5\n", "channel.m2s.loss.probability", "[0, 1]"),
         ("seed = true\n", "seed", "integer"),

@@ -14,8 +14,6 @@ the velocity error is about max|f''| tau / 2 = O(tau), not O(L tau^2). The tests
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -189,8 +187,9 @@ def test_per_axis_gains_equal_separate_differentiators(method):
     np.testing.assert_array_equal(out_v, out_s)
     # gains are really per axis: swapping them changes the answer
     assert not np.allclose(out_v[:, :, 0], out_v[:, :, 1])
-    sw = LevantDifferentiator(DifferentiatorConfig(cfg.lambda0[::-1], cfg.lambda1[::-1],
-                                                   cfg.lambda2[::-1], method))
+    sw = LevantDifferentiator(
+        DifferentiatorConfig(cfg.lambda0[::-1], cfg.lambda1[::-1], cfg.lambda2[::-1], method)
+    )
     res = np.array([sw.step(tuple(sig[k]), TAU) for k in range(len(t))])
     assert not np.allclose(res[:, 2, 0], out_v[:, 2, 0])
 

@@ -95,7 +95,8 @@ def paper_reference():
 
 def test_rk4_reference_matches_closed_form():
     """Sanity of the reference: with Km = 0 and a constant force the velocity is
-    F/B (1 - exp(-t B/M)) -- first order with time constant M/B = 10 ms."""
+    F/B (1 - exp(-t B/M)) -- first order with time constant M/B = 10 ms.
+    """
     cfg = MasterConfig()
     global f_hand
     saved = f_hand
@@ -151,11 +152,14 @@ def test_estimated_velocity_realises_impedance(paper_reference, gains, x_tol, v_
 def test_delayed_environment_force_is_scaled_by_kf():
     """Nonzero F_e^Td with k_f = 2: still (12). (Km stays 0, as in the paper: the
     controller's Km acts on the absolute base-frame x_m, whose origin is the device's
-    shoulder, so a Km > 0 pulls the tool into the singular base point.)"""
+    shoulder, so a Km > 0 pulls the tool into the singular base point.)
+    """
     cfg = dataclasses.replace(MasterConfig(), force_scale=2.0)
 
     def f_e(t):
-        return np.array([0.0, 0.01, 0.03]) * 0.5 * (1 + np.tanh((t - 0.5) / 0.05)) + 0.01 * np.sin(3.0 * t) * np.ones(3)
+        return np.array([0.0, 0.01, 0.03]) * 0.5 * (1 + np.tanh((t - 0.5) / 0.05)) + 0.01 * np.sin(
+            3.0 * t
+        ) * np.ones(3)
 
     duration = 2.0
     xr, vr = reference(cfg, duration, f_e=f_e)

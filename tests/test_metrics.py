@@ -52,7 +52,12 @@ def write(path, table: dict[str, np.ndarray]) -> None:
 def test_blocks_are_exactly_the_contract():
     m = metrics(*zero_tables())
     assert list(m) == [
-        "tracking", "contact", "transparency", "differentiator", "sliding", "chatter",
+        "tracking",
+        "contact",
+        "transparency",
+        "differentiator",
+        "sliding",
+        "chatter",
     ]
     assert set(m["tracking"]) == {"rmse_free_m", "max_free_m"}
     assert set(m["contact"]) == {"fraction", "mean_force_n", "max_penetration_m"}
@@ -179,11 +184,13 @@ def test_chatter_of_200hz_sinusoid_is_its_rms():
 
 def test_chatter_of_slow_torque_is_near_zero():
     t = np.arange(20000) * PERIOD
-    tau = np.column_stack([
-        10.0 * np.sin(2 * np.pi * 0.3 * t),
-        2.0 + 0.5 * t,  # a ramp: a centred average leaves nothing
-        np.full(t.size, -7.0),
-    ])
+    tau = np.column_stack(
+        [
+            10.0 * np.sin(2 * np.pi * 0.3 * t),
+            2.0 + 0.5 * t,  # a ramp: a centred average leaves nothing
+            np.full(t.size, -7.0),
+        ]
+    )
     c = torque_chatter(tau, PERIOD)
     assert max(c["hf_rms_nm"]) < 1e-3
     assert max(c["hf_ratio"]) < 1e-4

@@ -1,6 +1,7 @@
 """Kinematics and dynamics of both arms (Pinocchio models): structure of the dynamics,
 Jacobians against finite differences, inverse kinematics, the 3x3 solver, energy of the
-semi-implicit Euler simulator, and the virtual plane."""
+semi-implicit Euler simulator, and the virtual plane.
+"""
 
 from __future__ import annotations
 
@@ -207,7 +208,8 @@ def test_energy_conserved_without_gravity_and_converges_with_dt(name):
 def test_total_energy_conserved_with_gravity(name):
     """KE + PE of a free swing under gravity: the spread stays below 10 % of the peak KE at
     1 ms (measured ~3 % phantom, ~5 % catalyst) and shrinks when dt is divided by 4
-    (semi-implicit Euler: bounded O(dt) energy error, no secular drift)."""
+    (semi-implicit Euler: bounded O(dt) energy error, no secular drift).
+    """
     params = ARMS[name]
     spreads = []
     for dt in (1e-3, 2.5e-4):

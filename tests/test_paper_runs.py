@@ -28,8 +28,21 @@ def test_run_directory_is_complete(paper_runs, name):
     for fig in FIGURE_NAMES:
         assert (run / "figures" / fig).stat().st_size > 5_000, fig
     m = read_metrics(run)
-    for key in ("scenario", "mode", "td_s", "duration_s", "wall_s", "realtime_factor", "cycles",
-                "tracking", "contact", "transparency", "differentiator", "sliding", "chatter"):
+    for key in (
+        "scenario",
+        "mode",
+        "td_s",
+        "duration_s",
+        "wall_s",
+        "realtime_factor",
+        "cycles",
+        "tracking",
+        "contact",
+        "transparency",
+        "differentiator",
+        "sliding",
+        "chatter",
+    ):
         assert key in m, key
     assert m["mode"] == "lockstep" and m["scenario"] == name
     n = round(m["duration_s"] * 1000)
@@ -66,8 +79,16 @@ def test_recording_reads_back(paper_runs, name):
     for chunk in RrdReader(paper_runs[name] / "recording.rrd").stream():
         rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     n = round(read_metrics(paper_runs[name])["duration_s"] * 1000)
-    for entity in ("/master/x_m", "/master/f_h", "/slave/x_s", "/slave/x_ref", "/slave/f_e",
-                   "/slave/iq", "/slave/omega", "/slave/tau"):
+    for entity in (
+        "/master/x_m",
+        "/master/f_h",
+        "/slave/x_s",
+        "/slave/x_ref",
+        "/slave/f_e",
+        "/slave/iq",
+        "/slave/omega",
+        "/slave/tau",
+    ):
         assert rows.get(entity, 0) == n, entity
     for entity in ("/world/plane", "/world/slave/arm", "/world/slave/path", "/channel/m2s/delay_s"):
         assert rows.get(entity, 0) > 0, entity

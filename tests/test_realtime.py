@@ -47,8 +47,10 @@ def _wait_started(work: Path, roles=("master", "slave"), timeout_s: float = 15.0
         if all(p.exists() and b"start in" in p.read_bytes() for p in logs):
             return
         time.sleep(0.05)
-    raise AssertionError("stations did not start: " + " | ".join(
-        (work / "logs" / f"{r}.log").read_text(errors="replace") for r in roles))
+    raise AssertionError(
+        "stations did not start: "
+        + " | ".join((work / "logs" / f"{r}.log").read_text(errors="replace") for r in roles)
+    )
 
 
 def _info(work: Path, role: str) -> dict:
@@ -123,8 +125,10 @@ def test_bad_messages_are_rejected_and_the_run_goes_on(tmp_path: Path) -> None:
     try:
         _wait_started(tmp_path)
         with zenoh.open(session_config(None, [], [endpoint])) as session:
-            pubs = [session.declare_publisher(key("t3", n))
-                    for n in (MASTER_STATE, SLAVE_MASTER_STATE, MASTER_SLAVE_FORCE)]
+            pubs = [
+                session.declare_publisher(key("t3", n))
+                for n in (MASTER_STATE, SLAVE_MASTER_STATE, MASTER_SLAVE_FORCE)
+            ]
             time.sleep(0.3)
             for _ in range(20):
                 for pub in pubs:

@@ -189,14 +189,18 @@ def estimate_delay(master: dict, slave: dict, kp: float, period_s: float,
 
 
 def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
-    path = _scenario(tmp_path, "unknown-delay", """seed = 11
+    path = _scenario(
+        tmp_path,
+        "unknown-delay",
+        """seed = 11
 [channel.m2s]
 model = "unknown"
 range_s = [0.05, 0.15]
 [channel.s2m]
 model = "unknown"
 range_s = [0.05, 0.15]
-""")
+""",
+    )
     config = load_toml(path)
     procs = launch(str(path), tmp_path, duration_s=4.0, teleop_id="unk")
     try:
@@ -294,13 +298,17 @@ def test_realtime_force_metrics_within_10_percent_of_lockstep(rt_and_ls: dict) -
     assert not bad, f"real time vs lockstep differ by more than 10%: {bad}"
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "measured: free-motion tracking RMS about 2.1 mm in real time against 2.64 mm in "
-    "lockstep (20%), while the reference paths agree to < 2 mm and the force metrics to "
-    "1-4%. Lockstep gives 2.644 mm for any constant Td but 2.33 mm with 2 ms of jitter: "
-    "this millimetre-level, noise-driven error moves with delivery jitter; the gap was "
-    "45% before the stations integrated skipped periods (common/interval.py)"))
+@pytest.mark.xfail(
+    strict=False,
+    reason=(
+        "measured: free-motion tracking RMS about 2.1 mm in real time against 2.64 mm in "
+        "lockstep (20%), while the reference paths agree to < 2 mm and the force metrics to "
+        "1-4%. Lockstep gives 2.644 mm for any constant Td but 2.33 mm with 2 ms of jitter: "
+        "this millimetre-level, noise-driven error moves with delivery jitter; the gap was "
+        "45% before the stations integrated skipped periods (common/interval.py)"
+    ),
+)
 def test_realtime_tracking_within_10_percent_of_lockstep(rt_and_ls: dict) -> None:
     """Free-motion tracking RMS agrees within 10%."""
-    (rt, ls, rel), = _pairs(rt_and_ls, ["tracking.rmse_free_m"]).values()
+    ((rt, ls, rel),) = _pairs(rt_and_ls, ["tracking.rmse_free_m"]).values()
     assert rel <= 0.10, f"tracking RMS real time {rt:.4f} m vs lockstep {ls:.4f} m"

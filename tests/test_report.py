@@ -33,11 +33,13 @@ def synthetic_run(duration_s: float = 4.0, delay_s: float = 0.2, seed: int = 0):
     t = np.arange(n) * PERIOD
     lag = int(round(delay_s / PERIOD))
     phase_angle = 2 * np.pi * t / duration_s
-    x_d = np.column_stack([
-        0.115 + 0.018 * np.cos(phase_angle),
-        0.018 * np.sin(phase_angle),
-        0.040 - 0.004 * np.sin(np.pi * t / duration_s),  # dips under 0.1 / 2.7 m
-    ])
+    x_d = np.column_stack(
+        [
+            0.115 + 0.018 * np.cos(phase_angle),
+            0.018 * np.sin(phase_angle),
+            0.040 - 0.004 * np.sin(np.pi * t / duration_s),  # dips under 0.1 / 2.7 m
+        ]
+    )
     x_m = x_d - 0.0005
     x_ref = KP * np.concatenate([np.repeat(x_m[:1], lag, axis=0), x_m[: n - lag]])
     x_s = x_ref + 1e-4 * np.sin(7 * t)[:, None]
@@ -49,8 +51,9 @@ def synthetic_run(duration_s: float = 4.0, delay_s: float = 0.2, seed: int = 0):
     v_m = np.gradient(x_m, PERIOD, axis=0)
     v_s = np.gradient(x_s, PERIOD, axis=0)
     decay = np.exp(-t / 0.1)[:, None]
-    q_ref = np.column_stack([np.arctan2(x_ref[:, 1], x_ref[:, 0]),
-                             -0.35 + x_ref[:, 2], 1.75 - x_ref[:, 0]])
+    q_ref = np.column_stack(
+        [np.arctan2(x_ref[:, 1], x_ref[:, 0]), -0.35 + x_ref[:, 2], 1.75 - x_ref[:, 0]]
+    )
     q_s = q_ref + 1e-3 * decay
     tau = np.column_stack([np.sin(t), 20 + np.cos(t), 5 + 0.1 * np.sin(2 * np.pi * 200 * t)])
 

@@ -90,7 +90,8 @@ def test_initial_error_omega_decays_and_position_converges():
     """Reference 1 cm off the start pose at engagement: I_q(t0) = 0 by the vanishing term,
     Omega(t0) = Bs e(t0)/Ms (0.5, 0.15, 0.18 m/s) decays and the tracking error converges.
     (I_q does NOT stay ~0 here: |I_q| reaches ~90 N while Omega is large; the paper's
-    sliding condition needs |Omega| < lambda_min(Ki).)"""
+    sliding condition needs |Omega| < lambda_min(Ki).)
+    """
     off = np.array([0.01, -0.01, 0.01])
     r = simulate(min_jerk(MOVE, offset=off), 3.0)
     np.testing.assert_array_equal(r["iq"][0], np.zeros(3))
@@ -122,7 +123,8 @@ def test_no_chattering(free_run, contact_run):
     """torque_chatter: content above ~50 Hz. Load-bearing joints (2, 3): hf_ratio < 1 %;
     all joints: hf_rms below 0.2 % of the largest joint RMS torque. (The waist carries
     almost no torque in the contact run -- RMS ~4e-4 N m -- so its own ratio is ~1 and
-    meaningless there; measured hf_rms <= 1.1e-3 N m for a 4 N m shoulder.)"""
+    meaningless there; measured hf_rms <= 1.1e-3 N m for a 4 N m shoulder.)
+    """
     for r in (free_run, contact_run[0]):
         c = torque_chatter(r["tau"], DT)
         rms = np.sqrt(np.mean(r["tau"] ** 2, axis=0))

@@ -35,7 +35,10 @@ def test_master_and_slave_on_two_hosts(tmp_path: Path) -> None:
         pytest.skip("ip netns not permitted here")
     proc = subprocess.run(
         ["bash", str(ROOT / "deploy" / "two_hosts.sh"), "3", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=90,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=90,
         env={**os.environ, "PATH": f"{Path(os.sys.executable).parent}:{os.environ['PATH']}"},
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
