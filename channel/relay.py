@@ -1,9 +1,9 @@
 """Real-time channel process: holds every sample for its model delay, then relays it.
 
 Subscribes to each station's outgoing key (``MASTER_STATE``, ``SLAVE_FORCE``); a Zenoh
-callback only stamps the arrival (``perf_counter_ns``) and appends to a deque. The
-channel's own precise loop (:class:`~common.runner.RealtimeRunner`, sub-millisecond
-period) validates each arrival (bad ones are counted, never forwarded), draws its delay
+callback only stamps the arrival (``perf_counter_ns``), appends to a deque and wakes the
+channel's own timer (:class:`RelayLoop`: event-driven, spinning only just before a due
+release). The loop validates each arrival (bad ones are counted, never forwarded), draws its delay
 from the same :class:`~channel.models.DelayModel` as lockstep, keeps it in a heap until
 ``t_in + delay`` (order kept unless the link reorders) and publishes it unchanged to the
 other station's incoming key. Every sample's ``(seq, t_in, t_out)`` is logged.
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import heapq
 import sys
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -74,10 +75,17 @@ class Direction:
         self.counts = {"received": 0, "rejected": 0, "lost": 0, "relayed": 0, "reordered": 0,
                        "log_dropped": 0}  # fmt: skip
         self.pub: Any = None
+        self.wake: threading.Event | None = None
 
     def on_sample(self, sample: Any) -> None:
-        """Zenoh callback: stamp and queue, nothing else (never blocks Zenoh's thread)."""
+        """Zenoh callback: stamp, queue and wake the relay loop; never blocks Zenoh's thread."""
         self.arrivals.append((time.perf_counter_ns(), sample.payload.to_bytes()))
+        if self.wake is not None:
+            self.wake.set()
+
+    def next_release_ns(self) -> int | None:
+        """Release time of the earliest held sample, if any."""
+        return self.heap[0][0] if self.heap else None
 
     def _log(self, seq: int, t_in: int, t_out: int | None, origin: int) -> None:
         n = self.n_log
@@ -149,6 +157,81 @@ class Direction:
         }
 
 
+class RelayLoop:
+    """The channel's own timer: wakes when a sample arrives or when a held one is due.
+
+    No fixed tick: between events it sleeps on an event the Zenoh callbacks set, and the
+    last ``spin_us`` before a due release it spins, so that a sample leaves within a few
+    tens of microseconds of its release time without a 4 kHz polling loop competing with
+    the stations for the CPU. It also wakes at least once a millisecond for
+    ``housekeeping`` (the start announcements) and the stop condition.
+    """
+
+    def __init__(
+        self,
+        directions: tuple[Direction, ...],
+        origin_ns: int,
+        *,
+        spin_us: float = 60.0,
+        housekeeping: Any = None,
+        capacity: int = 4_000_000,
+    ) -> None:
+        self.directions = directions
+        self.origin_ns = origin_ns
+        self.spin_ns = round(spin_us * 1e3)
+        self.housekeeping = housekeeping
+        self.wake = threading.Event()
+        for d in directions:
+            d.wake = self.wake
+        self._step = np.zeros(capacity, dtype=np.int64)
+        self.cycles = 0
+        self.wall_s = 0.0
+
+    def run(self, should_stop: Any) -> int:
+        """Relay until ``should_stop()``; returns the number of service passes."""
+        clock, wake, spin = time.perf_counter_ns, self.wake, self.spin_ns
+        steps, cap, n = self._step, self._step.shape[0], 0
+        t_wall = time.perf_counter()
+        while not should_stop():
+            wake.clear()  # before servicing: an arrival from now on wakes the next wait
+            t0 = clock()
+            if self.housekeeping is not None:
+                self.housekeeping()
+            for d in self.directions:
+                d.service(self.origin_ns)
+            steps[n % cap] = clock() - t0
+            n += 1
+            due = [t for t in (d.next_release_ns() for d in self.directions) if t is not None]
+            now = clock()
+            target = min([now + 1_000_000, *due])
+            if target - now > spin:
+                wake.wait((target - now - spin) * 1e-9)
+            while due and clock() < target and not wake.is_set():
+                pass
+        self.cycles = n
+        self.wall_s = time.perf_counter() - t_wall
+        return n
+
+    def timing_summary(self) -> dict[str, Any]:
+        """Service passes and their duration (us); the channel has no fixed period."""
+        steps = self._step[: min(self.cycles, self._step.shape[0])] * 1e-3
+        p = np.percentile(steps, [50, 99]) if steps.size else [None, None]
+        return {
+            "cycles": self.cycles,
+            "wall_s": self.wall_s,
+            "mode": "event-driven",
+            "step_us": {
+                "p50": _f(p[0]),
+                "p99": _f(p[1]),
+                "max": _f(steps.max()) if steps.size else None,
+            },  # fmt: skip
+        }
+
+
+def _f(x: Any) -> float | None:
+    return None if x is None else float(x)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m channel``: the relay between the two stations (exit 3: peers absent)."""
     import zenoh
@@ -156,7 +239,12 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m channel", description=__doc__)
     add_process_args(parser)
     parser.add_argument("--td", type=float, default=None, help="constant delay, both ways (s)")
-    parser.add_argument("--tick-us", type=float, default=250.0, help="relay loop period (us)")
+    parser.add_argument(
+        "--spin-us",
+        type=float,
+        default=60.0,
+        help="spin this long before a due release instead of sleeping (us)",
+    )
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:
@@ -214,26 +302,24 @@ def main(argv: list[str] | None = None) -> int:
         )
         state = {"next_announce": 0}
 
-        def tick(_t_ns: int) -> None:
+        def announce() -> None:
             now = time.perf_counter_ns()
             if now < announce_until and now >= state["next_announce"]:
                 start_pub.put(encode_start(origin - now, period_ns))
                 state["next_announce"] = now + 5_000_000
-            m2s.service(origin)
-            s2m.service(origin)
 
-        runner = RealtimeRunner(args.tick_us * 1e-6, tick, spin_us=min(50.0, args.tick_us / 4),
-                                fifo_priority=args.fifo, cpu=args.cpu, name="channel")  # fmt: skip
-        got = runner.setup_os()
+        loop = RelayLoop((m2s, s2m), origin, spin_us=args.spin_us, housekeeping=announce)
+        got = RealtimeRunner(config.period_s, lambda _t: None, name="channel",
+                             fifo_priority=args.fifo, cpu=args.cpu).setup_os()  # fmt: skip
         log(args.quiet, "channel", f"stations present; m2s {m2s.model.nominal_delay_s * 1e3:g} ms,"
             f" s2m {s2m.model.nominal_delay_s * 1e3:g} ms, os={got}")  # fmt: skip
-        runner.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
+        loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
         live_summary = live.stop() if live is not None else None
         for s in subs:
             s.undeclare()
     summary = {
         "role": "channel",
-        "timing": runner.timing_summary(),
+        "timing": loop.timing_summary(),
         "link": {"m2s": m2s.summary(0.0), "s2m": s2m.summary(0.0)},
         "live": live_summary,
         "telemetry_dropped": live_summary["dropped_rows"] if live_summary else 0,

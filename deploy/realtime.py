@@ -347,7 +347,8 @@ def main_demo(argv: list[str] | None = None) -> int:
     metrics = json.loads((out / "metrics.json").read_text())
     short = {
         "timing": {r: {"period_ms": t["period_ms"], "over_2ms": t["over_2ms"],
-                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()},
+                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()
+                   if r != "channel"},
         "link": {d: {"configured_delay_ms": b["configured_delay_ms"],
                      "measured_delay_ms": b["measured_delay_ms"], "lost": b["lost"],
                      "rejected": b["rejected"]} for d, b in metrics["link"].items()},
