@@ -27,6 +27,12 @@ def main() -> int:
     parser.add_argument("--td", type=float, default=0.0)
     parser.add_argument("--scenario", default="paper-td0")
     parser.add_argument(
+        "--fifo",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority of the three loops (default: theirs, 50; 0: off)",
+    )
+    parser.add_argument(
         "--no-live",
         action="store_true",
         help="no live telemetry (default: stream to a gRPC server here)",
@@ -43,8 +49,10 @@ def main() -> int:
         rid = new_recording_id()
         server = rr.RecordingStream("teleop", recording_id=rid)
         url = server.serve_grpc(grpc_port=_free_port())
+    fifo = ["--fifo", str(args.fifo)] if args.fifo is not None else []
     procs = launch(args.scenario, work, td_s=args.td, duration_s=args.duration, teleop_id="bench",
-                   rerun_url=url, recording_id=rid if url else None)  # fmt: skip
+                   rerun_url=url, recording_id=rid if url else None,
+                   extra={r: fifo for r in ("master", "slave", "channel")})  # fmt: skip
     try:
         codes = {r: p.wait(args.duration + 30) for r, p in procs.items()}
     finally:

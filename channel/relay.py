@@ -33,11 +33,12 @@ from common.runner import (
     EXIT_PEER_TIMEOUT,
     START_KEY,
     START_LEAD_S,
-    RealtimeRunner,
+    acquire_realtime,
     add_process_args,
     encode_start,
     load_scenario,
     log,
+    release_realtime,
     start_live,
     stop_event_on_signals,
     write_json,
@@ -69,6 +70,7 @@ class Direction:
         self.heap: list[tuple[int, int, int, int, bytes]] = []
         self.log = np.full((capacity, 4), np.nan)
         self.n_log = 0
+        self.n_log_cell: np.ndarray | None = None  # shared copy of n_log (live telemetry)
         self.index = 0
         self.last_release_ns = -(2**63)
         self.max_seq_out = -1
@@ -82,6 +84,13 @@ class Direction:
         self.arrivals.append((time.perf_counter_ns(), sample.payload.to_bytes()))
         if self.wake is not None:
             self.wake.set()
+
+    def share_log(self, log: np.ndarray, n_log_cell: np.ndarray) -> None:
+        """Log into ``log`` (same shape, NaN-filled, e.g. shared) and mirror ``n_log``."""
+        if log.shape != self.log.shape or self.n_log:
+            raise ValueError("share_log: shape mismatch or log already in use")
+        self.log = log
+        self.n_log_cell = n_log_cell
 
     def next_release_ns(self) -> int | None:
         """Release time of the earliest held sample, if any."""
@@ -99,6 +108,8 @@ class Direction:
             row[2] = (t_out - origin) * 1e-9
             row[3] = (t_out - t_in) * 1e-9
         self.n_log = n + 1
+        if self.n_log_cell is not None:
+            self.n_log_cell[0] = n + 1
 
     def service(self, origin: int) -> None:
         """Admit new arrivals into the heap, then release every sample that is due."""
@@ -266,9 +277,12 @@ def main(argv: list[str] | None = None) -> int:
 
     live = None
     if args.rerun_url:
-        from common.live import ChannelFeed
-
-        live = start_live(args, "channel", ChannelFeed([m2s, s2m]))
+        dirs = (m2s, s2m)
+        spec = {"shape": [cap, len(LOG_COLUMNS)], "dtype": "float64", "fill": float("nan")}
+        feed = {"kind": "channel", "directions": [d.name for d in dirs]}
+        live = start_live(args, "channel", feed, {f"log_{d.name}": spec for d in dirs})
+        for i, d in enumerate(dirs):
+            d.share_log(live.array(f"log_{d.name}"), live.block.count_cell(i))
 
     with zenoh.open(zcfg) as session:
         subs = [
@@ -309,11 +323,11 @@ def main(argv: list[str] | None = None) -> int:
                 state["next_announce"] = now + 5_000_000
 
         loop = RelayLoop((m2s, s2m), origin, spin_us=args.spin_us, housekeeping=announce)
-        got = RealtimeRunner(config.period_s, lambda _t: None, name="channel",
-                             fifo_priority=args.fifo, cpu=args.cpu).setup_os()  # fmt: skip
+        got = acquire_realtime(args.fifo or None, args.cpu)
         log(args.quiet, "channel", f"stations present; m2s {m2s.model.nominal_delay_s * 1e3:g} ms,"
             f" s2m {s2m.model.nominal_delay_s * 1e3:g} ms, os={got}")  # fmt: skip
         loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
+        release_realtime(got)
         live_summary = live.stop() if live is not None else None
         for s in subs:
             s.undeclare()

@@ -1,34 +1,52 @@
-"""Live telemetry: a background thread per process that streams new rows to rerun.
+"""Live telemetry: a low-priority child process per process that streams new rows to rerun.
 
-Every ``interval_s`` (100 ms) the thread takes the rows appended since its last pass
-(rows below a log's ``size`` / ``n_log`` are complete: the loop writes a row before it
-bumps the count) and sends them with ``send_columns`` -- one call per entity per batch,
-never ``rr.log`` per cycle, never anything on the loop's thread. All three processes
-open a stream with application id ``teleop`` and the same ``recording_id`` (given by
-the demo), so the viewer sees one recording with ``/master``, ``/slave``, ``/channel``
-and ``/world`` entities.
+The loop's logs live in one shared-memory block per process (:class:`SharedBlock`): an
+int64 header (``done`` flag, then each log's row count, one aligned store by the loop
+after each append) and the arrays themselves (a station's :class:`~common.telemetry.CycleLog`
+rows and the runner's loop periods; the channel's two delay logs). A child
+(``python -m common.live_sender``, ``nice`` 10, its own interpreter and GIL) attaches by
+name, and every ``interval_s`` (100 ms) sends the rows appended since its last pass (rows
+below a count are complete: the loop writes a row before it bumps the count) with
+``send_columns`` -- one call per entity per batch, never ``rr.log`` per cycle, nothing on
+the loop's interpreter. All three processes open a stream with application id ``teleop``
+and the same ``recording_id`` (given by the demo), so the viewer sees one recording with
+``/master``, ``/slave``, ``/channel`` and ``/world`` entities.
 
 The sink is a rerun gRPC URL (``rerun+http://host:port/proxy``, a viewer or a server)
 or, for tests and offline use, a file (``file:///path.rrd`` or a path ending ``.rrd``;
 ``{role}`` in it is replaced by the process's role, one file each).
 A batch that fails to send is counted in :attr:`LiveTelemetry.dropped` (rows) and
-skipped; the loop is never told and never waits.
+skipped; the loop is never told and never waits. At exit the parent sets ``done``; the
+child sends the rest, flushes, prints its summary and exits (:meth:`LiveProcess.stop`).
 """
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
 import sys
-import threading
 import time
+from dataclasses import dataclass
+from multiprocessing import resource_tracker
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-ENV_SWITCH_INTERVAL_S = 0.0002
-"""GIL switch interval while streaming: bounds how long the sender can hold up the loop."""
-
 PATH_EVERY_S = 1.0
 """How often the growing tool paths are re-sent (as one strip each)."""
+
+HEADER_SLOTS = 8
+"""int64 slots at the start of a shared block: ``DONE`` then one row count per log."""
+DONE = 0
+SUMMARY_PREFIX = "LIVE_SUMMARY "
+STOP_TIMEOUT_S = 5.0
+_ALIGN = 64
+
+ArraySpec = dict[str, Any]
+"""``{"shape": [...], "dtype": "float64", "order": "F"|"C", "fill": float|None}``."""
 
 
 def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> Any:
@@ -50,12 +68,13 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
 class StationFeed:
     """New rows of a station's :class:`~common.telemetry.CycleLog` (+ loop periods)."""
 
-    def __init__(self, role: str, cycle_log: Any, config: Any, runner: Any = None) -> None:
+    def __init__(self, role: str, cycle_log: Any, kp: float, plane_z_m: float,
+                 periods_ns: np.ndarray | None = None) -> None:  # fmt: skip
         self.role = role
         self.log = cycle_log
-        self.runner = runner  # set before the loop starts; periods are streamed when set
-        self.kp = float(config.slave.position_scale)
-        self.plane_z_m = float(config.environment.plane_z_m)
+        self.periods_ns = periods_ns  # the runner's ring of loop periods; streamed when set
+        self.kp = float(kp)
+        self.plane_z_m = float(plane_z_m)
         self.cursor = 0
         self.period_cursor = 1  # cycle 0 has no period (placeholder)
         self.path: list[np.ndarray] = []
@@ -108,18 +127,26 @@ class StationFeed:
     def _send_periods(self, rec: Any, n: int) -> None:
         # The period of cycle j is stored after tick j returns, so only cycles < n - 1 are
         # certain to be written when the log holds n rows.
-        runner = self.runner
+        buf = self.periods_ns
         b = n - 1
         a = self.period_cursor
-        if runner is None or b <= a:
+        if buf is None or b <= a:
             return
         from common import recording as R
 
-        buf = runner._period
         idx = np.arange(a, b) % buf.shape[0]
         t = self.log.column("t", a, b)
         R.send_scalar(rec, f"/{self.role}/period_ms", t, buf[idx] * 1e-6)
         self.period_cursor = b
+
+
+@dataclass
+class DirectionLog:
+    """What :class:`ChannelFeed` reads of a channel direction: name, log rows, row count."""
+
+    name: str
+    log: np.ndarray
+    n_log: int = 0
 
 
 class ChannelFeed:
@@ -162,10 +189,9 @@ class ChannelFeed:
 
 
 class LiveTelemetry:
-    """Background sender: polls ``feed`` every ``interval_s`` until :meth:`stop`.
+    """The sender (run in the child): :meth:`once` sends what ``feed`` has new.
 
-    Never blocks the caller: :meth:`start` and :meth:`stop` only touch the thread, and
-    ``stop`` joins with a timeout. ``sent`` and ``dropped`` count rows.
+    ``sent`` and ``dropped`` count rows; a failed batch is skipped and counted.
     """
 
     def __init__(self, role: str, url: str, recording_id: str, feed: Any,
@@ -182,21 +208,18 @@ class LiveTelemetry:
         self.busy_s = 0.0
         self.errors: list[str] = []
         self.rec: Any = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"live-{role}", daemon=True)
 
-    def start(self) -> LiveTelemetry:
-        """Open the stream (before the loop starts) and start the thread."""
+    def open(self) -> LiveTelemetry:
+        """Open the stream; without a sink, run on and count every row as dropped."""
         try:
             self.rec = open_stream(self.url.replace("{role}", self.role), self.recording_id)
-        except Exception as exc:  # no sink: run without live telemetry, count drops
+        except Exception as exc:
             self.errors.append(f"open: {exc!r}"[:200])
             self.rec = None
-        sys.setswitchinterval(ENV_SWITCH_INTERVAL_S)
-        self._thread.start()
         return self
 
-    def _once(self) -> None:
+    def once(self) -> None:
+        """Send the feed's new rows (or skip them as dropped)."""
         if self.rec is None:
             self.dropped += self.feed.skip()
             return
@@ -210,15 +233,9 @@ class LiveTelemetry:
                 self.errors.append(repr(exc)[:200])
             self.dropped += self.feed.skip()
 
-    def _run(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            self._once()
-
-    def stop(self) -> dict[str, Any]:
-        """Stop the thread, send what is left, flush; returns the counters."""
-        self._stop.set()
-        self._thread.join(timeout=5.0)
-        self._once()
+    def finish(self) -> dict[str, Any]:
+        """Send what is left, flush, disconnect; returns the counters."""
+        self.once()
         if self.rec is not None:
             try:
                 self.rec.flush(timeout_sec=self.flush_timeout_s)
@@ -238,3 +255,136 @@ class LiveTelemetry:
             "busy_s": self.busy_s,
             "errors": self.errors,
         }
+
+
+class _Shm(SharedMemory):
+    """SharedMemory that is never unmapped by hand (it lives until process exit).
+
+    numpy views of it do not pin the map (numpy keeps no buffer export), so closing it
+    under them would crash; the name goes at :meth:`SharedBlock.release`.
+    """
+
+    def __del__(self) -> None:
+        pass
+
+
+class SharedBlock:
+    """One shared-memory block: an int64 header, then named arrays laid out from ``spec``.
+
+    ``name=None`` creates it (zeroed, then ``fill`` applied); a name attaches to an existing
+    block without registering it with the resource tracker (the creator unlinks it).
+    """
+
+    def __init__(self, spec: dict[str, ArraySpec], name: str | None = None) -> None:
+        self.spec = spec
+        layout: list[tuple[str, int]] = []
+        off_bytes = HEADER_SLOTS * 8
+        for key, a in spec.items():
+            off_bytes = -(-off_bytes // _ALIGN) * _ALIGN
+            layout.append((key, off_bytes))
+            off_bytes += int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize
+        size_bytes = max(off_bytes, 1)
+        if name is None:
+            self.shm = _Shm(create=True, size=size_bytes)
+        else:
+            self.shm = _Shm(name=name)
+            try:  # Python < 3.13 registers attachments too; only the creator owns it.
+                resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
+            except Exception:
+                pass
+        buf = self.shm.buf
+        self.header = np.ndarray((HEADER_SLOTS,), dtype=np.int64, buffer=buf, offset=0)
+        self.arrays: dict[str, np.ndarray] = {}
+        for key, off in layout:
+            a = spec[key]
+            arr = np.ndarray(tuple(a["shape"]), dtype=a["dtype"], buffer=buf, offset=off,
+                             order=a.get("order", "C"))  # fmt: skip
+            if name is None and a.get("fill") is not None:
+                arr[...] = a["fill"]
+            self.arrays[key] = arr
+
+    @property
+    def name(self) -> str:
+        """The block's system name (what a child attaches to)."""
+        return self.shm.name
+
+    def count_cell(self, i: int) -> np.ndarray:
+        """A one-slot view of header slot ``1 + i``: the row count of log ``i``."""
+        return self.header[1 + i : 2 + i]
+
+    def release(self) -> None:
+        """Unlink the name (creator, after the child is gone); the mapping stays valid."""
+        try:
+            self.shm.unlink()
+        except FileNotFoundError:
+            pass
+
+
+class LiveProcess:
+    """Parent side: owns the shared block and the sender child; never blocks the loop.
+
+    ``feed`` describes the child's feed (``{"kind": "station", "columns": [...], "kp": ..,
+    "plane_z_m": ..}`` or ``{"kind": "channel", "directions": ["m2s", "s2m"]}``); ``arrays``
+    the shared arrays (station: ``rows``, ``period_ns``; channel: ``log_<direction>``).
+    """
+
+    def __init__(self, role: str, url: str, recording_id: str, feed: dict[str, Any],
+                 arrays: dict[str, ArraySpec], interval_s: float = 0.1) -> None:  # fmt: skip
+        self.role = role
+        self.url = url
+        self.recording_id = recording_id
+        self.interval_s = interval_s
+        self.block = SharedBlock(arrays)
+        self.cfg = {"role": role, "url": url, "recording_id": recording_id,
+                    "interval_s": interval_s, "shm": self.block.name, "arrays": arrays,
+                    "feed": feed}  # fmt: skip
+        self.proc: subprocess.Popen[str] | None = None
+        self.result: dict[str, Any] | None = None
+
+    def array(self, key: str) -> np.ndarray:
+        """A shared array (the loop writes into it)."""
+        return self.block.arrays[key]
+
+    def start(self) -> LiveProcess:
+        """Start the child (it opens the stream while the loop gets ready)."""
+        root = str(Path(__file__).resolve().parents[1])
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "common.live_sender", json.dumps(self.cfg)],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=root,
+        )  # fmt: skip
+        return self
+
+    def stop(self) -> dict[str, Any]:
+        """Tell the child to finish, wait (5 s, then kill), unlink; returns its summary."""
+        if self.result is not None:
+            return self.result
+        self.block.header[DONE] = 1
+        errors: list[str] = []
+        out = ""
+        if self.proc is not None:
+            try:
+                out, _ = self.proc.communicate(timeout=STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                out, _ = self.proc.communicate()
+                errors.append(f"sender killed after {STOP_TIMEOUT_S:g} s")
+        got: dict[str, Any] | None = None
+        for line in reversed((out or "").splitlines()):
+            if line.startswith(SUMMARY_PREFIX):
+                got = json.loads(line[len(SUMMARY_PREFIX) :])
+                break
+        if got is None:
+            rc = None if self.proc is None else self.proc.returncode
+            errors.append(f"no summary from the sender (exit {rc})")
+            got = {"url": self.url, "recording_id": self.recording_id, "sent_rows": 0,
+                   "dropped_rows": self._unsent(), "batches": 0, "busy_s": 0.0,
+                   "errors": []}  # fmt: skip
+        got["errors"] = list(got.get("errors", [])) + errors
+        self.block.release()
+        self.result = got
+        return got
+
+    def _unsent(self) -> int:
+        return int(self.block.header[1:].sum())

@@ -51,6 +51,51 @@ def _percentiles(values: np.ndarray, scale: float) -> dict[str, float | None]:
     }
 
 
+def acquire_realtime(fifo_priority: int | None, cpu: int | None) -> dict[str, Any]:
+    """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity for the calling thread.
+
+    Each is skipped quietly where the OS refuses; the returned dict says what was granted
+    (an int) or refused (a string), for the start-up report.
+    """
+    got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None}
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0:
+            got["timerslack_ns"] = 1
+    except (OSError, AttributeError):
+        pass
+    if fifo_priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            got["sched_fifo"] = fifo_priority
+        except (OSError, AttributeError) as exc:
+            got["sched_fifo"] = f"refused: {exc.__class__.__name__}"
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            got["cpu"] = cpu
+        except (OSError, AttributeError, ValueError) as exc:
+            got["cpu"] = f"refused: {exc.__class__.__name__}"
+    return got
+
+
+def release_realtime(obtained: dict[str, Any]) -> None:
+    """Undo SCHED_FIFO (if granted) and lower the priority, for the work after a loop.
+
+    A process that keeps SCHED_FIFO while it writes its output would starve the other
+    processes' threads on a small machine (the channel relaying its last samples).
+    """
+    if isinstance(obtained.get("sched_fifo"), int):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    try:
+        os.nice(10)
+    except OSError:
+        pass
+
+
 class RealtimeRunner:
     """Calls ``tick(t_ns)`` on an absolute grid of ``period_s`` deadlines.
 
@@ -69,6 +114,7 @@ class RealtimeRunner:
         cpu: int | None = None,
         capacity: int = _DEFAULT_CAPACITY,
         name: str = "loop",
+        period_ns_buffer: np.ndarray | None = None,
     ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
@@ -78,7 +124,12 @@ class RealtimeRunner:
         self.fifo_priority = fifo_priority
         self.cpu = cpu
         self.name = name
-        self._period = np.zeros(max(1, capacity), dtype=np.int64)
+        # ``period_ns_buffer``: optional int64 ring to record periods into (e.g. shared).
+        self._period = (
+            np.zeros(max(1, capacity), dtype=np.int64)
+            if period_ns_buffer is None
+            else period_ns_buffer
+        )
         self._step = np.zeros(max(1, capacity), dtype=np.int64)
         self.cycles = 0
         self.overruns = 0
@@ -90,27 +141,12 @@ class RealtimeRunner:
 
     def setup_os(self) -> dict[str, Any]:
         """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity; return what was granted."""
-        got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None}
-        try:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0:
-                got["timerslack_ns"] = 1
-        except (OSError, AttributeError):
-            pass
-        if self.fifo_priority is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.fifo_priority))
-                got["sched_fifo"] = self.fifo_priority
-            except (OSError, AttributeError) as exc:
-                got["sched_fifo"] = f"refused: {exc.__class__.__name__}"
-        if self.cpu is not None:
-            try:
-                os.sched_setaffinity(0, {self.cpu})
-                got["cpu"] = self.cpu
-            except (OSError, AttributeError, ValueError) as exc:
-                got["cpu"] = f"refused: {exc.__class__.__name__}"
-        self.obtained = got
-        return got
+        self.obtained = acquire_realtime(self.fifo_priority, self.cpu)
+        return self.obtained
+
+    def release_os(self) -> None:
+        """Leave SCHED_FIFO and lower the priority: for the work after the loop."""
+        release_realtime(self.obtained)
 
     def run(
         self,
@@ -201,6 +237,10 @@ class RealtimeRunner:
 
 # ----------------------------------------------------------------- process scaffolding
 
+DEFAULT_FIFO_PRIORITY = 50
+"""Asked for by every real-time process; without root or CAP_SYS_NICE it is refused and
+the loop runs under the normal scheduler (reported at start-up either way)."""
+
 START_KEY = "control/start"
 """Channel -> stations: ``[1, 99, remaining_ns, period_ns]`` = start the grid in remaining_ns."""
 _START_KIND = 99
@@ -217,7 +257,12 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=None, help="run length (s)")
     parser.add_argument("--out", default=None, help="write this process's output here")
     parser.add_argument("--peer-timeout", type=float, default=10.0, help="seconds")
-    parser.add_argument("--fifo", type=int, default=None, help="SCHED_FIFO priority")
+    parser.add_argument(
+        "--fifo",
+        type=int,
+        default=DEFAULT_FIFO_PRIORITY,
+        help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off)",
+    )
     parser.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     parser.add_argument("--quiet", action="store_true")
     parser.add_argument(
@@ -233,14 +278,16 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def start_live(args: argparse.Namespace, role: str, feed: Any) -> Any:
-    """The live telemetry thread of one process, or None without ``--rerun-url``."""
+def start_live(
+    args: argparse.Namespace, role: str, feed: dict[str, Any], arrays: dict[str, Any]
+) -> Any:
+    """The live telemetry sender child of one process, or None without ``--rerun-url``."""
     if not args.rerun_url:
         return None
-    from common.live import LiveTelemetry
+    from common.live import LiveProcess
 
     rid = args.recording_id or f"teleop-{args.id}"
-    return LiveTelemetry(role, args.rerun_url, rid, feed, interval_s=args.live_interval).start()
+    return LiveProcess(role, args.rerun_url, rid, feed, arrays, args.live_interval).start()
 
 
 def period_column(runner: RealtimeRunner, n_rows: int) -> np.ndarray:
@@ -406,17 +453,21 @@ def run_station_process(
     duration_s = args.duration if args.duration is not None else config.duration_s
     n_cycles = max(1, round(duration_s / config.period_s))
     node = make_node(config)
-    cycle_log = CycleLog(columns, n_cycles)
     counters = {"received": 0, "accepted": 0, "rejected": 0, "stale": 0, "published": 0}
     reasons: dict[str, int] = {}
 
-    # Live telemetry opens its stream now, not inside the short start lead.
-    feed = live = None
-    if args.rerun_url:
-        from common.live import StationFeed
-
-        feed = StationFeed(role, cycle_log, config)
-        live = start_live(args, role, feed)
+    # Live telemetry: the log and loop periods live in shared memory, read by a sender
+    # child that opens its stream now, not inside the short start lead.
+    live = start_live(
+        args,
+        role,
+        {"kind": "station", "columns": list(columns), "kp": float(config.slave.position_scale),
+         "plane_z_m": float(config.environment.plane_z_m)},
+        {"rows": {"shape": [n_cycles, len(columns)], "dtype": "float64", "order": "F"},
+         "period_ns": {"shape": [_DEFAULT_CAPACITY], "dtype": "int64"}},
+    )  # fmt: skip
+    cycle_log = CycleLog(columns, n_cycles, buffer=live.array("rows") if live else None)
+    size_cell = live.block.count_cell(0) if live is not None else None
 
     with zenoh.open(zcfg) as session:
         start_sub = LatestSubscriber(session, start_key)
@@ -475,12 +526,13 @@ def run_station_process(
             pub.put(encode(out))
             counters["published"] += 1
             cycle_log.append(node.record)
+            if size_cell is not None:
+                size_cell[0] = cycle_log.size
 
         runner = RealtimeRunner(
-            config.period_s, tick, fifo_priority=args.fifo, cpu=args.cpu, name=role
-        )
-        if feed is not None:
-            feed.runner = runner
+            config.period_s, tick, fifo_priority=args.fifo or None, cpu=args.cpu, name=role,
+            period_ns_buffer=live.array("period_ns") if live is not None else None,
+        )  # fmt: skip
         got = runner.setup_os()
         wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
         log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
@@ -488,10 +540,7 @@ def run_station_process(
         live_summary = live.stop() if live is not None else None
         # The channel may still be relaying in real time: write the output at a lower
         # priority so that this burst of work does not delay its releases.
-        try:
-            os.nice(10)
-        except OSError:
-            pass
+        runner.release_os()
         sub.close()
         pub.undeclare()
     summary = runner.timing_summary()

@@ -28,14 +28,25 @@ def joint_columns(name: str, n: int = 3) -> list[str]:
 class CycleLog:
     """Rows of float64 telemetry with fixed columns; append is one row copy."""
 
-    def __init__(self, columns: Sequence[str], capacity: int) -> None:
+    def __init__(
+        self, columns: Sequence[str], capacity: int, buffer: np.ndarray | None = None
+    ) -> None:
+        """``buffer``: optional float64 (capacity, ncols) array to log into (e.g. shared)."""
         if len(set(columns)) != len(columns):
             raise ValueError("duplicate telemetry column names")
         self.columns = tuple(columns)
         self.index = {name: i for i, name in enumerate(self.columns)}
         # Column-major, so that each column of the table is one contiguous array that
         # Parquet and rerun take without a copy; appending a row stays one assignment.
-        self._rows = np.zeros((capacity, len(self.columns)), order="F")
+        shape = (capacity, len(self.columns))
+        if buffer is None:
+            self._rows = np.zeros(shape, order="F")
+        else:
+            if buffer.shape != shape or buffer.dtype != np.float64:
+                raise ValueError(
+                    f"buffer must be float64 {shape}, got {buffer.dtype} {buffer.shape}"
+                )
+            self._rows = buffer
         self.size = 0
         self.dropped = 0
 
