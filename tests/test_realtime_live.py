@@ -220,7 +220,10 @@ range_s = [0.05, 0.15]
 
 # The differentiator of the retuned scenarios: with the paper's gains the slave sits in a
 # 500 Hz limit cycle whose centimetre-level tracking error depends on sub-millisecond
-# delivery jitter, so two runs of *any* kind differ by ~20% (README, numerics).
+# delivery jitter, so two runs of *any* kind differ by ~20% (README, numerics). The slave
+# starts on k_p x_m(0) (q0 = IK of it): with a 1.7 cm initial offset the free-motion
+# error is mostly the decay of that offset's slow x mode (Bs/Ks = 1.7 s), which one tick
+# more or less of start-up delay shifts by tens of percent.
 RT_VS_LS = """duration_s = 8.0
 [channel.m2s]
 model = "constant"
@@ -231,6 +234,8 @@ delay_s = 0.02
 [master.differentiator]
 lambda0 = [25.0, 25.0, 25.0]
 method = "taylor"
+[slave]
+q0_rad = [0.233743, -0.777167, 1.880151]
 [slave.differentiator]
 lambda0 = [25.0, 25.0, 25.0]
 method = "taylor"
