@@ -306,11 +306,12 @@ def test_realtime_force_metrics_within_10_percent_of_lockstep(rt_and_ls: dict) -
 @pytest.mark.xfail(
     strict=False,
     reason=(
-        "measured: free-motion tracking RMS about 2.1 mm in real time against 2.64 mm in "
-        "lockstep (20%), while the reference paths agree to < 2 mm and the force metrics to "
-        "1-4%. Lockstep gives 2.644 mm for any constant Td but 2.33 mm with 2 ms of jitter: "
-        "this millimetre-level, noise-driven error moves with delivery jitter; the gap was "
-        "45% before the stations integrated skipped periods (common/interval.py)"
+        "measured: free-motion tracking RMS 0.7-2.3 mm in real time over runs against "
+        "2.63 mm in lockstep. The master's path is identical in both until contact (same "
+        "plant, same operator) and the force metrics agree to 1-4%; what differs is "
+        "delivery: in real time some slave ticks get no new master sample and some two "
+        "(newest-only), which moves this millimetre-level, estimate-noise-driven error; "
+        "lockstep with 2 ms of jitter gives 2.33 mm. Not explained in full"
     ),
 )
 def test_realtime_tracking_within_10_percent_of_lockstep(rt_and_ls: dict) -> None:
