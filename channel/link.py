@@ -42,9 +42,10 @@ class Link(Generic[T]):
         self._heap: list[tuple[int, int, int, Any]] = []
         self._last_release_ns = -(2**63)
         self._max_seq_arrived = -1
-        self._log_seq = np.empty(log_capacity, dtype=np.int64)
-        self._log_t_send_ns = np.empty(log_capacity, dtype=np.int64)
-        self._log_delay_ns = np.empty(log_capacity, dtype=np.int64)
+        # Filled now so that every page is faulted in at start-up, not in the loop.
+        self._log_seq = np.full(log_capacity, -1, dtype=np.int64)
+        self._log_t_send_ns = np.full(log_capacity, -1, dtype=np.int64)
+        self._log_delay_ns = np.full(log_capacity, -1, dtype=np.int64)
         self._log_n = 0
 
     @property

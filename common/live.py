@@ -299,8 +299,8 @@ class SharedBlock:
             a = spec[key]
             arr = np.ndarray(tuple(a["shape"]), dtype=a["dtype"], buffer=buf, offset=off,
                              order=a.get("order", "C"))  # fmt: skip
-            if name is None and a.get("fill") is not None:
-                arr[...] = a["fill"]
+            if name is None:  # the creator faults every page in now, not in the loop
+                arr[...] = a["fill"] if a.get("fill") is not None else 0
             self.arrays[key] = arr
 
     @property

@@ -125,12 +125,13 @@ class RealtimeRunner:
         self.cpu = cpu
         self.name = name
         # ``period_ns_buffer``: optional int64 ring to record periods into (e.g. shared).
+        # Filled now: every page is faulted in before the loop, not during it.
         self._period = (
-            np.zeros(max(1, capacity), dtype=np.int64)
+            np.full(max(1, capacity), 0, dtype=np.int64)
             if period_ns_buffer is None
             else period_ns_buffer
         )
-        self._step = np.zeros(max(1, capacity), dtype=np.int64)
+        self._step = np.full(max(1, capacity), 0, dtype=np.int64)
         self.cycles = 0
         self.overruns = 0
         self.skipped = 0
@@ -527,7 +528,7 @@ def run_station_process(
             counters["published"] += 1
             cycle_log.append(node.record)
             if size_cell is not None:
-                size_cell[0] = cycle_log.size
+                size_cell[0] = cycle_log.committed
 
         runner = RealtimeRunner(
             config.period_s, tick, fifo_priority=args.fifo or None, cpu=args.cpu, name=role,

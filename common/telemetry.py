@@ -25,8 +25,19 @@ def joint_columns(name: str, n: int = 3) -> list[str]:
     return [f"{name}_{i}" for i in range(1, n + 1)]
 
 
+STAGE_ROWS = 64
+"""Rows collected row-major before they are moved into the column-major log in one copy."""
+
+
 class CycleLog:
-    """Rows of float64 telemetry with fixed columns; append is one row copy."""
+    """Rows of float64 telemetry with fixed columns; append is one row copy.
+
+    The log is column-major, so that each column of :meth:`table` is one contiguous array
+    that Parquet and rerun take without a copy. Writing a row straight into it would
+    touch one cache line per column; rows are therefore staged in a small row-major
+    buffer and moved in blocks of :data:`STAGE_ROWS`. ``committed`` rows are in the log
+    proper (what a reader sharing the buffer may read); ``size`` counts every row.
+    """
 
     def __init__(
         self, columns: Sequence[str], capacity: int, buffer: np.ndarray | None = None
@@ -36,17 +47,20 @@ class CycleLog:
             raise ValueError("duplicate telemetry column names")
         self.columns = tuple(columns)
         self.index = {name: i for i, name in enumerate(self.columns)}
-        # Column-major, so that each column of the table is one contiguous array that
-        # Parquet and rerun take without a copy; appending a row stays one assignment.
         shape = (capacity, len(self.columns))
         if buffer is None:
-            self._rows = np.zeros(shape, order="F")
+            # Touch every page now (start-up), not one page fault at a time in the loop.
+            self._rows = np.empty(shape, order="F")
+            self._rows.fill(0.0)
         else:
             if buffer.shape != shape or buffer.dtype != np.float64:
                 raise ValueError(
                     f"buffer must be float64 {shape}, got {buffer.dtype} {buffer.shape}"
                 )
             self._rows = buffer
+        self._stage = np.zeros((STAGE_ROWS, len(self.columns)))
+        self._staged = 0
+        self.committed = 0
         self.size = 0
         self.dropped = 0
 
@@ -60,23 +74,35 @@ class CycleLog:
         if self.size >= self._rows.shape[0]:
             self.dropped += 1
             return False
-        self._rows[self.size] = row
+        self._stage[self._staged] = row
+        self._staged += 1
         self.size += 1
+        if self._staged == STAGE_ROWS:
+            self.flush()
         return True
 
+    def flush(self) -> None:
+        """Move the staged rows into the log (``committed`` becomes ``size``)."""
+        n = self._staged
+        if n:
+            self._rows[self.committed : self.committed + n] = self._stage[:n]
+            self.committed += n
+            self._staged = 0
+
     def rows(self, start: int, stop: int) -> np.ndarray:
-        """A copy of rows ``start:stop`` (rows below ``size`` are complete)."""
+        """A copy of rows ``start:stop``, below ``committed``."""
         return self._rows[start:stop].copy()
 
     def column(self, name: str, start: int, stop: int) -> np.ndarray:
-        """A copy of one column over rows ``start:stop``."""
+        """A copy of one column over rows ``start:stop``, below ``committed``."""
         return self._rows[start:stop, self.index[name]].copy()
 
     def table(self) -> dict[str, np.ndarray]:
         """Column name -> array of the rows logged so far (views, no copy)."""
+        self.flush()
         rows = self._rows[: self.size]
         return {name: rows[:, i] for i, name in enumerate(self.columns)}
 
     def clear(self) -> None:
         """Forget the rows (keeps the buffer)."""
-        self.size = 0
+        self.size = self.committed = self._staged = 0
