@@ -41,6 +41,7 @@ from common.runner import (
     release_realtime,
     start_live,
     stop_event_on_signals,
+    wait_until,
     write_json,
     write_parquet,
 )
@@ -293,21 +294,20 @@ def main(argv: list[str] | None = None) -> int:
         s2m.pub = control_publisher(session, k[MASTER_SLAVE_FORCE])
         start_pub = session.declare_publisher(k[START_KEY])
         log(args.quiet, "channel", f"waiting for both stations (id {args.id!r})")
-        deadline = time.monotonic() + args.peer_timeout
-        while not (m2s.pub.matching_status.matching and s2m.pub.matching_status.matching):
-            if stop.is_set():
-                if live is not None:
-                    live.stop()
+        outcome = wait_until(
+            lambda: m2s.pub.matching_status.matching and s2m.pub.matching_status.matching,
+            args.peer_timeout, stop, poll_s=0.005,
+        )  # fmt: skip
+        if outcome != "ready":
+            if live is not None:
+                live.stop()
+            if outcome == "stopped":
                 return 0
-            if time.monotonic() > deadline:
-                if live is not None:
-                    live.stop()
-                missing = [n for n, d in (("slave", m2s), ("master", s2m))
-                           if not d.pub.matching_status.matching]  # fmt: skip
-                print(f"[channel] error: no {' and no '.join(missing)} station within "
-                      f"{args.peer_timeout:g} s", file=sys.stderr)  # fmt: skip
-                return EXIT_PEER_TIMEOUT
-            time.sleep(0.005)
+            missing = [n for n, d in (("slave", m2s), ("master", s2m))
+                       if not d.pub.matching_status.matching]  # fmt: skip
+            print(f"[channel] error: no {' and no '.join(missing)} station within "
+                  f"{args.peer_timeout:g} s", file=sys.stderr)  # fmt: skip
+            return EXIT_PEER_TIMEOUT
         origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
         period_ns = round(config.period_s * 1e9)
         announce_until = origin + 1_000_000_000

@@ -327,6 +327,23 @@ def load_scenario(name_or_path: str) -> ScenarioConfig:
     raise ConfigError(name_or_path, "<scenario>", "no such scenario name or file")
 
 
+def wait_until(
+    ready: Callable[[], bool], timeout_s: float, stop: threading.Event, poll_s: float
+) -> str:
+    """Poll ``ready`` until it holds: ``"ready"``, ``"stopped"`` or ``"timeout"``.
+
+    Start-up only: it sleeps ``poll_s`` between polls.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not ready():
+        if stop.is_set():
+            return "stopped"
+        if time.monotonic() > deadline:
+            return "timeout"
+        time.sleep(poll_s)
+    return "ready"
+
+
 def stop_event_on_signals() -> threading.Event:
     """An event set by SIGINT or SIGTERM (the loop polls it every cycle)."""
     stop = threading.Event()
@@ -475,29 +492,29 @@ def run_station_process(
         sub = LatestSubscriber(session, in_key)
         pub = control_publisher(session, out_key)
         log(args.quiet, role, f"waiting for the channel on {out_key} / {in_key}")
-        deadline = time.monotonic() + args.peer_timeout
-        origin_ns = None
-        while origin_ns is None:
-            if stop.is_set():
-                if live is not None:
-                    live.stop()
-                return 0
-            if time.monotonic() > deadline:
-                if live is not None:
-                    live.stop()
-                print(
-                    f"[{role}] error: no channel within {args.peer_timeout:g} s "
-                    f"(publisher {out_key} unmatched={not pub.matching_status.matching}); "
-                    "is `python -m channel` running with matching --id and endpoints?",
-                    file=sys.stderr,
-                )
-                return EXIT_PEER_TIMEOUT
+        origin: list[int] = []
+
+        def started() -> bool:
             buf = start_sub.try_take()
-            if buf is not None and pub.matching_status.matching:
-                got = decode_start(buf)
-                if got is not None:
-                    origin_ns = time.perf_counter_ns() + got[0]
-            time.sleep(0.001)
+            got = decode_start(buf) if buf is not None else None
+            if got is not None and pub.matching_status.matching:
+                origin.append(time.perf_counter_ns() + got[0])
+            return bool(origin)
+
+        outcome = wait_until(started, args.peer_timeout, stop, poll_s=0.001)
+        if outcome != "ready":
+            if live is not None:
+                live.stop()
+            if outcome == "stopped":
+                return 0
+            print(
+                f"[{role}] error: no channel within {args.peer_timeout:g} s "
+                f"(publisher {out_key} unmatched={not pub.matching_status.matching}); "
+                "is `python -m channel` running with matching --id and endpoints?",
+                file=sys.stderr,
+            )
+            return EXIT_PEER_TIMEOUT
+        origin_ns = origin[0]
         start_sub.close()
 
         last_seq = -1

@@ -32,7 +32,7 @@ class MasterNode:
         self.record = np.zeros(len(COLUMNS))
         self._n = len(station.COLUMNS)
         self._interval = SampleInterval(config.period_s)
-        self._held: tuple | None = None  # (torque, hand force, Jacobian) since the last tick
+        self._held: tuple | None = None  # (torque, hand force) since the last tick
 
     def tick(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
         """One period: move device and operator to ``t_ns``, then hand force and cycle.
@@ -41,14 +41,14 @@ class MasterNode:
         """
         dt = self._interval(t_ns)
         if self._held is not None:
-            tau, f_h, jac = self._held
-            self.device.plant.step(tau, f_h, jac, dt)
+            tau, f_h = self._held
+            self.device.actuate(tau, f_h, dt)
             self.operator.step(f_h, dt)
-        x_true, xd_true, jac = self.device.plant.tool_state()
+        x_true, xd_true = self.device.true_tool()
         xd_true = xd_true.tolist()
         f_h = self.operator.hand_force(x_true.tolist(), xd_true)
         tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
-        self._held = (tau, f_h, jac)
+        self._held = (tau, f_h)
 
         r, n = self.record, self._n
         r[:n] = self.station.record

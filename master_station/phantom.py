@@ -37,20 +37,25 @@ PHANTOM_PREMIUM_1_0 = ArmParameters(
 class SimulatedPhantom:
     """The device behind the master station's hardware interface.
 
-    ``sense`` returns what the real device's encoders and its tool force sensor (a NANO17
-    in the paper) would report; ``actuate`` applies the joint torques for one period,
-    with the operator's hand force acting on the tool. A real driver replaces this class
-    with the same two methods.
+    ``sense`` returns what the real device's encoders report; ``actuate`` applies the
+    joint torques for one period, with the operator's hand force acting on the tool. A
+    real driver replaces this class with the same two methods. ``true_tool`` is the
+    simulation's ground truth, for the simulated hand and for telemetry only.
     """
 
     def __init__(self, q0: np.ndarray) -> None:
         self.plant = ArmSimulator(PHANTOM_PREMIUM_1_0, q0)
+        self._x, self._xd, self._jac = self.plant.tool_state()
 
     def sense(self) -> np.ndarray:
         """Joint angles (rad)."""
         return self.plant.q.copy()
 
+    def true_tool(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground-truth tool position (m) and velocity (m/s)."""
+        return self._x, self._xd
+
     def actuate(self, tau: np.ndarray, f_hand: np.ndarray, dt: float) -> None:
         """Hold ``tau`` (N m) for ``dt`` with the hand pushing on the tool with ``f_hand`` (N)."""
-        _, _, jac = self.plant.tool_state()
-        self.plant.step(tau, f_hand, jac, dt)
+        self.plant.step(tau, f_hand, self._jac, dt)
+        self._x, self._xd, self._jac = self.plant.tool_state()

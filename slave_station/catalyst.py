@@ -41,11 +41,11 @@ class SimulatedCatalyst:
     def __init__(self, q0: np.ndarray, plane: VirtualPlane) -> None:
         self.plant = ArmSimulator(CATALYST_5, q0)
         self.plane = plane
-        self._x, self._xd, self._jac = self.plant.tool_state()
+        self._refresh()
 
     def sense(self) -> tuple[np.ndarray, np.ndarray]:
         """Joint angles (rad) and the measured environment force F_e (N)."""
-        return self.plant.q.copy(), self.plane.force(self._x)
+        return self.plant.q.copy(), self._f_e
 
     def true_tool(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth tool position and velocity, for telemetry only."""
@@ -53,5 +53,10 @@ class SimulatedCatalyst:
 
     def actuate(self, tau: np.ndarray, dt: float) -> None:
         """Hold ``tau`` (N m) for ``dt``; the environment's reaction is -F_e."""
-        self.plant.step(tau, -self.plane.force(self._x), self._jac, dt)
+        self.plant.step(tau, -self._f_e, self._jac, dt)
+        self._refresh()
+
+    def _refresh(self) -> None:
+        """Tool state and contact force at the plant's current state (once a step)."""
         self._x, self._xd, self._jac = self.plant.tool_state()
+        self._f_e = self.plane.force(self._x)
