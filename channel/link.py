@@ -1,7 +1,8 @@
 """In-process, one-direction channel for lockstep runs, driven by a :class:`DelayModel`.
 
-``send`` schedules each sample at ``t_send + delay``; ``receive`` hands back what a
-newest-only subscriber (Zenoh ``RingChannel(1)``) would hold at that instant. With the
+``send`` schedules each sample at ``t_send + delay``; ``release`` hands back every sample
+released since the last call, as a station draining its subscriber each cycle gets
+them; ``receive`` only the newest, as a newest-only subscriber (``RingChannel(1)``) would. With the
 constant model of N periods, sending and then receiving at every tick ``k * period``
 reproduces :class:`~common.delay_line.DelayLine` of N samples exactly.
 """
@@ -21,8 +22,8 @@ T = TypeVar("T")
 class Link(Generic[T]):
     """Delayed, lossy, newest-only link from one station to the other.
 
-    Counters: ``sent``, ``lost``, ``delivered`` (returned by :meth:`receive`),
-    ``superseded`` (released but overwritten by a newer arrival before being read),
+    Counters: ``sent``, ``lost``, ``delivered`` (released to the reader),
+    ``superseded`` (released but overwritten by a newer one before :meth:`receive`),
     ``reordered`` (arrived with a lower seq than an earlier arrival) and
     ``log_dropped`` (samples past the log capacity, not logged).
     """
@@ -80,22 +81,40 @@ class Link(Generic[T]):
         heapq.heappush(self._heap, (release_ns, index, seq, msg))
 
     def receive(self, t_ns: int) -> T | None:
-        """Newest message released at or before ``t_ns``, or ``None`` if none since last call."""
+        """Newest message released at or before ``t_ns``, or ``None`` if none since last call.
+
+        What a newest-only subscriber (``RingChannel(1)``) holds; the older ones released
+        since the last call are counted as superseded.
+        """
+        released = self._pop_released(t_ns)
+        if not released:
+            return None
+        self.delivered += 1
+        self.superseded += len(released) - 1
+        return released[-1]
+
+    def release(self, t_ns: int) -> list[T] | tuple[()]:
+        """Every message released at or before ``t_ns`` since the last call, in release order.
+
+        What a loop draining a deep ``RingChannel`` every cycle receives.
+        """
+        released = self._pop_released(t_ns)
+        self.delivered += len(released)
+        return released
+
+    def _pop_released(self, t_ns: int) -> list[T] | tuple[()]:
         heap = self._heap
         if not heap or heap[0][0] > t_ns:
-            return None
-        newest: Any = None
-        count = 0
+            return ()
+        out: list[Any] = []
         while heap and heap[0][0] <= t_ns:
-            _, _, seq, newest = heapq.heappop(heap)
-            count += 1
+            _, _, seq, msg = heapq.heappop(heap)
+            out.append(msg)
             if seq < self._max_seq_arrived:
                 self.reordered += 1
             else:
                 self._max_seq_arrived = seq
-        self.superseded += count - 1
-        self.delivered += 1
-        return newest
+        return out
 
     def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Copies of the per-sample log: ``(seq, t_send_ns, delay_ns)``, -1 delay = lost."""

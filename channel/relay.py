@@ -319,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         def announce() -> None:
             now = time.perf_counter_ns()
             if now < announce_until and now >= state["next_announce"]:
-                start_pub.put(encode_start(origin - now, period_ns))
+                start_pub.put(encode_start(origin, period_ns, now))
                 state["next_announce"] = now + 5_000_000
 
         loop = RelayLoop((m2s, s2m), origin, spin_us=args.spin_us, housekeeping=announce)

@@ -136,6 +136,18 @@ class ChannelConfig:
 
 
 @dataclass(frozen=True)
+class PlayoutConfig:
+    """The stations' jitter buffer (:mod:`common.playout`), both directions.
+
+    A station delivers each sample of its peer ``max_extra_s`` after the smallest one-way
+    delay it has seen: within that bound a varying delay reaches the controller as a
+    constant one. 0 delivers every sample on arrival, as soon as the channel releases it.
+    """
+
+    max_extra_s: float = nonnegative(0.001)
+
+
+@dataclass(frozen=True)
 class OperatorConfig:
     """The simulated human: a hand impedance following the task of the paper's Figure 3.
 
@@ -172,6 +184,7 @@ class ScenarioConfig:
     slave: SlaveConfig = field(default_factory=SlaveConfig)
     environment: EnvironmentConfig = field(default_factory=EnvironmentConfig)
     channel: ChannelConfig = field(default_factory=ChannelConfig)
+    playout: PlayoutConfig = field(default_factory=PlayoutConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import functools
 import json
 import math
 import os
@@ -34,6 +35,7 @@ import numpy as np
 from common.config import ScenarioConfig, load_toml
 
 PR_SET_TIMERSLACK = 29
+INBOX_DEPTH = 64  # samples the subscriber ring keeps between two cycles
 _DEFAULT_CAPACITY = 600_000  # 10 min at 1 kHz of timing samples; older ones are overwritten
 
 StopCondition = threading.Event | Callable[[], bool] | None
@@ -356,40 +358,57 @@ def stop_event_on_signals() -> threading.Event:
     return stop
 
 
-def encode_start(remaining_ns: int, period_ns: int) -> bytes:
-    """Start announcement: the grid origin lies ``remaining_ns`` after receipt."""
-    return msgpack.packb([1, _START_KIND, int(remaining_ns), int(period_ns)])
+@functools.cache
+def host_clock_id() -> str:
+    """Identifies this host's CLOCK_MONOTONIC: the kernel's boot id ('' where unknown).
 
-
-def decode_start(buf: bytes) -> tuple[int, int] | None:
-    """``(remaining_ns, period_ns)`` of a start announcement, or None if it is not one."""
+    Processes that report the same id read the same monotonic clock (network namespaces
+    included), so they can share a grid origin exactly instead of through a message.
+    """
     try:
-        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=0, max_bin_len=0, max_map_len=0)
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()[:64]
+    except OSError:
+        return ""
+
+
+def encode_start(origin_ns: int, period_ns: int, now_ns: int | None = None) -> bytes:
+    """Start announcement of the grid origin ``origin_ns`` (this host's ``perf_counter_ns``).
+
+    It carries the origin twice: absolute, for a station on the same clock (same
+    :func:`host_clock_id`), and as the time remaining at sending, for a station on another
+    host, which is then late by the message's one-way latency.
+    """
+    now = time.perf_counter_ns() if now_ns is None else now_ns
+    return msgpack.packb(
+        [1, _START_KIND, int(origin_ns - now), int(period_ns), int(origin_ns), host_clock_id()]
+    )
+
+
+def decode_start(buf: bytes) -> tuple[int, int, int, str] | None:
+    """``(remaining_ns, period_ns, origin_ns, clock_id)`` of a start announcement, or None."""
+    try:
+        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=64, max_bin_len=0, max_map_len=0)
     except Exception:  # garbage on the control key: ignore it
         return None
     if (
         isinstance(arr, list)
-        and len(arr) == 4
+        and len(arr) == 6
         and arr[:2] == [1, _START_KIND]
-        and all(type(v) is int for v in arr[2:])
+        and all(type(v) is int for v in arr[2:5])
         and -(10**10) < arr[2] < 10**10
         and arr[3] > 0
+        and isinstance(arr[5], str)
     ):
-        return arr[2], arr[3]
+        return arr[2], arr[3], arr[4], arr[5]
     return None
 
 
-def wait_for_start(sub: Any, timeout_s: float, stop: threading.Event) -> int | None:
-    """Station side of the barrier: absolute ``perf_counter_ns`` of grid point 0, or None."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline and not stop.is_set():
-        buf = sub.try_take()
-        if buf is not None:
-            got = decode_start(buf)
-            if got is not None:
-                return time.perf_counter_ns() + got[0]
-        time.sleep(0.002)
-    return None
+def start_origin_ns(announcement: tuple[int, int, int, str], received_ns: int) -> int:
+    """This process's ``perf_counter_ns`` of grid point 0 from a decoded announcement."""
+    remaining_ns, _, origin_ns, clock_id = announcement
+    if clock_id and clock_id == host_clock_id():
+        return origin_ns
+    return received_ns + remaining_ns
 
 
 def log(quiet: bool, role: str, text: str) -> None:
@@ -445,15 +464,16 @@ def run_station_process(
 ) -> int:
     """Entry point body shared by both stations: one node, one loop, one Zenoh session.
 
-    Receives newest-only on ``in_name``, publishes on ``out_name`` every cycle. A message
-    that fails ``decode`` (``DecodeError``) or is older than the last accepted one is
-    counted and dropped; the last good one stays in force. Exit 0 on SIGINT/SIGTERM or at
+    Drains ``in_name`` every cycle into the station's playout buffer and publishes on
+    ``out_name``. A message that fails ``decode`` (``DecodeError``) or is older than the
+    last accepted one is counted and dropped; the last good one stays in force. Exit 0 on SIGINT/SIGTERM or at
     the end of the duration, 3 when the channel does not show up within --peer-timeout.
     """
     import zenoh
 
     from common.errors import DecodeError, TeleopError
     from common.messages import encode
+    from common.playout import PlayoutBuffer
     from common.telemetry import CycleLog
     from common.transport import LatestSubscriber, control_publisher, key, session_config
 
@@ -471,7 +491,7 @@ def run_station_process(
     duration_s = args.duration if args.duration is not None else config.duration_s
     n_cycles = max(1, round(duration_s / config.period_s))
     node = make_node(config)
-    counters = {"received": 0, "accepted": 0, "rejected": 0, "stale": 0, "published": 0}
+    counters = {"received": 0, "accepted": 0, "rejected": 0, "published": 0}
     reasons: dict[str, int] = {}
 
     # Live telemetry: the log and loop periods live in shared memory, read by a sender
@@ -489,7 +509,7 @@ def run_station_process(
 
     with zenoh.open(zcfg) as session:
         start_sub = LatestSubscriber(session, start_key)
-        sub = LatestSubscriber(session, in_key)
+        sub = LatestSubscriber(session, in_key, depth=INBOX_DEPTH)
         pub = control_publisher(session, out_key)
         log(args.quiet, role, f"waiting for the channel on {out_key} / {in_key}")
         origin: list[int] = []
@@ -498,7 +518,7 @@ def run_station_process(
             buf = start_sub.try_take()
             got = decode_start(buf) if buf is not None else None
             if got is not None and pub.matching_status.matching:
-                origin.append(time.perf_counter_ns() + got[0])
+                origin.append(start_origin_ns(got, time.perf_counter_ns()))
             return bool(origin)
 
         outcome = wait_until(started, args.peer_timeout, stop, poll_s=0.001)
@@ -517,13 +537,11 @@ def run_station_process(
         origin_ns = origin[0]
         start_sub.close()
 
-        last_seq = -1
+        playout: PlayoutBuffer = PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
 
         def tick(t_ns: int) -> None:
-            nonlocal last_seq
-            inbox = None
             raw = sub.try_take()
-            if raw is not None:
+            while raw is not None:
                 counters["received"] += 1
                 try:
                     msg = decode(raw)
@@ -532,14 +550,10 @@ def run_station_process(
                     r = exc.reason.split(":")[0][:60]
                     reasons[r] = reasons.get(r, 0) + 1
                 else:
-                    # Older than the last accepted (reordered): keep the newer one. A big
-                    # jump back means the peer restarted, accept it.
-                    if last_seq - 10_000 < msg.seq <= last_seq:
-                        counters["stale"] += 1
-                    else:
-                        last_seq = msg.seq
+                    if playout.push(t_ns, msg):
                         counters["accepted"] += 1
-                        inbox = msg
+                raw = sub.try_take()
+            inbox = playout.pop(t_ns)
             out = node.tick(t_ns, inbox)
             pub.put(encode(out))
             counters["published"] += 1
@@ -579,7 +593,13 @@ def run_station_process(
             {
                 "role": role,
                 "timing": summary,
-                "link": {**counters, "reject_reasons": reasons},
+                "link": {
+                    **counters,
+                    "stale": playout.stale,
+                    "superseded": playout.superseded,
+                    "playout_hold_ms": playout.hold_ns / 1e6,
+                    "reject_reasons": reasons,
+                },
                 "telemetry_dropped": cycle_log.dropped
                 + (live_summary["dropped_rows"] if live_summary else 0),
                 "live": live_summary,

@@ -121,21 +121,24 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 
 
 class LatestSubscriber:
-    """Newest-only input for a loop: a Zenoh ``RingChannel(1)`` polled without blocking.
+    """Non-blocking input for a loop: a Zenoh ``RingChannel(depth)`` polled without blocking.
 
-    Zenoh's thread only overwrites the one-slot ring in Rust and never takes the GIL,
-    so a busy loop cannot stall the session. ``received`` counts samples taken; samples
-    overwritten in the ring between two takes are never seen (seq gaps reveal them).
+    Zenoh's thread only writes into the ring in Rust and never takes the GIL, so a busy
+    loop cannot stall the session. With the default depth 1 a take returns the newest
+    sample; a deeper ring keeps the last ``depth`` samples for a loop that drains it every
+    cycle (oldest first), so that two arrivals within one period both reach it. The ring
+    drops its oldest sample when full. ``received`` counts samples taken; samples dropped
+    in the ring are never seen (seq gaps reveal them).
     """
 
-    def __init__(self, session: zenoh.Session, key: str) -> None:
+    def __init__(self, session: zenoh.Session, key: str, depth: int = 1) -> None:
         self.key_expr = key
         self.received = 0
-        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+        self._sub = session.declare_subscriber(key, zenoh.handlers.RingChannel(depth))
         self._closed = False
 
     def try_take(self) -> bytes | None:
-        """Payload of the newest sample not yet taken, or ``None``; never blocks."""
+        """Payload of the oldest sample in the ring not yet taken, or ``None``; never blocks."""
         if self._closed:
             return None
         sample = self._sub.try_recv()

@@ -1,9 +1,9 @@
 """Lockstep driver: master, channel and slave on one simulated clock, in one process.
 
-Every period k (t = k * period): the master ticks with the newest slave force the
-channel has released by t, its sample enters the master-to-slave link; the slave ticks
-with the newest master sample released by t, its force enters the slave-to-master link.
-The stations' code is the one the real-time processes run; only the clock differs.
+Every period k (t = k * period): what the slave-to-master link has released by t goes
+into the master's playout buffer and the master ticks with the sample due, its own
+sample enters the master-to-slave link; then likewise for the slave. The stations' code
+and the playout buffer are the ones the real-time processes run; only the clock differs.
 Deterministic for a seed.
 """
 
@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from channel.link import Link
 from channel.models import make_delay_model
 from common.config import ScenarioConfig
+from common.playout import PlayoutBuffer
 from common.telemetry import CycleLog
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -48,6 +49,9 @@ def run_lockstep(config: ScenarioConfig, progress: ProgressFn | None = None) -> 
     seed = config.channel.seed
     m2s: Link = Link(make_delay_model(config.channel.m2s, config.period_s, seed, "m2s"), n_cycles)
     s2m: Link = Link(make_delay_model(config.channel.s2m, config.period_s, seed, "s2m"), n_cycles)
+    extra_ns = round(config.playout.max_extra_s * 1e9)
+    master_inbox: PlayoutBuffer = PlayoutBuffer(extra_ns)
+    slave_inbox: PlayoutBuffer = PlayoutBuffer(extra_ns)
     master_log = CycleLog(MASTER_COLUMNS, n_cycles)
     slave_log = CycleLog(SLAVE_COLUMNS, n_cycles)
     report_every = max(1, n_cycles // 200)
@@ -55,8 +59,12 @@ def run_lockstep(config: ScenarioConfig, progress: ProgressFn | None = None) -> 
 
     for k in range(n_cycles):
         t_ns = k * period_ns
-        m2s.send(t_ns, master.tick(t_ns, s2m.receive(t_ns)))
-        s2m.send(t_ns, slave.tick(t_ns, m2s.receive(t_ns)))
+        for msg in s2m.release(t_ns):
+            master_inbox.push(t_ns, msg)
+        m2s.send(t_ns, master.tick(t_ns, master_inbox.pop(t_ns)))
+        for msg in m2s.release(t_ns):
+            slave_inbox.push(t_ns, msg)
+        s2m.send(t_ns, slave.tick(t_ns, slave_inbox.pop(t_ns)))
         master_log.append(master.record)
         slave_log.append(slave.record)
         if progress is not None and k % report_every == 0:

@@ -33,7 +33,7 @@ COLUMNS = (
     + vector_columns("f_e_delayed")
     + joint_columns("q_m")
     + joint_columns("tau_m")
-    + ["rx_delay_s"]
+    + ["rx_delay_s", "rx_seq"]
 )
 
 
@@ -56,6 +56,7 @@ class MasterStation:
         self.controller.reset()
         self.f_e_delayed: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self.rx_delay_s = float("nan")
+        self.rx_seq = -1  # seq of the slave sample in force; -1 before the first
         self.seq = 0
         self.interval.reset()
 
@@ -66,6 +67,7 @@ class MasterStation:
         if inbox is not None:
             self.f_e_delayed = inbox.f_e
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+            self.rx_seq = inbox.seq
         dt = self.interval(t_ns)
         x_np, jac = self.arm.forward(q_m)
         x = tuple(x_np.tolist())
@@ -85,4 +87,5 @@ class MasterStation:
         r[16:19] = q_m
         r[19:22] = tau
         r[22] = self.rx_delay_s
+        r[23] = self.rx_seq
         return tau, msg

@@ -39,7 +39,7 @@ COLUMNS = (
     + vector_columns("omega")
     + joint_columns("tau")
     + joint_columns("q_s")
-    + ["rx_delay_s", "engaged"]
+    + ["rx_delay_s", "rx_seq", "engaged"]
 )
 
 
@@ -66,6 +66,7 @@ class SlaveStation:
         self.xdd_ref = (0.0, 0.0, 0.0)
         self.have_master = False
         self.rx_delay_s = float("nan")
+        self.rx_seq = -1  # seq of the master sample in force; -1 before the first
         self.seq = 0
         self.interval.reset()
 
@@ -84,6 +85,7 @@ class SlaveStation:
             self.xd_ref = v.scale(self.kp, inbox.xd_m)
             self.xdd_ref = v.scale(self.kp, inbox.xdd_m)
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+            self.rx_seq = inbox.seq
             if not self.have_master:  # engage on the first master sample
                 self.have_master = True
                 self.controller.reset()
@@ -108,5 +110,6 @@ class SlaveStation:
         r[25:28] = tau
         r[28:31] = q_s
         r[31] = self.rx_delay_s
-        r[32] = 1.0 if self.have_master else 0.0
+        r[32] = self.rx_seq
+        r[33] = 1.0 if self.have_master else 0.0
         return tau, msg

@@ -263,7 +263,7 @@ def rt_and_ls(tmp_path_factory) -> dict:
     rt = gather(work)
     return {"ls": (ls.master, ls.slave, compute_metrics(ls.master, ls.slave, **kw)),
             "rt": (rt["master"], rt["slave"], compute_metrics(rt["master"], rt["slave"], **kw)),
-            "dir": tmp_path}  # fmt: skip
+            "dir": tmp_path, "config": config}  # fmt: skip
 
 
 def _pairs(rt_and_ls: dict, names: list[str]) -> dict:
@@ -303,18 +303,28 @@ def test_realtime_force_metrics_within_10_percent_of_lockstep(rt_and_ls: dict) -
     assert not bad, f"real time vs lockstep differ by more than 10%: {bad}"
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason=(
-        "measured: free-motion tracking RMS 0.7-2.3 mm in real time over runs against "
-        "2.63 mm in lockstep. The master's path is identical in both until contact (same "
-        "plant, same operator) and the force metrics agree to 1-4%; what differs is "
-        "delivery: in real time some slave ticks get no new master sample and some two "
-        "(newest-only), which moves this millimetre-level, estimate-noise-driven error; "
-        "lockstep with 2 ms of jitter gives 2.33 mm. Not explained in full"
-    ),
-)
 def test_realtime_tracking_within_10_percent_of_lockstep(rt_and_ls: dict) -> None:
-    """Free-motion tracking RMS agrees within 10%."""
+    """Free-motion tracking RMS agrees within 10% (measured: under 1%).
+
+    This holds because the playout buffer hands each station one sample per tick at a
+    constant delay, in real time as in lockstep. Delivered on arrival instead, 1-2% of
+    the slave's ticks got no sample or two, and the tracking RMS ranged over 0.7-2.3 mm
+    against 2.63 mm (README, numerics, for the mechanism).
+    """
     ((rt, ls, rel),) = _pairs(rt_and_ls, ["tracking.rmse_free_m"]).values()
     assert rel <= 0.10, f"tracking RMS real time {rt:.4f} m vs lockstep {ls:.4f} m"
+
+
+def test_replay_reproduces_the_realtime_run_bit_for_bit(rt_and_ls: dict) -> None:
+    """Both nodes re-run in lockstep on the run's own tick times and deliveries give back
+    every column of both tables exactly: the distributed stations are the lockstep ones,
+    and whatever differs between the two kinds of run is delivery."""
+    from deploy.replay import max_deviation, replay
+
+    master, slave = rt_and_ls["rt"][0], rt_and_ls["rt"][1]
+    again_m, again_s = replay(rt_and_ls["config"], master, slave)
+    for recorded, replayed in ((master, again_m), (slave, again_s)):
+        deviation = max_deviation(recorded, replayed)
+        assert len(deviation) == len(replayed)  # every replayed column was recorded
+        worst = max(deviation, key=deviation.get)
+        assert deviation[worst] == 0.0, (worst, deviation[worst])

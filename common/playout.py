@@ -1,0 +1,112 @@
+"""Jitter (playout) buffer: a peer's samples delivered at a constant delay.
+
+Over a real network the one-way delay varies by a period or more from sample to sample,
+so a station that uses each sample on arrival sees some ticks with no new sample and
+some with two. The paper's analysis assumes a constant delay, and the scheme is sensitive
+to such irregular delivery: the master's acceleration estimate carries a period-2
+component (the differentiator's discrete-time chattering) that the slave subtracts from
+its own in x~''; a skipped or doubled sample flips their relative phase and so changes
+what sign(I_q) integrates to (README, numerics). This buffer restores a constant delay,
+the "virtual time delay" of Kosuge et al. (1996):
+
+- every arrival measures its delay d = t_arrival - t_send on the shared tick grid;
+- a sample is due ``hold`` after it was sent, hold = the smallest d seen plus
+  ``max_extra_ns``; a sample later than that is due on arrival;
+- each tick takes the newest due sample (older due ones are counted as superseded);
+- a sample older than one already pushed (reordered by the network) is stale: dropped
+  and counted, the newer one stays in force; a jump back by more than ``RESTART_SEQS``
+  means the peer restarted, and the buffer starts afresh.
+
+While the jitter stays within ``max_extra_ns``, exactly one sample is due per tick, from
+the first on. (A hold that instead grew to the largest delay seen would change once a
+late sample came, and that one change of the slave's delivery phase, mid-run, moves its
+free-motion tracking by tens of percent.) The
+stations still never know the channel's delay: they measure what arrives. Pure and
+deterministic, like the station cycles; the deque is bounded.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Generic, Protocol, TypeVar
+
+
+class Stamped(Protocol):
+    """What the buffer needs of a message."""
+
+    seq: int
+    t_send_ns: int
+
+
+M = TypeVar("M", bound=Stamped)
+
+RESTART_SEQS = 10_000
+
+
+class PlayoutBuffer(Generic[M]):
+    """Holds a peer's samples until they are due; one owner, one direction."""
+
+    __slots__ = (
+        "max_extra_ns",
+        "hold_ns",
+        "stale",
+        "superseded",
+        "overflowed",
+        "_last_seq",
+        "_min",
+        "_q",
+    )
+
+    def __init__(self, max_extra_ns: int, capacity: int = 256) -> None:
+        if max_extra_ns < 0:
+            raise ValueError(f"max_extra_ns must be >= 0, got {max_extra_ns!r}")
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        self.max_extra_ns = max_extra_ns
+        self._q: deque[M] = deque(maxlen=capacity)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every sample and every delay seen, and zero the counters."""
+        self._forget()
+        self.stale = 0
+        self.superseded = 0
+        self.overflowed = 0
+
+    def push(self, t_ns: int, msg: M) -> bool:
+        """A sample arrived at tick ``t_ns``; False if it was stale and dropped."""
+        if msg.seq <= self._last_seq:
+            if msg.seq > self._last_seq - RESTART_SEQS:
+                self.stale += 1
+                return False
+            self._forget()
+        self._last_seq = msg.seq
+        d = t_ns - msg.t_send_ns
+        if self._min is None or d < self._min:
+            self._min = d
+            self.hold_ns = d + self.max_extra_ns
+        q = self._q
+        if len(q) == q.maxlen:
+            self.overflowed += 1
+        q.append(msg)
+        return True
+
+    def pop(self, t_ns: int) -> M | None:
+        """Newest sample due at ``t_ns`` and not yet taken, or ``None``."""
+        q = self._q
+        due_before = t_ns - self.hold_ns
+        newest = None
+        while q and q[0].t_send_ns <= due_before:
+            if newest is not None:
+                self.superseded += 1
+            newest = q.popleft()
+        return newest
+
+    def _forget(self) -> None:
+        self._q.clear()
+        self._last_seq = -1
+        self._min: int | None = None
+        self.hold_ns = 0
+
+    def __len__(self) -> int:
+        return len(self._q)
