@@ -404,7 +404,7 @@ def decode_start(buf: bytes) -> tuple[int, int, int, str] | None:
 
 
 def start_origin_ns(announcement: tuple[int, int, int, str], received_ns: int) -> int:
-    """This process's ``perf_counter_ns`` of grid point 0 from a decoded announcement."""
+    """Grid point 0 on this process's ``perf_counter_ns``, from a decoded announcement."""
     remaining_ns, _, origin_ns, clock_id = announcement
     if clock_id and clock_id == host_clock_id():
         return origin_ns
@@ -466,8 +466,9 @@ def run_station_process(
 
     Drains ``in_name`` every cycle into the station's playout buffer and publishes on
     ``out_name``. A message that fails ``decode`` (``DecodeError``) or is older than the
-    last accepted one is counted and dropped; the last good one stays in force. Exit 0 on SIGINT/SIGTERM or at
-    the end of the duration, 3 when the channel does not show up within --peer-timeout.
+    last accepted one is counted and dropped; the last good one stays in force. Exit 0 on
+    SIGINT/SIGTERM or at the end of the duration, 3 when the channel does not show up
+    within --peer-timeout.
     """
     import zenoh
 

@@ -18,6 +18,8 @@ PERIOD_NS = 1_000_000
 
 @dataclass(frozen=True)
 class Msg:
+    """Stand-in for a wire message: what the buffer reads of one."""
+
     seq: int
     t_send_ns: int
 

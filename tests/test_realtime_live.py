@@ -318,7 +318,8 @@ def test_realtime_tracking_within_10_percent_of_lockstep(rt_and_ls: dict) -> Non
 def test_replay_reproduces_the_realtime_run_bit_for_bit(rt_and_ls: dict) -> None:
     """Both nodes re-run in lockstep on the run's own tick times and deliveries give back
     every column of both tables exactly: the distributed stations are the lockstep ones,
-    and whatever differs between the two kinds of run is delivery."""
+    and whatever differs between the two kinds of run is delivery.
+    """
     from deploy.replay import max_deviation, replay
 
     master, slave = rt_and_ls["rt"][0], rt_and_ls["rt"][1]
