@@ -2,9 +2,9 @@
 
 ``send`` schedules each sample at ``t_send + delay``; ``release`` hands back every sample
 released since the last call, as a station draining its subscriber each cycle gets
-them; ``receive`` only the newest, as a newest-only subscriber (``RingChannel(1)``) would. With the
-constant model of N periods, sending and then receiving at every tick ``k * period``
-reproduces :class:`~common.delay_line.DelayLine` of N samples exactly.
+them; ``receive`` only the newest, as a newest-only subscriber (``RingChannel(1)``)
+would. With the constant model of N periods, sending and then receiving at every tick
+``k * period`` reproduces :class:`~common.delay_line.DelayLine` of N samples exactly.
 """
 
 from __future__ import annotations

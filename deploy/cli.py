@@ -5,6 +5,7 @@ Subcommands:
 - ``teleop sim``: the paper's experiment in lockstep, faster than real time;
 - ``teleop report DIR``: redraw a run directory's figures;
 - ``teleop passivity``: conditions (34)-(37) per axis over frequency;
+- ``teleop replay DIR``: re-run a run directory on its own recorded schedule, compare;
 - ``teleop master|slave|channel|demo``: the distributed real-time runtime.
 
 Exit status: 0 success, 1 a run failed, 2 bad input (config, scenario, arguments), with
@@ -161,6 +162,37 @@ def cmd_passivity(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Replay a run directory on its recorded tick times and deliveries; report the gap."""
+    from common.config import load_toml
+    from deploy.realtime import read_table
+    from deploy.replay import max_deviation, replay
+
+    run_dir = Path(args.run_dir)
+    paths = [run_dir / n for n in ("config.toml", "master.parquet", "slave.parquet")]
+    for path in paths:
+        if not path.is_file():
+            raise ConfigError(str(run_dir), "<run directory>", f"no {path.name} here")
+    config = load_toml(paths[0])
+    recorded = [read_table(p) for p in paths[1:]]
+    try:
+        replayed = replay(config, *recorded)
+    except ValueError as exc:
+        raise ConfigError(str(run_dir), "<run directory>", str(exc)) from None
+    worst_all = 0.0
+    for role, rec, rep in zip(("master", "slave"), recorded, replayed, strict=True):
+        deviation = max_deviation(rec, rep)
+        worst = max(deviation, key=deviation.get)
+        worst_all = max(worst_all, deviation[worst])
+        print(f"{role}: {len(rep['t'])} cycles, {len(deviation)} columns, "
+              f"largest deviation {deviation[worst]:.3g} ({worst})")  # fmt: skip
+    if worst_all > args.tolerance:
+        print(f"not reproduced: deviation above {args.tolerance:g}", file=sys.stderr)
+        return EXIT_FAILED
+    print("reproduced: the run is its stations' code on this schedule")
+    return EXIT_OK
+
+
 # Real-time processes live in their packages; the CLI only forwards their arguments.
 _FORWARDED = {
     "master": ("master_station.process", "main"),
@@ -200,6 +232,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print JSON per axis")
     p.add_argument("--out", help="plot path (default runs/passivity-<scenario>.png)")
     p.set_defaults(func=cmd_passivity)
+
+    p = sub.add_parser("replay", help="re-run a run directory on its recorded schedule")
+    p.add_argument("run_dir")
+    p.add_argument("--tolerance", type=float, default=0.0,
+                   help="largest deviation accepted, in each column's unit (default 0)")  # fmt: skip
+    p.set_defaults(func=cmd_replay)
 
     for name in _FORWARDED:
         p = sub.add_parser(name, help=f"real-time {name} (see `teleop {name} -h`)", add_help=False)

@@ -1,7 +1,7 @@
 """Master station cycle: sense, estimate, control, publish. Pure: no clock, no I/O.
 
 One cycle, given the time, the device's joint angles, the force sensor's F_h and the
-newest slave force received (or None):
+slave force due this tick from the playout buffer (or None):
 
 1. forward kinematics x_m = f(q_m) and the Jacobian;
 2. Levant differentiator (11) on x_m: xd_hat_m, xdd_hat_m;

@@ -1,7 +1,7 @@
 """Slave station cycle: sense, estimate, control, publish. Pure: no clock, no I/O.
 
-One cycle, given the time, the encoder angles, the wrist force F_e and the newest master
-sample received (or None):
+One cycle, given the time, the encoder angles, the wrist force F_e and the master sample
+due this tick from the playout buffer (or None):
 
 1. forward kinematics x_s = f(q_s) and the Jacobian;
 2. Levant differentiator (11) on x_s: xd_hat_s, xdd_hat_s;

@@ -78,3 +78,27 @@ def test_report_redraws_figures_and_rejects_non_run_dirs(tmp_path):
     assert (out / "figures" / "forces.png").is_file()
     proc = run_cli("report", str(tmp_path))
     assert proc.returncode == 2 and "not a run directory" in proc.stderr
+
+
+def test_replay_reproduces_a_run_and_catches_a_tampered_one(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "run"
+    proc = run_cli("sim", "--scenario", "retuned-td1", "--duration", "1.5", "--no-figures",
+                   "--out", str(out))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("replay", str(out))
+    assert proc.returncode == 0, proc.stderr
+    assert "reproduced" in proc.stdout and "largest deviation 0 " in proc.stdout
+    # One torque sample changed by 1e-6 N m: no longer what the stations compute.
+    table = pq.read_table(out / "slave.parquet")
+    tau = table.column("tau_2").to_numpy().copy()
+    tau[700] += 1e-6
+    table = table.set_column(table.schema.get_field_index("tau_2"), "tau_2", pa.array(tau))
+    pq.write_table(table, out / "slave.parquet")
+    proc = run_cli("replay", str(out))
+    assert proc.returncode == 1 and "tau_2" in proc.stdout and "not reproduced" in proc.stderr
+    assert run_cli("replay", str(out), "--tolerance", "1e-5").returncode == 0
+    proc = run_cli("replay", str(tmp_path))
+    assert proc.returncode == 2 and "config.toml" in proc.stderr

@@ -11,6 +11,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import msgpack
 import pytest
 import zenoh
 
@@ -159,6 +160,43 @@ def test_latest_subscriber_keeps_newest_only(pair: tuple[zenoh.Session, zenoh.Se
         assert sub.try_take() is None  # taken once, not again
         assert 1 <= sub.received < n  # the ring overwrote most of them
     assert sub.try_take() is None  # closed
+
+
+def test_deep_subscriber_keeps_the_last_samples_in_order(
+    pair: tuple[zenoh.Session, zenoh.Session],
+) -> None:
+    """A station drains a RingChannel(depth) each cycle: what arrived since reaches it,
+    oldest first; past the depth the oldest are dropped, never the newest.
+    """
+    listener, dialer = pair
+    k = key("deep", SLAVE_MASTER_STATE)
+    zero = (0.0, 0.0, 0.0)
+    with LatestSubscriber(listener, k, depth=8) as sub:
+        pub = control_publisher(dialer, k)
+        assert wait_for_matching(pub, TIMEOUT_S)
+        for seq in range(20):
+            pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
+        time.sleep(0.3)  # all arrived, none taken yet
+        seqs: list[int] = []
+        buf = sub.try_take()
+        while buf is not None:
+            seqs.append(decode_master_state(buf).seq)
+            buf = sub.try_take()
+        assert seqs == list(range(12, 20))
+
+
+def test_start_announcement_shares_the_origin_exactly_on_one_host() -> None:
+    from common.runner import decode_start, encode_start, host_clock_id, start_origin_ns
+
+    got = decode_start(encode_start(origin_ns=5_000_000, period_ns=1_000_000, now_ns=1_000_000))
+    assert got == (4_000_000, 1_000_000, 5_000_000, host_clock_id())
+    # Same clock: the absolute origin, whenever the announcement was read.
+    assert host_clock_id() and start_origin_ns(got, received_ns=3_000_000) == 5_000_000
+    # Another host's clock: the time remaining at sending, from receipt.
+    other = (*got[:3], "another-host")
+    assert start_origin_ns(other, received_ns=3_000_000) == 7_000_000
+    for bad in (b"garbage", msgpack.packb([1, 99, 1, 1, 1]), msgpack.packb([1, 99, 1, 0, 1, ""])):
+        assert decode_start(bad) is None
 
 
 def test_two_peers_both_directions(pair: tuple[zenoh.Session, zenoh.Session]) -> None:
