@@ -235,8 +235,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="re-run a run directory on its recorded schedule")
     p.add_argument("run_dir")
-    p.add_argument("--tolerance", type=float, default=0.0,
-                   help="largest deviation accepted, in each column's unit (default 0)")  # fmt: skip
+    p.add_argument(
+        "--tolerance", type=float, default=0.0, help="largest deviation accepted (default 0)"
+    )
     p.set_defaults(func=cmd_replay)
 
     for name in _FORWARDED:
