@@ -102,9 +102,8 @@ class ArmWorkspace:
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position x (m) and translational Jacobian J (3x3) at ``q``."""
-        pin.computeJointJacobians(self.model, self.data, q)
+        jac = pin.computeFrameJacobian(self.model, self.data, q, self.tool, _LWA)[:3]
         x = pin.updateFramePlacement(self.model, self.data, self.tool).translation
-        jac = pin.getFrameJacobian(self.model, self.data, self.tool, _LWA)[:3]
         return x, jac
 
     def position(self, q: np.ndarray) -> np.ndarray:

@@ -20,9 +20,9 @@ the "virtual time delay" of Kosuge et al. (1996):
 While the jitter stays within ``max_extra_ns``, exactly one sample is due per tick, from
 the first on. (A hold that instead grew to the largest delay seen would change once a
 late sample came, and that one change of the slave's delivery phase, mid-run, moves its
-free-motion tracking by tens of percent.) The
-stations still never know the channel's delay: they measure what arrives. Pure and
-deterministic, like the station cycles; the deque is bounded.
+free-motion tracking by tens of percent.) The stations still never know the channel's
+delay: they measure what arrives. Pure and deterministic, like the station cycles; the
+deque is bounded.
 """
 
 from __future__ import annotations
