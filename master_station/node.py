@@ -29,8 +29,7 @@ class MasterNode:
         self.operator = Operator(config.operator)
         q0 = self.station.arm.inverse_kinematics(np.array(config.operator.start_m))
         self.device = SimulatedPhantom(q0)
-        self.record = np.zeros(len(COLUMNS))
-        self._n = len(station.COLUMNS)
+        self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._held: tuple | None = None  # (torque, hand force) since the last tick
 
@@ -50,9 +49,10 @@ class MasterNode:
         tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
         self._held = (tau, f_h)
 
-        r, n = self.record, self._n
-        r[:n] = self.station.record
-        r[n : n + 3] = self.operator.x_d
-        r[n + 3 : n + 6] = xd_true
-        r[n + 6] = int(self.operator.phase)
+        self.record = (
+            *self.station.record,
+            *self.operator.x_d,
+            *xd_true,
+            float(self.operator.phase),
+        )
         return msg

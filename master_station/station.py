@@ -8,7 +8,7 @@ slave force due this tick from the playout buffer (or None):
 3. impedance law (14)-(15) with the last good F_e^Td (zero before the first one);
 4. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m.
 
-The cycle fills ``record`` (columns ``COLUMNS``) for telemetry.
+Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COLUMNS``.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ class MasterStation:
         self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
         self.differentiator = LevantDifferentiator(config.master.differentiator)
         self.controller = MasterImpedanceController(config.master, self.arm)
-        self.record = np.zeros(len(COLUMNS))
+        self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()
 
     def reset(self) -> None:
@@ -77,15 +77,8 @@ class MasterStation:
         msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
         self.seq += 1
 
-        r = self.record
-        r[0] = t_ns * 1e-9
-        r[1:4] = x
-        r[4:7] = w1
-        r[7:10] = w2
-        r[10:13] = f
-        r[13:16] = self.f_e_delayed
-        r[16:19] = q_m
-        r[19:22] = tau
-        r[22] = self.rx_delay_s
-        r[23] = self.rx_seq
+        self.record = (
+            t_ns * 1e-9, *x, *w1, *w2, *f, *self.f_e_delayed, *q_m.tolist(), *tau.tolist(),
+            self.rx_delay_s, self.rx_seq,
+        )  # fmt: skip
         return tau, msg

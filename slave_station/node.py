@@ -26,8 +26,7 @@ class SlaveNode:
         self.station = station.SlaveStation(config)
         plane = VirtualPlane(config.environment)
         self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), plane)
-        self.record = np.zeros(len(COLUMNS))
-        self._n = len(station.COLUMNS)
+        self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._tau: np.ndarray | None = None  # torque held since the previous tick
 
@@ -42,6 +41,5 @@ class SlaveNode:
         q, f_e = self.robot.sense()
         self._tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
         _, xd_true = self.robot.true_tool()
-        self.record[: self._n] = self.station.record
-        self.record[self._n :] = xd_true
+        self.record = (*self.station.record, *xd_true.tolist())
         return msg

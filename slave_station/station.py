@@ -10,7 +10,7 @@ due this tick from the playout buffer (or None):
 4. SOSM impedance law (18)-(25);
 5. the outgoing sample (7) for the master: F_e.
 
-The cycle fills ``record`` (columns ``COLUMNS``) for telemetry.
+Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COLUMNS``.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ class SlaveStation:
         self.arm = ArmWorkspace(CATALYST_5)
         self.differentiator = LevantDifferentiator(config.slave.differentiator)
         self.controller = SosmImpedanceController(config.slave, self.arm)
-        self.record = np.zeros(len(COLUMNS))
+        self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()
 
     def reset(self) -> None:
@@ -97,19 +97,9 @@ class SlaveStation:
         msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f))
         self.seq += 1
 
-        r = self.record
-        r[0] = t_s
-        r[1:4] = x_s
-        r[4:7] = self.x_ref
-        r[7:10] = self.xd_ref
-        r[10:13] = w1
-        r[13:16] = w2
-        r[16:19] = f
-        r[19:22] = self.controller.iq
-        r[22:25] = self.controller.omega
-        r[25:28] = tau
-        r[28:31] = q_s
-        r[31] = self.rx_delay_s
-        r[32] = self.rx_seq
-        r[33] = 1.0 if self.have_master else 0.0
+        self.record = (
+            t_s, *x_s, *self.x_ref, *self.xd_ref, *w1, *w2, *f, *self.controller.iq,
+            *self.controller.omega, *tau.tolist(), *q_s.tolist(), self.rx_delay_s, self.rx_seq,
+            1.0 if self.have_master else 0.0,
+        )  # fmt: skip
         return tau, msg
