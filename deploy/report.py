@@ -7,6 +7,7 @@ decimated per bucket to their min and max (so chatter envelopes survive) before 
 
 from __future__ import annotations
 
+import gc
 import json
 import math
 import tomllib
@@ -233,6 +234,10 @@ def _new_figure(figsize: tuple[float, float], **margins: float):
 
 def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=DPI)
+    # A figure's artists hold reference cycles, freed only when the collector runs: on a
+    # 180 s run, eight figures left to it raised the peak memory by about 90 MB.
+    fig.clear()
+    gc.collect()
     return path
 
 
