@@ -217,6 +217,10 @@ def gather(work_dir: Path) -> dict[str, Any]:
         block["rejected_by_station"] = info[receiver]["link"]["rejected"]
         block["rejected"] = block["rejected_by_channel"] + block["rejected_by_station"]
         block["stale_at_station"] = info[receiver]["link"]["stale"]
+        # The receiving station's playout buffer: the hold it settled on (smallest delay
+        # seen plus the extra) and the samples it passed over when two fell due at once.
+        block["playout_hold_ms"] = info[receiver]["link"].get("playout_hold_ms")
+        block["superseded_at_station"] = info[receiver]["link"].get("superseded")
         # Station stamp to station use: network + channel + waiting for the next tick.
         block["end_to_end_delay_ms"] = _e2e(table)
         link[d] = block

@@ -87,9 +87,17 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
         assert np.all(np.diff(log["seq"]) > 0)  # order kept
     # End to end (master stamp to slave use) adds the network and up to a tick or two of
     # sampling on top of the configured delay; both loops tick on one grid.
-    rx = read_table(tmp_path / "slave.parquet")["rx_delay_s"]
+    slave = read_table(tmp_path / "slave.parquet")
+    rx = slave["rx_delay_s"]
     rx = rx[np.isfinite(rx)]
     assert td_s <= np.median(rx) <= td_s + 3.5e-3
+    # The playout buffer holds each sample its extra 1 ms past the smallest delay seen:
+    # once settled, the slave gets one master sample per tick, all at that one delay.
+    for role in ("master", "slave"):
+        hold_ms = _info(tmp_path, role)["link"]["playout_hold_ms"]
+        assert td_s * 1e3 + 1.0 <= hold_ms <= td_s * 1e3 + 3.0, (role, hold_ms)
+    seq = slave["rx_seq"][slave["rx_seq"] >= 0]
+    assert np.mean(np.diff(seq[500:]) == 1) > 0.99
 
 
 def test_start_order_does_not_matter_and_sigint_ends_all(tmp_path: Path) -> None:
