@@ -540,8 +540,16 @@ def run_station_process(
 
         playout: PlayoutBuffer = PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
 
+        half_period_ns = round(config.period_s * 1e9) // 2
+
         def tick(t_ns: int) -> None:
             raw = sub.try_take()
+            if raw is not None:
+                # A sample is stamped with this tick's grid time, unless the tick runs
+                # late: then with the time now, so that the playout buffer never takes
+                # a sample that came after the grid point for an early one.
+                late_ns = time.perf_counter_ns() - origin_ns - t_ns
+                arrival_ns = t_ns + late_ns if late_ns > half_period_ns else t_ns
             while raw is not None:
                 counters["received"] += 1
                 try:
@@ -551,7 +559,7 @@ def run_station_process(
                     r = exc.reason.split(":")[0][:60]
                     reasons[r] = reasons.get(r, 0) + 1
                 else:
-                    if playout.push(t_ns, msg):
+                    if playout.push(arrival_ns, msg):
                         counters["accepted"] += 1
                 raw = sub.try_take()
             inbox = playout.pop(t_ns)
