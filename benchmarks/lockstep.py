@@ -21,6 +21,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 
 def run_once(scenario: str, out: Path) -> dict:
@@ -52,6 +53,48 @@ def run_once(scenario: str, out: Path) -> dict:
     }
 
 
+def pinocchio_floor_us(n: int = 20_000) -> float:
+    """Time of the Pinocchio calls one lockstep cycle makes, alone (us a cycle).
+
+    The same calls on the same models as the stations and plants: per arm, the plant's
+    aba and tool kinematics and the station's kinematics and Jacobian derivative; then
+    the slave law's crba, Coriolis and gravity and the master law's rnea. No Python
+    arithmetic, no conversions: the floor under any implementation that keeps the
+    stations in Python on Pinocchio's bindings.
+    """
+    import numpy as np
+    import pinocchio as pin
+
+    from common.arm import ArmWorkspace
+    from master_station.phantom import PHANTOM_PREMIUM_1_0
+    from slave_station.catalyst import CATALYST_5
+
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+    q, qd, tau = np.array([0.2, -0.8, 1.8]), np.array([0.1, -0.2, 0.3]), np.ones(3)
+    arms = [(ArmWorkspace(p), ArmWorkspace(p)) for p in (CATALYST_5, PHANTOM_PREMIUM_1_0)]
+
+    def one_cycle() -> None:
+        for k, (plant, station) in enumerate(arms):
+            for a in (plant, station):
+                pin.computeFrameJacobian(a.model, a.data, q, a.tool, lwa)
+                pin.updateFramePlacement(a.model, a.data, a.tool)
+            pin.aba(plant.model, plant.data, q, qd, tau)
+            m, d = station.model, station.data
+            pin.computeJointJacobiansTimeVariation(m, d, q, qd)
+            pin.getFrameJacobianTimeVariation(m, d, station.tool, lwa)
+            if k == 0:
+                pin.crba(m, d, q)
+                pin.computeCoriolisMatrix(m, d, q, qd)
+                pin.computeGeneralizedGravity(m, d, q)
+            else:
+                pin.rnea(m, d, q, qd, tau)
+
+    t0 = time.perf_counter()
+    for _ in range(n):
+        one_cycle()
+    return (time.perf_counter() - t0) / n * 1e6
+
+
 def main() -> None:
     """Measure and print."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -77,6 +120,11 @@ def main() -> None:
     print(
         "RT factor = simulated seconds per wall second of the loop (master + channel + slave "
         "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures."
+    )
+    floor = pinocchio_floor_us()
+    print(
+        f"Pinocchio calls of one cycle, alone: {floor:.0f} us, i.e. at most "
+        f"{1000.0 / floor:.0f}x real time with every line of Python around them free."
     )
 
 
