@@ -58,6 +58,8 @@ def test_shipped_scenarios_load():
         ("[channel.m2s]\ndelay_s = -1.0\n", "channel.m2s.delay_s", ">= 0"),
         ("[channel.m2s.loss]\nprobability = 1.5\n", "channel.m2s.loss.probability", "[0, 1]"),
         ("seed = true\n", "seed", "integer"),
+        ("[playout]\nmax_extra_s = -0.001\n", "playout.max_extra_s", ">= 0"),
+        ("[playout]\nhold_s = 0.01\n", "playout.hold_s", "unknown key"),
         ("slave = 3\n", "slave", "table"),
         ("name = \n", "<file>", "not valid TOML"),
     ],
