@@ -41,6 +41,7 @@ FIGURE_NAMES = (
     "sliding.png",
     "torques.png",
     "cartesian_tracking.png",
+    "delivery.png",
 )
 
 REPORT_MASTER_COLUMNS: tuple[str, ...] = (
@@ -370,6 +371,44 @@ def _forces(path, master, slave, head, k_f):
     return _save(fig, path)
 
 
+def _delivery(path, master, slave, head):
+    """What each station was handed: the peer sample in force and its delay.
+
+    Right: how far the seq in force moved each tick (1: one new sample; 0: none; 2 or
+    more: some passed over).
+    """
+    fig = _new_figure((12.0, 6.5), left=0.07, top=0.88, hspace=0.45, wspace=0.25)
+    axes = fig.subplots(2, 2, width_ratios=(3, 1))
+    for row, (table, what) in enumerate(((slave, "master to slave, at the slave"),
+                                         (master, "slave to master, at the master"))):  # fmt: skip
+        t = np.asarray(table["t"], dtype=np.float64)
+        left, right = axes[row]
+        _line(left, t, np.asarray(table["rx_delay_s"], dtype=np.float64) * 1e3,
+              color="tab:purple", lw=0.9)  # fmt: skip
+        left.set_ylabel("delay in force (ms)")
+        left.set_title(f"{what}: send stamp to use")
+        left.grid(alpha=0.3)
+        seq = np.asarray(table["rx_seq"], dtype=np.float64)
+        steps = np.diff(seq[seq >= 0]).astype(np.int64)
+        labels = ["0", "1", "2", "3+"]
+        counts = [int((steps == 0).sum()), int((steps == 1).sum()), int((steps == 2).sum()),
+                  int((steps >= 3).sum())]  # fmt: skip
+        heights = [c if c > 0 else np.nan for c in counts]  # an empty class draws no bar
+        bars = right.bar(range(len(labels)), heights, color="tab:gray", log=True)
+        right.set_xticks(range(len(labels)), labels)
+        right.set_xlim(-0.6, len(labels) - 0.4)
+        right.set_ylim(0.5, max(2.0, 3.0 * max(counts)))
+        for bar, c in zip(bars, counts, strict=True):
+            right.annotate(str(c), (bar.get_x() + bar.get_width() / 2, max(c, 0.6)),
+                           ha="center", va="bottom", fontsize=8)  # fmt: skip
+        right.set_title("seq advance per tick")
+        right.set_ylabel("ticks")
+    axes[1, 0].set_xlabel("t (s)")
+    axes[1, 1].set_xlabel("samples the seq moved by")
+    _suptitle(fig, "Delivery: what the playout buffer handed each station", head)
+    return _save(fig, path)
+
+
 def _differentiator(path, master, slave, head, transient_s):
     fig = _new_figure((14.0, 12.0), left=0.06, bottom=0.05, top=0.93, hspace=0.5, wspace=0.28)
     axes = fig.subplots(4, 3)
@@ -559,6 +598,7 @@ def make_figures(
             title,
             "Cartesian tracking",
         ),
+        _delivery(out / "delivery.png", master, slave, title),
     ]
     return paths
 
