@@ -371,12 +371,18 @@ def _forces(path, master, slave, head, k_f):
     return _save(fig, path)
 
 
+DELIVERY_COLUMNS = ("rx_delay_s", "rx_seq")
+
+
 def _delivery(path, master, slave, head):
     """What each station was handed: the peer sample in force and its delay.
 
     Right: how far the seq in force moved each tick (1: one new sample; 0: none; 2 or
-    more: some passed over).
+    more: some passed over). None, and no figure, for a run whose tables lack
+    ``DELIVERY_COLUMNS`` (written before the stations logged them).
     """
+    if any(c not in table for table in (master, slave) for c in DELIVERY_COLUMNS):
+        return None
     fig = _new_figure((12.0, 6.5), left=0.07, top=0.88, hspace=0.45, wspace=0.25)
     axes = fig.subplots(2, 2, width_ratios=(3, 1))
     for row, (table, what) in enumerate(((slave, "master to slave, at the slave"),
@@ -484,6 +490,8 @@ def make_figures(
     tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
 ) -> list[Path]:
     """Draw the run's figures into ``run_dir/figures/`` and return their paths.
+
+    ``delivery.png`` is left out for a run without the delivery columns.
 
     ``tables`` (master, slave) are the run's tables when the caller still holds them
     (a run writing its own directory): they are drawn without reading the Parquet
@@ -600,7 +608,7 @@ def make_figures(
         ),
         _delivery(out / "delivery.png", master, slave, title),
     ]
-    return paths
+    return [p for p in paths if p is not None]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

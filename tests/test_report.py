@@ -59,6 +59,9 @@ def synthetic_run(duration_s: float = 4.0, delay_s: float = 0.2, seed: int = 0):
 
     master = {"t": t, "phase": np.minimum(6, (t // (duration_s / 7))).astype(np.int8)}
     slave = {"t": t.copy(), "rx_delay_s": np.full(n, delay_s)}
+    master["rx_delay_s"] = np.full(n, delay_s)
+    for table in (master, slave):
+        table["rx_seq"] = np.maximum(np.arange(n) - lag, -1).astype(np.float64)
 
     def put(table, name, arr, suffixes=("x", "y", "z")):
         for k, s in enumerate(suffixes):
@@ -125,6 +128,15 @@ def test_every_figure_is_a_valid_png(drawn):
         assert width >= 600 and height >= 500, (p.name, width, height)
         # A blank or nearly empty canvas compresses to a few kB.
         assert p.stat().st_size > 30_000, (p.name, p.stat().st_size)
+
+
+def test_a_run_without_delivery_columns_gets_every_other_figure(tmp_path):
+    master, slave = synthetic_run()
+    for table in (master, slave):
+        del table["rx_seq"]
+    paths = make_figures(write_run(tmp_path / "old", master, slave))
+    assert [p.name for p in paths] == [n for n in FIGURE_NAMES if n != "delivery.png"]
+    assert not (tmp_path / "old" / "figures" / "delivery.png").exists()
 
 
 def test_title_names_scenario_and_delay(tmp_path):
