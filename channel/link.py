@@ -20,7 +20,7 @@ T = TypeVar("T")
 
 
 class Link(Generic[T]):
-    """Delayed, lossy, newest-only link from one station to the other.
+    """Delayed, lossy link from one station to the other, read in full or newest-only.
 
     Counters: ``sent``, ``lost``, ``delivered`` (released to the reader),
     ``superseded`` (released but overwritten by a newer one before :meth:`receive`),
