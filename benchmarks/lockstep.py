@@ -24,12 +24,23 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-def run_once(scenario: str, out: Path) -> dict:
+def run_once(scenario: str, out: Path, one_process: bool = False) -> dict:
     """One `teleop sim` in a child process; its metrics plus wall time and peak RSS."""
     t0 = time.perf_counter()
+    extra = ["--one-process"] if one_process else []
     with tempfile.TemporaryFile() as err:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)],
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "sim",
+                "--scenario",
+                scenario,
+                "--out",
+                str(out),
+                *extra,
+            ],  # fmt: skip
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
             stderr=err,
@@ -42,13 +53,17 @@ def run_once(scenario: str, out: Path) -> dict:
             raise SystemExit(f"{scenario} failed:\n{err.read().decode()[-2000:]}")
     peak_kib = usage.ru_maxrss
     metrics = json.loads((out / "metrics.json").read_text())
+    # A split run's master side is a second process: its peak counts too (an upper
+    # bound: the pages both share are counted twice).
+    side_mb = metrics.get("master_side_peak_rss_mb") or 0.0
     return {
         "realtime_factor": metrics["realtime_factor"],
         "loop_s": metrics["wall_s"],
         "startup_s": metrics["startup_s"],
         "total_s": total_s,
         "cycle_us": metrics["wall_s"] / metrics["cycles"]["master"] * 1e6,
-        "peak_rss_mb": peak_kib / 1024.0,
+        "peak_rss_mb": peak_kib / 1024.0 + side_mb,
+        "processes": metrics.get("processes", 1),
         "duration_s": metrics["duration_s"],
     }
 
@@ -100,14 +115,18 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument(
+        "--one-process", action="store_true", help="both sides in one process (`sim --one-process`)"
+    )
     args = parser.parse_args()
     print(
         f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
-        f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11}"
+        f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11} {'processes':>9}"
     )
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenario:
-            runs = [run_once(scenario, Path(tmp) / f"{scenario}-{i}") for i in range(args.repeat)]
+            runs = [run_once(scenario, Path(tmp) / f"{scenario}-{i}", args.one_process)
+                    for i in range(args.repeat)]  # fmt: skip
             rtf = [r["realtime_factor"] for r in runs]
             print(
                 f"{scenario:<12} {runs[0]['duration_s']:>6.0f} "
@@ -115,11 +134,12 @@ def main() -> None:
                 f"{statistics.median(r['cycle_us'] for r in runs):>9.0f} "
                 f"{statistics.median(r['startup_s'] for r in runs):>10.2f} "
                 f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
-                f"{max(r['peak_rss_mb'] for r in runs):>11.0f}"
+                f"{max(r['peak_rss_mb'] for r in runs):>11.0f} {runs[0]['processes']:>9}"
             )
     print(
         "RT factor = simulated seconds per wall second of the loop (master + channel + slave "
-        "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures."
+        "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures. "
+        "Peak RSS of a two-process run adds both processes' peaks."
     )
     floor = pinocchio_floor_us()
     print(

@@ -63,7 +63,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
         f"({config.channel.m2s.model}), out {out}",
         file=sys.stderr,
     )
-    result = run_lockstep(config, progress=Progress("sim"))
+    result = run_lockstep(
+        config, progress=Progress("sim"), split=False if args.one_process else None
+    )
     run_metrics = {
         "scenario": config.name,
         "mode": "lockstep",
@@ -73,6 +75,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         "startup_s": result.startup_s,
         "realtime_factor": config.duration_s / result.wall_s if result.wall_s > 0 else None,
         "cycles": {"master": result.cycles, "slave": result.cycles},
+        "processes": 1 if result.split_peak_rss_mb is None else 2,
+        "master_side_peak_rss_mb": result.split_peak_rss_mb,
         "differentiator_method": {
             "master": config.master.differentiator.method,
             "slave": config.slave.differentiator.method,
@@ -221,6 +225,11 @@ def build_parser() -> argparse.ArgumentParser:
     scenario_args(p)
     p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
     p.add_argument("--no-figures", action="store_true", help="skip drawing figures")
+    p.add_argument(
+        "--one-process",
+        action="store_true",
+        help="tick both sides in this process (default: two, where the scenario allows)",
+    )
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("report", help="redraw the figures of a run directory")

@@ -49,6 +49,17 @@ def test_sim_short_run_writes_the_run_directory(tmp_path):
     assert metrics["td_s"] == {"m2s": 0.05, "s2m": 0.05}
     assert metrics["cycles"] == {"master": 1000, "slave": 1000}
     assert "simulated" in proc.stderr  # progress was shown
+    from deploy.lockstep import can_split
+    from deploy.scenarios import resolve
+
+    assert metrics["processes"] == (2 if can_split(resolve("paper-td0")) else 1)
+    one = tmp_path / "one"
+    proc = run_cli("sim", "--duration", "1.0", "--td", "0.05", "--seed", "3", "--one-process",
+                   "--no-figures", "--out", str(one))  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    single = json.loads((one / "metrics.json").read_text())
+    assert single["processes"] == 1 and single["master_side_peak_rss_mb"] is None
+    assert single["tracking"] == metrics["tracking"] and single["contact"] == metrics["contact"]
 
 
 def test_passivity_json_reports_each_axis():
