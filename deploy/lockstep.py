@@ -22,6 +22,7 @@ import multiprocessing
 import os
 import platform
 import resource
+import threading
 import time
 import traceback
 from collections.abc import Callable
@@ -64,14 +65,20 @@ def can_split(config: ScenarioConfig) -> bool:
     sent), no link whose delay may fall under one period while varying (a sample on time
     within its own tick could lower the hold the other way round), two cores, and a
     machine whose stores reach the other core in program order (x86-64), which the
-    shared ring relies on.
+    shared ring relies on. The master side is forked, so the caller must be able to have
+    children (not a daemon) and have no other thread that a fork would leave half-way.
     """
     if config.playout.max_extra_s < config.period_s * (1.0 - 1e-9):
         return False
     for link in (config.channel.m2s, config.channel.s2m):
         if link.model == "varying" and link.delay_s < config.period_s:
             return False
-    return (os.cpu_count() or 1) >= 2 and platform.machine() in ("x86_64", "AMD64")
+    return (
+        (os.cpu_count() or 1) >= 2
+        and platform.machine() in ("x86_64", "AMD64")
+        and not multiprocessing.current_process().daemon
+        and threading.active_count() == 1
+    )
 
 
 def run_lockstep(

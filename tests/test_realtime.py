@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import time
 from pathlib import Path
@@ -68,7 +69,10 @@ def _check_station_output(work: Path, role: str) -> None:
 
 @pytest.mark.parametrize("td_s", [0.0, 0.2])
 def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None:
-    procs = launch("paper-td0", tmp_path, td_s=td_s, duration_s=2.5, teleop_id="t1")
+    # Dirty pages left by earlier tests (run directories of hundreds of MB) would be
+    # written back during the run, by kernel threads competing with Zenoh's: flush first.
+    os.sync()
+    procs = launch("paper-td0", tmp_path, td_s=td_s, duration_s=4.0, teleop_id="t1")
     try:
         codes = _wait_all(procs)
     finally:
