@@ -24,45 +24,60 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def _pss_mb(pid: int) -> float:
+    """Proportional set size (MB) of ``pid`` and its descendants.
+
+    Shared pages are split between the processes that map them, so the sum is the
+    memory the run really holds.
+    """
+    total_kb = 0
+    stack = [pid]
+    while stack:
+        p = stack.pop()
+        try:
+            for line in Path(f"/proc/{p}/smaps_rollup").read_text().splitlines():
+                if line.startswith("Pss:"):
+                    total_kb += int(line.split()[1])
+                    break
+            stack += [int(c) for c in Path(f"/proc/{p}/task/{p}/children").read_text().split()]
+        except (OSError, ValueError):  # gone meanwhile
+            continue
+    return total_kb / 1024.0
+
+
 def run_once(scenario: str, out: Path, one_process: bool = False) -> dict:
-    """One `teleop sim` in a child process; its metrics plus wall time and peak RSS."""
+    """One `teleop sim` in a child process; its metrics, wall time and peak memory.
+
+    Peak memory: the largest proportional set size of the process and its children,
+    sampled every 100 ms (the master side of a split run is a second process), and the
+    kernel's peak resident set of the main process alone.
+    """
     t0 = time.perf_counter()
     extra = ["--one-process"] if one_process else []
+    cmd = [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)]
     with tempfile.TemporaryFile() as err:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "deploy.cli",
-                "sim",
-                "--scenario",
-                scenario,
-                "--out",
-                str(out),
-                *extra,
-            ],  # fmt: skip
-            cwd=ROOT,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        _, status, usage = os.wait4(proc.pid, 0)  # this child's own peak RSS
+        proc = subprocess.Popen([*cmd, *extra], cwd=ROOT, stdout=subprocess.DEVNULL, stderr=err)
+        peak_pss = 0.0
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            peak_pss = max(peak_pss, _pss_mb(proc.pid))
+            time.sleep(0.1)
         proc.returncode = os.waitstatus_to_exitcode(status)
         total_s = time.perf_counter() - t0
         if proc.returncode != 0:
             err.seek(0)
             raise SystemExit(f"{scenario} failed:\n{err.read().decode()[-2000:]}")
-    peak_kib = usage.ru_maxrss
     metrics = json.loads((out / "metrics.json").read_text())
-    # A split run's master side is a second process: its peak counts too (an upper
-    # bound: the pages both share are counted twice).
-    side_mb = metrics.get("master_side_peak_rss_mb") or 0.0
     return {
         "realtime_factor": metrics["realtime_factor"],
         "loop_s": metrics["wall_s"],
         "startup_s": metrics["startup_s"],
         "total_s": total_s,
         "cycle_us": metrics["wall_s"] / metrics["cycles"]["master"] * 1e6,
-        "peak_rss_mb": peak_kib / 1024.0 + side_mb,
+        "peak_pss_mb": peak_pss,
+        "peak_rss_main_mb": usage.ru_maxrss / 1024.0,
         "processes": metrics.get("processes", 1),
         "duration_s": metrics["duration_s"],
     }
@@ -121,7 +136,7 @@ def main() -> None:
     args = parser.parse_args()
     print(
         f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
-        f"{'start-up s':>10} {'total s':>8} {'peak RSS MB':>11} {'processes':>9}"
+        f"{'start-up s':>10} {'total s':>8} {'peak PSS MB':>11} {'RSS main':>8} {'processes':>9}"
     )
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenario:
@@ -134,12 +149,13 @@ def main() -> None:
                 f"{statistics.median(r['cycle_us'] for r in runs):>9.0f} "
                 f"{statistics.median(r['startup_s'] for r in runs):>10.2f} "
                 f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
-                f"{max(r['peak_rss_mb'] for r in runs):>11.0f} {runs[0]['processes']:>9}"
+                f"{max(r['peak_pss_mb'] for r in runs):>11.0f} "
+                f"{max(r['peak_rss_main_mb'] for r in runs):>8.0f} {runs[0]['processes']:>9}"
             )
     print(
         "RT factor = simulated seconds per wall second of the loop (master + channel + slave "
         "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures. "
-        "Peak RSS of a two-process run adds both processes' peaks."
+        "Peak PSS: all processes of the run, shared pages split between them."
     )
     floor = pinocchio_floor_us()
     print(
