@@ -92,6 +92,8 @@ def run_lockstep(
         split = can_split(config)
     elif split and not can_split(config):
         raise ValueError("this scenario cannot be split (see can_split)")
+    if round(config.duration_s / config.period_s) < 2:
+        split = False  # nothing to overlap
     return (_run_split if split else _run_single)(config, progress)
 
 
