@@ -195,7 +195,7 @@ def _master_side(
                 # The slave's sample of tick k - 1, sent after the master's tick k - 1
                 # and so released to the master from tick k on, as in one process.
                 _wait_for(done, _SLAVE, k - 1, lambda: os.getppid() == parent)
-                f = s2m_ring[(k - 1) % _RING]
+                f = s2m_ring[(k - 1) % _RING].tolist()  # floats, not numpy scalars
                 s2m.send(t_ns - period_ns, SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4])))
             for msg in s2m.release(t_ns):
                 inbox.push(t_ns, msg)
@@ -205,7 +205,7 @@ def _master_side(
             done[_MASTER] = k
         # The slave's last sample entered the link in one process too (never released).
         _wait_for(done, _SLAVE, n_cycles - 1, lambda: os.getppid() == parent)
-        f = s2m_ring[(n_cycles - 1) % _RING]
+        f = s2m_ring[(n_cycles - 1) % _RING].tolist()
         s2m.send((n_cycles - 1) * period_ns, SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4])))
         log.flush()
         usage = resource.getrusage(resource.RUSAGE_SELF)
@@ -249,7 +249,7 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
 
         def handover(j: int) -> None:
             _wait_for(done, _MASTER, j, child.is_alive)
-            r = m2s_ring[j % _RING]
+            r = m2s_ring[j % _RING].tolist()  # floats, not numpy scalars
             t_j = j * period_ns
             m2s.send(t_j, MasterState(int(r[0]), int(r[1]), (r[2], r[3], r[4]),
                                       (r[5], r[6], r[7]), (r[8], r[9], r[10])))  # fmt: skip
