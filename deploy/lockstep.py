@@ -94,7 +94,10 @@ def run_lockstep(
         raise ValueError("this scenario cannot be split (see can_split)")
     if round(config.duration_s / config.period_s) < 2:
         split = False  # nothing to overlap
-    return (_run_split if split else _run_single)(config, progress)
+    result = (_run_split if split else _run_single)(config, progress)
+    if progress is not None:
+        progress(config.duration_s, config.duration_s)
+    return result
 
 
 def _links(config: ScenarioConfig, n_cycles: int) -> tuple[Link, Link]:
@@ -134,8 +137,6 @@ def _run_single(config: ScenarioConfig, progress: ProgressFn | None) -> Lockstep
             progress(k * config.period_s, config.duration_s)
 
     t_end = time.perf_counter()
-    if progress is not None:
-        progress(config.duration_s, config.duration_s)
     return LockstepResult(
         master=master_log.table(),
         slave=slave_log.table(),
@@ -295,11 +296,8 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
         if child.is_alive():
             child.kill()
         here.close()
-    if progress is not None:
-        progress(config.duration_s, config.duration_s)
-    rows = master_rows
     return LockstepResult(
-        master={name: rows[:, i] for i, name in enumerate(MASTER_COLUMNS)},
+        master={name: master_rows[:, i] for i, name in enumerate(MASTER_COLUMNS)},
         slave=slave_log.table(),
         m2s=m2s,
         s2m=s2m,
