@@ -161,6 +161,19 @@ def _shared(shape: tuple[int, ...], order: str = "C", dtype: type = np.float64) 
     return np.ndarray(shape, dtype=dtype, buffer=mmap.mmap(-1, max(size, 1)), order=order)
 
 
+def _slave_force(ring: np.ndarray, k: int) -> SlaveForce:
+    """The slave's sample of tick ``k`` from its ring slot (floats, not numpy scalars)."""
+    f = ring[k % _RING].tolist()
+    return SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4]))
+
+
+def _master_state(ring: np.ndarray, k: int) -> MasterState:
+    """The master's sample of tick ``k`` from its ring slot."""
+    r = ring[k % _RING].tolist()
+    return MasterState(int(r[0]), int(r[1]), (r[2], r[3], r[4]), (r[5], r[6], r[7]),
+                       (r[8], r[9], r[10]))  # fmt: skip
+
+
 def _wait_for(done: np.ndarray, side: int, k: int, peer_alive: Callable[[], bool]) -> None:
     """Spin until ``done[side]`` reaches ``k``; raise if the other side failed or died."""
     spins = 0
@@ -196,8 +209,7 @@ def _master_side(
                 # The slave's sample of tick k - 1, sent after the master's tick k - 1
                 # and so released to the master from tick k on, as in one process.
                 _wait_for(done, _SLAVE, k - 1, lambda: os.getppid() == parent)
-                f = s2m_ring[(k - 1) % _RING].tolist()  # floats, not numpy scalars
-                s2m.send(t_ns - period_ns, SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4])))
+                s2m.send(t_ns - period_ns, _slave_force(s2m_ring, k - 1))
             for msg in s2m.release(t_ns):
                 inbox.push(t_ns, msg)
             out = master.tick(t_ns, inbox.pop(t_ns))
@@ -206,8 +218,7 @@ def _master_side(
             done[_MASTER] = k
         # The slave's last sample entered the link in one process too (never released).
         _wait_for(done, _SLAVE, n_cycles - 1, lambda: os.getppid() == parent)
-        f = s2m_ring[(n_cycles - 1) % _RING].tolist()
-        s2m.send((n_cycles - 1) * period_ns, SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4])))
+        s2m.send((n_cycles - 1) * period_ns, _slave_force(s2m_ring, n_cycles - 1))
         log.flush()
         usage = resource.getrusage(resource.RUSAGE_SELF)
         conn.send(("done", (s2m, usage.ru_maxrss / 1024.0)))
@@ -250,10 +261,8 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
 
         def handover(j: int) -> None:
             _wait_for(done, _MASTER, j, child.is_alive)
-            r = m2s_ring[j % _RING].tolist()  # floats, not numpy scalars
             t_j = j * period_ns
-            m2s.send(t_j, MasterState(int(r[0]), int(r[1]), (r[2], r[3], r[4]),
-                                      (r[5], r[6], r[7]), (r[8], r[9], r[10])))  # fmt: skip
+            m2s.send(t_j, _master_state(m2s_ring, j))
             for msg in m2s.release(t_j):
                 inbox.push(t_j, msg)
 
