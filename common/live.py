@@ -77,6 +77,7 @@ class StationFeed:
         self.plane_z_m = float(plane_z_m)
         self.cursor = 0
         self.period_cursor = 1  # cycle 0 has no period (placeholder)
+        self.final = False  # set once the loop has ended: every period is then written
         self.path: list[np.ndarray] = []
         self.next_path_t = 0.0
         self.started = False
@@ -126,9 +127,9 @@ class StationFeed:
 
     def _send_periods(self, rec: Any, n: int) -> None:
         # The period of cycle j is stored after tick j returns, so only cycles < n - 1 are
-        # certain to be written when the log holds n rows.
+        # certain to be written when the log holds n rows, until the loop has ended.
         buf = self.periods_ns
-        b = n - 1
+        b = n if self.final else n - 1
         a = self.period_cursor
         if buf is None or b <= a:
             return
@@ -155,6 +156,7 @@ class ChannelFeed:
     def __init__(self, directions: list[Any]) -> None:
         self.dirs = directions
         self.cursors = [0 for _ in directions]
+        self.final = False
 
     def pending(self) -> int:
         """Delay-log rows not sent yet, over both directions."""
@@ -235,6 +237,7 @@ class LiveTelemetry:
 
     def finish(self) -> dict[str, Any]:
         """Send what is left, flush, disconnect; returns the counters."""
+        self.feed.final = True
         self.once()
         if self.rec is not None:
             try:

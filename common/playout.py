@@ -102,6 +102,11 @@ class PlayoutBuffer(Generic[M]):
             newest = q.popleft()
         return newest
 
+    @property
+    def newest_seq(self) -> int:
+        """Seq of the newest sample accepted since the last restart; -1 before the first."""
+        return self._last_seq
+
     def _forget(self) -> None:
         self._q.clear()
         self._last_seq = -1

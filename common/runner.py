@@ -539,18 +539,23 @@ def run_station_process(
         start_sub.close()
 
         playout: PlayoutBuffer = PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
+        # Per tick, what the playout buffer knew when it chose (audited from the logs by
+        # the tests): the newest seq and the count accepted so far, the hold in force.
+        newest_seq = np.full(n_cycles, -1, dtype=np.int64)
+        accepted = np.zeros(n_cycles, dtype=np.int64)
+        hold_ns = np.zeros(n_cycles, dtype=np.int64)
 
         half_period_ns = round(config.period_s * 1e9) // 2
 
         def tick(t_ns: int) -> None:
             raw = sub.try_take()
-            if raw is not None:
-                # A sample is stamped with this tick's grid time, unless the tick runs
-                # late: then with the time now, so that the playout buffer never takes
-                # a sample that came after the grid point for an early one.
+            while raw is not None:
+                # A sample is stamped with this tick's grid time, unless it is taken
+                # late: then with the time it was taken, read per sample, so that one
+                # that came during a stalled drain (sent after the grid point) never
+                # passes for an early one and lowers the playout hold.
                 late_ns = time.perf_counter_ns() - origin_ns - t_ns
                 arrival_ns = t_ns + late_ns if late_ns > half_period_ns else t_ns
-            while raw is not None:
                 counters["received"] += 1
                 try:
                     msg = decode(raw)
@@ -562,6 +567,11 @@ def run_station_process(
                     if playout.push(arrival_ns, msg):
                         counters["accepted"] += 1
                 raw = sub.try_take()
+            i = cycle_log.size
+            if i < n_cycles:
+                newest_seq[i] = playout.newest_seq
+                accepted[i] = counters["accepted"]
+                hold_ns[i] = playout.hold_ns
             inbox = playout.pop(t_ns)
             out = node.tick(t_ns, inbox)
             pub.put(encode(out))
@@ -578,6 +588,10 @@ def run_station_process(
         wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
         log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
         runner.run(stop, n_cycles, start_ns=origin_ns)
+        # The last rows are still staged: commit them, so the live sender sends them too.
+        cycle_log.flush()
+        if size_cell is not None:
+            size_cell[0] = cycle_log.committed
         live_summary = live.stop() if live is not None else None
         # The channel may still be relaying in real time: write the output at a lower
         # priority so that this burst of work does not delay its releases.
@@ -596,6 +610,9 @@ def run_station_process(
         out_dir = Path(args.out)
         table = dict(cycle_log.table())
         table["period_ms"] = period_column(runner, cycle_log.size)
+        table["rx_newest_seq"] = newest_seq[: cycle_log.size]
+        table["rx_accepted"] = accepted[: cycle_log.size]
+        table["playout_hold_ms"] = hold_ns[: cycle_log.size] * 1e-6
         write_parquet(out_dir / f"{role}.parquet", table)
         write_json(
             out_dir / f"{role}.json",

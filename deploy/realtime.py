@@ -27,6 +27,7 @@ from common.config import ScenarioConfig, replace_path
 from common.errors import TeleopError
 from common.runner import load_scenario
 from common.transport import free_tcp_endpoint
+from deploy.delivery_audit import audit_delivery
 from deploy.progress import Progress
 
 ROLES = ("channel", "slave", "master")
@@ -211,7 +212,9 @@ def gather(work_dir: Path) -> dict[str, Any]:
     slave = read_table(work_dir / "slave.parquet")
     chan = {d: read_table(work_dir / f"channel_{d}.parquet") for d in ("m2s", "s2m")}
     link = {}
-    for d, receiver, table in (("m2s", "slave", slave), ("s2m", "master", master)):
+    tables = {"master": master, "slave": slave}
+    for d, sender, receiver in (("m2s", "master", "slave"), ("s2m", "slave", "master")):
+        table = tables[receiver]
         block = dict(info["channel"]["link"][d])
         block["rejected_by_channel"] = block.pop("rejected")
         block["rejected_by_station"] = info[receiver]["link"]["rejected"]
@@ -223,6 +226,12 @@ def gather(work_dir: Path) -> dict[str, Any]:
         block["superseded_at_station"] = info[receiver]["link"].get("superseded")
         # Station stamp to station use: network + channel + waiting for the next tick.
         block["end_to_end_delay_ms"] = _e2e(table)
+        if "rx_newest_seq" in table:  # the playout rule, audited tick by tick
+            period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
+            floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
+            block["delivery"] = audit_delivery(
+                tables[sender], table, chan[d]["seq"], period_ns, floor_s
+            )
         link[d] = block
     channel_table = {}
     for d, t in chan.items():

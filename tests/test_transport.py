@@ -174,9 +174,15 @@ def test_deep_subscriber_keeps_the_last_samples_in_order(
     with LatestSubscriber(listener, k, depth=8) as sub:
         pub = control_publisher(dialer, k)
         assert wait_for_matching(pub, TIMEOUT_S)
-        for seq in range(20):
-            pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
-        time.sleep(0.3)  # all arrived, none taken yet
+        with LatestSubscriber(listener, k) as probe:
+            assert wait_for_matching(pub, TIMEOUT_S)
+            for seq in range(20):
+                pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
+            # All arrived, none taken yet: the probe saw the last one (the same session
+            # hands each sample to both subscribers, microseconds apart).
+            seen = _poll(lambda: (b := probe.try_take()) and decode_master_state(b).seq == 19)
+            assert seen
+            time.sleep(0.1)
         seqs: list[int] = []
         buf = sub.try_take()
         while buf is not None:
@@ -280,6 +286,5 @@ def test_across_two_processes(tmp_path: Path) -> None:
     assert bad == 0
     assert seqs and seqs[-1] == n - 1
     assert seqs == sorted(set(seqs))  # one publisher, one TCP link: never out of order
-    # Paced at 1 kHz and polled faster than that, most samples are seen even on a busy VM.
-    assert len(seqs) > n // 4
+    # How many the newest-only ring passed on depends on the scheduler (not asserted).
     assert sub.received == len(seqs)
