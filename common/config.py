@@ -56,7 +56,11 @@ class DifferentiatorConfig:
     lambda2: Vec3 = positive((120.0, 120.0, 120.0))
     # "euler": explicit Euler at the loop period, as the paper ran it.
     # "taylor": Livne & Levant's proper discretisation (Taylor terms on the lower states).
-    method: Literal["euler", "taylor"] = "euler"
+    # "implicit": the set-valued backward realisation (common/differentiator.py).
+    method: Literal["euler", "taylor", "implicit"] = "euler"
+    # Explicit methods only: integrate each sample interval in this many equal sub-steps,
+    # the sample held (a control experiment of benchmarks/discretisation.py).
+    substeps: int = positive(1)
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,9 @@ class SlaveConfig:
     position_scale: float = positive(2.7)
     # Initial joint angles of the slave arm (rad): waist yaw, shoulder pitch, elbow pitch.
     q0_rad: Vec3 = (0.193, -0.799, 1.85)
+    # sign(I_q) in the integrals of (18)-(19): "explicit" (the sign of the last I_q) or
+    # "implicit" (its set-valued value at the next step, a saturation: controller.py).
+    sign: Literal["explicit", "implicit"] = "explicit"
     differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
 
 

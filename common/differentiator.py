@@ -22,6 +22,32 @@ Two discretisations at the loop period tau:
   differentiators": the same v_i, but w0 += tau v0 + tau^2/2 w2. The errors then have
   Levant's orders L tau^3, L tau^2, L tau (tested), with less chattering of w1 and w2.
 
+- ``implicit``: the set-valued (implicit) realisation, in the spirit of Acary & Brogliato
+  (2010) and of the implicit differentiators of Mojallizadeh, Brogliato & Acary (2021)
+  and Seeber (2024). Eq. (11) written non-recursively with the equivalent gains
+  a0 = lambda0, a1 = lambda1 sqrt(lambda0), a2 = lambda2 and e = w0 - f:
+
+      w0' = -a0 |e|^(2/3) s + w1,   w1' = -a1 |e|^(1/3) s + w2,   w2' = -a2 s,   s in Sign(e)
+
+  is discretised with the error and its set-valued sign taken at the *new* instant. The
+  exact Taylor prediction over the step, p = (w0 + h w1 + h^2/2 w2, w1 + h w2, w2),
+  carries the state; the corrections act backward:
+
+      w2+ = p2 - h a2 s
+      w1+ = p1 - h a1 u s - h^2 a2 s
+      w0+ = p0 - h a0 u^2 s - h^2 a1 u s - h^3 a2 s,      u = |e+|^(1/3), s in Sign(e+)
+
+  With b = p0 - f(k+1), e+ = b - s (h a0 u^2 + h^2 a1 u + h^3 a2), a scalar inclusion
+  with exactly one solution: if |b| <= h^3 a2 then e+ = 0 and s = b / (h^3 a2) (the
+  estimate lands on the sample, the sign is interior: no switching); otherwise
+  s = sign(b) and u is the positive root of u^3 + h a0 u^2 + h^2 a1 u + h^3 a2 = |b|,
+  monotone and convex in u, found by Newton from an upper bound in a few steps. The
+  prediction makes it exact on polynomials of degree 2 (w1 carries no O(h) lag, unlike
+  the plain backward Euler step whose prediction uses h w1+ instead of the Taylor
+  terms), and once e+ = 0 the outputs do not chatter: s moves inside [-1, 1] and the
+  acceleration estimate changes by h a2 (s+ - s) rather than flipping by 2 h a2. The
+  estimates returned at t_k use f(t_k) itself: no sample of lag.
+
 One object serves all axes of a station (per-axis gains, one call a cycle). Its per-axis
 arithmetic is written with scalar floats: for three axes numpy's per-call overhead (about
 1 us a ufunc here) exceeds the arithmetic several times over, and this runs on the 1 ms
@@ -43,7 +69,11 @@ class LevantDifferentiator:
         "_l0",
         "_l1",
         "_l2",
+        "_a1",
         "_taylor",
+        "_implicit",
+        "_substeps",
+        "_f",
         "_w0",
         "_w1",
         "_w2",
@@ -61,6 +91,11 @@ class LevantDifferentiator:
         if not len(self._l0) == len(self._l1) == len(self._l2):
             raise ValueError("lambda0, lambda1 and lambda2 need one gain per axis")
         self._taylor = config.method == "taylor"
+        self._implicit = config.method == "implicit"
+        self._substeps = int(config.substeps)
+        if self._substeps > 1 and self._implicit:
+            raise ValueError("substeps apply to the explicit methods only")
+        self._a1 = tuple(l1 * math.sqrt(l0) for l0, l1 in zip(self._l0, self._l1, strict=True))
         self._n = len(self._l0)
         self.reset()
 
@@ -79,6 +114,7 @@ class LevantDifferentiator:
         self._v0 = [0.0] * self._n
         self._v1 = [0.0] * self._n
         self._v2 = [0.0] * self._n
+        self._f = list(self._w0)  # the last sample (held over the sub-steps)
 
     @property
     def estimates(self) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
@@ -105,6 +141,12 @@ class LevantDifferentiator:
             for j in range(n):
                 w0[j] = float(f[j])
             self._started = True
+            if self._implicit:
+                return (tuple(w0), tuple(w1), tuple(w2))
+        elif self._implicit:
+            return self._step_implicit(f, dt)
+        elif self._substeps > 1:
+            return self._step_substeps(f, dt)
         else:
             half_dt2 = 0.5 * dt * dt if self._taylor else 0.0
             for j in range(n):
@@ -112,8 +154,14 @@ class LevantDifferentiator:
                 w1[j] += dt * v1s[j]
                 w2[j] += dt * v2s[j]
         estimates = (tuple(w0), tuple(w1), tuple(w2))
+        self._corrections(f)
+        return estimates
+
+    def _corrections(self, f: Sequence[float]) -> None:
+        """The increments v_i of eq. (11) at the current state against the sample f."""
+        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
         copysign, sqrt, cbrt = math.copysign, math.sqrt, math.cbrt
-        for j in range(n):
+        for j in range(self._n):
             e0 = w0[j] - f[j]
             c = cbrt(e0)
             v0 = w1[j] - self._l0[j] * c * abs(c)  # lambda0 |e0|^(2/3) sign(e0)
@@ -123,4 +171,73 @@ class LevantDifferentiator:
             v0s[j] = v0
             v1s[j] = v1
             v2s[j] = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
+        if self._substeps > 1:
+            self._f = [float(x) for x in f]
+
+    def _step_substeps(
+        self, f: Sequence[float], dt: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """The explicit step over ``substeps`` equal parts of ``dt``, the last sample held."""
+        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
+        h = dt / self._substeps
+        half_h2 = 0.5 * h * h if self._taylor else 0.0
+        for i in range(self._substeps):
+            if i:
+                self._corrections(self._f)
+            for j in range(self._n):
+                w0[j] += h * v0s[j] + half_h2 * w2[j]
+                w1[j] += h * v1s[j]
+                w2[j] += h * v2s[j]
+        estimates = (tuple(w0), tuple(w1), tuple(w2))
+        self._corrections(f)
         return estimates
+
+    def _step_implicit(
+        self, f: Sequence[float], h: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+        """One implicit step to the sample f(t_k), ``h`` after the previous one (see above)."""
+        w0, w1, w2 = self._w0, self._w1, self._w2
+        h2, h3 = h * h, h * h * h
+        for j in range(self._n):
+            a0, a1, a2 = self._l0[j], self._a1[j], self._l2[j]
+            p2 = w2[j]
+            p1 = w1[j] + h * p2
+            p0 = w0[j] + h * w1[j] + 0.5 * h2 * p2
+            b = p0 - f[j]
+            c = h3 * a2
+            mag = abs(b)
+            if mag <= c:  # e+ = 0: the sign is interior, s = b / c
+                s = b / c
+                u = 0.0
+            else:
+                s = 1.0 if b > 0.0 else -1.0
+                u = _cubic_root(h * a0, h2 * a1, c - mag)
+            w2[j] = p2 - h * a2 * s
+            w1[j] = p1 - (h * a1 * u + h2 * a2) * s
+            w0[j] = p0 - (h * a0 * u * u + h2 * a1 * u + c) * s
+        return (tuple(w0), tuple(w1), tuple(w2))
+
+
+def _cubic_root(a: float, b: float, c: float) -> float:
+    """The positive root of u^3 + a u^2 + b u + c = 0, for a, b >= 0 and c < 0.
+
+    The cubic is increasing and convex on u >= 0, so Newton's method from any point above
+    the root descends to it monotonically; the start is the smallest of three upper
+    bounds (each term alone reaching -c), and the loop ends when a step no longer
+    shrinks u: at most a handful of iterations, bounded at 12.
+    """
+    m = -c
+    u = math.cbrt(m)
+    if a > 0.0:
+        u = min(u, math.sqrt(m / a))
+    if b > 0.0:
+        u = min(u, m / b)
+    for _ in range(12):
+        g = ((u + a) * u + b) * u + c
+        if g <= 0.0:
+            break
+        step = g / ((3.0 * u + 2.0 * a) * u + b)
+        u -= step
+        if step <= 1e-15 * u:
+            break
+    return u

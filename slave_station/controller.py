@@ -53,6 +53,7 @@ class SosmImpedanceController:
         self.kg = tuple(config.kg)
         self.ki = tuple(config.ki)
         self.kappa = config.kappa_per_s
+        self.implicit_sign = config.sign == "implicit"
         self.reset()
 
     def reset(self) -> None:
@@ -132,5 +133,21 @@ class SosmImpedanceController:
         tau = v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
 
         self._last_f = f_t
-        self._last_sign = v.sign(self.iq)
+        self._last_sign = self._sign(self.iq, dt)
         return np.array(tau)
+
+    def _sign(self, iq: Sequence[float], h: float) -> tuple[float, float, float]:
+        """sign(I_q) integrated over the next step: explicit, or implicit (set-valued).
+
+        Implicit: the sliding dynamics that the integrals impose, I_q' = -Ki s (Omega = 0),
+        stepped backward, I_q+ = I_q - h Ki s with s in Sign(I_q+), give s = I_q / (h Ki)
+        clipped to [-1, 1] (Acary & Brogliato 2010): the sign, until I_q is within one
+        step's reach of zero, where it lands there instead of overshooting to the other
+        side. s(0) = 0, so I_q(t0) = 0 stays exact. ``h``: the step just taken (the loop
+        period), used for the next.
+        """
+        if not self.implicit_sign or h <= 0.0:
+            return v.sign(iq)
+        return tuple(
+            max(-1.0, min(1.0, q / (h * k))) for q, k in zip(iq, self.ki, strict=True)
+        )  # type: ignore[return-value]

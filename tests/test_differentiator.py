@@ -92,7 +92,7 @@ CONVERGED_BY_S = 2.0  # finite-time convergence well within this (measured ~0.8 
 
 
 @pytest.mark.parametrize("name", sorted(SIGNALS))
-@pytest.mark.parametrize("method", ["euler", "taylor"])
+@pytest.mark.parametrize("method", ["euler", "taylor", "implicit"])
 def test_finite_time_convergence_and_levant_accuracy(name, method):
     sig, T = SIGNALS[name]
     tn, err, _ = run(sig, T, method=method)
@@ -116,7 +116,7 @@ def test_convergence_time_is_finite_and_short():
         assert t_conv < 1.5, (i, t_conv)
 
 
-@pytest.mark.parametrize("method", ["taylor", "euler"])
+@pytest.mark.parametrize("method", ["taylor", "euler", "implicit"])
 def test_accuracy_scales_with_tau(method):
     """Halving tau divides the errors by ~8, ~4, ~2 (Levant); Euler's velocity by ~2 only."""
     sig = sine(1.0, 4.0)
@@ -126,11 +126,14 @@ def test_accuracy_scales_with_tau(method):
         worst.append(err[tn > 2.0].max(axis=0))
     worst = np.array(worst)
     ratios = worst[:-1] / worst[1:]
-    expected = np.array([8.0, 4.0 if method == "taylor" else 2.0, 2.0])
+    expected = np.array([8.0, 2.0 if method == "euler" else 4.0, 2.0])
+    if method == "implicit":  # once converged, w0 lands on each sample: no error to scale
+        assert np.all(worst[:, 0] < 1e-12), worst[:, 0]
+        ratios, expected = ratios[:, 1:], expected[1:]
     assert np.all(ratios > 0.7 * expected) and np.all(ratios < 1.4 * expected), ratios
 
 
-@pytest.mark.parametrize("method", ["euler", "taylor"])
+@pytest.mark.parametrize("method", ["euler", "taylor", "implicit"])
 def test_noise_sensitivity_orders(method):
     """Bounded noise eps: errors O(eps), O(eps^(2/3)), O(eps^(1/3)) once noise dominates."""
     sig = sine(1.0, 4.0)
@@ -165,7 +168,7 @@ def test_position_step_transient_and_reconvergence():
     assert np.max(np.abs(late[:, 0] - 0.01)) < MU[0] * L * TAU**3
 
 
-@pytest.mark.parametrize("method", ["euler", "taylor"])
+@pytest.mark.parametrize("method", ["euler", "taylor", "implicit"])
 def test_per_axis_gains_equal_separate_differentiators(method):
     gains = [(9.3, 15.0, 110.0), (45.0, 35.0, 120.0), (20.0, 35.0, 120.0)]
     cfg = DifferentiatorConfig(
@@ -237,3 +240,88 @@ def test_paper_gains_ramp_acceleration_bias(tau):
     assert err[after, 1].max() < 0.05  # velocity still usable (m/s)
     _, err_l, _ = run(ramp, 4.0, tau=tau, gains=LEVANT)
     assert a_err > 3 * err_l[tn > 2.0, 2].max()
+
+
+# --------------------------------------------------------------------------- implicit
+
+
+def _implicit_on(f, T=4.0, gains=PAPER):
+    d = make(gains, "implicit")
+    n = int(round(T / TAU))
+    t = np.arange(n) * TAU
+    w = np.array([[x[0] for x in d.step((float(f(tk)),), TAU)] for tk in t])
+    return t, w
+
+
+@pytest.mark.parametrize(
+    "coeffs", [(0.3, 0.0, 0.0), (0.1, 0.25, 0.0), (-0.2, 0.05, 0.4)], ids=["const", "ramp", "quad"]
+)
+def test_implicit_is_exact_on_polynomials_up_to_degree_two(coeffs):
+    """After convergence the implicit step reproduces f, f', f'' of a quadratic exactly
+    (to rounding), with the paper's gains: the Taylor prediction is exact on it and the
+    set-valued sign then stays inside (-1, 1). The explicit methods are not (their
+    velocity is biased or their acceleration chatters at lambda2 tau).
+    """
+    c0, c1, c2 = coeffs
+    t, w = _implicit_on(lambda tk: c0 + c1 * tk + 0.5 * c2 * tk * tk)
+    after = t > 1.0
+    exact = np.stack([c0 + c1 * t + 0.5 * c2 * t * t, c1 + c2 * t, c2 + 0 * t], axis=1)
+    err = np.abs(w[after] - exact[after]).max(axis=0)
+    assert np.all(err < [1e-12, 1e-8, 1e-5]), err
+    _, err_e, _ = run((lambda x: c0 + c1 * x + 0.5 * c2 * x * x, lambda x: c1 + c2 * x,
+                       lambda x: c2 + 0 * x), 4.0, gains=PAPER, method="euler")  # fmt: skip
+    if c1 or c2:  # (on a constant the explicit step settles too)
+        assert err_e[3000:, 2].max() > 0.1  # the explicit acceleration chatters, ~lambda2 tau
+
+
+@pytest.mark.parametrize("signal", ["const", "ramp"])
+def test_implicit_outputs_do_not_chatter(signal):
+    """On a constant and on a ramp the estimates settle and stay: no sample-to-sample
+    flips of the acceleration (explicit Euler flips it by 2 lambda2 tau = 0.24 m/s^2).
+    """
+    f = (lambda tk: 0.05) if signal == "const" else (lambda tk: 0.05 + 0.02 * tk)
+    t, w = _implicit_on(f)
+    after = t > 1.0
+    assert np.abs(np.diff(w[after, 2])).max() < 1e-9
+    assert np.abs(np.diff(w[after, 1])).max() < 1e-9
+
+
+def test_implicit_against_explicit_on_the_paper_gains():
+    """On every signal of this file, with the paper's gains at 1 ms, the implicit
+    velocity and acceleration errors are far below the explicit ones.
+    """
+    for name, (sig, T) in SIGNALS.items():
+        errs = {m: run(sig, T, gains=PAPER, method=m)[1] for m in ("euler", "taylor", "implicit")}
+        after = slice(int(CONVERGED_BY_S / TAU), None)
+        rms = {m: np.sqrt(np.mean(e[after] ** 2, axis=0)) for m, e in errs.items()}
+        for m in ("euler", "taylor"):
+            assert np.all(rms["implicit"][1:] < 0.2 * rms[m][1:]), (name, m, rms)
+
+
+def test_implicit_cubic_root_is_the_positive_root():
+    from common.differentiator import _cubic_root
+
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        a, b = rng.uniform(0, 0.1), rng.uniform(0, 1e-2)
+        c = -(10.0 ** rng.uniform(-15, 0))
+        u = _cubic_root(a, b, c)
+        assert u > 0 and abs(((u + a) * u + b) * u + c) <= 1e-12 * max(1.0, -c)
+
+
+def test_substeps_of_one_is_euler_and_implicit_refuses_them():
+    sig = sine(1.0, 4.0)
+    _, _, w1 = run(sig, 1.0)
+    d = LevantDifferentiator(DifferentiatorConfig((LEVANT[0],), (LEVANT[1],), (LEVANT[2],),
+                                                  substeps=1))  # fmt: skip
+    w2 = np.array([[x[0] for x in d.step((float(sig[0](tk)),), TAU)] for tk in np.arange(1000) * TAU])
+    assert np.array_equal(w1, w2)
+    with pytest.raises(ValueError, match="substeps"):
+        LevantDifferentiator(DifferentiatorConfig(method="implicit", substeps=4))
+    # more sub-steps: the same signal, smaller explicit chatter of the acceleration
+    d10 = LevantDifferentiator(DifferentiatorConfig((45.0,), (35.0,), (120.0,), substeps=10))
+    w10 = np.array([[x[0] for x in d10.step((float(sig[0](tk)),), TAU)]
+                    for tk in np.arange(3000) * TAU])  # fmt: skip
+    d1 = make(PAPER)
+    w1p = np.array([[x[0] for x in d1.step((float(sig[0](tk)),), TAU)] for tk in np.arange(3000) * TAU])
+    assert np.std(np.diff(w10[2000:, 2])) < 0.5 * np.std(np.diff(w1p[2000:, 2]))
