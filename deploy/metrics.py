@@ -190,6 +190,77 @@ def torque_chatter(tau: np.ndarray, period_s: float) -> dict[str, Any]:
     }
 
 
+# --------------------------------------------------------------------------- impedance
+
+
+def slave_impedance(config: Any) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
+    """(Ms, Bs, Ks) of a scenario's slave: the target impedance (16)."""
+    s = config.slave
+    return s.mass_kg, s.damping_n_s_per_m, s.stiffness_n_per_m
+
+
+def impedance_prediction(
+    slave: dict[str, np.ndarray],
+    mass_kg: Sequence[float],
+    damping_n_s_per_m: Sequence[float],
+    stiffness_n_per_m: Sequence[float],
+    from_s: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """x~ that the target impedance (16) gives from ``from_s`` on, driven by the logged F_e.
+
+    Per axis, Ms x~'' + Bs x~' + Ks x~ = -F_e (the sliding mode I_q = 0 with the vanishing
+    term D(t) gone: e^(-kappa t) is 0.25 % at 1 s), from the logged x~ and the true x~'
+    (xd_true_s - xd_ref) at ``from_s``, F_e held over each period, integrated exactly
+    over it (the 2x2 transition matrix, once per distinct period). Returns the sample
+    times and the predicted x~ (N, 3); the logged x~ is x_s - x_ref on the same rows.
+    """
+    t = np.asarray(slave["t"], dtype=np.float64)
+    k0 = int(np.searchsorted(t, from_s))
+    e = stack(slave, vec("x_s"))[k0:] - stack(slave, vec("x_ref"))[k0:]
+    ed = stack(slave, vec("xd_true_s"))[k0:] - stack(slave, vec("xd_ref"))[k0:]
+    f_e = stack(slave, vec("f_e"))[k0:]
+    n = len(e)
+    pred = np.empty((n, 3))
+    if n == 0:
+        return t[k0:], pred
+    h = np.diff(t[k0:])
+    for a in range(3):
+        m, b, k = float(mass_kg[a]), float(damping_n_s_per_m[a]), float(stiffness_n_per_m[a])
+        A = np.array([[0.0, 1.0], [-k / m, -b / m]])
+        cache: dict[float, tuple[list, list]] = {}
+        x, v = float(e[0, a]), float(ed[0, a])
+        out = pred[:, a]
+        out[0] = x
+        fa = f_e[:, a].tolist()
+        for i, hi in enumerate(h.tolist()):
+            key = round(hi, 12)
+            if key not in cache:
+                phi = _expm2(A * hi)
+                # Input response to a held unit force: A^-1 (Phi - I) [0, 1/m]^T.
+                gam = np.linalg.solve(A, (phi - np.eye(2)) @ np.array([0.0, 1.0 / m]))
+                cache[key] = (phi.tolist(), gam.tolist())
+            (p00, p01), (p10, p11) = cache[key][0]
+            g0, g1 = cache[key][1]
+            u = -fa[i]
+            x, v = p00 * x + p01 * v + g0 * u, p10 * x + p11 * v + g1 * u
+            out[i + 1] = x
+    return t[k0:], pred
+
+
+def _expm2(a: np.ndarray) -> np.ndarray:
+    """Matrix exponential of a 2x2 matrix (scaling and squaring of a Taylor series)."""
+    norm = float(np.abs(a).sum(axis=1).max())
+    squarings = max(0, int(math.ceil(math.log2(norm))) + 1) if norm > 0.5 else 0
+    b = a / (2.0**squarings)
+    out, term = np.eye(2), np.eye(2)
+    for i in range(1, 18):
+        term = term @ b / i
+        out = out + term
+    for _ in range(squarings):
+        out = out @ out
+    return out
+
+
 # --------------------------------------------------------------------------- metrics
 
 
@@ -202,6 +273,7 @@ def compute_metrics(
     settle_s: float = 1.0,
     transient_s: float = 0.5,
     period_s: float | None = None,
+    impedance: tuple[Sequence[float], Sequence[float], Sequence[float]] | None = None,
 ) -> dict[str, Any]:
     """Metrics blocks ``tracking, contact, transparency, differentiator, sliding, chatter``.
 
@@ -212,8 +284,12 @@ def compute_metrics(
     - transparency: RMS of |f_h - force_scale * f_e_delayed| over master samples where
       f_e_delayed != 0 (the operator feels the contact).
     - differentiator: RMS of |xd_hat - xd_true| for t > ``transient_s``, master and slave.
-    - sliding: per-axis RMS of I_q and Omega_r over the whole run.
+    - sliding: per-axis RMS of I_q and Omega_r over the whole run, and of I_q from
+      t = ``settle_s`` on (the sliding mode I_q = 0, once engaged and settled).
     - chatter: :func:`torque_chatter` of tau_1..3 (period from ``t`` unless given).
+    - impedance (with ``impedance`` = (Ms, Bs, Ks)): per-axis RMS of the logged x~ minus
+      :func:`impedance_prediction` from t = ``settle_s``: how closely the closed loop
+      realises the target impedance (16).
 
     None marks an empty set; NaN never appears.
     """
@@ -259,14 +335,16 @@ def compute_metrics(
 
     # sliding surfaces
     iq, omega = stack(slave, vec("iq")), stack(slave, vec("omega"))
+    settled = t_s > settle_s
     sliding = {
         "iq_rms": [_rms(iq[:, k]) for k in range(3)],
+        "iq_rms_settled": [_rms(iq[settled, k]) for k in range(3)],
         "omega_rms": [_rms(omega[:, k]) for k in range(3)],
     }
 
     chatter = torque_chatter(stack(slave, joints("tau")), period_s or _period(t_s))
 
-    return {
+    out = {
         "tracking": tracking,
         "contact": contact,
         "transparency": transparency,
@@ -274,6 +352,16 @@ def compute_metrics(
         "sliding": sliding,
         "chatter": chatter,
     }
+    if impedance is not None and "xd_true_s_x" in slave and "xd_ref_x" in slave:
+        _, pred = impedance_prediction(slave, *impedance, from_s=settle_s)
+        k0 = len(t_s) - len(pred)
+        dev = (x_s - x_ref)[k0:] - pred
+        out["impedance"] = {
+            "x_tilde_minus_model_rms_m": [_rms(dev[:, k]) for k in range(3)],
+            "definition": "per axis RMS of x~ minus the solution of (16) driven by the "
+            f"logged F_e, from t = {settle_s:g} s",
+        }
+    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

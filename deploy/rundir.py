@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
 from common.recording import write_recording
-from deploy.metrics import compute_metrics
+from deploy.metrics import compute_metrics, slave_impedance
 from deploy.report import make_figures
 from slave_station.catalyst import CATALYST_5
 
@@ -78,6 +78,7 @@ def write_run_dir(
                 force_scale=config.master.force_scale,
                 plane_z_m=config.environment.plane_z_m,
                 period_s=config.period_s,
+                impedance=slave_impedance(config),
             )
         )
         metrics["plane_z_m"] = config.environment.plane_z_m

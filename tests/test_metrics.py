@@ -63,7 +63,7 @@ def test_blocks_are_exactly_the_contract():
     assert set(m["contact"]) == {"fraction", "mean_force_n", "max_penetration_m"}
     assert set(m["transparency"]) == {"rmse_fh_minus_kf_fe_n"}
     assert set(m["differentiator"]) == {"master_vel_rmse_mps", "slave_vel_rmse_mps"}
-    assert set(m["sliding"]) == {"iq_rms", "omega_rms"}
+    assert set(m["sliding"]) == {"iq_rms", "iq_rms_settled", "omega_rms"}
     assert set(m["chatter"]) == {"hf_rms_nm", "hf_ratio", "definition"}
 
 
@@ -249,3 +249,59 @@ def test_missing_file_is_named(tmp_path):
     (tmp_path / "master.parquet").write_bytes(b"not parquet")
     with pytest.raises(TeleopError, match=r"master\.parquet.*cannot read"):
         load_tables(tmp_path)
+
+
+def _impedance_run(n: int = 6000, ms=10.0, bs=500.0, ks=300.0):
+    """x~ of Ms x~'' + Bs x~' + Ks x~ = -F_e, in closed form for a held force step on z.
+
+    F_e_z = 2 N from t = 2 s: x~_z(t) = -F/Ks (1 - modal decay), from rest; x and y decay
+    from an offset. The logged x~ is x_s - x_ref, its rate xd_true_s - xd_ref.
+    """
+    master, slave = zero_tables(n)
+    t = slave["t"]
+    roots = np.roots([ms, bs, ks])  # two real, negative
+    r1, r2 = roots
+
+    def step(tt):  # unit-force response from rest
+        tt = np.maximum(tt, 0.0)
+        a = (r2 * np.exp(r1 * tt) - r1 * np.exp(r2 * tt)) / (r2 - r1)
+        return -(1.0 - a) / ks, -(r1 * r2 / (r2 - r1)) * (np.exp(r1 * tt) - np.exp(r2 * tt)) / ks
+
+    def free(tt, x0):
+        c1, c2 = x0 * r2 / (r2 - r1), -x0 * r1 / (r2 - r1)
+        return c1 * np.exp(r1 * tt) + c2 * np.exp(r2 * tt), c1 * r1 * np.exp(r1 * tt) + c2 * r2 * np.exp(r2 * tt)
+
+    for axis, x0 in (("x", 0.01), ("y", -0.004)):
+        e, ed = free(t, x0)
+        slave[f"x_s_{axis}"] = slave[f"x_ref_{axis}"] + e
+        slave[f"xd_true_s_{axis}"] = ed
+        slave[f"xd_ref_{axis}"] = np.zeros(n)
+    ez, edz = step(t - 2.0)
+    slave["f_e_z"] = np.where(t >= 2.0, 2.0, 0.0)
+    slave["x_s_z"] = slave["x_ref_z"] + 2.0 * ez
+    slave["xd_true_s_z"] = 2.0 * edz
+    slave["xd_ref_z"] = np.zeros(n)
+    return master, slave
+
+
+def test_impedance_metric_is_zero_on_the_model_and_sees_a_deviation():
+    from deploy.metrics import impedance_prediction
+
+    gains = ((10.0,) * 3, (500.0,) * 3, (300.0,) * 3)
+    master, slave = _impedance_run()
+    m = metrics(master, slave, impedance=gains)["impedance"]["x_tilde_minus_model_rms_m"]
+    assert max(m) < 1e-5, m  # the held-force sampling at the step only
+    t, pred = impedance_prediction(slave, *gains, from_s=1.0)
+    assert t[0] >= 1.0 and pred.shape == (len(t), 3)
+    bumped = dict(slave)
+    bumped["x_s_y"] = slave["x_s_y"] + 1e-3 * (slave["t"] > 3.0)  # 1 mm off the model
+    m2 = metrics(master, bumped, impedance=gains)["impedance"]["x_tilde_minus_model_rms_m"]
+    assert m2[0] == m[0] and 5e-4 < m2[1] < 1e-3 and m2[2] == m[2]
+    assert "impedance" not in metrics(master, slave)  # only with the gains given
+
+
+def test_iq_rms_settled_leaves_out_the_first_second():
+    master, slave = zero_tables(3000)
+    slave["iq_x"] = np.where(slave["t"] < 1.0, 5.0, 0.5)
+    s = metrics(master, slave)["sliding"]
+    assert s["iq_rms_settled"][0] == pytest.approx(0.5) and s["iq_rms"][0] > 2.0
