@@ -92,3 +92,16 @@ def test_recording_reads_back(paper_runs, name):
         assert rows.get(entity, 0) == n, entity
     for entity in ("/world/plane", "/world/slave/arm", "/world/slave/path", "/channel/m2s/delay_s"):
         assert rows.get(entity, 0) > 0, entity
+
+
+def test_paper_gains_realise_the_impedance_at_1ms(paper_runs):
+    """The paper's claims with its own gains, realised implicitly at 1 ms (lockstep, Td = 0):
+    the closed loop follows the impedance model (16) driven by the contact force to under
+    a millimetre per axis, the slave's velocity estimate is within 0.5 mm/s of the truth,
+    and the sliding variable stays near zero (explicit Euler: 40 / 28 / 6 mm, 9 mm/s and
+    3-4 N; benchmarks/discretisation.py).
+    """
+    m = read_metrics(paper_runs["paper-td0"])
+    assert max(m["impedance"]["x_tilde_minus_model_rms_m"]) < 1e-3, m["impedance"]
+    assert m["differentiator"]["slave_vel_rmse_mps"] < 5e-4
+    assert max(m["sliding"]["iq_rms_settled"]) < 1.0

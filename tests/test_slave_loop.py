@@ -142,3 +142,25 @@ def test_with_differentiator_in_the_loop():
     assert err.max() < 5e-3  # m (measured 1.6e-3)
     assert err[-500:].max() < 1e-3  # m (measured 3.1e-4)
     np.testing.assert_array_equal(r["iq"][0], np.zeros(3))
+
+
+def test_implicit_sign_is_the_set_valued_step_of_the_sliding_dynamics():
+    """sign = "implicit": s = I_q / (h Ki) clipped to [-1, 1], the backward step of
+    I_q' = -Ki s; s(0) = 0 keeps I_q(t0) = 0 exact; far from zero it is the sign.
+    """
+    from common.arm import ArmWorkspace
+    from common.config import SlaveConfig
+    from slave_station.catalyst import CATALYST_5
+    from slave_station.controller import SosmImpedanceController
+
+    arm = ArmWorkspace(CATALYST_5)
+    implicit = SosmImpedanceController(SlaveConfig(sign="implicit"), arm)
+    explicit = SosmImpedanceController(SlaveConfig(), arm)
+    h, ki = 1e-3, SlaveConfig().ki
+    iq = (0.5 * h * ki[0], -2.0, 0.0)
+    assert implicit._sign(iq, h) == pytest.approx((0.5, -1.0, 0.0))
+    assert explicit._sign(iq, h) == (1.0, -1.0, 0.0)
+    # A backward step from I_q lands on zero instead of overshooting it.
+    s = implicit._sign(iq, h)
+    assert iq[0] - h * ki[0] * s[0] == pytest.approx(0.0, abs=1e-15)
+    assert abs(iq[0] - h * ki[0] * explicit._sign(iq, h)[0]) == pytest.approx(0.5 * h * ki[0])

@@ -150,13 +150,20 @@ def test_latest_subscriber_keeps_newest_only(pair: tuple[zenoh.Session, zenoh.Se
             buf = sub.try_take()
             return None if buf is None else decode_master_state(buf)
 
+        # The control publisher drops under congestion, by design, so any one sample may
+        # be lost: keep sending newer ones until one arrives (none would if Zenoh's
+        # thread were blocked), newest first.
         last = None
+        seq = n
         deadline = time.monotonic() + TIMEOUT_S
-        while time.monotonic() < deadline and (last is None or last.seq < n - 1):
+        while time.monotonic() < deadline and (last is None or last.seq < n):
             got = newest()
             last = got or last
+            if last is None or last.seq < n:
+                pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
+                seq += 1
             time.sleep(0.005)
-        assert last is not None and last.seq == n - 1
+        assert last is not None and last.seq >= n
         assert sub.try_take() is None  # taken once, not again
         assert 1 <= sub.received < n  # the ring overwrote most of them
     assert sub.try_take() is None  # closed
