@@ -1,7 +1,6 @@
 """``python -m channel``: the real-time relay (see :mod:`channel.relay`)."""
 
-import sys
-
 from channel.relay import main
+from common.runner import exit_ignoring_late_signals
 
-sys.exit(main())
+exit_ignoring_late_signals(main())

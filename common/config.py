@@ -177,6 +177,10 @@ class OperatorConfig:
     release_height_m: float = positive(0.006)
     release_dwell_s: float = positive(1.0)
     settle_s: float = positive(1.0)
+    # The hand follows the planned point through a critically damped second-order lag of
+    # this natural frequency (rad/s): a human's intended motion has no velocity steps.
+    # 0: the plan itself (velocity steps at every phase change).
+    intent_bandwidth_rad_s: float = nonnegative(20.0)
 
 
 @dataclass(frozen=True)

@@ -358,6 +358,16 @@ def stop_event_on_signals() -> threading.Event:
     return stop
 
 
+def exit_ignoring_late_signals(code: int) -> None:
+    """Exit with ``code``; a SIGINT or SIGTERM that comes while the interpreter shuts down
+    (the work done, its outputs written) no longer turns a clean exit into a death by
+    signal. A launcher that stops everything at the end of a run races with exactly that.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sys.exit(code)
+
+
 @functools.cache
 def host_clock_id() -> str:
     """Identifies this host's CLOCK_MONOTONIC: the kernel's boot id ('' where unknown).

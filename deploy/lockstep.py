@@ -292,11 +292,14 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
         if status != "done":
             raise payload
         s2m, child_rss_mb = payload
-    except BaseException:
+    except BaseException as exc:
         done[_FAILED] = 1
-        if here.poll():  # the child's own error says more than ours
+        # Whichever side failed first reports its own error. If we stopped because the
+        # child did (ChildProcessError), its message is on the way: wait for it. If the
+        # child stopped because we did, its ChildProcessError says less than ours.
+        if here.poll(5.0 if isinstance(exc, ChildProcessError) else 0.0):
             status, payload = here.recv()
-            if status == "failed":
+            if status == "failed" and not isinstance(payload, ChildProcessError):
                 child.join(1.0)
                 raise payload from None
         raise

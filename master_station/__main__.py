@@ -1,7 +1,6 @@
 """``python -m master_station``: the real-time process (see :mod:`master_station.process`)."""
 
-import sys
-
 from master_station.process import main
+from common.runner import exit_ignoring_late_signals
 
-sys.exit(main())
+exit_ignoring_late_signals(main())

@@ -51,7 +51,7 @@ class MasterNode:
 
         self.record = (
             *self.station.record,
-            *self.operator.x_d,
+            *self.operator.x_hand,
             *xd_true,
             float(self.operator.phase),
         )

@@ -62,6 +62,9 @@ class Operator:
         self.phase = Phase.REACH
         self.x_d = list(self.config.start_m)
         self.xd_d = (0.0, 0.0, 0.0)
+        # Where the hand is pulled to: the plan x_d through the intent lag (see config).
+        self.x_hand = list(self.config.start_m)
+        self.xd_hand = [0.0, 0.0, 0.0]
         self._phase_t = 0.0
         self._lift_z = 0.0
 
@@ -72,7 +75,9 @@ class Operator:
 
     def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
         """Force of the hand on the tool (N) for the device's true tool state."""
-        return v.add(v.mul(self._k, v.sub(self.x_d, x_m)), v.mul(self._b, v.sub(self.xd_d, xd_m)))
+        return v.add(
+            v.mul(self._k, v.sub(self.x_hand, x_m)), v.mul(self._b, v.sub(self.xd_hand, xd_m))
+        )
 
     def step(self, f_h: Sequence[float], dt: float) -> None:
         """Advance the intention by ``dt`` given the force the hand currently applies."""
@@ -120,8 +125,27 @@ class Operator:
         else:  # HOLD
             self._regulate_force(pressing_z, dt)
         self.xd_d = v.scale(1.0 / dt, v.sub(x_d, previous))
+        self._follow_plan(dt)
 
     # ------------------------------------------------------------------ internals
+
+    def _follow_plan(self, dt: float) -> None:
+        """Advance the hand's intention towards the plan: x'' = wn^2 (x_d - x) - 2 wn x'.
+
+        Semi-implicit Euler (wn dt = 0.02 at 1 ms: well inside its stability region); a
+        velocity step of the plan becomes a smooth start, peak acceleration about
+        wn v / e, as a human's movement would.
+        """
+        wn = self.config.intent_bandwidth_rad_s
+        if wn <= 0.0:
+            self.x_hand[:] = self.x_d
+            self.xd_hand[:] = self.xd_d
+            return
+        x, xd, plan = self.x_hand, self.xd_hand, self.x_d
+        k, b = wn * wn * dt, 2.0 * wn * dt
+        for j in range(3):
+            xd[j] += k * (plan[j] - x[j]) - b * xd[j]
+            x[j] += dt * xd[j]
 
     def _enter(self, phase: Phase) -> None:
         self.phase = phase

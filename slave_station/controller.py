@@ -74,11 +74,19 @@ class SosmImpedanceController:
     def engage(
         self, t_s: float, e: Sequence[float], ed: Sequence[float], edd: Sequence[float]
     ) -> None:
-        """Start the sliding mode at ``t_s`` from the current errors: I_q(t0) = F_e(t0)."""
+        """Start the sliding mode at ``t_s`` from the current errors, bumpless.
+
+        I_q(t0) = F_e(t0) through the vanishing term, and Omega(t0) = 0 through the
+        integration constant of int F in (18): int F(t0) = -Ms x~'(t0) - Bs x~(t0), so that
+        xd_r(t0) = xd_s(t0). The paper leaves that constant free; with int F(t0) = 0 the
+        reference velocity would demand Bs/Ms x~(t0) (0.85 m/s for a 1.7 cm offset) at
+        once, and Omega would go through a reaching phase of tens of newtons of I_q.
+        """
         self.reset()
         self.engaged = True
         self.t0_s = t_s
         self.i_ep0 = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), v.mul(self.ks, e))
+        self.int_f = v.scale(-1.0, v.add(v.mul(self.ms, ed), v.mul(self.bs, e)))
 
     def step(
         self,

@@ -86,21 +86,41 @@ def test_free_motion_sliding_and_tracking(free_run):
     assert err.max() < 1e-4  # m (measured 2e-5)
 
 
-def test_initial_error_omega_decays_and_position_converges():
-    """Reference 1 cm off the start pose at engagement: I_q(t0) = 0 by the vanishing term,
-    Omega(t0) = Bs e(t0)/Ms (0.5, 0.15, 0.18 m/s) decays and the tracking error converges.
-    (I_q does NOT stay ~0 here: |I_q| reaches ~90 N while Omega is large; the paper's
-    sliding condition needs |Omega| < lambda_min(Ki).)
+def test_engagement_off_the_reference_is_bumpless_and_follows_the_impedance():
+    """Reference 1 cm off the start pose at engagement: I_q(t0) = 0 by the vanishing term
+    and Omega(t0) = 0 by the integration constant of int F, so no reaching phase: I_q
+    stays near zero throughout (with int F(t0) = 0, Omega(t0) = Bs e(t0)/Ms = 0.5 m/s and
+    |I_q| reached ~90 N), and the error decays as the target impedance (16) prescribes,
+    Ms e'' + Bs e' + Ks e = D(t) = Ks e(t0) exp(-kappa t) from e(t0) = -offset, e'(t0) = 0
+    (the vanishing term D carries the initial I_ep(t0) = Ks e(t0) away).
     """
     off = np.array([0.01, -0.01, 0.01])
     r = simulate(min_jerk(MOVE, offset=off), 3.0)
     np.testing.assert_array_equal(r["iq"][0], np.zeros(3))
-    om = np.linalg.norm(r["omega"], axis=1)
-    bs_over_ms = np.array(CFG.damping_n_s_per_m) / np.array(CFG.mass_kg)
-    np.testing.assert_allclose(r["omega"][0], bs_over_ms * (-off), rtol=1e-9)
-    assert om[-1] < 0.1 * om[0] and om[-500:].max() < om[1000]  # decays (measured 0.5 -> 0.016)
-    err = np.linalg.norm(r["x"] - r["x_ref"], axis=1)
-    assert err[0] > 0.015 and err[-1] < 1e-3  # m (measured 3.3e-4 at 3 s)
+    np.testing.assert_allclose(r["omega"][0], np.zeros(3), atol=1e-12)
+    assert np.abs(r["iq"]).max() < 0.5  # N (measured: 0.03)
+    ms, bs, ks = (np.array(getattr(CFG, n)) for n in
+                  ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m"))  # fmt: skip
+    err = r["x"] - r["x_ref"]
+    e, ed, h = -off.copy(), np.zeros(3), 1e-4  # the model, RK4 at 0.1 ms
+
+    def f(t, e, ed):
+        return ed, (ks * (-off) * np.exp(-CFG.kappa_per_s * t) - bs * ed - ks * e) / ms
+
+    model = [e.copy()]
+    for k in range(len(err) * 10 - 10):
+        t = k * h
+        k1 = f(t, e, ed)
+        k2 = f(t + h / 2, e + h / 2 * k1[0], ed + h / 2 * k1[1])
+        k3 = f(t + h / 2, e + h / 2 * k2[0], ed + h / 2 * k2[1])
+        k4 = f(t + h, e + h * k3[0], ed + h * k3[1])
+        e = e + h / 6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        ed = ed + h / 6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        if k % 10 == 9:
+            model.append(e.copy())
+    dev = np.abs(err - np.array(model)).max(axis=0)
+    assert np.all(dev < 2e-4), dev  # m, on a 1 cm decay
+    assert np.linalg.norm(err[-1]) < np.linalg.norm(err[0])
 
 
 def test_contact_steady_state_is_the_impedance_balance(contact_run):

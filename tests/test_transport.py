@@ -181,21 +181,33 @@ def test_deep_subscriber_keeps_the_last_samples_in_order(
     with LatestSubscriber(listener, k, depth=8) as sub:
         pub = control_publisher(dialer, k)
         assert wait_for_matching(pub, TIMEOUT_S)
-        with LatestSubscriber(listener, k) as probe:
+        with LatestSubscriber(listener, k, depth=64) as reference:
             assert wait_for_matching(pub, TIMEOUT_S)
             for seq in range(20):
                 pub.put(encode(MasterState(seq, seq, zero, zero, zero)))
-            # All arrived, none taken yet: the probe saw the last one (the same session
-            # hands each sample to both subscribers, microseconds apart).
-            seen = _poll(lambda: (b := probe.try_take()) and decode_master_state(b).seq == 19)
-            assert seen
-            time.sleep(0.1)
+            # The control publisher may drop under congestion, so what arrived is what
+            # a 64-deep subscriber of the same session got (the session hands each
+            # sample to both): taken until the last one, or until 2 s bring nothing new.
+            delivered: list[int] = []
+            quiet_until = time.monotonic() + 2.0
+            deadline = time.monotonic() + TIMEOUT_S
+            while (not delivered or delivered[-1] < 19) and time.monotonic() < min(
+                quiet_until, deadline
+            ):
+                buf = reference.try_take()
+                if buf is None:
+                    time.sleep(0.005)
+                    continue
+                delivered.append(decode_master_state(buf).seq)
+                quiet_until = time.monotonic() + 2.0
+            assert delivered, "nothing arrived"
+            time.sleep(0.1)  # the deep ring got each sample microseconds after the reference
         seqs: list[int] = []
         buf = sub.try_take()
         while buf is not None:
             seqs.append(decode_master_state(buf).seq)
             buf = sub.try_take()
-        assert seqs == list(range(12, 20))
+        assert seqs == delivered[-8:]  # the newest 8 of what arrived, oldest first
 
 
 def test_start_announcement_shares_the_origin_exactly_on_one_host() -> None:
