@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 
 class SampleInterval:
     """Seconds since the previous timestamp (the nominal period for the first one).
@@ -26,3 +28,14 @@ class SampleInterval:
         """Interval from the previous call's ``t_ns`` to this one, in seconds."""
         last, self._last_ns = self._last_ns, t_ns
         return self.nominal_s if last is None else (t_ns - last) * 1e-9
+
+
+def substeps(dt_s: float, max_step_s: float) -> int:
+    """Equal sub-steps that cover ``dt_s`` with none longer than ``max_step_s`` (at least 1).
+
+    A simulated plant integrates explicitly over the interval it is given, its
+    environment (a hand, a plane) held; after a scheduler stall that interval can be
+    tens of periods, and one such step of a stiff hand on a light device diverges. The
+    plant is then stepped at its nominal rate over the stall, as physics would have run.
+    """
+    return max(1, math.ceil(dt_s / max_step_s - 1e-9))

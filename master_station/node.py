@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.config import ScenarioConfig
-from common.interval import SampleInterval
+from common.interval import SampleInterval, substeps
 from common.messages import MasterState, SlaveForce
 from common.telemetry import vector_columns
 from master_station import station
@@ -41,8 +41,15 @@ class MasterNode:
         dt = self._interval(t_ns)
         if self._held is not None:
             tau, f_h = self._held
-            self.device.actuate(tau, f_h, dt)
-            self.operator.step(f_h, dt)
+            # The torque is held (zero-order hold); the hand acts continuously: over a
+            # stall it is re-evaluated every nominal period (common.interval.substeps).
+            n = substeps(dt, self.config.period_s)
+            for i in range(n):
+                if i:
+                    x_i, xd_i = self.device.true_tool()
+                    f_h = self.operator.hand_force(x_i.tolist(), xd_i.tolist())
+                self.device.actuate(tau, f_h, dt / n)
+                self.operator.step(f_h, dt / n)
         x_true, xd_true = self.device.true_tool()
         xd_true = xd_true.tolist()
         f_h = self.operator.hand_force(x_true.tolist(), xd_true)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.arm import ArmParameters, ArmSimulator, uniform_rod
+from common.interval import substeps
 from slave_station.environment import VirtualPlane
 
 LINK_M = 0.2504
@@ -51,10 +52,16 @@ class SimulatedCatalyst:
         """Ground-truth tool position and velocity, for telemetry only."""
         return self._x, self._xd
 
-    def actuate(self, tau: np.ndarray, dt: float) -> None:
-        """Hold ``tau`` (N m) for ``dt``; the environment's reaction is -F_e."""
-        self.plant.step(tau, -self._f_e, self._jac, dt)
-        self._refresh()
+    def actuate(self, tau: np.ndarray, dt: float, max_step_s: float | None = None) -> None:
+        """Hold ``tau`` (N m) for ``dt``; the environment's reaction is -F_e.
+
+        With ``max_step_s``, a longer ``dt`` (a stall) is covered in sub-steps no longer
+        than it, the contact force re-evaluated at each (``common.interval.substeps``).
+        """
+        n = substeps(dt, max_step_s) if max_step_s else 1
+        for _ in range(n):
+            self.plant.step(tau, -self._f_e, self._jac, dt / n)
+            self._refresh()
 
     def _refresh(self) -> None:
         """Tool state and contact force at the plant's current state (once a step)."""

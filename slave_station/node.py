@@ -37,7 +37,7 @@ class SlaveNode:
         """
         dt = self._interval(t_ns)
         if self._tau is not None:
-            self.robot.actuate(self._tau, dt)
+            self.robot.actuate(self._tau, dt, self.config.period_s)
         q, f_e = self.robot.sense()
         self._tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
         _, xd_true = self.robot.true_tool()

@@ -169,3 +169,29 @@ def test_delayed_environment_force_is_scaled_by_kf():
     # the force term matters: a reference with k_f = 1 is clearly further away
     xr1, _ = reference(dataclasses.replace(cfg, force_scale=1.0), duration, f_e=f_e)
     assert np.abs(xs - xr1).max() > 5 * np.abs(xs - xr).max()
+
+
+def test_stalls_never_make_the_simulated_plants_diverge():
+    """Ticks late by up to 40 periods (a VM stall) are integrated in nominal sub-steps,
+    the hand and the plane re-evaluated at each: the same seeded schedule that made the
+    stiff hand on the light Phantom diverge in one long step (SingularityError within
+    seconds) now leaves both plants where an on-time run leaves them, within a few mm.
+    """
+    from deploy.scenarios import resolve
+    from master_station.node import MasterNode
+    from slave_station.node import SlaveNode
+
+    config = resolve("paper-td0")
+    rng = np.random.default_rng(0)
+    for node_cls in (MasterNode, SlaveNode):
+        stalled, on_time = node_cls(config), node_cls(config)
+        t_ns = 0
+        for _ in range(3000):
+            t_ns += (int(rng.integers(2, 40)) if rng.random() < 0.02 else 1) * 1_000_000
+            stalled.tick(t_ns, None)
+        for k in range(1, t_ns // 1_000_000 + 1):
+            on_time.tick(k * 1_000_000, None)
+        plant = (lambda n: n.device.true_tool()[0]) if node_cls is MasterNode else (
+            lambda n: n.robot.plant.tool_state()[0])  # fmt: skip
+        assert np.all(np.isfinite(plant(stalled)))
+        assert np.linalg.norm(plant(stalled) - plant(on_time)) < 5e-3, node_cls.__name__
