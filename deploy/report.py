@@ -21,6 +21,7 @@ from deploy.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
     RunTableError,
+    impedance_prediction,
     joints,
     load_tables,
     stack,
@@ -42,6 +43,7 @@ FIGURE_NAMES = (
     "torques.png",
     "cartesian_tracking.png",
     "delivery.png",
+    "impedance.png",
 )
 
 REPORT_MASTER_COLUMNS: tuple[str, ...] = (
@@ -147,6 +149,10 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
         "plane_z_m": _first(_get(metrics, "plane_z_m"), _get(config, "environment.plane_z_m")),
         "force_scale": _first(_get(metrics, "force_scale"), _get(config, "master.force_scale")),
         "stiffness_n_per_m": _get(config, "environment.stiffness_n_per_m"),
+        "impedance": tuple(
+            _get(config, f"slave.{k}")
+            for k in ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m")
+        ),
     }
 
 
@@ -480,6 +486,46 @@ def _grid_2x3(path, rows, head, what):
     return _save(fig, path)
 
 
+def _impedance(path, slave, head, gains, from_s: float = 1.0):
+    """x~ against the target impedance (16) driven by the logged F_e, and their difference.
+
+    Left out (None) for a run without ``xd_ref`` or the slave's gains in its config.
+    """
+    if any(g is None for g in gains) or "xd_ref_x" not in slave:
+        return None
+    t, pred = impedance_prediction(slave, *gains, from_s=from_s)
+    k0 = len(slave["t"]) - len(t)
+    table: dict[str, np.ndarray] = {"t": t}
+    for k, a in enumerate(AXIS_LABELS):
+        logged = slave[f"x_s_{a}"][k0:] - slave[f"x_ref_{a}"][k0:]
+        table[f"logged_{a}"] = logged * 1e3
+        table[f"model_{a}"] = pred[:, k] * 1e3
+        table[f"dev_{a}"] = (logged - pred[:, k]) * 1e3
+    return _grid_2x3(
+        path,
+        [
+            (
+                table,
+                [
+                    ("model_{a}", "(16) driven by $F_e$", {"color": "tab:blue", "lw": 1.6}),
+                    ("logged_{a}", "logged", {"color": "tab:red", "lw": 0.8, "ls": "--"}),
+                ],
+                "$\\tilde x_{a}$ (mm)",
+                "$\\tilde x_{a} = x_s - k_p x_m^{{T_d}}$",
+            ),
+            (
+                table,
+                [("dev_{a}", "logged - (16)", {"color": "tab:purple", "lw": 0.8})],
+                "(mm)",
+                "deviation from the impedance model, {a}",
+            ),
+        ],
+        head,
+        f"Realised impedance: $M_s \\ddot{{\\tilde x}} + B_s \\dot{{\\tilde x}} + K_s \\tilde x"
+        f" = -F_e$ from t = {from_s:g} s",
+    )
+
+
 def make_figures(
     run_dir: str | Path,
     *,
@@ -491,7 +537,9 @@ def make_figures(
 ) -> list[Path]:
     """Draw the run's figures into ``run_dir/figures/`` and return their paths.
 
-    ``delivery.png`` is left out for a run without the delivery columns.
+    ``delivery.png`` is left out for a run without the delivery columns, and
+    ``impedance.png`` (x~ against the target impedance (16)) for one without ``xd_ref``
+    or the slave's gains in ``config.toml``.
 
     ``tables`` (master, slave) are the run's tables when the caller still holds them
     (a run writing its own directory): they are drawn without reading the Parquet
@@ -607,6 +655,7 @@ def make_figures(
             "Cartesian tracking",
         ),
         _delivery(out / "delivery.png", master, slave, title),
+        _impedance(out / "impedance.png", slave, title, info["impedance"]),
     ]
     return [p for p in paths if p is not None]
 

@@ -97,7 +97,9 @@ def write_run(run_dir, master, slave, *, name="paper-td1", delay_s=1.0, metrics=
     pq.write_table(pa.table(slave), run_dir / "slave.parquet")
     (run_dir / "config.toml").write_text(
         f'name = "{name}"\n\n[environment]\nplane_z_m = {PLANE_Z}\n'
-        f"\n[channel.m2s]\ndelay_s = {delay_s}\n\n[channel.s2m]\ndelay_s = {delay_s}\n",
+        f"\n[channel.m2s]\ndelay_s = {delay_s}\n\n[channel.s2m]\ndelay_s = {delay_s}\n"
+        "\n[slave]\nmass_kg = [10.0, 10.0, 10.0]\ndamping_n_s_per_m = [500.0, 150.0, 180.0]\n"
+        "stiffness_n_per_m = [300.0, 300.0, 300.0]\n",
         encoding="utf-8",
     )
     if metrics:
@@ -137,6 +139,14 @@ def test_a_run_without_delivery_columns_gets_every_other_figure(tmp_path):
     paths = make_figures(write_run(tmp_path / "old", master, slave))
     assert [p.name for p in paths] == [n for n in FIGURE_NAMES if n != "delivery.png"]
     assert not (tmp_path / "old" / "figures" / "delivery.png").exists()
+
+
+def test_a_run_without_the_impedance_columns_gets_every_other_figure(tmp_path):
+    master, slave = synthetic_run()
+    for a in "xyz":
+        del slave[f"xd_ref_{a}"]
+    paths = make_figures(write_run(tmp_path / "old", master, slave))
+    assert [p.name for p in paths] == [n for n in FIGURE_NAMES if n != "impedance.png"]
 
 
 def test_title_names_scenario_and_delay(tmp_path):
