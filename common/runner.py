@@ -104,6 +104,8 @@ class RealtimeRunner:
     ``t_ns`` is the scheduled time relative to the grid origin (0, 1e6, 2e6, ... at
     1 kHz, as in lockstep). ``fifo_priority`` and ``cpu`` are requested at :meth:`run`
     and quietly skipped where the OS refuses; :attr:`obtained` says what was granted.
+    ``clock`` (ns) and ``sleep`` (s) are the only sources of time: injected, a fake pair
+    drives the loop deterministically (tests/test_runner.py).
     """
 
     def __init__(
@@ -117,11 +119,15 @@ class RealtimeRunner:
         capacity: int = _DEFAULT_CAPACITY,
         name: str = "loop",
         period_ns_buffer: np.ndarray | None = None,
+        clock: Callable[[], int] = time.perf_counter_ns,
+        sleep: Callable[[float], None] = time.sleep,
     ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
         self.period_ns = round(period_s * 1e9)
         self.tick = tick
+        self.clock = clock
+        self.sleep = sleep
         self.spin_ns = round(spin_us * 1e3)
         self.fifo_priority = fifo_priority
         self.cpu = cpu
@@ -172,7 +178,7 @@ class RealtimeRunner:
             should_stop = stop
         limit = max_cycles if max_cycles is not None else 2**62
         period, spin = self.period_ns, self.spin_ns
-        clock, sleep, tick = time.perf_counter_ns, time.sleep, self.tick
+        clock, sleep, tick = self.clock, self.sleep, self.tick
         per_buf, step_buf = self._period, self._step
         cap = per_buf.shape[0]
 
@@ -183,7 +189,7 @@ class RealtimeRunner:
         deadline = origin + k * period
         prev_start = 0
         n = 0
-        t_wall = time.perf_counter()
+        t_wall = clock()
         while k < limit and not should_stop():
             remaining = deadline - clock()
             if remaining > spin:
@@ -208,7 +214,7 @@ class RealtimeRunner:
                 self.skipped += behind
                 k += behind
                 deadline += behind * period
-        self.wall_s = time.perf_counter() - t_wall
+        self.wall_s = (clock() - t_wall) * 1e-9
         self.cycles = n
         return n
 
