@@ -4,7 +4,7 @@ Rows: the differentiator of eq. (11) by explicit Euler (the paper's), Livne & Le
 Taylor step, explicit Euler in 10 sub-steps (the control: finer integration of the same
 explicit law), and the implicit (set-valued) step; each with the paper's gains (45, 35,
 120) on both stations, in lockstep, for paper-td0, paper-td1 and an unknown delay drawn
-in [50, 150] ms. Columns: free-motion tracking RMS, the largest joint error during the
+in [50, 150] ms (``unknown-delay``). Columns: free-motion tracking RMS, the largest joint error during the
 circle, x~ against the impedance model (16) per axis, I_q RMS per axis after 1 s, the
 slave's velocity and acceleration estimate RMS errors, the torque high-frequency RMS per
 joint, the cost of one differentiator call (3 axes), and the sensitivity: the relative
@@ -37,17 +37,6 @@ from master_station.operator import Phase  # noqa: E402
 
 METHODS = {"euler": ("euler", 1), "taylor": ("taylor", 1), "euler x10": ("euler", 10),
            "implicit": ("implicit", 1)}  # fmt: skip
-
-
-def scenario(name: str):
-    """A shipped scenario, or ``unknown``: paper-td0 with a delay drawn in [50, 150] ms."""
-    if name != "unknown":
-        return resolve(name)
-    config = resolve("paper-td0")
-    for d in ("m2s", "s2m"):
-        config = replace_path(config, f"channel.{d}.model", "unknown")
-        config = replace_path(config, f"channel.{d}.range_s", (0.05, 0.15))
-    return replace_path(config, "name", "unknown")
 
 
 def with_method(config, method: str, substeps: int):
@@ -132,7 +121,7 @@ def _fmt(v) -> str:
 def main() -> int:
     """Every row, printed as a table per scenario."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenarios", default="paper-td0,paper-td1,unknown")
+    parser.add_argument("--scenarios", default="paper-td0,paper-td1,unknown-delay")
     parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
     args = parser.parse_args()
     costs = {label: cost_us(*spec) for label, spec in METHODS.items()}
@@ -142,7 +131,7 @@ def main() -> int:
             "sensitivity", "contact_fraction", "mean_force_n", "transparency_n",
             "realtime_factor"]  # fmt: skip
     for name in args.scenarios.split(","):
-        base = scenario(name)
+        base = resolve(name)
         print(f"\n{name} ({base.duration_s:g} s, paper's gains), cost per call in us")
         print(" | ".join(["method", *cols, "cost_us"]))
         for label, (method, substeps) in METHODS.items():

@@ -29,22 +29,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from common.config import load_toml  # noqa: E402
 from deploy.delivery_audit import position_lag_s  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.metrics import compute_metrics  # noqa: E402
 from deploy.realtime import gather, launch, terminate  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
 
-UNKNOWN = """name = "unknown-delay"
-seed = 11
-[channel.m2s]
-model = "unknown"
-range_s = [0.05, 0.15]
-[channel.s2m]
-model = "unknown"
-range_s = [0.05, 0.15]
-"""
 
 
 def _run(scenario: str, work: Path, **kw) -> dict:
@@ -92,11 +82,8 @@ def agreement(work: Path, ls_metrics: dict, config) -> dict:
 
 def unknown_delay(work: Path) -> dict:
     """The lag recovered from positions against the delay the channel drew."""
-    path = work / "unknown.toml"
-    work.mkdir(parents=True, exist_ok=True)
-    path.write_text(UNKNOWN)
-    config = load_toml(path)
-    got = _run(str(path), work / "run", duration_s=4.0, teleop_id="bu")
+    config = resolve("unknown-delay")
+    got = _run("unknown-delay", work, duration_s=4.0, teleop_id="bu")
     drawn = got["link"]["m2s"]["drawn_delay_ms"] * 1e-3
     lag = position_lag_s(got["master"], got["slave"], config.slave.position_scale,
                          config.period_s)  # fmt: skip

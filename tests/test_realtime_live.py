@@ -20,7 +20,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.config import load_toml
 from deploy.delivery_audit import audit_delivery
 from deploy.realtime import gather, launch, main_demo, read_table, terminate
 from deploy.scenarios import resolve
@@ -206,27 +205,9 @@ def _endpoint(tmp_path: Path) -> str:
     return f.read_text()
 
 
-def _scenario(tmp_path: Path, name: str, body: str) -> Path:
-    path = tmp_path / f"{name}.toml"
-    path.write_text(f'name = "{name}"\n' + body)
-    return path
-
-
 def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
-    path = _scenario(
-        tmp_path,
-        "unknown-delay",
-        """seed = 11
-[channel.m2s]
-model = "unknown"
-range_s = [0.05, 0.15]
-[channel.s2m]
-model = "unknown"
-range_s = [0.05, 0.15]
-""",
-    )
-    config = load_toml(path)
-    procs = launch(str(path), tmp_path, duration_s=4.0, teleop_id="unk",
+    config = resolve("unknown-delay")
+    procs = launch("unknown-delay", tmp_path, duration_s=4.0, teleop_id="unk",
                    peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
     try:
         codes = _wait_all(procs)
