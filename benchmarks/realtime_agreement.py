@@ -52,7 +52,7 @@ def delivery(work: Path, td_s: float) -> dict:
     """One 4 s run at ``td_s``: per direction, the delivery figures of the audit."""
     got = _run("paper-td0", work, td_s=td_s, duration_s=4.0, teleop_id="bd")
     out = {}
-    for d, block in got["link"].items():
+    for d, block in got["metrics"]["link"].items():
         audit = block["delivery"]
         out[d] = {
             "one_sample_share": audit["one_sample_share"],
@@ -84,7 +84,7 @@ def unknown_delay(work: Path) -> dict:
     """The lag recovered from positions against the delay the channel drew."""
     config = resolve("unknown-delay")
     got = _run("unknown-delay", work, duration_s=4.0, teleop_id="bu")
-    drawn = got["link"]["m2s"]["drawn_delay_ms"] * 1e-3
+    drawn = got["metrics"]["link"]["m2s"]["drawn_delay_ms"] * 1e-3
     lag = position_lag_s(got["master"], got["slave"], config.slave.position_scale,
                          config.period_s)  # fmt: skip
     return {"drawn_ms": drawn * 1e3, "recovered_minus_drawn_ms": (lag - drawn) * 1e3}
