@@ -135,27 +135,38 @@ class LevantDifferentiator:
         sample after a reset initialises w0 on the signal (w1 = w2 = 0); its ``dt`` is
         ignored.
         """
-        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
-        n = self._n
+        w0, w1, w2 = self._w0, self._w1, self._w2
         if not self._started:
-            for j in range(n):
+            for j in range(self._n):
                 w0[j] = float(f[j])
             self._started = True
             if self._implicit:
                 return (tuple(w0), tuple(w1), tuple(w2))
         elif self._implicit:
             return self._step_implicit(f, dt)
-        elif self._substeps > 1:
-            return self._step_substeps(f, dt)
         else:
-            half_dt2 = 0.5 * dt * dt if self._taylor else 0.0
-            for j in range(n):
-                w0[j] += dt * v0s[j] + half_dt2 * w2[j]
-                w1[j] += dt * v1s[j]
-                w2[j] += dt * v2s[j]
+            self._advance(dt)
         estimates = (tuple(w0), tuple(w1), tuple(w2))
         self._corrections(f)
+        if self._substeps > 1:
+            self._f = [float(x) for x in f]  # held over the next interval's sub-steps
         return estimates
+
+    def _advance(self, dt: float) -> None:
+        """Apply the pending increments over ``dt``, in ``substeps`` equal parts.
+
+        Between parts the increments are recomputed against the last sample, held.
+        """
+        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
+        h = dt / self._substeps
+        half_h2 = 0.5 * h * h if self._taylor else 0.0
+        for i in range(self._substeps):
+            if i:
+                self._corrections(self._f)
+            for j in range(self._n):
+                w0[j] += h * v0s[j] + half_h2 * w2[j]
+                w1[j] += h * v1s[j]
+                w2[j] += h * v2s[j]
 
     def _corrections(self, f: Sequence[float]) -> None:
         """The increments v_i of eq. (11) at the current state against the sample f."""
@@ -171,26 +182,6 @@ class LevantDifferentiator:
             v0s[j] = v0
             v1s[j] = v1
             v2s[j] = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
-        if self._substeps > 1:
-            self._f = [float(x) for x in f]
-
-    def _step_substeps(
-        self, f: Sequence[float], dt: float
-    ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """The explicit step over ``substeps`` equal parts of ``dt``, the last sample held."""
-        w0, w1, w2, v0s, v1s, v2s = self._w0, self._w1, self._w2, self._v0, self._v1, self._v2
-        h = dt / self._substeps
-        half_h2 = 0.5 * h * h if self._taylor else 0.0
-        for i in range(self._substeps):
-            if i:
-                self._corrections(self._f)
-            for j in range(self._n):
-                w0[j] += h * v0s[j] + half_h2 * w2[j]
-                w1[j] += h * v1s[j]
-                w2[j] += h * v2s[j]
-        estimates = (tuple(w0), tuple(w1), tuple(w2))
-        self._corrections(f)
-        return estimates
 
     def _step_implicit(
         self, f: Sequence[float], h: float

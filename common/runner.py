@@ -365,9 +365,11 @@ def stop_event_on_signals() -> threading.Event:
 
 
 def exit_ignoring_late_signals(code: int) -> None:
-    """Exit with ``code``; a SIGINT or SIGTERM that comes while the interpreter shuts down
-    (the work done, its outputs written) no longer turns a clean exit into a death by
-    signal. A launcher that stops everything at the end of a run races with exactly that.
+    """Exit with ``code``; a SIGINT or SIGTERM that comes once the work is done (outputs
+    written, sessions closed) no longer turns a clean exit into a death by signal. A
+    launcher that stops everything at the end of a run races with exactly that: with the
+    stop handler still installed, a SIGINT during the interpreter's shutdown killed the
+    process (tests/test_runner.py).
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)

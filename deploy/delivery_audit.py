@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from deploy.replay import arrival_rows
+
 
 
 def _ns(t_s: np.ndarray, period_ns: int) -> np.ndarray:
@@ -97,7 +99,7 @@ def audit_delivery(
 
     check(bool(np.all(np.diff(rx) >= 0)), "the sample in force went backwards")
     check(bool(np.all(rx <= newest)), "a sample in force before it arrived")
-    first_use = np.flatnonzero(np.diff(np.concatenate([[-1], rx])) > 0)
+    first_use = arrival_rows(rx)
     delay_at_first_use = np.asarray(receiver["rx_delay_s"])[first_use]
     check(bool(np.all(delay_at_first_use >= hold_ms[first_use] * 1e-3 - 1e-9)),
           "a sample used before its hold")  # fmt: skip

@@ -35,9 +35,13 @@ def deliveries(rx_seq: np.ndarray) -> dict[int, int]:
     wherever it changes.
     """
     seq = np.asarray(rx_seq, dtype=np.int64)
-    previous = np.concatenate(([-1], seq[:-1]))
-    ticks = np.flatnonzero(seq != previous)
-    return {int(k): int(seq[k]) for k in ticks}
+    return {int(k): int(seq[k]) for k in arrival_rows(seq)}
+
+
+def arrival_rows(rx_seq: np.ndarray) -> np.ndarray:
+    """Rows (ticks) on which a new peer sample came into force: where ``rx_seq`` changes."""
+    seq = np.asarray(rx_seq, dtype=np.int64)
+    return np.flatnonzero(seq != np.concatenate(([-1], seq[:-1])))
 
 
 def _tick_times_ns(table: Table) -> np.ndarray:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,3 +42,33 @@ def paper_runs(tmp_path_factory) -> dict[str, Path]:
 def read_metrics(run_dir: Path) -> dict:
     """metrics.json of a run directory."""
     return json.loads((run_dir / "metrics.json").read_text())
+
+
+def station_json(work: Path, role: str) -> Path:
+    """A real-time process's ``ROLE.json``: in its work directory or a run's processes/."""
+    for path in (work / f"{role}.json", work / "processes" / f"{role}.json"):
+        if path.exists():
+            return path
+    raise AssertionError(f"no {role}.json under {work}")
+
+
+def check_station_run(
+    work: Path, role: str, duration_s: float | None = None, period_ns: int = 1_000_000
+) -> dict:
+    """Every cycle run is in the station's Parquet file, on the grid; with ``duration_s``,
+    the loop reached its last grid point: the cycles run, the grid points skipped after
+    overruns and those before a late join add up to the run, whatever stalls the VM had.
+    Returns the station's json.
+    """
+    from deploy.metrics import read_table
+
+    info = json.loads(station_json(work, role).read_text())
+    t = np.asarray(read_table(work / f"{role}.parquet")["t"])
+    timing = info["timing"]
+    assert len(t) == info["cycles"] > 0
+    assert np.all(np.diff(t) > 0)
+    assert round(t[0] * 1e9 / period_ns) == timing["first_index"]
+    if duration_s is not None:
+        n_cycles = round(duration_s * 1e9 / period_ns)
+        assert timing["first_index"] + info["cycles"] + timing["skipped"] >= n_cycles
+    return info

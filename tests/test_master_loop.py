@@ -195,3 +195,26 @@ def test_stalls_never_make_the_simulated_plants_diverge():
             lambda n: n.robot.plant.tool_state()[0])  # fmt: skip
         assert np.all(np.isfinite(plant(stalled)))
         assert np.linalg.norm(plant(stalled) - plant(on_time)) < 5e-3, node_cls.__name__
+
+
+def test_the_hand_follows_the_plan_without_velocity_steps():
+    """The plan starts moving at the approach speed at once (a velocity step); the hand,
+    through its 20 rad/s critically damped lag, starts from rest, never steps in velocity,
+    and then moves with the plan, a constant lag behind. With no lag it is the plan.
+    """
+    from common.config import OperatorConfig
+    from master_station.operator import Operator
+
+    dt, x_m, xd_m = 1e-3, (0.105, 0.025, 0.075), (0.0, 0.0, 0.0)
+    lagged, direct = Operator(OperatorConfig()), Operator(OperatorConfig(intent_bandwidth_rad_s=0.0))
+    speeds, plan_speeds = [], []
+    for _ in range(600):
+        for op in (lagged, direct):
+            op.step(op.hand_force(x_m, xd_m), dt)
+        speeds.append(np.linalg.norm(lagged.xd_hand))
+        plan_speeds.append(np.linalg.norm(lagged.xd_d))
+        assert direct.x_hand == list(direct.x_d) and list(direct.xd_hand) == list(direct.xd_d)
+    v = OperatorConfig().approach_speed_m_per_s
+    assert plan_speeds[0] == pytest.approx(v)  # the plan's step
+    assert speeds[0] < 0.05 * v and max(np.abs(np.diff(speeds))) < 0.02 * v  # smooth start
+    assert speeds[-1] == pytest.approx(v, rel=0.01)  # then with the plan

@@ -30,8 +30,10 @@ from common.transport import (
     session_config,
     wait_for_matching,
 )
-from deploy.realtime import launch, read_table, terminate
 from deploy.delivery_audit import audit_delivery
+from deploy.realtime import launch, read_table, terminate
+from deploy.replay import arrival_rows
+from tests.conftest import check_station_run
 
 pytestmark = pytest.mark.slow
 
@@ -82,20 +84,8 @@ def _info(work: Path, role: str) -> dict:
 
 
 def _check_station_output(work: Path, role: str, duration_s: float | None = None) -> None:
-    """Every cycle run is in the Parquet file, on the grid; with ``duration_s``, the loop
-    ran to its last grid point (cycles run, skipped and joined late add up to the run).
-    """
-    info = _info(work, role)
-    table = read_table(work / f"{role}.parquet")
-    assert len(table["t"]) == info["cycles"] > 0
-    assert info["telemetry_dropped"] == 0
-    t = np.asarray(table["t"])
-    assert np.all(np.diff(t) > 0)
-    timing = info["timing"]
-    assert round(t[0] * 1e9 / PERIOD_NS) == timing["first_index"]
-    if duration_s is not None:
-        n_cycles = round(duration_s * 1e9 / PERIOD_NS)
-        assert timing["first_index"] + info["cycles"] + timing["skipped"] >= n_cycles
+    """:func:`check_station_run`, and no cycle lost from the log."""
+    assert check_station_run(work, role, duration_s, PERIOD_NS)["telemetry_dropped"] == 0
 
 
 @pytest.mark.parametrize("td_s", [0.0, 0.2])
@@ -137,7 +127,7 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
         assert abs(hold_ms - receiver["playout_hold_ms"][-1]) < 1e-6
         assert hold_ms >= (td_s + extra_s) * 1e3 - 1e-6, (role, hold_ms)
         # The hold is the smallest delay seen plus the extra: no first use came sooner.
-        first = np.flatnonzero(np.diff(np.concatenate([[-1], receiver["rx_seq"]])) > 0)
+        first = arrival_rows(receiver["rx_seq"])
         assert hold_ms <= np.min(receiver["rx_delay_s"][first]) * 1e3 + extra_s * 1e3 + 1e-6
 
 

@@ -22,13 +22,14 @@ import pytest
 
 from deploy.delivery_audit import audit_delivery
 from deploy.realtime import gather, launch, main_demo, read_table, terminate
+from deploy.replay import arrival_rows
 from deploy.scenarios import resolve
+from tests.conftest import check_station_run, station_json
 
 pytestmark = pytest.mark.slow
 
 WAIT_S = 40.0
 PEER_TIMEOUT_S = 30.0  # start-up under a loaded VM: imports alone take seconds
-PERIOD_S = 1e-3
 RERUN = Path(sys.executable).with_name("rerun")
 
 
@@ -94,33 +95,13 @@ def test_demo_recording_holds_every_signal(tmp_path: Path) -> None:
     cycles = min(metrics["cycles"].values())
     assert cycles > 0
     for role in ("master", "slave"):
-        _check_ran_to_the_end(out, role, 2.5)
+        check_station_run(out, role, 2.5)
     for d in ("m2s", "s2m"):
         assert metrics["link"][d]["delivery"]["violations"] == [], metrics["link"][d]
     rows, _ = _rows_per_entity(out / "recording.rrd")
-    infos = {r: json.loads(_station_json(out, r).read_text()) for r in ("master", "slave", "channel")}
+    infos = {r: json.loads(station_json(out, r).read_text()) for r in ("master", "slave", "channel")}
     _check_entities(rows, infos)
     assert "period_ms" in read_table(out / "slave.parquet")
-
-
-def _check_ran_to_the_end(work: Path, role: str, duration_s: float) -> None:
-    """Every cycle is logged, on the grid, and the loop reached its last grid point: the
-    cycles run, the grid points skipped after overruns and those before a late join add
-    up to the run (whatever stalls the VM had).
-    """
-    info = json.loads((_station_json(work, role)).read_text())
-    t = read_table(work / f"{role}.parquet")["t"]
-    timing = info["timing"]
-    assert len(t) == info["cycles"] > 0
-    assert round(t[0] / PERIOD_S) == timing["first_index"]
-    assert timing["first_index"] + info["cycles"] + timing["skipped"] >= round(duration_s / PERIOD_S)
-
-
-def _station_json(work: Path, role: str) -> Path:
-    for path in (work / f"{role}.json", work / "processes" / f"{role}.json"):
-        if path.exists():
-            return path
-    raise AssertionError(f"no {role}.json under {work}")
 
 
 def _free_port() -> int:
@@ -195,7 +176,7 @@ def test_any_start_order_runs(tmp_path: Path, order: tuple[str, ...]) -> None:
         terminate(procs)
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     for role in ("master", "slave"):
-        _check_ran_to_the_end(tmp_path, role, 1.5)
+        check_station_run(tmp_path, role, 1.5)
 
 
 def _endpoint(tmp_path: Path) -> str:
@@ -226,7 +207,7 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     # far above the drawn delay they were used (network, playout extra: 1-2 ms) and the
     # lag recovered from the positions alone are figures of the run, printed by
     # benchmarks/realtime_agreement.py.
-    first = np.flatnonzero(np.diff(np.concatenate([[-1], slave["rx_seq"]])) > 0)
+    first = arrival_rows(slave["rx_seq"])
     assert np.min(slave["rx_delay_s"][first]) >= drawn_s - 1e-9
     relayed = read_table(tmp_path / "channel_m2s.parquet")["seq"]
     audit = audit_delivery(master, slave, relayed, round(config.period_s * 1e9), drawn_s)

@@ -94,3 +94,44 @@ def test_stop_condition_and_periods_are_recorded():
 def test_bad_period_is_refused():
     with pytest.raises(ValueError, match="period_s"):
         RealtimeRunner(0.0, lambda t: None)
+
+
+_EXITING_CHILD = """
+import signal, sys, threading, time
+from common.runner import exit_ignoring_late_signals
+stop = threading.Event()
+signal.signal(signal.SIGINT, lambda *_: stop.set())
+print("ready", flush=True)
+time.sleep(0.05)
+exit_ignoring_late_signals(3)
+"""
+
+
+@pytest.mark.slow
+def test_a_late_signal_never_turns_a_clean_exit_into_a_death_by_signal():
+    """SIGINTs every 2 ms while a process ends: it still exits with its own code.
+
+    With a plain ``sys.exit`` (the stop handler still installed) the same child died of
+    SIGINT (-2) 80 times out of 80, with one SIGINT every 5 ms.
+    """
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    codes = []
+    for _ in range(5):
+        child = subprocess.Popen([sys.executable, "-c", _EXITING_CHILD], cwd=root,
+                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+        assert child.stdout.readline().strip() == b"ready"
+        deadline = time.monotonic() + 30.0
+        while child.poll() is None and time.monotonic() < deadline:
+            try:
+                child.send_signal(signal.SIGINT)
+            except ProcessLookupError:
+                break
+            time.sleep(0.002)
+        codes.append(child.wait(10))
+    assert codes == [3] * 5
