@@ -1,7 +1,7 @@
 """Real-time demo benchmark: three processes over loopback Zenoh for N seconds.
 
 Prints, per station, the mean loop rate, period percentiles, the share of periods over
-2 ms and the step time, and the channel's added delay. Measures; asserts nothing.
+2 periods (late) and the step time, and the channel's added delay. Measures; asserts nothing.
 
     .venv/bin/python benchmarks/realtime_demo.py [--duration 60] [--td 0.0]
 """
@@ -18,6 +18,37 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from deploy.realtime import launch, terminate  # noqa: E402
+
+
+def print_table(info: dict, duration_s: float, td_s: float, url: str | None) -> None:
+    """The timing table of one demo from the processes' summaries."""
+    print(
+        f"{duration_s:g} s, Td {td_s * 1e3:g} ms, live telemetry "
+        f"{'off' if url is None else 'on -> ' + url}"
+    )
+    print(f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
+          f" {'late %':>7} {'step p99 us':>11} {'overruns':>8}")  # fmt: skip
+    for r in ("master", "slave"):
+        t = info[r]["timing"]
+        p = t["period_ms"]
+        print(f"{r:8} {t['mean_rate_hz']:9.1f} {p['p50']:7.3f} {p['p99']:7.3f} {p['p999']:8.3f}"
+              f" {p['max']:7.2f} {100 * t['late_fraction']:7.3f} {t['step_us']['p99']:11.0f}"
+              f" {t['overruns']:8d}")  # fmt: skip
+    for d in ("m2s", "s2m"):
+        link = info["channel"]["link"][d]
+        m = link["measured_delay_ms"]
+        print(
+            f"channel {d}: configured {link['configured_delay_ms']:.3f} ms, added delay p50 "
+            f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
+            f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}"
+        )
+    for r in ("master", "slave", "channel"):
+        live = info[r].get("live")
+        if live:
+            print(
+                f"telemetry {r}: sent {live['sent_rows']} rows in {live['batches']} batches, "
+                f"dropped {live['dropped_rows']}, sender busy {live.get('busy_s', 0):.2f} s"
+            )
 
 
 def main() -> int:
@@ -61,33 +92,7 @@ def main() -> int:
         print(f"process failed: {codes}; logs in {work / 'logs'}")
         return 1
     info = {r: json.loads((work / f"{r}.json").read_text()) for r in ("master", "slave", "channel")}
-    print(
-        f"{args.duration:g} s, Td {args.td * 1e3:g} ms, live telemetry "
-        f"{'off' if url is None else 'on -> ' + url}"
-    )
-    print(f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
-          f" {'>2ms %':>7} {'step p99 us':>11} {'overruns':>8}")  # fmt: skip
-    for r in ("master", "slave"):
-        t = info[r]["timing"]
-        p = t["period_ms"]
-        print(f"{r:8} {t['mean_rate_hz']:9.1f} {p['p50']:7.3f} {p['p99']:7.3f} {p['p999']:8.3f}"
-              f" {p['max']:7.2f} {100 * t['over_2ms_fraction']:7.3f} {t['step_us']['p99']:11.0f}"
-              f" {t['overruns']:8d}")  # fmt: skip
-    for d in ("m2s", "s2m"):
-        link = info["channel"]["link"][d]
-        m = link["measured_delay_ms"]
-        print(
-            f"channel {d}: configured {link['configured_delay_ms']:.3f} ms, added delay p50 "
-            f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
-            f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}"
-        )
-    for r in ("master", "slave", "channel"):
-        live = info[r].get("live")
-        if live:
-            print(
-                f"telemetry {r}: sent {live['sent_rows']} rows in {live['batches']} batches, "
-                f"dropped {live['dropped_rows']}, sender busy {live.get('busy_s', 0):.2f} s"
-            )
+    print_table(info, args.duration, args.td, url)
     shutil.rmtree(work, ignore_errors=True)
     return 0
 

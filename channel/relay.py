@@ -1,88 +1,76 @@
-"""Real-time channel process: holds every sample for its model delay, then relays it.
+"""The real-time relay: holds every sample for its model delay, then publishes it.
 
-Subscribes to each station's outgoing key (``MASTER_STATE``, ``SLAVE_FORCE``); a Zenoh
-callback only stamps the arrival (``perf_counter_ns``), appends to a deque and wakes the
-channel's own timer (:class:`RelayLoop`: event-driven, spinning only just before a due
-release). The loop validates each arrival (bad ones are counted, never forwarded), draws its delay
-from the same :class:`~channel.models.DelayModel` as lockstep, keeps it in a heap until
-``t_in + delay`` (order kept unless the link reorders) and publishes it unchanged to the
-other station's incoming key. Every sample's ``(seq, t_in, t_out)`` is logged.
-
-The channel also coordinates the start: once both stations subscribe, it announces a
-common grid origin on ``control/start`` so both loops tick on one time grid.
+A Zenoh callback (:meth:`Direction.on_sample`) only stamps the arrival
+(``perf_counter_ns``), appends it to a deque and wakes the channel's own timer
+(:class:`RelayLoop`: event-driven, spinning only just before a due release). The loop
+validates each arrival (bad ones are counted, never forwarded) and hands it to the same
+:class:`~channel.link.DelayScheduler` as lockstep, on the wall clock: it draws the delay
+from the :class:`~channel.models.DelayModel` and holds the sample until ``t_in + delay``
+(order kept unless the link reorders); the loop then publishes it unchanged to the other
+station's incoming key. Every sample's ``(seq, t_in, t_out)`` is logged. The process
+around it (keys, start announcement, output) is :mod:`deploy.channel_process`.
 """
 
 from __future__ import annotations
 
-import argparse
-import heapq
-import sys
 import threading
 import time
 from collections import deque
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from channel.link import DelayScheduler
 from channel.models import make_delay_model
-from common.config import ScenarioConfig, replace_path
-from common.errors import DecodeError, TeleopError
-from common.messages import decode_master_state, decode_slave_force
-from common.runner import (
-    EXIT_PEER_TIMEOUT,
-    START_KEY,
-    START_LEAD_S,
-    acquire_realtime,
-    add_process_args,
-    encode_start,
-    load_scenario,
-    log,
-    release_realtime,
-    start_live,
-    stop_event_on_signals,
-    wait_until,
-    write_json,
-    write_parquet,
-)
-from common.transport import (
-    MASTER_SLAVE_FORCE,
-    MASTER_STATE,
-    SLAVE_FORCE,
-    SLAVE_MASTER_STATE,
-    control_publisher,
-    key,
-    session_config,
-)
+from common.config import ScenarioConfig
+from common.errors import DecodeError
 
 LOG_COLUMNS = ("seq", "t_in_s", "t_out_s", "delay_s")
 """Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost."""
 
 
 class Direction:
-    """One direction of the relay: arrival queue, delay model, heap, log and counters."""
+    """One direction of the relay: arrival queue, validation, publishing, log and counters.
+
+    When a sample leaves is its :class:`~channel.link.DelayScheduler`'s business
+    (``scheduler``), run on ``clock`` (``time.perf_counter_ns`` unless injected; it
+    stamps the arrivals too). Counters (``counts``): ``received`` (arrivals),
+    ``rejected`` (failed validation, never forwarded), ``lost`` (dropped by the model),
+    ``relayed`` (published), ``reordered`` (published with a lower seq than one before)
+    and ``log_dropped`` (samples past the log capacity, not logged).
+    """
 
     def __init__(self, name: str, config: ScenarioConfig, decode: Any, capacity: int) -> None:
         link = getattr(config.channel, name)
         self.name = name
         self.model = make_delay_model(link, config.period_s, config.channel.seed, name)
+        # Items held: (seq, t_in, buf).
+        self.scheduler: DelayScheduler[tuple[int, int, bytes]] = DelayScheduler(self.model)
         self.decode = decode
+        self.clock: Callable[[], int] = time.perf_counter_ns
         self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=100_000)
-        self.heap: list[tuple[int, int, int, int, bytes]] = []
         self.log = np.full((capacity, 4), np.nan)
         self.n_log = 0
         self.n_log_cell: np.ndarray | None = None  # shared copy of n_log (live telemetry)
-        self.index = 0
-        self.last_release_ns = -(2**63)
-        self.max_seq_out = -1
-        self.counts = {"received": 0, "rejected": 0, "lost": 0, "relayed": 0, "reordered": 0,
-                       "log_dropped": 0}  # fmt: skip
+        self.received = 0
+        self.rejected = 0
+        self.relayed = 0
+        self.log_dropped = 0
         self.pub: Any = None
         self.wake: threading.Event | None = None
 
+    @property
+    def counts(self) -> dict[str, int]:
+        """The counters, in summary order (see the class docstring)."""
+        sched = self.scheduler
+        return {"received": self.received, "rejected": self.rejected, "lost": sched.lost,
+                "relayed": self.relayed, "reordered": sched.reordered,
+                "log_dropped": self.log_dropped}  # fmt: skip
+
     def on_sample(self, sample: Any) -> None:
         """Zenoh callback: stamp, queue and wake the relay loop; never blocks Zenoh's thread."""
-        self.arrivals.append((time.perf_counter_ns(), sample.payload.to_bytes()))
+        self.arrivals.append((self.clock(), sample.payload.to_bytes()))
         if self.wake is not None:
             self.wake.set()
 
@@ -95,12 +83,12 @@ class Direction:
 
     def next_release_ns(self) -> int | None:
         """Release time of the earliest held sample, if any."""
-        return self.heap[0][0] if self.heap else None
+        return self.scheduler.next_release_ns()
 
     def _log(self, seq: int, t_in: int, t_out: int | None, origin: int) -> None:
         n = self.n_log
         if n >= self.log.shape[0]:
-            self.counts["log_dropped"] += 1
+            self.log_dropped += 1
             return
         row = self.log[n]
         row[0] = seq
@@ -113,42 +101,29 @@ class Direction:
             self.n_log_cell[0] = n + 1
 
     def service(self, origin: int) -> None:
-        """Admit new arrivals into the heap, then release every sample that is due."""
-        arrivals, c = self.arrivals, self.counts
+        """Schedule new arrivals, then publish every sample that is due on the clock."""
+        arrivals, sched, decode = self.arrivals, self.scheduler, self.decode
         while arrivals:
             t_in, buf = arrivals.popleft()
-            c["received"] += 1
+            self.received += 1
             try:
-                seq = self.decode(buf).seq
+                seq = decode(buf).seq
             except DecodeError:
-                c["rejected"] += 1
+                self.rejected += 1
                 continue
-            delay = self.model.next_delay_ns()
-            if delay is None:
-                c["lost"] += 1
+            if sched.schedule(t_in, seq, (seq, t_in, buf)) is None:
                 self._log(seq, t_in, None, origin)
-                continue
-            release = t_in + delay
-            if not self.model.reorder:
-                if release < self.last_release_ns:
-                    release = self.last_release_ns
-                self.last_release_ns = release
-            self.index += 1
-            heapq.heappush(self.heap, (release, self.index, seq, t_in, buf))
-        heap = self.heap
-        clock = time.perf_counter_ns
-        while heap and heap[0][0] <= clock():
-            _, _, seq, t_in, buf = heapq.heappop(heap)
-            self.pub.put(buf)
+        if not len(sched):
+            return
+        clock, pub = self.clock, self.pub
+        # The clock is read per sample: before each release (in drain) and after its put.
+        for seq, t_in, buf in sched.drain(clock):
+            pub.put(buf)
             t_out = clock()
-            c["relayed"] += 1
-            if seq < self.max_seq_out:
-                c["reordered"] += 1
-            else:
-                self.max_seq_out = seq
+            self.relayed += 1
             self._log(seq, t_in, t_out, origin)
 
-    def summary(self, configured_s: float) -> dict[str, Any]:
+    def summary(self) -> dict[str, Any]:
         """Measured added delay (ms) against the configured one, plus counters."""
         d = self.log[: self.n_log, 3]
         d = d[np.isfinite(d)] * 1e3
@@ -242,119 +217,3 @@ class RelayLoop:
 
 def _f(x: Any) -> float | None:
     return None if x is None else float(x)
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m channel``: the relay between the two stations (exit 3: peers absent)."""
-    import zenoh
-
-    parser = argparse.ArgumentParser(prog="python -m channel", description=__doc__)
-    add_process_args(parser)
-    parser.add_argument("--td", type=float, default=None, help="constant delay, both ways (s)")
-    parser.add_argument(
-        "--spin-us",
-        type=float,
-        default=60.0,
-        help="spin this long before a due release instead of sleeping (us)",
-    )
-    args = parser.parse_args(argv)
-    stop = stop_event_on_signals()
-    try:
-        config = load_scenario(args.scenario)
-        if args.td is not None:
-            for d in ("m2s", "s2m"):
-                config = replace_path(config, f"channel.{d}.model", "constant")
-                config = replace_path(config, f"channel.{d}.delay_s", args.td)
-        zcfg = session_config(args.zenoh_config, args.listen, args.connect)
-        k = {n: key(args.id, n) for n in (MASTER_STATE, SLAVE_FORCE, SLAVE_MASTER_STATE,
-                                          MASTER_SLAVE_FORCE, START_KEY)}  # fmt: skip
-        duration_s = args.duration if args.duration is not None else config.duration_s
-        cap = round(duration_s / config.period_s) + 10_000
-        m2s = Direction("m2s", config, decode_master_state, cap)
-        s2m = Direction("s2m", config, decode_slave_force, cap)
-    except TeleopError as exc:
-        print(f"[channel] error: {exc}", file=sys.stderr)
-        return 2
-
-    live = None
-    if args.rerun_url:
-        dirs = (m2s, s2m)
-        spec = {"shape": [cap, len(LOG_COLUMNS)], "dtype": "float64", "fill": float("nan")}
-        feed = {"kind": "channel", "directions": [d.name for d in dirs]}
-        live = start_live(args, "channel", feed, {f"log_{d.name}": spec for d in dirs})
-        for i, d in enumerate(dirs):
-            d.share_log(live.array(f"log_{d.name}"), live.block.count_cell(i))
-
-    with zenoh.open(zcfg) as session:
-        subs = [
-            session.declare_subscriber(k[MASTER_STATE], m2s.on_sample),
-            session.declare_subscriber(k[SLAVE_FORCE], s2m.on_sample),
-        ]
-        m2s.pub = control_publisher(session, k[SLAVE_MASTER_STATE])
-        s2m.pub = control_publisher(session, k[MASTER_SLAVE_FORCE])
-        start_pub = session.declare_publisher(k[START_KEY])
-        log(args.quiet, "channel", f"waiting for both stations (id {args.id!r})")
-        outcome = wait_until(
-            lambda: m2s.pub.matching_status.matching and s2m.pub.matching_status.matching,
-            args.peer_timeout, stop, poll_s=0.005,
-        )  # fmt: skip
-        if outcome != "ready":
-            if live is not None:
-                live.stop()
-            if outcome == "stopped":
-                return 0
-            missing = [n for n, d in (("slave", m2s), ("master", s2m))
-                       if not d.pub.matching_status.matching]  # fmt: skip
-            print(f"[channel] error: no {' and no '.join(missing)} station within "
-                  f"{args.peer_timeout:g} s", file=sys.stderr)  # fmt: skip
-            return EXIT_PEER_TIMEOUT
-        origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
-        period_ns = round(config.period_s * 1e9)
-        announce_until = origin + 1_000_000_000
-        end_ns = origin + round(
-            (duration_s + max(m2s.model.max_delay_s, s2m.model.max_delay_s) + 1.0) * 1e9
-        )
-        state = {"next_announce": 0}
-
-        def announce() -> None:
-            now = time.perf_counter_ns()
-            if now < announce_until and now >= state["next_announce"]:
-                start_pub.put(encode_start(origin, period_ns, now))
-                state["next_announce"] = now + 5_000_000
-
-        loop = RelayLoop((m2s, s2m), origin, spin_us=args.spin_us, housekeeping=announce)
-        got = acquire_realtime(args.fifo or None, args.cpu)
-        log(args.quiet, "channel", f"stations present; m2s {m2s.model.nominal_delay_s * 1e3:g} ms,"
-            f" s2m {s2m.model.nominal_delay_s * 1e3:g} ms, os={got}")  # fmt: skip
-        loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
-        release_realtime(got)
-        live_summary = live.stop() if live is not None else None
-        for s in subs:
-            s.undeclare()
-    summary = {
-        "role": "channel",
-        "timing": loop.timing_summary(),
-        "link": {"m2s": m2s.summary(0.0), "s2m": s2m.summary(0.0)},
-        "live": live_summary,
-        "telemetry_dropped": live_summary["dropped_rows"] if live_summary else 0,
-    }
-    log(
-        args.quiet,
-        "channel",
-        "stopped: "
-        + ", ".join(
-            f"{d} p99 {summary['link'][d]['measured_delay_ms']['p99']} ms" for d in ("m2s", "s2m")
-        ),
-    )
-    if args.out:
-        out = Path(args.out)
-        for d in (m2s, s2m):
-            rows = d.log[: d.n_log]
-            write_parquet(out / f"channel_{d.name}.parquet",
-                          {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)})  # fmt: skip
-        write_json(out / "channel.json", summary)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

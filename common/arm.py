@@ -49,6 +49,16 @@ class ArmParameters:
     links: tuple[LinkParameters, LinkParameters, LinkParameters]
     armature_kg_m2: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
+    @classmethod
+    def from_dict(cls, d: dict) -> ArmParameters:
+        """The inverse of ``dataclasses.asdict`` (lists back to tuples), e.g. from JSON."""
+        links = tuple(
+            LinkParameters(k["mass_kg"], tuple(k["com_m"]), tuple(k["inertia_kg_m2"]))
+            for k in d["links"]
+        )
+        return cls(d["name"], d["shoulder_height_m"], d["upper_arm_m"], d["forearm_m"],
+                   links, tuple(d["armature_kg_m2"]))  # type: ignore[arg-type]  # fmt: skip
+
 
 def uniform_rod(mass_kg: float, length_m: float, radius_m: float, axis: str) -> LinkParameters:
     """A solid cylinder of the given length along ``axis`` ("x" or "z"), CoM at mid-length."""

@@ -153,7 +153,9 @@ class LevantDifferentiator:
         return estimates
 
     def _advance(self, dt: float) -> None:
-        """Apply the pending increments over ``dt``, in ``substeps`` equal parts.
+        """Apply the pending increments over ``dt``, in ``substeps`` equal parts: (11) stepped.
+
+        ``euler`` is the paper's step; ``taylor`` adds tau^2/2 w2 to w0 (departs, see above).
 
         Between parts the increments are recomputed against the last sample, held.
         """
@@ -175,18 +177,23 @@ class LevantDifferentiator:
         for j in range(self._n):
             e0 = w0[j] - f[j]
             c = cbrt(e0)
-            v0 = w1[j] - self._l0[j] * c * abs(c)  # lambda0 |e0|^(2/3) sign(e0)
+            v0 = w1[j] - self._l0[j] * c * abs(c)  # (11), first row: lambda0 |e0|^(2/3) sign(e0)
             e1 = w1[j] - v0
-            v1 = w2[j] - self._l1[j] * copysign(sqrt(abs(e1)), e1)
+            v1 = w2[j] - self._l1[j] * copysign(sqrt(abs(e1)), e1)  # (11), second row
             e2 = w2[j] - v1
             v0s[j] = v0
             v1s[j] = v1
+            # (11), third row: -lambda2 sign(w2 - v1)
             v2s[j] = -self._l2[j] if e2 > 0.0 else (self._l2[j] if e2 < 0.0 else 0.0)
 
     def _step_implicit(
         self, f: Sequence[float], h: float
     ) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
-        """One implicit step to the sample f(t_k), ``h`` after the previous one (see above)."""
+        """One implicit step to the sample f(t_k), ``h`` after the previous one (see above).
+
+        Eq. (11) in its non-recursive form, discretised implicitly: departs from the paper's
+        explicit Euler, same continuous-time differentiator.
+        """
         w0, w1, w2 = self._w0, self._w1, self._w2
         h2, h3 = h * h, h * h * h
         for j in range(self._n):

@@ -66,11 +66,17 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
 
 
 class StationFeed:
-    """New rows of a station's :class:`~common.telemetry.CycleLog` (+ loop periods)."""
+    """New rows of a station's :class:`~common.telemetry.CycleLog` (+ loop periods).
+
+    ``arm``: the parameters of the arm drawn in the 3D scene, for the station that
+    drives one (the slave); a station without one (the master) is drawn as its scaled
+    tool point.
+    """
 
     def __init__(self, role: str, cycle_log: Any, kp: float, plane_z_m: float,
-                 periods_ns: np.ndarray | None = None) -> None:  # fmt: skip
+                 periods_ns: np.ndarray | None = None, arm: Any = None) -> None:  # fmt: skip
         self.role = role
+        self.arm = arm
         self.log = cycle_log
         self.periods_ns = periods_ns  # the runner's ring of loop periods; streamed when set
         self.kp = float(kp)
@@ -81,7 +87,6 @@ class StationFeed:
         self.path: list[np.ndarray] = []
         self.next_path_t = 0.0
         self.started = False
-        self._params: Any = None
 
     def pending(self) -> int:
         """Rows logged but not yet sent."""
@@ -100,7 +105,7 @@ class StationFeed:
 
         if not self.started:
             self.started = True
-            if self.role == "slave":
+            if self.arm is not None:
                 R.log_static_scene(rec, self.plane_z_m)
         n = self.log.size
         a = self.cursor
@@ -109,14 +114,10 @@ class StationFeed:
             rows = self.log.rows(a, n)
             table = {c: rows[:, i] for i, c in enumerate(self.log.columns)}
             self.cursor = n
-            if self.role == "master":
+            if self.arm is None:
                 R.send_master_rows(rec, table, self.kp, first_row=a, path=self.path)
             else:
-                if self._params is None:
-                    from slave_station.catalyst import CATALYST_5
-
-                    self._params = CATALYST_5
-                R.send_slave_rows(rec, table, self._params, first_row=a, path=self.path)
+                R.send_slave_rows(rec, table, self.arm, first_row=a, path=self.path)
             t_last = float(table["t"][-1])
             if t_last >= self.next_path_t and self.path:
                 self.next_path_t = t_last + PATH_EVERY_S

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from common.arm import ArmParameters
 from common.live import (
     DONE,
     SUMMARY_PREFIX,
@@ -34,8 +35,9 @@ def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[
     if f["kind"] == "station":
         rows = block.arrays["rows"]
         log = CycleLog(f["columns"], rows.shape[0], buffer=rows)
+        arm = ArmParameters.from_dict(f["arm"]) if f.get("arm") else None
         feed = StationFeed(cfg["role"], log, f["kp"], f["plane_z_m"],
-                           periods_ns=block.arrays.get("period_ns"))  # fmt: skip
+                           periods_ns=block.arrays.get("period_ns"), arm=arm)  # fmt: skip
 
         def refresh() -> None:
             log.size = int(hdr[1])

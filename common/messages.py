@@ -77,31 +77,49 @@ class SlaveForce:
     f_e: Vec3
 
 
-def encode(msg: MasterState | SlaveForce) -> bytes:
-    """Serialise a message to its compact msgpack array (see the module docstring).
+def to_row(msg: MasterState | SlaveForce) -> list:
+    """The message as one flat row ``[seq, t_send_ns, v0, v1, ...]`` (floats as float).
 
-    Components go through ``float()`` so that ints or numpy scalars encode as float64.
-    Raises ``TypeError`` for anything that is not one of the two message types.
+    The wire array after its two header items, and the slot layout of the split lockstep
+    run's shared rings (:func:`from_row` is the inverse). Components go through
+    ``float()`` so that ints or numpy scalars become float64.
     """
     if type(msg) is MasterState:
         x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
-        return msgpack.packb(
-            [
-                SCHEMA_VERSION, KIND_MASTER_STATE, msg.seq, msg.t_send_ns,
-                float(x[0]), float(x[1]), float(x[2]),
-                float(xd[0]), float(xd[1]), float(xd[2]),
-                float(xdd[0]), float(xdd[1]), float(xdd[2]),
-            ]
-        )  # fmt: skip
+        return [
+            msg.seq, msg.t_send_ns,
+            float(x[0]), float(x[1]), float(x[2]),
+            float(xd[0]), float(xd[1]), float(xd[2]),
+            float(xdd[0]), float(xdd[1]), float(xdd[2]),
+        ]  # fmt: skip
     if type(msg) is SlaveForce:
         f = msg.f_e
-        return msgpack.packb(
-            [
-                SCHEMA_VERSION, KIND_SLAVE_FORCE, msg.seq, msg.t_send_ns,
-                float(f[0]), float(f[1]), float(f[2]),
-            ]
-        )  # fmt: skip
+        return [msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
     raise TypeError(f"cannot encode {type(msg).__name__}")
+
+
+def from_row(kind: int, row: list) -> MasterState | SlaveForce:
+    """The message of kind ``kind`` from its :func:`to_row` row (trusted: no checks)."""
+    if kind == KIND_MASTER_STATE:
+        return MasterState(int(row[0]), int(row[1]), tuple(row[2:5]), tuple(row[5:8]),
+                           tuple(row[8:11]))  # fmt: skip
+    return SlaveForce(int(row[0]), int(row[1]), tuple(row[2:5]))
+
+
+ROW_LENGTH: Final = {
+    KIND_MASTER_STATE: _MASTER_STATE_LEN - 2,
+    KIND_SLAVE_FORCE: _SLAVE_FORCE_LEN - 2,
+}
+"""Items in a :func:`to_row` row, per kind."""
+
+
+def encode(msg: MasterState | SlaveForce) -> bytes:
+    """Serialise a message to its compact msgpack array (see the module docstring).
+
+    Raises ``TypeError`` for anything that is not one of the two message types.
+    """
+    kind = KIND_MASTER_STATE if type(msg) is MasterState else KIND_SLAVE_FORCE
+    return msgpack.packb([SCHEMA_VERSION, kind, *to_row(msg)])
 
 
 def decode_master_state(buf: bytes) -> MasterState:
@@ -116,6 +134,54 @@ def decode_slave_force(buf: bytes) -> SlaveForce:
     arr = _unpack(buf, KIND_SLAVE_FORCE, _SLAVE_FORCE_LEN)
     _check_floats(arr, _SLAVE_FORCE_LIMITS)
     return SlaveForce(arr[2], arr[3], arr[4:7])
+
+
+# ------------------------------------------------------------------ start announcement
+
+KIND_START: Final = 99
+"""Channel -> stations on the control key: where grid point 0 of the run lies."""
+
+
+@dataclass(frozen=True, slots=True)
+class StartAnnouncement:
+    """The grid of a run: its origin, absolute and as the time left when it was sent.
+
+    ``origin_ns`` is on the sender's ``perf_counter_ns``; a station on the same clock
+    (same ``clock_id``, :func:`common.runner.host_clock_id`) uses it as is, one on another
+    host adds ``remaining_ns`` to its receive time (late by the one-way latency).
+    """
+
+    remaining_ns: int
+    period_ns: int
+    origin_ns: int
+    clock_id: str
+
+
+def encode_start(origin_ns: int, period_ns: int, now_ns: int, clock_id: str) -> bytes:
+    """The start announcement of a grid at ``origin_ns``, sent at ``now_ns``."""
+    return msgpack.packb(
+        [SCHEMA_VERSION, KIND_START, int(origin_ns - now_ns), int(period_ns), int(origin_ns),
+         clock_id]
+    )  # fmt: skip
+
+
+def decode_start(buf: bytes) -> StartAnnouncement | None:
+    """A start announcement, or None for anything else on the control key."""
+    try:
+        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=64, max_bin_len=0, max_map_len=0)
+    except Exception:  # garbage on the control key: ignore it
+        return None
+    if (
+        isinstance(arr, list)
+        and len(arr) == 6
+        and arr[:2] == [SCHEMA_VERSION, KIND_START]
+        and all(type(v) is int for v in arr[2:5])
+        and -(10**10) < arr[2] < 10**10
+        and arr[3] > 0
+        and isinstance(arr[5], str)
+    ):
+        return StartAnnouncement(arr[2], arr[3], arr[4], arr[5])
+    return None
 
 
 # --------------------------------------------------------------------------- internals

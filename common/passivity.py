@@ -90,6 +90,8 @@ def hybrid_matrix_s(
 ) -> np.ndarray:
     """Hybrid matrix H(s) of one axis at complex frequencies ``s``, shape (n, 2, 2).
 
+    The paper's unnumbered Y_x(s) = H_x(s) U_x(s) between (33) and (34), from (12) and (16).
+
     ``td_s`` delays h21 (master to slave); ``td_s2m_s`` delays h12 (slave to master) and
     defaults to ``td_s``, the paper's symmetric case.
     """
@@ -136,6 +138,8 @@ def hybrid_matrix(
 
 def hermitian_minors(h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Principal-minor terms of condition (c) from H: Re h11, Re h22 and the 2x2 margin.
+
+    The unnumbered minors of the Definition, whose on-axis forms are (34)-(36).
 
     The margin is 4 Re h11 Re h22 - |h12 + conj(h21)|^2 (>= 0 where the Hermitian part
     (H + H^*) / 2 is non-negative definite, given Re h11, Re h22 >= 0).
@@ -370,13 +374,14 @@ def analyse_axis(
 
     return AxisPassivity(
         axis=axis,
-        bm_positive=p.bm_n_s_per_m > 0,
+        bm_positive=p.bm_n_s_per_m > 0,  # eq. (34)
+        # eq. (35)
         cond35_holds=bool(np.all(condition_35(omega, p.ms_kg, p.bs_n_s_per_m, p.ks_n_per_m) >= 0)),
         max_lhs=peak,
         argmax_rad_s=at,
         required=required,
-        holds=bool(np.all(lhs >= required)),
-        band_rad_s=bands(omega, printed),
+        holds=bool(np.all(lhs >= required)),  # eq. (37) as printed, for all grid w
+        band_rad_s=bands(omega, printed),  # eq. (36)
         margin=peak - required,
         peak_holds=peak >= required,
         grid_max_lhs=float(lhs.max()),

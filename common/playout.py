@@ -115,3 +115,28 @@ class PlayoutBuffer(Generic[M]):
 
     def __len__(self) -> int:
         return len(self._q)
+
+
+class PassThrough(Generic[M]):
+    """Hands each sample out on the tick it arrives: delivery was decided upstream.
+
+    Replay's playout: the recorded run's buffer already chose the tick of every sample.
+    """
+
+    __slots__ = ("newest_seq", "hold_ns", "_msg")
+
+    def __init__(self) -> None:
+        self.newest_seq = -1
+        self.hold_ns = 0
+        self._msg: M | None = None
+
+    def push(self, t_ns: int, msg: M) -> bool:
+        """Take ``msg``; it is handed out by the next :meth:`pop`."""
+        self.newest_seq = msg.seq
+        self._msg = msg
+        return True
+
+    def pop(self, t_ns: int) -> M | None:
+        """The sample pushed since the last pop, or ``None``."""
+        msg, self._msg = self._msg, None
+        return msg

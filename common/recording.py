@@ -14,6 +14,7 @@ import numpy as np
 import rerun as rr
 
 from common.arm import ArmParameters, build_model
+from common.telemetry import joint_columns, stack_columns, vector_columns
 
 TIMELINE = "sim_time"
 
@@ -75,11 +76,11 @@ def log_static_scene(rec: rr.RecordingStream, plane_z_m: float) -> None:
 
 
 def _vectors(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
-    return np.stack([table[f"{name}_{a}"] for a in "xyz"], axis=1)
+    return stack_columns(table, vector_columns(name))
 
 
 def _joints(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
-    return np.stack([table[f"{name}_{i}"] for i in (1, 2, 3)], axis=1)
+    return stack_columns(table, joint_columns(name))
 
 
 def send_series(

@@ -8,7 +8,7 @@ full ring drops and counts instead of blocking the 1 ms path.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -23,6 +23,11 @@ def vector_columns(name: str, axes: Sequence[str] = AXES) -> list[str]:
 def joint_columns(name: str, n: int = 3) -> list[str]:
     """Column names of joint quantities: ``name_1`` .. ``name_n``."""
     return [f"{name}_{i}" for i in range(1, n + 1)]
+
+
+def stack_columns(table: Mapping[str, np.ndarray], names: Sequence[str]) -> np.ndarray:
+    """Columns ``names`` of ``table`` as one float64 array of shape (N, len(names))."""
+    return np.column_stack([np.asarray(table[n], dtype=np.float64) for n in names])
 
 
 STAGE_ROWS = 64

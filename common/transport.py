@@ -1,11 +1,9 @@
-"""Zenoh helpers shared by every process: session config, key names, QoS, newest-only input.
+"""Zenoh helpers shared by every process: session config, keys, QoS, the link ends.
 
-Traffic path (``<id>`` is the teleop id)::
-
-    master --teleop/<id>/master/state-->        channel --teleop/<id>/slave/master_state--> slave
-    master <--teleop/<id>/master/slave_force--  channel <--teleop/<id>/slave/force--        slave
-
-Stations only ever see their own ``out`` and ``in`` keys; the channel owns the mapping.
+The keys and who publishes on which are declared once, in ``deploy/topology.toml``;
+stations only ever see their own ``out`` and ``in`` keys, the channel owns the mapping.
+:class:`ZenohInbound` and :class:`ZenohOutbound` are a station side's link ends over
+Zenoh (:mod:`common.side`), as :class:`channel.link.Link` is in lockstep.
 """
 
 from __future__ import annotations
@@ -14,20 +12,16 @@ import json
 import re
 import socket
 import time
-from typing import Final
+from collections.abc import Callable, Iterator
+from typing import Any, Final
 
 import zenoh
 
-from common.errors import ConfigError
+from common.errors import ConfigError, DecodeError
+from common.messages import encode
 
-MASTER_STATE: Final = "master/state"
-"""Master -> channel: eq. (6) as the master sent it."""
-SLAVE_MASTER_STATE: Final = "slave/master_state"
-"""Channel -> slave: eq. (6) after the channel's delay."""
-SLAVE_FORCE: Final = "slave/force"
-"""Slave -> channel: eq. (7) as the slave sent it."""
-MASTER_SLAVE_FORCE: Final = "master/slave_force"
-"""Channel -> master: eq. (7) after the channel's delay."""
+INBOX_DEPTH: Final = 64
+"""Samples a station's subscriber ring keeps between two cycles."""
 
 KEY_PREFIX: Final = "teleop"
 _MODES: Final = ("peer", "client", "router")
@@ -76,7 +70,7 @@ def session_config(
 
 
 def key(teleop_id: str, name: str) -> str:
-    """Full key expression of ``name`` (e.g. :data:`MASTER_STATE`) for one teleop pair."""
+    """Full key expression of ``name`` (e.g. ``master/state``) for one teleop pair."""
     if not isinstance(teleop_id, str) or not _ID_RE.fullmatch(teleop_id):
         raise ConfigError(
             "<transport>", "teleop_id", f"must be non-empty [A-Za-z0-9_-], got {teleop_id!r}"
@@ -158,3 +152,60 @@ class LatestSubscriber:
 
     def __exit__(self, *_exc: object) -> None:
         self.close()
+
+
+class ZenohInbound:
+    """A station's inbound link end: drains its subscriber ring, stamps and decodes.
+
+    A sample is stamped with the tick's grid time, unless it is taken late: then with
+    the time it was taken, read per sample, so that one that came during a stalled drain
+    (sent after the grid point) never passes for an early one and lowers the playout
+    hold. A sample that fails ``decode`` is counted by reason and dropped.
+    ``origin_ns`` (grid point 0 on ``clock``) is set once the start is known.
+    """
+
+    def __init__(
+        self,
+        subscriber: LatestSubscriber,
+        decode: Callable[[bytes], Any],
+        period_ns: int,
+        clock: Callable[[], int] = time.perf_counter_ns,
+    ) -> None:
+        self.subscriber = subscriber
+        self.decode = decode
+        self.clock = clock
+        self.origin_ns = 0
+        self._late_ns = period_ns // 2
+        self.received = 0
+        self.rejected = 0
+        self.reasons: dict[str, int] = {}
+
+    def arrivals(self, t_ns: int) -> Iterator[tuple[int, Any]]:
+        """``(arrival_ns, message)`` of every valid sample in the ring, oldest first."""
+        take = self.subscriber.try_take
+        raw = take()
+        while raw is not None:
+            late_ns = self.clock() - self.origin_ns - t_ns
+            self.received += 1
+            try:
+                msg = self.decode(raw)
+            except DecodeError as exc:
+                self.rejected += 1
+                reason = exc.reason.split(":")[0][:60]
+                self.reasons[reason] = self.reasons.get(reason, 0) + 1
+            else:
+                yield (t_ns + late_ns if late_ns > self._late_ns else t_ns), msg
+            raw = take()
+
+
+class ZenohOutbound:
+    """A station's outbound link end: each sample encoded and put, never waiting."""
+
+    def __init__(self, publisher: zenoh.Publisher) -> None:
+        self.publisher = publisher
+        self.published = 0
+
+    def send(self, t_ns: int, msg: Any) -> None:
+        """Encode and put ``msg`` (a congested link drops it: ``CongestionControl.DROP``)."""
+        self.publisher.put(encode(msg))
+        self.published += 1

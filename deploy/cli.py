@@ -15,14 +15,13 @@ a message naming the file and key; nothing is written on bad input.
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from common.config import ScenarioConfig, replace_path, validate
+from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
 from deploy.progress import Progress
 
@@ -31,22 +30,14 @@ EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
 def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
     """The scenario named by ``--scenario`` with ``--td``, ``--duration``, ``--seed`` applied."""
-    from deploy.scenarios import resolve
+    from deploy.scenarios import resolve, with_overrides
 
-    config = resolve(args.scenario)
-    if getattr(args, "td", None) is not None:
-        if args.td < 0:
-            raise ConfigError("<command line>", "--td", f"must be >= 0, got {args.td}")
-        for direction in ("m2s", "s2m"):
-            config = replace_path(config, f"channel.{direction}.model", "constant")
-            config = replace_path(config, f"channel.{direction}.delay_s", float(args.td))
-    if getattr(args, "duration", None) is not None:
-        config = replace_path(config, "duration_s", float(args.duration), "--duration")
-    if getattr(args, "seed", None) is not None:
-        config = replace_path(config, "seed", int(args.seed), "--seed")
-        config = replace_path(config, "channel.seed", int(args.seed), "--seed")
-    validate(config, "<command line>")
-    return config
+    return with_overrides(
+        resolve(args.scenario),
+        td_s=getattr(args, "td", None),
+        duration_s=getattr(args, "duration", None),
+        seed=getattr(args, "seed", None),
+    )
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -169,7 +160,7 @@ def cmd_passivity(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
-    from deploy.realtime import read_table
+    from deploy.tables import read_table
     from deploy.replay import max_deviation, replay
 
     run_dir = Path(args.run_dir)
@@ -197,13 +188,28 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-# Real-time processes live in their packages; the CLI only forwards their arguments.
-_FORWARDED = {
-    "master": ("master_station.process", "main"),
-    "slave": ("slave_station.process", "main"),
-    "channel": ("channel.relay", "main"),
-    "demo": ("deploy.realtime", "main_demo"),
+# The real-time processes parse their own arguments; the CLI forwards them.
+_REALTIME = {
+    "master": "real-time master station (see `teleop master -h`)",
+    "slave": "real-time slave station (see `teleop slave -h`)",
+    "channel": "real-time channel relay between the stations (see `teleop channel -h`)",
+    "demo": "the three real-time processes on this host, one run directory",
 }
+
+
+def run_realtime(command: str, argv: list[str]) -> int:
+    """Run the real-time process ``command`` (a key of the table above) with ``argv``."""
+    if command in ("master", "slave"):
+        from deploy.station import main as station_main
+
+        return station_main(command, argv)
+    if command == "channel":
+        from deploy.channel_process import main as channel_main
+
+        return channel_main(argv)
+    from deploy.realtime import main_demo
+
+    return main_demo(argv)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -249,8 +255,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_replay)
 
-    for name in _FORWARDED:
-        p = sub.add_parser(name, help=f"real-time {name} (see `teleop {name} -h`)", add_help=False)
+    for name, text in _REALTIME.items():
+        p = sub.add_parser(name, help=text, add_help=False)
         p.add_argument("rest", nargs=argparse.REMAINDER)
     return parser
 
@@ -258,14 +264,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``teleop`` console script."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in _FORWARDED:
-        module_name, func = _FORWARDED[argv[0]]
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            print(f"teleop {argv[0]}: not available in this build ({exc})", file=sys.stderr)
-            return EXIT_FAILED
-        return getattr(module, func)(argv[1:])
+    if argv and argv[0] in _REALTIME:
+        return run_realtime(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
@@ -281,4 +281,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from deploy.process import exit_ignoring_late_signals
+
+    exit_ignoring_late_signals(main())

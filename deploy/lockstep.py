@@ -27,15 +27,16 @@ import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from channel.link import Link
 from channel.models import make_delay_model
 from common.config import ScenarioConfig
-from common.messages import MasterState, SlaveForce
+from common.messages import KIND_MASTER_STATE, KIND_SLAVE_FORCE, ROW_LENGTH, from_row, to_row
 from common.playout import PlayoutBuffer
-from common.telemetry import CycleLog
+from common.side import Side, drive
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
@@ -100,6 +101,11 @@ def run_lockstep(
     return result
 
 
+def _grid(config: ScenarioConfig) -> tuple[int, int]:
+    """``(period_ns, n_cycles)`` of a run."""
+    return round(config.period_s * 1e9), round(config.duration_s / config.period_s)
+
+
 def _links(config: ScenarioConfig, n_cycles: int) -> tuple[Link, Link]:
     seed, period_s = config.channel.seed, config.period_s
     return (
@@ -108,38 +114,29 @@ def _links(config: ScenarioConfig, n_cycles: int) -> tuple[Link, Link]:
     )
 
 
+def _playout(config: ScenarioConfig) -> PlayoutBuffer:
+    return PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
+
+
+def _on_ticks(progress: ProgressFn | None, config: ScenarioConfig) -> Callable | None:
+    """``progress`` in simulated seconds, for :func:`common.side.drive`'s tick counts."""
+    if progress is None:
+        return None
+    return lambda k, _n: progress(k * config.period_s, config.duration_s)
+
+
 def _run_single(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepResult:
     t_start = time.perf_counter()
-    period_ns = round(config.period_s * 1e9)
-    n_cycles = round(config.duration_s / config.period_s)
-    master = MasterNode(config)
-    slave = SlaveNode(config)
+    period_ns, n_cycles = _grid(config)
     m2s, s2m = _links(config, n_cycles)
-    extra_ns = round(config.playout.max_extra_s * 1e9)
-    master_inbox: PlayoutBuffer = PlayoutBuffer(extra_ns)
-    slave_inbox: PlayoutBuffer = PlayoutBuffer(extra_ns)
-    master_log = CycleLog(MASTER_COLUMNS, n_cycles)
-    slave_log = CycleLog(SLAVE_COLUMNS, n_cycles)
-    report_every = max(1, n_cycles // 200)
+    master = Side(MasterNode(config), MASTER_COLUMNS, n_cycles, s2m, m2s, _playout(config))
+    slave = Side(SlaveNode(config), SLAVE_COLUMNS, n_cycles, m2s, s2m, _playout(config))
     t_loop = time.perf_counter()
-
-    for k in range(n_cycles):
-        t_ns = k * period_ns
-        for msg in s2m.release(t_ns):
-            master_inbox.push(t_ns, msg)
-        m2s.send(t_ns, master.tick(t_ns, master_inbox.pop(t_ns)))
-        for msg in m2s.release(t_ns):
-            slave_inbox.push(t_ns, msg)
-        s2m.send(t_ns, slave.tick(t_ns, slave_inbox.pop(t_ns)))
-        master_log.append(master.record)
-        slave_log.append(slave.record)
-        if progress is not None and k % report_every == 0:
-            progress(k * config.period_s, config.duration_s)
-
+    drive((master, slave), n_cycles, period_ns, _on_ticks(progress, config))
     t_end = time.perf_counter()
     return LockstepResult(
-        master=master_log.table(),
-        slave=slave_log.table(),
+        master=master.table(),
+        slave=slave.table(),
         m2s=m2s,
         s2m=s2m,
         cycles=n_cycles,
@@ -152,7 +149,6 @@ def _run_single(config: ScenarioConfig, progress: ProgressFn | None) -> Lockstep
 
 _RING = 4  # slots per direction; a side is never more than one tick ahead of the other
 _MASTER, _SLAVE, _FAILED = 0, 1, 2  # cells of the shared progress counters
-_M2S_FIELDS, _S2M_FIELDS = 11, 5  # seq, t_send_ns, then x_m xd_m xdd_m | f_e
 
 
 def _shared(shape: tuple[int, ...], order: str = "C", dtype: type = np.float64) -> np.ndarray:
@@ -161,28 +157,57 @@ def _shared(shape: tuple[int, ...], order: str = "C", dtype: type = np.float64) 
     return np.ndarray(shape, dtype=dtype, buffer=mmap.mmap(-1, max(size, 1)), order=order)
 
 
-def _slave_force(ring: np.ndarray, k: int) -> SlaveForce:
-    """The slave's sample of tick ``k`` from its ring slot (floats, not numpy scalars)."""
-    f = ring[k % _RING].tolist()
-    return SlaveForce(int(f[0]), int(f[1]), (f[2], f[3], f[4]))
+class _RingOut:
+    """Outbound end of a split side: the sample of tick k into ring slot k, then k done."""
+
+    def __init__(self, ring: np.ndarray, done: np.ndarray, side: int) -> None:
+        self.ring, self.done, self.side = ring, done, side
+        self.k = 0
+
+    def send(self, t_ns: int, msg: Any) -> None:
+        """Publish ``msg`` to the other process (the slot first, then the counter)."""
+        self.ring[self.k % _RING] = to_row(msg)
+        self.done[self.side] = self.k  # x86-64 stores reach the other core in this order
+        self.k += 1
 
 
-def _master_state(ring: np.ndarray, k: int) -> MasterState:
-    """The master's sample of tick ``k`` from its ring slot."""
-    r = ring[k % _RING].tolist()
-    return MasterState(int(r[0]), int(r[1]), (r[2], r[3], r[4]), (r[5], r[6], r[7]),
-                       (r[8], r[9], r[10]))  # fmt: skip
+class _RingIn:
+    """Inbound end of a split side: this process's copy of the link, fed from the ring.
 
+    On tick k the peer's sample of tick k - 1 enters the link at t_(k-1), as it did in
+    one process, and the link releases what is due at t_k. ``release_at_send``: the
+    slave's side also releases at t_(k-1) right after the send, as one process did
+    before the slave's tick k - 1: a tick late, which changes nothing, because the
+    playout buffer never hands a sample out on its own tick (:func:`can_split`).
+    """
 
-def _wait_for(done: np.ndarray, side: int, k: int, peer_alive: Callable[[], bool]) -> None:
-    """Spin until ``done[side]`` reaches ``k``; raise if the other side failed or died."""
-    spins = 0
-    while done[side] < k:
-        spins += 1
-        if spins & 1023 == 0:
-            if done[_FAILED] or not peer_alive():
-                raise ChildProcessError("the other side of the split lockstep run stopped")
-            os.sched_yield()
+    def __init__(self, link: Link, ring: np.ndarray, done: np.ndarray, peer: int, kind: int,
+                 period_ns: int, peer_alive: Callable[[], bool], release_at_send: bool) -> None:  # fmt: skip
+        self.link, self.ring, self.done, self.peer, self.kind = link, ring, done, peer, kind
+        self.period_ns, self.peer_alive, self.release_at_send = period_ns, peer_alive, release_at_send
+
+    def _hand_over(self, j: int) -> list:
+        """Send the peer's sample of tick ``j`` into the link at t_j (waiting for it)."""
+        done, spins = self.done, 0
+        while done[self.peer] < j:
+            spins += 1
+            if spins & 1023 == 0:
+                if done[_FAILED] or not self.peer_alive():
+                    raise ChildProcessError("the other side of the split lockstep run stopped")
+                os.sched_yield()
+        t_j = j * self.period_ns
+        self.link.send(t_j, from_row(self.kind, self.ring[j % _RING].tolist()))
+        return list(self.link.arrivals(t_j)) if self.release_at_send else []
+
+    def arrivals(self, t_ns: int) -> list:
+        """The peer's samples the link releases to this side by ``t_ns``."""
+        got = self._hand_over(t_ns // self.period_ns - 1) if t_ns else []
+        got.extend(self.link.arrivals(t_ns))
+        return got
+
+    def finish(self, n_cycles: int) -> None:
+        """The peer's last sample enters the link too, as in one process (never used)."""
+        self._hand_over(n_cycles - 1)
 
 
 def _master_side(
@@ -191,35 +216,21 @@ def _master_side(
     m2s_ring: np.ndarray,
     s2m_ring: np.ndarray,
     done: np.ndarray,
-    conn,
+    conn: Any,
 ) -> None:
-    """Child process: the master node, the slave-to-master link, the master's buffer."""
+    """Child process: the master's side, with its copy of the slave-to-master link."""
     parent = os.getppid()
     try:
-        period_ns = round(config.period_s * 1e9)
-        n_cycles = rows.shape[0]
-        master = MasterNode(config)
+        period_ns, n_cycles = _grid(config)
         _, s2m = _links(config, n_cycles)
-        inbox: PlayoutBuffer = PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
-        log = CycleLog(MASTER_COLUMNS, n_cycles, buffer=rows)
+        inbound = _RingIn(s2m, s2m_ring, done, _SLAVE, KIND_SLAVE_FORCE, period_ns,
+                          lambda: os.getppid() == parent, release_at_send=False)  # fmt: skip
+        side = Side(MasterNode(config), MASTER_COLUMNS, n_cycles, inbound,
+                    _RingOut(m2s_ring, done, _MASTER), _playout(config), log_buffer=rows)  # fmt: skip
         conn.send(("ready", None))
-        for k in range(n_cycles):
-            t_ns = k * period_ns
-            if k:
-                # The slave's sample of tick k - 1, sent after the master's tick k - 1
-                # and so released to the master from tick k on, as in one process.
-                _wait_for(done, _SLAVE, k - 1, lambda: os.getppid() == parent)
-                s2m.send(t_ns - period_ns, _slave_force(s2m_ring, k - 1))
-            for msg in s2m.release(t_ns):
-                inbox.push(t_ns, msg)
-            out = master.tick(t_ns, inbox.pop(t_ns))
-            m2s_ring[k % _RING] = (out.seq, out.t_send_ns, *out.x_m, *out.xd_m, *out.xdd_m)
-            log.append(master.record)
-            done[_MASTER] = k
-        # The slave's last sample entered the link in one process too (never released).
-        _wait_for(done, _SLAVE, n_cycles - 1, lambda: os.getppid() == parent)
-        s2m.send((n_cycles - 1) * period_ns, _slave_force(s2m_ring, n_cycles - 1))
-        log.flush()
+        drive((side,), n_cycles, period_ns)
+        inbound.finish(n_cycles)
+        side.flush()
         usage = resource.getrusage(resource.RUSAGE_SELF)
         conn.send(("done", (s2m, usage.ru_maxrss / 1024.0)))
     except BaseException as exc:  # noqa: BLE001 - everything goes back to the parent
@@ -234,75 +245,41 @@ def _master_side(
 
 def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepResult:
     t_start = time.perf_counter()
-    period_ns = round(config.period_s * 1e9)
-    n_cycles = round(config.duration_s / config.period_s)
+    period_ns, n_cycles = _grid(config)
     master_rows = _shared((n_cycles, len(MASTER_COLUMNS)), order="F")
     master_rows.fill(0.0)  # faulted in now, in both processes' page tables as needed
-    m2s_ring = _shared((_RING, _M2S_FIELDS))
-    s2m_ring = _shared((_RING, _S2M_FIELDS))
+    rings = {k: _shared((_RING, ROW_LENGTH[k])) for k in (KIND_MASTER_STATE, KIND_SLAVE_FORCE)}
     done = _shared((3,), dtype=np.int64)
     done[:2] = -1
     ctx = multiprocessing.get_context("fork")
     here, there = ctx.Pipe(duplex=False)
     child = ctx.Process(
         target=_master_side,
-        args=(config, master_rows, m2s_ring, s2m_ring, done, there),
+        args=(config, master_rows, rings[KIND_MASTER_STATE], rings[KIND_SLAVE_FORCE], done, there),
         name="lockstep-master",
         daemon=True,
     )
     child.start()
     there.close()
     try:
-        slave = SlaveNode(config)
         m2s, _ = _links(config, n_cycles)
-        inbox: PlayoutBuffer = PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
-        slave_log = CycleLog(SLAVE_COLUMNS, n_cycles)
-        report_every = max(1, n_cycles // 200)
-
-        def handover(j: int) -> None:
-            _wait_for(done, _MASTER, j, child.is_alive)
-            t_j = j * period_ns
-            m2s.send(t_j, _master_state(m2s_ring, j))
-            for msg in m2s.release(t_j):
-                inbox.push(t_j, msg)
-
+        inbound = _RingIn(m2s, rings[KIND_MASTER_STATE], done, _MASTER, KIND_MASTER_STATE,
+                          period_ns, child.is_alive, release_at_send=True)  # fmt: skip
+        slave = Side(SlaveNode(config), SLAVE_COLUMNS, n_cycles, inbound,
+                     _RingOut(rings[KIND_SLAVE_FORCE], done, _SLAVE), _playout(config))  # fmt: skip
         status, payload = here.recv()  # the child built its node: the loop starts now
         if status != "ready":
             raise payload
         t_loop = time.perf_counter()
-        for k in range(n_cycles):
-            t_ns = k * period_ns
-            if k:
-                # The master's sample of tick k - 1: in one process it entered the link
-                # before the slave's tick k - 1 and what it released then was pushed at
-                # t_(k-1). Replayed here in that order, a tick late, which changes
-                # nothing since the buffer never hands a sample out on its own tick.
-                handover(k - 1)
-            for msg in m2s.release(t_ns):
-                inbox.push(t_ns, msg)
-            out = slave.tick(t_ns, inbox.pop(t_ns))
-            s2m_ring[k % _RING] = (out.seq, out.t_send_ns, *out.f_e)
-            slave_log.append(slave.record)
-            done[_SLAVE] = k
-            if progress is not None and k % report_every == 0:
-                progress(k * config.period_s, config.duration_s)
-        handover(n_cycles - 1)  # the master's last sample, as in one process
+        drive((slave,), n_cycles, period_ns, _on_ticks(progress, config))
+        inbound.finish(n_cycles)
         status, payload = here.recv()
         t_end = time.perf_counter()
         if status != "done":
             raise payload
         s2m, child_rss_mb = payload
     except BaseException as exc:
-        done[_FAILED] = 1
-        # Whichever side failed first reports its own error. If we stopped because the
-        # child did (ChildProcessError), its message is on the way: wait for it. If the
-        # child stopped because we did, its ChildProcessError says less than ours.
-        if here.poll(5.0 if isinstance(exc, ChildProcessError) else 0.0):
-            status, payload = here.recv()
-            if status == "failed" and not isinstance(payload, ChildProcessError):
-                child.join(1.0)
-                raise payload from None
-        raise
+        _raise_first_failure(exc, done, here, child)
     finally:
         child.join(5.0)
         if child.is_alive():
@@ -310,7 +287,7 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
         here.close()
     return LockstepResult(
         master={name: master_rows[:, i] for i, name in enumerate(MASTER_COLUMNS)},
-        slave=slave_log.table(),
+        slave=slave.table(),
         m2s=m2s,
         s2m=s2m,
         cycles=n_cycles,
@@ -318,3 +295,19 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
         wall_s=t_end - t_loop,
         split_peak_rss_mb=child_rss_mb,
     )
+
+
+def _raise_first_failure(exc: BaseException, done: np.ndarray, here: Any, child: Any) -> None:
+    """Re-raise the error of whichever side failed first.
+
+    If we stopped because the child did (ChildProcessError), its message is on the way:
+    wait for it. If the child stopped because we did, its ChildProcessError says less
+    than ours.
+    """
+    done[_FAILED] = 1
+    if here.poll(5.0 if isinstance(exc, ChildProcessError) else 0.0):
+        status, payload = here.recv()
+        if status == "failed" and not isinstance(payload, ChildProcessError):
+            child.join(1.0)
+            raise payload from None
+    raise exc

@@ -18,22 +18,15 @@ from typing import Any
 import numpy as np
 
 from common.errors import TeleopError
-
-AXES = ("x", "y", "z")
-JOINTS = ("1", "2", "3")
+from common.telemetry import joint_columns, stack_columns, vector_columns
+from deploy.tables import read_table
 
 CHATTER_WINDOW_S = 0.021
 """Length of the centred moving average whose residual is the torque "chatter"."""
 
-
-def vec(name: str) -> tuple[str, str, str]:
-    """Column names of a Cartesian vector: ``vec("x_m") == ("x_m_x", "x_m_y", "x_m_z")``."""
-    return tuple(f"{name}_{a}" for a in AXES)  # type: ignore[return-value]
-
-
-def joints(name: str) -> tuple[str, str, str]:
-    """Column names of a joint vector: ``joints("tau") == ("tau_1", "tau_2", "tau_3")``."""
-    return tuple(f"{name}_{j}" for j in JOINTS)  # type: ignore[return-value]
+vec = vector_columns
+joints = joint_columns
+stack = stack_columns
 
 
 # Columns compute_metrics needs; load_tables checks these by default.
@@ -58,41 +51,7 @@ SLAVE_COLUMNS: tuple[str, ...] = (
 )
 
 
-class RunTableError(TeleopError):
-    """A run table is missing, unreadable, or lacks a column; names the file and columns."""
-
-    def __init__(self, path: str | Path, problem: str, columns: Sequence[str] = ()) -> None:
-        self.path = str(path)
-        self.columns = tuple(columns)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}")
-
-
 # --------------------------------------------------------------------------- loading
-
-
-def read_table(path: str | Path, required: Iterable[str] = ()) -> dict[str, np.ndarray]:
-    """Read one parquet file into ``{column: 1-D numpy array}``, checking ``required``."""
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    if not path.is_file():
-        raise RunTableError(path, "run table not found")
-    try:
-        names = pq.read_schema(path).names
-    except Exception as exc:  # pyarrow raises several types for a corrupt file
-        raise RunTableError(path, f"cannot read parquet: {exc}") from None
-    missing = [c for c in required if c not in names]
-    if missing:
-        raise RunTableError(
-            path, f"missing required column(s): {', '.join(missing)}", columns=missing
-        )
-    try:
-        parquet = pq.ParquetFile(path)
-        # One column at a time: peak memory is the table plus one column, not twice it.
-        return {name: parquet.read(columns=[name]).column(0).to_numpy() for name in names}
-    except Exception as exc:
-        raise RunTableError(path, f"cannot read parquet: {exc}") from None
 
 
 def load_tables(
@@ -110,11 +69,6 @@ def load_tables(
     master = read_table(run_dir / "master.parquet", master_columns)
     slave = read_table(run_dir / "slave.parquet", slave_columns)
     return master, slave
-
-
-def stack(table: dict[str, np.ndarray], names: Sequence[str]) -> np.ndarray:
-    """Columns ``names`` of ``table`` as one float64 array of shape (N, len(names))."""
-    return np.column_stack([np.asarray(table[n], dtype=np.float64) for n in names])
 
 
 # --------------------------------------------------------------------------- helpers
@@ -264,6 +218,100 @@ def _expm2(a: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- metrics
 
 
+def _tracking_metrics(
+    x_s: np.ndarray, x_ref: np.ndarray, f_e: np.ndarray, t_s: np.ndarray, settle_s: float
+) -> dict[str, float | None]:
+    """RMS and max of |x_s - x_ref| in free motion (f_e == 0 on all axes) after settling."""
+    # Contact and the initial transient would swamp the tracking error of free motion.
+    free = np.all(f_e == 0.0, axis=1) & (t_s > settle_s)
+    err = np.linalg.norm(x_s[free] - x_ref[free], axis=1)
+    return {
+        "rmse_free_m": _rms(err),
+        "max_free_m": _num(err.max()) if err.size else None,
+    }
+
+
+def _contact_metrics(
+    x_s: np.ndarray, f_e: np.ndarray, t_s: np.ndarray, plane_z_m: float
+) -> dict[str, float | None]:
+    """Fraction of samples in contact (f_e_z != 0), mean |f_e| and max penetration there."""
+    in_contact = f_e[:, 2] != 0.0
+    n_contact = int(in_contact.sum())
+    return {
+        "fraction": _num(n_contact / len(t_s)) if len(t_s) else None,
+        "mean_force_n": (
+            _num(np.mean(np.linalg.norm(f_e[in_contact], axis=1))) if n_contact else None
+        ),
+        # Never touching is a real zero penetration, not an empty set.
+        "max_penetration_m": (_num(np.max(plane_z_m - x_s[in_contact, 2])) if n_contact else 0.0),
+    }
+
+
+def _transparency_metrics(
+    master: dict[str, np.ndarray], force_scale: float
+) -> dict[str, float | None]:
+    """RMS of |f_h - k_f f_e_delayed| where the operator is shown a contact force."""
+    # What the operator pushes against what it is shown, only while something is shown.
+    f_h, f_ed = stack(master, vec("f_h")), stack(master, vec("f_e_delayed"))
+    felt = np.any(f_ed != 0.0, axis=1)
+    return {"rmse_fh_minus_kf_fe_n": _norm_rms(f_h[felt] - force_scale * f_ed[felt])}
+
+
+def _differentiator_metrics(
+    master: dict[str, np.ndarray],
+    slave: dict[str, np.ndarray],
+    t_m: np.ndarray,
+    t_s: np.ndarray,
+    transient_s: float,
+) -> dict[str, float | None]:
+    """RMS of |xd_hat - xd_true| after the differentiator's transient, master and slave."""
+    # The Levant differentiator's convergence transient is excluded: it says nothing of
+    # the steady estimate the controllers run on.
+    after_m, after_s = t_m > transient_s, t_s > transient_s
+    return {
+        "master_vel_rmse_mps": _norm_rms(
+            stack(master, vec("xd_hat_m"))[after_m] - stack(master, vec("xd_true_m"))[after_m]
+        ),
+        "slave_vel_rmse_mps": _norm_rms(
+            stack(slave, vec("xd_hat_s"))[after_s] - stack(slave, vec("xd_true_s"))[after_s]
+        ),
+    }
+
+
+def _sliding_metrics(
+    slave: dict[str, np.ndarray], t_s: np.ndarray, settle_s: float
+) -> dict[str, list[float | None]]:
+    """Per-axis RMS of I_q and Omega_r over the run, and of I_q once settled."""
+    iq, omega = stack(slave, vec("iq")), stack(slave, vec("omega"))
+    # The sliding mode I_q = 0 holds only once engaged: the settled RMS is the one to read.
+    settled = t_s > settle_s
+    return {
+        "iq_rms": [_rms(iq[:, k]) for k in range(3)],
+        "iq_rms_settled": [_rms(iq[settled, k]) for k in range(3)],
+        "omega_rms": [_rms(omega[:, k]) for k in range(3)],
+    }
+
+
+def _impedance_metrics(
+    slave: dict[str, np.ndarray],
+    t_s: np.ndarray,
+    x_s: np.ndarray,
+    x_ref: np.ndarray,
+    impedance: tuple[Sequence[float], Sequence[float], Sequence[float]],
+    settle_s: float,
+) -> dict[str, Any]:
+    """Per-axis RMS of the logged x~ minus :func:`impedance_prediction` from ``settle_s``."""
+    _, pred = impedance_prediction(slave, *impedance, from_s=settle_s)
+    # The prediction starts at settle_s: align the logged x~ on its last rows.
+    k0 = len(t_s) - len(pred)
+    dev = (x_s - x_ref)[k0:] - pred
+    return {
+        "x_tilde_minus_model_rms_m": [_rms(dev[:, k]) for k in range(3)],
+        "definition": "per axis RMS of x~ minus the solution of (16) driven by the "
+        f"logged F_e, from t = {settle_s:g} s",
+    }
+
+
 def compute_metrics(
     master: dict[str, np.ndarray],
     slave: dict[str, np.ndarray],
@@ -297,70 +345,17 @@ def compute_metrics(
     t_m = np.asarray(master["t"], dtype=np.float64)
     x_s, x_ref = stack(slave, vec("x_s")), stack(slave, vec("x_ref"))
     f_e = stack(slave, vec("f_e"))
-
-    # tracking, free motion after settling
-    free = np.all(f_e == 0.0, axis=1) & (t_s > settle_s)
-    err = np.linalg.norm(x_s[free] - x_ref[free], axis=1)
-    tracking = {
-        "rmse_free_m": _rms(err),
-        "max_free_m": _num(err.max()) if err.size else None,
-    }
-
-    # contact
-    in_contact = f_e[:, 2] != 0.0
-    n_contact = int(in_contact.sum())
-    contact = {
-        "fraction": _num(n_contact / len(t_s)) if len(t_s) else None,
-        "mean_force_n": (
-            _num(np.mean(np.linalg.norm(f_e[in_contact], axis=1))) if n_contact else None
-        ),
-        "max_penetration_m": (_num(np.max(plane_z_m - x_s[in_contact, 2])) if n_contact else 0.0),
-    }
-
-    # transparency: what the operator pushes against what it is shown
-    f_h, f_ed = stack(master, vec("f_h")), stack(master, vec("f_e_delayed"))
-    felt = np.any(f_ed != 0.0, axis=1)
-    transparency = {"rmse_fh_minus_kf_fe_n": _norm_rms(f_h[felt] - force_scale * f_ed[felt])}
-
-    # differentiator
-    after_m, after_s = t_m > transient_s, t_s > transient_s
-    differentiator = {
-        "master_vel_rmse_mps": _norm_rms(
-            stack(master, vec("xd_hat_m"))[after_m] - stack(master, vec("xd_true_m"))[after_m]
-        ),
-        "slave_vel_rmse_mps": _norm_rms(
-            stack(slave, vec("xd_hat_s"))[after_s] - stack(slave, vec("xd_true_s"))[after_s]
-        ),
-    }
-
-    # sliding surfaces
-    iq, omega = stack(slave, vec("iq")), stack(slave, vec("omega"))
-    settled = t_s > settle_s
-    sliding = {
-        "iq_rms": [_rms(iq[:, k]) for k in range(3)],
-        "iq_rms_settled": [_rms(iq[settled, k]) for k in range(3)],
-        "omega_rms": [_rms(omega[:, k]) for k in range(3)],
-    }
-
-    chatter = torque_chatter(stack(slave, joints("tau")), period_s or _period(t_s))
-
     out = {
-        "tracking": tracking,
-        "contact": contact,
-        "transparency": transparency,
-        "differentiator": differentiator,
-        "sliding": sliding,
-        "chatter": chatter,
+        "tracking": _tracking_metrics(x_s, x_ref, f_e, t_s, settle_s),
+        "contact": _contact_metrics(x_s, f_e, t_s, plane_z_m),
+        "transparency": _transparency_metrics(master, force_scale),
+        "differentiator": _differentiator_metrics(master, slave, t_m, t_s, transient_s),
+        "sliding": _sliding_metrics(slave, t_s, settle_s),
+        "chatter": torque_chatter(stack(slave, joints("tau")), period_s or _period(t_s)),
     }
+    # Runs written before xd_ref was logged have no x~' to start the model from.
     if impedance is not None and "xd_true_s_x" in slave and "xd_ref_x" in slave:
-        _, pred = impedance_prediction(slave, *impedance, from_s=settle_s)
-        k0 = len(t_s) - len(pred)
-        dev = (x_s - x_ref)[k0:] - pred
-        out["impedance"] = {
-            "x_tilde_minus_model_rms_m": [_rms(dev[:, k]) for k in range(3)],
-            "definition": "per axis RMS of x~ minus the solution of (16) driven by the "
-            f"logged F_e, from t = {settle_s:g} s",
-        }
+        out["impedance"] = _impedance_metrics(slave, t_s, x_s, x_ref, impedance, settle_s)
     return out
 
 

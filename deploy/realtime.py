@@ -23,20 +23,22 @@ from typing import Any
 
 import numpy as np
 
-from common.config import ScenarioConfig, replace_path
+from common.config import ScenarioConfig
 from common.errors import TeleopError
-from common.runner import load_scenario
 from common.transport import free_tcp_endpoint
+from deploy import topology
 from deploy.delivery_audit import audit_delivery
 from deploy.progress import Progress
+from deploy.rundir import write_run_dir
+from deploy.scenarios import resolve, with_overrides
+from deploy.tables import read_table
 
-ROLES = ("channel", "slave", "master")
-MODULES = {"channel": "channel", "slave": "slave_station", "master": "master_station"}
+ROLES = topology.ROLES
 
 
 def process_command(role: str, *args: str) -> list[str]:
     """Command line that starts one real-time process with this interpreter."""
-    return [sys.executable, "-m", MODULES[role], *args]
+    return [sys.executable, "-m", "deploy.cli", role, *args]
 
 
 def spawn(role: str, args: list[str], log_dir: Path) -> subprocess.Popen:
@@ -76,11 +78,10 @@ def launch(
                    "--recording-id", recording_id or new_recording_id()]  # fmt: skip
     if duration_s is not None:
         common += ["--duration", str(duration_s)]
-    per_role = {
-        "channel": ["--listen", endpoint] + (["--td", str(td_s)] if td_s is not None else []),
-        "slave": ["--connect", endpoint],
-        "master": ["--connect", endpoint],
-    }
+    listener = topology.load().listener
+    per_role = {r: ["--listen" if r == listener else "--connect", endpoint] for r in ROLES}
+    if td_s is not None:
+        per_role["channel"] += ["--td", str(td_s)]
     procs: dict[str, subprocess.Popen] = {}
     try:
         for role in order:
@@ -120,8 +121,8 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
 
     ``web``: a gRPC server in this process (kept alive by ``handle``, a recording
     stream) and the web viewer served next to it; prints the viewer's URL.
-    ``native``: spawns the desktop viewer and connects to its proxy on port 9876;
-    raises :class:`ViewerError` when no ``rerun`` viewer can run here.
+    ``native``: spawns the desktop viewer and connects to its proxy (the topology's
+    ``viewer_port``); raises :class:`ViewerError` when no ``rerun`` viewer can run here.
     """
     if kind == "none":
         return None, None
@@ -142,8 +143,10 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
     exe_path = str(exe) if exe.exists() else shutil.which("rerun")
     if exe_path is None:
         raise ViewerError("no `rerun` viewer binary found (pip install rerun-sdk provides it)")
-    if _port_open("127.0.0.1", 9876):
-        return "rerun+http://127.0.0.1:9876/proxy", None  # a viewer is already there
+    port = topology.load().viewer_port
+    url = f"rerun+http://127.0.0.1:{port}/proxy"
+    if _port_open("127.0.0.1", port):
+        return url, None  # a viewer is already there
     try:
         rr.init("teleop", recording_id=recording_id)
         rr.spawn(connect=False, executable_path=exe_path)
@@ -151,11 +154,11 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
         raise ViewerError(f"could not spawn the rerun viewer: {exc}") from exc
     deadline = time.monotonic() + 8.0
     while time.monotonic() < deadline:
-        if _port_open("127.0.0.1", 9876):
-            return "rerun+http://127.0.0.1:9876/proxy", None
+        if _port_open("127.0.0.1", port):
+            return url, None
         time.sleep(0.2)
     raise ViewerError(
-        "the rerun viewer did not come up on port 9876 (no display? try --viewer web)"
+        f"the rerun viewer did not come up on port {port} (no display? try --viewer web)"
     )
 
 
@@ -178,27 +181,12 @@ def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dic
 def effective_config(scenario: str, td_s: float | None, duration_s: float | None
                      ) -> ScenarioConfig:  # fmt: skip
     """The scenario with the demo's overrides, as the processes apply them."""
-    config = load_scenario(scenario)
-    if td_s is not None:
-        for d in ("m2s", "s2m"):
-            config = replace_path(config, f"channel.{d}.model", "constant")
-            config = replace_path(config, f"channel.{d}.delay_s", float(td_s))
-    if duration_s is not None:
-        config = replace_path(config, "duration_s", float(duration_s))
-    return config
-
-
-def read_table(path: Path) -> dict[str, np.ndarray]:
-    """A Parquet file as column name -> float array."""
-    import pyarrow.parquet as pq
-
-    t = pq.read_table(path)
-    return {c: t.column(c).to_numpy() for c in t.column_names}
+    return with_overrides(resolve(scenario), td_s=td_s, duration_s=duration_s)
 
 
 def _e2e(table: dict[str, np.ndarray]) -> dict[str, float | None]:
-    d = table.get("rx_delay_s")
-    d = d[np.isfinite(d)] * 1e3 if d is not None else np.empty(0)
+    d = table["rx_delay_s"]
+    d = d[np.isfinite(d)] * 1e3
     if not d.size:
         return {"p50": None, "p99": None, "max": None}
     p = np.percentile(d, [50, 99])
@@ -210,10 +198,11 @@ def gather(work_dir: Path) -> dict[str, Any]:
     info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
     master = read_table(work_dir / "master.parquet")
     slave = read_table(work_dir / "slave.parquet")
-    chan = {d: read_table(work_dir / f"channel_{d}.parquet") for d in ("m2s", "s2m")}
+    topo = topology.load()
+    chan = {d.name: read_table(work_dir / f"channel_{d.name}.parquet") for d in topo.directions}
     link = {}
     tables = {"master": master, "slave": slave}
-    for d, sender, receiver in (("m2s", "master", "slave"), ("s2m", "slave", "master")):
+    for d, (sender, receiver) in ((d.name, topo.ends(d)) for d in topo.directions):
         table = tables[receiver]
         block = dict(info["channel"]["link"][d])
         block["rejected_by_channel"] = block.pop("rejected")
@@ -222,16 +211,15 @@ def gather(work_dir: Path) -> dict[str, Any]:
         block["stale_at_station"] = info[receiver]["link"]["stale"]
         # The receiving station's playout buffer: the hold it settled on (smallest delay
         # seen plus the extra) and the samples it passed over when two fell due at once.
-        block["playout_hold_ms"] = info[receiver]["link"].get("playout_hold_ms")
-        block["superseded_at_station"] = info[receiver]["link"].get("superseded")
+        block["playout_hold_ms"] = info[receiver]["link"]["playout_hold_ms"]
+        block["superseded_at_station"] = info[receiver]["link"]["superseded"]
         # Station stamp to station use: network + channel + waiting for the next tick.
         block["end_to_end_delay_ms"] = _e2e(table)
-        if "rx_newest_seq" in table:  # the playout rule, audited tick by tick
-            period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
-            floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
-            block["delivery"] = audit_delivery(
-                tables[sender], table, chan[d]["seq"], period_ns, floor_s
-            )
+        # The playout rule, audited tick by tick.
+        period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
+        floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
+        block["delivery"] = audit_delivery(tables[sender], table, chan[d]["seq"], period_ns,
+                                           floor_s)  # fmt: skip
         link[d] = block
     channel_table = {}
     for d, t in chan.items():
@@ -246,8 +234,8 @@ def gather(work_dir: Path) -> dict[str, Any]:
             "mode": "realtime",
             "timing": {r: info[r]["timing"] for r in ROLES},
             "link": link,
-            "telemetry_dropped": {r: info[r].get("telemetry_dropped", 0) for r in ROLES},
-            "live": {r: info[r].get("live") for r in ROLES},
+            "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ROLES},
+            "live": {r: info[r]["live"] for r in ROLES},
             "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
         },
     }
@@ -262,18 +250,8 @@ def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bo
         "duration_s": config.duration_s,
         **got["metrics"],
     }
-    try:
-        from deploy.rundir import write_run_dir
-    except ImportError:  # minimal fallback: tables and metrics only
-        from common.runner import write_json, write_parquet
-
-        out.mkdir(parents=True, exist_ok=True)
-        write_parquet(out / "master.parquet", got["master"])
-        write_parquet(out / "slave.parquet", got["slave"])
-        write_json(out / "metrics.json", run_metrics)
-    else:
-        write_run_dir(out, config, got["master"], got["slave"], run_metrics,
-                      channel=got["channel"], figures=figures)  # fmt: skip
+    write_run_dir(out, config, got["master"], got["slave"], run_metrics,
+                  channel=got["channel"], figures=figures)  # fmt: skip
     raw = out / "processes"
     raw.mkdir(exist_ok=True)
     for f in work_dir.iterdir():
@@ -284,29 +262,84 @@ def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bo
     return out
 
 
+def _demo_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
+    a = parser.add_argument
+    a("--scenario", default="paper-td0", help="shipped scenario name or a scenario TOML path")
+    a("--td", type=float, default=None, help="constant one-way delay in both directions, s")
+    a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    a("--out", default=None, help="run directory (default runs/demo-<time>)")
+    a("--id", default="demo", help="teleop id: the key prefix of this pair")
+    a("--viewer", choices=("none", "web", "native"), default="none",
+      help="live view: none, the web viewer (prints its URL) or the desktop viewer")
+    a("--no-figures", action="store_true", help="skip drawing the figures")
+    a("--peer-timeout", type=float, default=10.0, help="give up waiting for peers after s")
+    a("--rerun-url", default=None,
+      help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
+    a("--linger", type=float, default=0.0,
+      help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C)")
+    return parser
+
+
+def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None, object]:
+    """``(rerun_url, viewer handle)`` for the demo; raises :class:`ViewerError`."""
+    if args.rerun_url is not None or args.viewer == "none":
+        return args.rerun_url, None
+    try:
+        return start_viewer(args.viewer, recording_id)
+    except ViewerError:
+        raise
+    except Exception as exc:  # web server failed: the demo still runs, no live view
+        print(f"teleop demo: warning: viewer not started ({exc}); running without it",
+              file=sys.stderr)  # fmt: skip
+        return None, None
+
+
+def _supervise(procs: dict[str, subprocess.Popen], duration_s: float, slack_s: float) -> bool:
+    """Show progress until both stations exit; stop everything; True if interrupted."""
+    try:
+        t0 = time.monotonic()
+        progress = Progress("demo", unit="run")
+        while any(procs[r].poll() is None for r in ("master", "slave")):
+            elapsed = time.monotonic() - t0
+            if elapsed > duration_s + slack_s:
+                print("teleop demo: stations did not stop in time", file=sys.stderr)
+                break
+            progress(min(elapsed, duration_s), duration_s)
+            time.sleep(0.25)
+        progress(duration_s, duration_s)
+        return False
+    except KeyboardInterrupt:
+        return True
+
+
+def _print_summary(metrics: dict[str, Any]) -> None:
+    short = {
+        "timing": {r: {"period_ms": t["period_ms"], "late": t["late"],
+                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()
+                   if r != "channel"},
+        "link": {d: {"configured_delay_ms": b["configured_delay_ms"],
+                     "measured_delay_ms": b["measured_delay_ms"], "lost": b["lost"],
+                     "rejected": b["rejected"]} for d, b in metrics["link"].items()},
+    }  # fmt: skip
+    print(json.dumps(short, indent=2))
+
+
+def _linger(seconds: float) -> None:
+    print("teleop demo: still serving the web viewer"
+          + (" (Ctrl-C to stop)" if seconds < 0 else f" for {seconds:g} s"),
+          file=sys.stderr)  # fmt: skip
+    try:
+        end = time.monotonic() + (seconds if seconds > 0 else 1e12)
+        while time.monotonic() < end:
+            time.sleep(0.2)
+    except KeyboardInterrupt:
+        pass
+
+
 def main_demo(argv: list[str] | None = None) -> int:
     """``teleop demo``: run the three processes locally, write one run directory."""
-    parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-td0")
-    parser.add_argument("--td", type=float, default=None, help="constant delay both ways, s")
-    parser.add_argument("--duration", type=float, default=None, help="seconds")
-    parser.add_argument("--out", default=None, help="run directory (default runs/demo-<time>)")
-    parser.add_argument("--id", default="demo", help="teleop id")
-    parser.add_argument("--viewer", choices=("none", "web", "native"), default="none")
-    parser.add_argument("--no-figures", action="store_true")
-    parser.add_argument("--peer-timeout", type=float, default=10.0)
-    parser.add_argument(
-        "--rerun-url",
-        default=None,
-        help="stream live telemetry to this rerun gRPC URL (overrides --viewer)",
-    )
-    parser.add_argument(
-        "--linger",
-        type=float,
-        default=0.0,
-        help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C)",
-    )
-    args = parser.parse_args(argv)
+    args = _demo_parser().parse_args(argv)
     try:
         config = effective_config(args.scenario, args.td, args.duration)
     except TeleopError as exc:
@@ -314,41 +347,20 @@ def main_demo(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     work = Path(tempfile.mkdtemp(prefix="teleop-demo-"))
-    duration = config.duration_s
-    print(f"teleop demo: {config.name}, {duration:g} s real time, Td m2s "
+    print(f"teleop demo: {config.name}, {config.duration_s:g} s real time, Td m2s "
           f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
           f"out {out}", file=sys.stderr)  # fmt: skip
     recording_id = new_recording_id()
-    rerun_url, viewer_handle = args.rerun_url, None
-    if rerun_url is None and args.viewer != "none":
-        try:
-            rerun_url, viewer_handle = start_viewer(args.viewer, recording_id)
-        except ViewerError as exc:
-            print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
-            return 1
-        except Exception as exc:  # web server failed: the demo still runs, no live view
-            print(f"teleop demo: warning: viewer not started ({exc}); running without it",
-                  file=sys.stderr)  # fmt: skip
-            rerun_url = None
-    procs = launch(args.scenario, work, td_s=args.td, duration_s=duration,
+    try:
+        rerun_url, viewer_handle = _live_sink(args, recording_id)
+    except ViewerError as exc:
+        print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
+        return 1
+    procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
                    rerun_url=rerun_url, recording_id=recording_id)  # fmt: skip
-    interrupted = False
-    codes: dict[str, int] = {}
     try:
-        t0 = time.monotonic()
-        progress = Progress("demo", unit="run")
-        limit = duration + args.peer_timeout + 10.0
-        while any(procs[r].poll() is None for r in ("master", "slave")):
-            el = time.monotonic() - t0
-            if el > limit:
-                print("teleop demo: stations did not stop in time", file=sys.stderr)
-                break
-            progress(min(el, duration), duration)
-            time.sleep(0.25)
-        progress(duration, duration)
-    except KeyboardInterrupt:
-        interrupted = True
+        interrupted = _supervise(procs, config.duration_s, args.peer_timeout + 10.0)
     finally:
         codes = terminate(procs)
     bad = {r: c for r, c in codes.items() if c != 0}
@@ -357,27 +369,10 @@ def main_demo(argv: list[str] | None = None) -> int:
         return 1
     write_outputs(out, config, work, figures=not args.no_figures)
     shutil.rmtree(work, ignore_errors=True)
-    metrics = json.loads((out / "metrics.json").read_text())
-    short = {
-        "timing": {r: {"period_ms": t["period_ms"], "over_2ms": t["over_2ms"],
-                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()
-                   if r != "channel"},
-        "link": {d: {"configured_delay_ms": b["configured_delay_ms"],
-                     "measured_delay_ms": b["measured_delay_ms"], "lost": b["lost"],
-                     "rejected": b["rejected"]} for d, b in metrics["link"].items()},
-    }  # fmt: skip
-    print(json.dumps(short, indent=2))
+    _print_summary(json.loads((out / "metrics.json").read_text()))
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
     if viewer_handle is not None and args.linger:
-        print("teleop demo: still serving the web viewer"
-              + (" (Ctrl-C to stop)" if args.linger < 0 else f" for {args.linger:g} s"),
-              file=sys.stderr)  # fmt: skip
-        try:
-            end = time.monotonic() + (args.linger if args.linger > 0 else 1e12)
-            while time.monotonic() < end:
-                time.sleep(0.2)
-        except KeyboardInterrupt:
-            pass
+        _linger(args.linger)
     del viewer_handle
     return 0
 

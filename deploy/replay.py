@@ -4,8 +4,9 @@ A real-time run differs from a lockstep run in one respect only: when each sampl
 delivered (and, after an overrun, how much time a tick integrated). Every cycle both
 stations log their tick time ``t`` and the seq of the peer's sample in force
 (``rx_seq``); the peer's table holds what that sample carried, since a station's seq is
-its row. Replaying runs a fresh master node and a fresh slave node at their recorded tick
-times and hands each the peer's sample on exactly the ticks it arrived. Because the
+its row. Replaying steps a fresh master side and a fresh slave side (:class:`~common.side.Side`,
+as every driver does) at their recorded tick times, and hands each the peer's sample on
+exactly the ticks it arrived: a pass-through playout, since the run's buffer chose them. Because the
 nodes are pure functions of time and inputs, the replay reproduces the run's tables:
 bit for bit in the tests. So a difference between a real-time run and a lockstep run
 of the same scenario is a difference of delivery, and the replay shows which.
@@ -19,7 +20,9 @@ import numpy as np
 
 from common.config import ScenarioConfig
 from common.messages import MasterState, SlaveForce
-from common.telemetry import CycleLog
+from common.playout import PassThrough
+from common.side import Discard, Side
+from common.telemetry import vector_columns
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
@@ -48,28 +51,43 @@ def _tick_times_ns(table: Table) -> np.ndarray:
     return np.round(np.asarray(table["t"], dtype=np.float64) * 1e9).astype(np.int64)
 
 
-def _vec(table: Table, name: str, row: int) -> tuple[float, float, float]:
-    return tuple(float(table[f"{name}_{c}"][row]) for c in "xyz")  # type: ignore[return-value]
+class Recorded:
+    """Inbound end of a replayed side: the peer's samples on the ticks they came into force.
 
+    ``message(peer, row, t_send_ns)`` rebuilds the peer's sample of ``row`` from its table.
+    """
 
-def _run_node(
-    node: MasterNode | SlaveNode,
-    columns: list[str],
-    own: Table,
-    peer: Table,
-    message: Callable[[Table, int, int], MasterState | SlaveForce],
-) -> Table:
-    times = _tick_times_ns(own)
-    peer_times = _tick_times_ns(peer)
-    arrivals = deliveries(own["rx_seq"])
-    log = CycleLog(columns, len(times))
-    for k, t_ns in enumerate(times.tolist()):
-        j = arrivals.get(k)
-        if j is not None and not 0 <= j < len(peer_times):
+    def __init__(self, own: Table, peer: Table,
+                 message: Callable[[Table, int, int], MasterState | SlaveForce]) -> None:  # fmt: skip
+        self.peer = peer
+        self.peer_times = _tick_times_ns(peer)
+        self.message = message
+        self._arrivals = deliveries(own["rx_seq"])
+        self._k = 0
+
+    def arrivals(self, t_ns: int) -> tuple:
+        """The sample that came into force on this tick, if one did."""
+        k, self._k = self._k, self._k + 1
+        j = self._arrivals.get(k)
+        if j is None:
+            return ()
+        if not 0 <= j < len(self.peer_times):
             raise ValueError(f"tick {k} received peer sample {j}, which the peer's table lacks")
-        node.tick(t_ns, None if j is None else message(peer, j, int(peer_times[j])))
-        log.append(node.record)
-    return log.table()
+        return ((t_ns, self.message(self.peer, j, int(self.peer_times[j]))),)
+
+
+def _replay_side(node: MasterNode | SlaveNode, columns: list[str], own: Table,
+                 inbound: Recorded) -> Table:  # fmt: skip
+    """Step ``node`` on ``own``'s tick times with the recorded deliveries; its table."""
+    times = _tick_times_ns(own)
+    side = Side(node, columns, len(times), inbound, Discard(), PassThrough())
+    for t_ns in times.tolist():
+        side.step(t_ns)
+    return side.table()
+
+
+def _vec(table: Table, name: str, row: int) -> tuple[float, float, float]:
+    return tuple(float(table[c][row]) for c in vector_columns(name))  # type: ignore[return-value]
 
 
 def _master_state(master: Table, row: int, t_ns: int) -> MasterState:
@@ -98,9 +116,11 @@ def replay(config: ScenarioConfig, master: Table, slave: Table) -> tuple[Table, 
         if missing:
             raise ValueError(f"the {name} table lacks {sorted(missing)}: not a replayable run")
     return (
-        _run_node(MasterNode(config), MASTER_COLUMNS, master, slave, _slave_force),
-        _run_node(SlaveNode(config), SLAVE_COLUMNS, slave, master, _master_state),
-    )
+        _replay_side(MasterNode(config), MASTER_COLUMNS, master,
+                     Recorded(master, slave, _slave_force)),
+        _replay_side(SlaveNode(config), SLAVE_COLUMNS, slave,
+                     Recorded(slave, master, _master_state)),
+    )  # fmt: skip
 
 
 def max_deviation(recorded: Table, replayed: Table) -> dict[str, float]:

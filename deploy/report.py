@@ -8,7 +8,6 @@ decimated per bucket to their min and max (so chatter envelopes survive) before 
 from __future__ import annotations
 
 import gc
-import json
 import math
 import tomllib
 from collections.abc import Sequence
@@ -17,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from deploy.tables import RunTableError
 from deploy.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
-    RunTableError,
     impedance_prediction,
     joints,
     load_tables,
@@ -63,14 +62,6 @@ AXIS_LABELS = ("x", "y", "z")
 # --------------------------------------------------------------------------- run info
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) else {}
-
-
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
         return tomllib.loads(path.read_text(encoding="utf-8"))
@@ -95,18 +86,8 @@ def _fmt_s(value: float) -> str:
     return f"{value:g}"
 
 
-def _td_label(metrics: dict[str, Any], config: dict[str, Any]) -> str | None:
+def _td_label(config: dict[str, Any]) -> str | None:
     """``"1 s"``; ``"0.5 s / 1 s"`` (m2s / s2m) when they differ; a range when unknown."""
-    direct = _first(
-        _get(metrics, "td_s"),
-        _get(metrics, "scenario.td_s"),
-        _get(metrics, "delay_s"),
-        _get(metrics, "run.td_s"),
-    )
-    if isinstance(direct, int | float):
-        return f"{_fmt_s(direct)} s"
-    if isinstance(direct, str):
-        return direct
 
     def link(name: str) -> str | None:
         model = _get(config, f"channel.{name}.model") or "constant"
@@ -128,26 +109,17 @@ def _td_label(metrics: dict[str, Any], config: dict[str, Any]) -> str | None:
 
 
 def run_info(run_dir: str | Path) -> dict[str, Any]:
-    """Scenario name, T_d label, plane z_e, k_f, K_ez of a run, from metrics.json/config.toml.
+    """Scenario name, T_d label, plane z_e, k_f, K_ez of a run, from its ``config.toml``.
 
     Missing entries are None; :func:`make_figures` falls back to its arguments and to
     what the tables show.
     """
-    run_dir = Path(run_dir)
-    metrics = _read_json(run_dir / "metrics.json")
-    config = _read_toml(run_dir / "config.toml")
-    scenario = metrics.get("scenario")
-    name = _first(
-        scenario if isinstance(scenario, str) else None,
-        _get(metrics, "scenario.name"),
-        metrics.get("name"),
-        config.get("name"),
-    )
+    config = _read_toml(Path(run_dir) / "config.toml")
     return {
-        "name": name,
-        "td": _td_label(metrics, config),
-        "plane_z_m": _first(_get(metrics, "plane_z_m"), _get(config, "environment.plane_z_m")),
-        "force_scale": _first(_get(metrics, "force_scale"), _get(config, "master.force_scale")),
+        "name": config.get("name"),
+        "td": _td_label(config),
+        "plane_z_m": _get(config, "environment.plane_z_m"),
+        "force_scale": _get(config, "master.force_scale"),
         "stiffness_n_per_m": _get(config, "environment.stiffness_n_per_m"),
         "impedance": tuple(
             _get(config, f"slave.{k}")
@@ -526,6 +498,117 @@ def _impedance(path, slave, head, gains, from_s: float = 1.0):
     )
 
 
+def _report_tables(
+    run_dir: Path, tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """The run's (master, slave) tables: ``tables`` checked for the report's columns, or read."""
+    if tables is None:
+        return load_tables(
+            run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
+        )
+    master, slave = tables
+    # Held tables are not read back, so check here what load_tables would, naming its file.
+    for name, table, needed in (("master", master, REPORT_MASTER_COLUMNS),
+                                ("slave", slave, REPORT_SLAVE_COLUMNS)):  # fmt: skip
+        missing = [c for c in needed if c not in table]
+        if missing:
+            raise RunTableError(run_dir / f"{name}.parquet",
+                                f"missing required column(s): {', '.join(missing)}",
+                                columns=missing)  # fmt: skip
+    return master, slave
+
+
+def _sliding(path: Path, slave: dict[str, np.ndarray], head: str) -> Path:
+    """The slave's sliding variable I_q (top row) and extended error Omega_r, per axis."""
+    return _grid_2x3(
+        path,
+        [
+            (
+                slave,
+                [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
+                "$I_{{q,{a}}}$ (N)",
+                "sliding variable $I_q$, {a}",
+            ),
+            (
+                slave,
+                [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
+                "$\\Omega_{{r,{a}}}$ (m/s)",
+                "extended error $\\Omega_r$, {a}",
+            ),
+        ],
+        head,
+        "Sliding surfaces, slave",
+    )
+
+
+def _torques(
+    path: Path, master: dict[str, np.ndarray], slave: dict[str, np.ndarray], head: str
+) -> Path:
+    """Joint torques of the slave (top row) and the master, per joint."""
+    return _grid_2x3(
+        path,
+        [
+            (
+                slave,
+                [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
+                "$\\tau_{{{j}}}$ (N m)",
+                "slave joint {j} torque",
+            ),
+            (
+                master,
+                [("tau_m_{j}", "master $\\tau_{{m,{j}}}$", {"color": "tab:blue", "lw": 0.7})],
+                "$\\tau_{{m,{j}}}$ (N m)",
+                "master joint {j} torque",
+            ),
+        ],
+        head,
+        "Joint torques (min/max envelope when decimated)",
+    )
+
+
+def _cartesian_tracking(
+    path: Path, master: dict[str, np.ndarray], slave: dict[str, np.ndarray], head: str
+) -> Path:
+    """Slave x_s against x_ref (top row) and master x_m against the operator's x_d."""
+    return _grid_2x3(
+        path,
+        [
+            (
+                slave,
+                [
+                    (
+                        "x_ref_{a}",
+                        "$x_{{ref,{a}}} = k_p x_m$ delayed",
+                        {"color": "tab:blue", "lw": 1.4},
+                    ),
+                    (
+                        "x_s_{a}",
+                        "slave $x_{{s,{a}}}$",
+                        {"color": "tab:red", "lw": 0.9, "ls": "--"},
+                    ),
+                ],
+                "{a} (m)",
+                "slave {a}: $x_s$ vs $x_{{ref}}$",
+            ),
+            (
+                master,
+                [
+                    ("x_d_{a}", "intended $x_{{d,{a}}}$", {"color": "tab:green", "lw": 1.4}),
+                    (
+                        "x_m_{a}",
+                        "master $x_{{m,{a}}}$",
+                        {"color": "tab:purple", "lw": 0.9, "ls": "--"},
+                    ),
+                ],
+                "{a} (m)",
+                "master {a}: $x_m$ vs operator's $x_d$",
+            ),
+        ],
+        head,
+        "Cartesian tracking",
+    )
+
+
 def make_figures(
     run_dir: str | Path,
     *,
@@ -551,19 +634,7 @@ def make_figures(
     file and column when a table or a column the figures need is missing.
     """
     run_dir = Path(run_dir)
-    if tables is None:
-        master, slave = load_tables(
-            run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
-        )
-    else:
-        master, slave = tables
-        for name, table, needed in (("master", master, REPORT_MASTER_COLUMNS),
-                                    ("slave", slave, REPORT_SLAVE_COLUMNS)):  # fmt: skip
-            missing = [c for c in needed if c not in table]
-            if missing:
-                raise RunTableError(run_dir / f"{name}.parquet",
-                                    f"missing required column(s): {', '.join(missing)}",
-                                    columns=missing)  # fmt: skip
+    master, slave = _report_tables(run_dir, tables)
     info = run_info(run_dir)
     title = heading(run_dir, title, info)
     plane = _first(plane_z_m, info["plane_z_m"])
@@ -573,87 +644,16 @@ def make_figures(
 
     out = run_dir / "figures"
     out.mkdir(parents=True, exist_ok=True)
+    # Drawn one at a time, in FIGURE_NAMES order: _save frees each before the next.
     paths = [
         _paths_3d(out / "paths_3d.png", master, slave, title, plane),
         _stacked_joints(out / "joint_tracking.png", slave, title, error=False),
         _stacked_joints(out / "joint_error.png", slave, title, error=True),
         _forces(out / "forces.png", master, slave, title, k_f),
         _differentiator(out / "differentiator.png", master, slave, title, transient_s),
-        _grid_2x3(
-            out / "sliding.png",
-            [
-                (
-                    slave,
-                    [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
-                    "$I_{{q,{a}}}$ (N)",
-                    "sliding variable $I_q$, {a}",
-                ),
-                (
-                    slave,
-                    [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
-                    "$\\Omega_{{r,{a}}}$ (m/s)",
-                    "extended error $\\Omega_r$, {a}",
-                ),
-            ],
-            title,
-            "Sliding surfaces, slave",
-        ),
-        _grid_2x3(
-            out / "torques.png",
-            [
-                (
-                    slave,
-                    [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
-                    "$\\tau_{{{j}}}$ (N m)",
-                    "slave joint {j} torque",
-                ),
-                (
-                    master,
-                    [("tau_m_{j}", "master $\\tau_{{m,{j}}}$", {"color": "tab:blue", "lw": 0.7})],
-                    "$\\tau_{{m,{j}}}$ (N m)",
-                    "master joint {j} torque",
-                ),
-            ],
-            title,
-            "Joint torques (min/max envelope when decimated)",
-        ),
-        _grid_2x3(
-            out / "cartesian_tracking.png",
-            [
-                (
-                    slave,
-                    [
-                        (
-                            "x_ref_{a}",
-                            "$x_{{ref,{a}}} = k_p x_m$ delayed",
-                            {"color": "tab:blue", "lw": 1.4},
-                        ),
-                        (
-                            "x_s_{a}",
-                            "slave $x_{{s,{a}}}$",
-                            {"color": "tab:red", "lw": 0.9, "ls": "--"},
-                        ),
-                    ],
-                    "{a} (m)",
-                    "slave {a}: $x_s$ vs $x_{{ref}}$",
-                ),
-                (
-                    master,
-                    [
-                        ("x_d_{a}", "intended $x_{{d,{a}}}$", {"color": "tab:green", "lw": 1.4}),
-                        (
-                            "x_m_{a}",
-                            "master $x_{{m,{a}}}$",
-                            {"color": "tab:purple", "lw": 0.9, "ls": "--"},
-                        ),
-                    ],
-                    "{a} (m)",
-                    "master {a}: $x_m$ vs operator's $x_d$",
-                ),
-            ],
-            title,
-            "Cartesian tracking",
-        ),
+        _sliding(out / "sliding.png", slave, title),
+        _torques(out / "torques.png", master, slave, title),
+        _cartesian_tracking(out / "cartesian_tracking.png", master, slave, title),
         _delivery(out / "delivery.png", master, slave, title),
         _impedance(out / "impedance.png", slave, title, info["impedance"]),
     ]

@@ -16,23 +16,14 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.parquet as pq
 
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
 from common.recording import write_recording
 from deploy.metrics import compute_metrics, slave_impedance
 from deploy.report import make_figures
+from deploy.tables import write_table
 from slave_station.catalyst import CATALYST_5
-
-
-def write_table(path: Path, table: Mapping[str, np.ndarray]) -> None:
-    """One Parquet file; ``phase`` stays an integer column."""
-    arrays = {}
-    for name, values in table.items():
-        # Contiguous float64 columns (CycleLog is column-major) are wrapped, not copied.
-        arrays[name] = values.astype(np.int8) if name == "phase" else np.ascontiguousarray(values)
-    pq.write_table(pa.table(arrays), path, compression="zstd")
 
 
 def with_joint_reference(slave: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

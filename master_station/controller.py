@@ -48,15 +48,18 @@ class MasterImpedanceController:
         f_e_delayed: Sequence[float],
     ) -> np.ndarray:
         """Joint torques tau_m (N m) for one cycle."""
-        force_error = v.sub(f_h, v.scale(self.kf, f_e_delayed))
+        force_error = v.sub(f_h, v.scale(self.kf, f_e_delayed))  # F_h - k_f F_e^Td, (10) in (12)
+        # eq. (12) solved for xdd_m: the bracket of (14) times Mm^-1, with xd_hat_m from (11)
         accel_d = v.mul(
             self.inv_mass,
             v.sub(force_error, v.add(v.mul(self.damping, xd_hat), v.mul(self.stiffness, x_m))),
         )
         j = jac.tolist()
         j_inv = v.inv(j, self.arm.min_abs_det)
+        # eq. (5) folded in: Cartesian acceleration to joints, no Cartesian H_m, C_m formed
         qd_hat = np.array(v.matvec(j_inv, xd_hat))
         jdot_qd = v.matvec(self.arm.jacobian_dot(q, qd_hat).tolist(), qd_hat.tolist())
         qdd_d = np.array(v.matvec(j_inv, v.sub(accel_d, jdot_qd)))
+        # eq. (14)-(15) via (5): J^T (H_m a_d + C_m xd_hat_m + G_m), one RNEA call
         tau = self.arm.inverse_dynamics(q, qd_hat, qdd_d)
-        return tau - np.array(v.matTvec(j, f_h))
+        return tau - np.array(v.matTvec(j, f_h))  # the -F_h of (13)-(14), through (15)

@@ -16,6 +16,9 @@ In contact the operator regulates the force it feels towards its target by movin
 intended height slowly (an integral action, ``force_gain_m_per_n_s``): it never knows the
 delay, but a slower task (a longer circle period in the scenario) lets it keep contact
 under delay, as the paper's operator did. The operator is deterministic.
+
+No equation of the paper: there F_h, the input of (3), (12) and (14), is measured by a
+NANO17 force sensor; this model stands in for the human and that sensor.
 """
 
 from __future__ import annotations

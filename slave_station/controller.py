@@ -5,8 +5,8 @@ the estimated velocity and acceleration). With I_ep(t0) = Ms x~'' + Bs x~' + Ks 
 engagement time t0 and the vanishing term D(t) = I_ep(t0) e^(-kappa (t - t0)):
 
     I_e   = Ms x~'' + Bs x~' + Ks x~ + F_e                       (17)
-    I_q   = I_e - D(t)                                             I_q(t0) = F_e(t0)
-    F(t)  = Ks x~ + F_e - D(t)
+    I_q   = I_e - D(t)                      (defined under (19))   I_q(t0) = F_e(t0)
+    F(t)  = Ks x~ + F_e - D(t)              (defined under (18))
     xd_r  = k_p xd_m^Td - Ms^-1 [Bs x~ + int F] - Ms^-1 Ki int int sign(I_q)     (18)
     xdd_r = k_p xdd_m^Td - Ms^-1 [Bs x~' + F] - Ms^-1 Ki int sign(I_q)           (19)
     Omega = xd_s - xd_r                                                          (22)
@@ -15,6 +15,10 @@ engagement time t0 and the vanishing term D(t) = I_ep(t0) e^(-kappa (t - t0)):
 and in joint space, with qd_r = J^-1 xd_r, qdd_r = J^-1 (xdd_r - Jd qd_r):
 
     tau_s = H qdd_r + C(q, qd_hat) qd_r + g + J^T (F_e - Kg Omega)
+
+The model terms H_s xdd_r + C_s xd_r + G_s of (20) are evaluated from the known model
+(Pinocchio), not as a regressor Y_r Theta, so (25) is (24) itself. (21) and (23), the
+open-loop error dynamics and Omega', are analysis only: nothing here computes them.
 
 Velocities and accelerations are the slave's own Levant estimates (eq. 11). The
 controller does not know the delay. It engages on its first step, or again whenever
@@ -85,7 +89,9 @@ class SosmImpedanceController:
         self.reset()
         self.engaged = True
         self.t0_s = t_s
+        # I_ep(t0), defined under (19); t0 is this engagement, not the paper's t = 0.
         self.i_ep0 = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), v.mul(self.ks, e))
+        # int F of (18)/(22): departs from the paper's int_0^t (= 0 at t0), bumpless start.
         self.int_f = v.scale(-1.0, v.add(v.mul(self.ms, ed), v.mul(self.bs, e)))
 
     def step(
@@ -107,27 +113,30 @@ class SosmImpedanceController:
         ``dt`` is the time since the previous step: the integrals first advance over it
         (explicit Euler, with the integrands of that step), then the law is evaluated.
         """
-        if self.engaged:
+        if self.engaged:  # the integrals of (18)-(19): explicit Euler (left rectangle)
             self.int_f = v.add(self.int_f, v.scale(dt, self._last_f))
             self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
             self.int_sign = v.add(self.int_sign, v.scale(dt, self._last_sign))
-        e = v.sub(x_s, x_ref)
+        e = v.sub(x_s, x_ref)  # tracking errors x~, x~', x~'' of (16)
         ed = v.sub(xd_s, xd_ref)
         edd = v.sub(xdd_s, xdd_ref)
         if not self.engaged:
             self.engage(t_s, e, ed, edd)
+        # vanishing term of (18)-(19), I_ep(t0) e^(-kappa t) with t counted from t0
         vanishing = v.scale(math.exp(-self.kappa * (t_s - self.t0_s)), self.i_ep0)
         ks_e = v.mul(self.ks, e)
         impedance = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), ks_e)
-        self.iq = v.sub(v.add(impedance, f_e), vanishing)  # (17) minus the vanishing term
-        f_t = v.sub(v.add(ks_e, f_e), vanishing)
+        self.iq = v.sub(v.add(impedance, f_e), vanishing)  # I_q (under (19)): (17) - vanishing
+        f_t = v.sub(v.add(ks_e, f_e), vanishing)  # F(t), defined under (18)
         ki_int2 = v.mul(self.ki, self.int2_sign)
         ki_int1 = v.mul(self.ki, self.int_sign)
+        # eq. (18): nominal reference velocity xd_r
         xd_r = v.sub(xd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, e), self.int_f, ki_int2)))
+        # eq. (19): xdd_r in closed form, not a numerical derivative of xd_r
         xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
-        self.omega = v.sub(xd_s, xd_r)
+        self.omega = v.sub(xd_s, xd_r)  # eq. (22), its first form: Omega = xd_s - xd_r
 
-        # Cartesian -> joint space, eq. (24) with the terms of (5).
+        # Cartesian -> joint space, eq. (24) with the terms of (5); (20) from the model.
         j = jac.tolist()
         j_inv = v.inv(j, self.arm.min_abs_det)
         qd_hat = np.array(v.matvec(j_inv, xd_s))
@@ -137,7 +146,8 @@ class SosmImpedanceController:
         h = self.arm.mass_matrix(q).tolist()
         c = self.arm.coriolis(q, qd_hat).tolist()
         g = self.arm.gravity(q).tolist()
-        wrench = v.sub(f_e, v.mul(self.kg, self.omega))
+        wrench = v.sub(f_e, v.mul(self.kg, self.omega))  # F_e - Kg Omega of (24)
+        # eq. (24) in joint space: tau_s = J^T F_s, as (15) on the master
         tau = v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
 
         self._last_f = f_t
@@ -145,7 +155,9 @@ class SosmImpedanceController:
         return np.array(tau)
 
     def _sign(self, iq: Sequence[float], h: float) -> tuple[float, float, float]:
-        """sign(I_q) integrated over the next step: explicit, or implicit (set-valued).
+        """sign(I_q) of (18)-(19) integrated over the next step: explicit, or implicit.
+
+        ``explicit`` is the paper's sign; ``implicit`` (set-valued) departs from it.
 
         Implicit: the sliding dynamics that the integrals impose, I_q' = -Ki s (Omega = 0),
         stepped backward, I_q+ = I_q - h Ki s with s in Sign(I_q+), give s = I_q / (h Ki)

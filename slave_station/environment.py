@@ -1,4 +1,8 @@
-"""The virtual environment of the paper's experiment: a plane z = z_e, a spring on z."""
+"""The virtual environment of the paper's experiment: a plane z = z_e, a spring on z.
+
+Unnumbered in the paper ("Environment parameters"): F_e = K_ez dz, dz = z - z_e. Here
+one-sided (zero off the plane); in contact F_e < 0 as printed, though (33) writes F_e > 0.
+"""
 
 from __future__ import annotations
 
@@ -16,5 +20,5 @@ class VirtualPlane:
 
     def force(self, x: np.ndarray) -> np.ndarray:
         """Force the tool at ``x`` exerts on the plane (N), in the base frame."""
-        depth = float(x[2]) - self.z_e
+        depth = float(x[2]) - self.z_e  # dz of F_e = K_ez dz (unnumbered), applied in contact only
         return np.array((0.0, 0.0, self.k_ez * depth if depth < 0.0 else 0.0))

@@ -81,6 +81,7 @@ class SlaveStation:
         f = f_e.tolist()
         _, w1, w2 = self.differentiator.step(x_s, dt)
         if inbox is not None:
+            # eq. (9): the references are k_p times the delayed master sample (6).
             self.x_ref = v.scale(self.kp, inbox.x_m)
             self.xd_ref = v.scale(self.kp, inbox.xd_m)
             self.xdd_ref = v.scale(self.kp, inbox.xdd_m)

@@ -1,4 +1,4 @@
-"""Delay and loss models and the lockstep Link, against their statistical definitions."""
+"""Delay and loss models, the scheduler and the lockstep Link and relay that share it."""
 
 from __future__ import annotations
 
@@ -8,11 +8,12 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from channel.link import Link
+from channel.link import DelayScheduler, Link
 from channel.models import make_delay_model
-from common.config import LinkConfig, LossConfig
+from common.config import ChannelConfig, LinkConfig, LossConfig, ScenarioConfig
 from common.delay_line import DelayLine
 from common.errors import ConfigError
+from common.messages import MasterState, decode_master_state, encode
 
 PERIOD_S = 0.001
 PERIOD_NS = 1_000_000
@@ -279,3 +280,136 @@ def test_link_log_is_bounded() -> None:
     assert list(seq) == list(range(10))
     assert link.log_dropped == 15
     assert link.sent == 25
+
+
+# --------------------------------------------------------------------------- scheduler
+
+
+def test_scheduler_pop_due_and_drain_agree() -> None:
+    # The lockstep and the live-clock forms of one release rule: same items, same count.
+    cfg = LinkConfig(model="varying", delay_s=0.001, jitter_s=0.01, reorder=True,
+                     loss=LossConfig(model="random", probability=0.1))  # fmt: skip
+    a = DelayScheduler(make_delay_model(cfg, PERIOD_S, 6, "m2s"))
+    b = DelayScheduler(make_delay_model(cfg, PERIOD_S, 6, "m2s"))
+    for k in range(3000):
+        t = k * PERIOD_NS
+        assert a.schedule(t, k, k) == b.schedule(t, k, k)
+        assert a.next_release_ns() == b.next_release_ns()
+        assert list(a.pop_due(t)) == list(b.drain(lambda t=t: t))
+    assert (a.sent, a.lost, a.reordered, len(a)) == (b.sent, b.lost, b.reordered, len(b))
+    assert a.reordered > 0 and a.lost > 0
+
+
+def test_scheduler_ties_in_send_order_and_fifo_clamp() -> None:
+    cfg = LinkConfig(model="varying", delay_s=0.0, jitter_s=0.05)
+    sched = DelayScheduler(make_delay_model(cfg, PERIOD_S, 1, "s2m"))
+    for k in range(200):
+        sched.schedule(0, k, k)
+    assert list(sched.pop_due(10**12)) == list(range(200))  # clamped: never overtakes
+    assert sched.reordered == 0 and sched.next_release_ns() is None
+
+
+class _FakePub:
+    """Stands in for a Zenoh publisher: records what is put, and when."""
+
+    def __init__(self, clock: _FakeClock) -> None:
+        self.clock = clock
+        self.out: list[tuple[int, int]] = []
+
+    def put(self, buf: bytes) -> None:
+        self.out.append((decode_master_state(buf).seq, self.clock.now))
+
+
+class _FakeClock:
+    """``perf_counter_ns`` stand-in: ``now``, advanced by ``step`` at every read."""
+
+    def __init__(self, step: int = 0) -> None:
+        self.now = 0
+        self.step = step
+
+    def __call__(self) -> int:
+        self.now += self.step
+        return self.now
+
+
+class _Sample:
+    def __init__(self, buf: bytes) -> None:
+        self.payload = self
+        self._buf = buf
+
+    def to_bytes(self) -> bytes:
+        return self._buf
+
+
+def _wire(seq: int) -> bytes:
+    z = (0.0, 0.0, 0.0)
+    return encode(MasterState(seq, 0, z, z, z))
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
+    from channel.relay import Direction
+
+    loss = LossConfig(model="bursty", probability=0.15, mean_burst=3.0)
+    link_cfg = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.015, reorder=reorder,
+                          loss=loss)
+    seed, n = 17, 4000
+    config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg, seed=seed))
+    clock = _FakeClock()
+    direction = Direction("m2s", config, decode_master_state, n + 10)
+    direction.clock = clock
+    direction.pub = _FakePub(clock)
+    link: Link = Link(make_delay_model(link_cfg, PERIOD_S, seed, "m2s"), n + 10)
+    from_link: list[tuple[int, int]] = []
+    for k in range(n):
+        t_send = k * PERIOD_NS + (k % 7) * 37_000  # off the grid: ties and near-ties
+        clock.now = t_send
+        direction.on_sample(_Sample(_wire(k)))
+        if k % 50 == 0:  # rejected: counted, never scheduled, no model draw
+            direction.on_sample(_Sample(b"\xc1 not msgpack"))
+        link.send(t_send, Msg(k))
+        if k % 3 == 2:  # the relay services in bursts; the link is read at the same times
+            t = t_send + 250_000
+            clock.now = t
+            direction.service(0)
+            from_link += [(m.seq, t) for m in link.release(t)]
+    t = 10**12
+    clock.now = t
+    direction.service(0)
+    from_link += [(m.seq, t) for m in link.release(t)]
+
+    assert direction.pub.out == from_link  # same samples, same order, same release ticks
+    c = direction.counts
+    assert list(c) == ["received", "rejected", "lost", "relayed", "reordered", "log_dropped"]
+    assert c["received"] - c["rejected"] == link.sent == n
+    assert c["rejected"] == n // 50
+    assert (c["lost"], c["relayed"], c["reordered"]) == (link.lost, link.delivered, link.reordered)
+    assert c["lost"] > 0 and (c["reordered"] > 0) == reorder
+    assert c["log_dropped"] == link.log_dropped == 0
+    # The relay's log (in release order for the relayed, at arrival for the lost) holds the
+    # link's sends; a lost sample is NaN t_out in one and delay -1 in the other.
+    seq, t_send_ns, delay_ns = link.log_arrays()
+    rows = direction.log[: direction.n_log]
+    order = np.argsort(rows[:, 0], kind="stable")
+    assert np.array_equal(rows[order, 0], seq)
+    assert np.allclose(rows[order, 1], t_send_ns * 1e-9, rtol=0, atol=1e-12)
+    assert np.array_equal(np.isnan(rows[order, 2]), delay_ns == -1)
+
+
+def test_relay_direction_reads_the_clock_per_sample() -> None:
+    # Each release is decided and each publish time logged on a fresh clock reading.
+    from channel.relay import Direction
+
+    link_cfg = LinkConfig(model="constant", delay_s=0.0)
+    config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg))
+    clock = _FakeClock()
+    direction = Direction("m2s", config, decode_master_state, 100)
+    direction.clock = clock
+    direction.pub = _FakePub(clock)
+    for k in range(5):
+        direction.on_sample(_Sample(_wire(k)))
+    clock.step = 1_000
+    direction.service(0)
+    t_out = direction.log[:5, 2] * 1e9
+    assert [s for s, _ in direction.pub.out] == list(range(5))
+    assert np.allclose(np.diff(t_out), 2_000, rtol=0, atol=1e-3)  # release check + t_out read

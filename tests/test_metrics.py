@@ -11,10 +11,10 @@ import pyarrow.parquet as pq
 import pytest
 
 from common.errors import TeleopError
+from deploy.tables import RunTableError
 from deploy.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
-    RunTableError,
     compute_metrics,
     load_tables,
     torque_chatter,

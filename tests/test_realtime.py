@@ -20,18 +20,16 @@ import pytest
 
 from common.messages import MasterState, SlaveForce, encode
 from common.transport import (
-    MASTER_SLAVE_FORCE,
-    MASTER_STATE,
-    SLAVE_FORCE,
-    SLAVE_MASTER_STATE,
     LatestSubscriber,
     free_tcp_endpoint,
     key,
     session_config,
     wait_for_matching,
 )
+from deploy import topology
 from deploy.delivery_audit import audit_delivery
-from deploy.realtime import launch, read_table, terminate
+from deploy.realtime import launch, terminate
+from deploy.tables import read_table
 from deploy.replay import arrival_rows
 from tests.conftest import check_station_run
 
@@ -40,6 +38,11 @@ pytestmark = pytest.mark.slow
 WAIT_S = 40.0
 PEER_TIMEOUT_S = 30.0  # start-up under a loaded VM: imports alone take seconds
 PERIOD_NS = 1_000_000
+
+MASTER_STATE, SLAVE_FORCE, SLAVE_MASTER_STATE, MASTER_SLAVE_FORCE = (
+    topology.load().keys[n]
+    for n in ("master_state", "slave_force", "slave_master_state", "master_slave_force")
+)
 
 
 def _wait_all(procs, timeout_s: float = WAIT_S) -> dict[str, int]:

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from deploy.delivery_audit import audit_delivery
-from deploy.realtime import gather, launch, main_demo, read_table, terminate
+from deploy.realtime import gather, launch, main_demo, terminate
+from deploy.tables import read_table
 from deploy.replay import arrival_rows
 from deploy.scenarios import resolve
 from tests.conftest import check_station_run, station_json

@@ -7,6 +7,7 @@ each ``clock`` read by 1 us (the spin), and a tick may take as long as a test sa
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from common.runner import RealtimeRunner
@@ -84,7 +85,7 @@ def test_stop_condition_and_periods_are_recorded():
     runner.run(stop=lambda: len(ticks) >= 20, max_cycles=1000)
     assert runner.cycles == 20 and runner.skipped == 1 and runner.overruns == 1
     summary = runner.timing_summary()
-    assert summary["cycles"] == 20 and summary["over_2ms"] == 0
+    assert summary["cycles"] == 20 and summary["late"] == 0
     # one period of two grid steps (5 -> 7), the others one: measured, not assumed
     assert summary["period_ms"]["max"] == pytest.approx(2.0, abs=0.01)
     assert summary["period_ms"]["p50"] == pytest.approx(1.0, abs=0.01)
@@ -96,42 +97,83 @@ def test_bad_period_is_refused():
         RealtimeRunner(0.0, lambda t: None)
 
 
-_EXITING_CHILD = """
-import signal, sys, threading, time
-from common.runner import exit_ignoring_late_signals
-stop = threading.Event()
-signal.signal(signal.SIGINT, lambda *_: stop.set())
-print("ready", flush=True)
-time.sleep(0.05)
-exit_ignoring_late_signals(3)
+def test_late_periods_are_counted_against_the_nominal_period():
+    # At 0.5 ms a tick of 1.2 ms makes one period of 1.5 ms: three nominal periods, late
+    # (a fixed 2 ms threshold would not see it); one of exactly two periods is not.
+    fake = FakeTime()
+    n = [0]
+
+    def tick(_t_ns: int) -> None:
+        n[0] += 1
+        fake.now += {5: 1_200_000, 12: 700_000}.get(n[0] - 1, 20_000)
+
+    runner = RealtimeRunner(0.5e-3, tick, clock=fake.clock, sleep=fake.sleep, spin_us=50.0)
+    runner.run(max_cycles=40)
+    summary = runner.timing_summary()
+    assert runner.skipped == 3  # 2 after tick 5, 1 after tick 12
+    assert summary["late"] == 1
+    assert summary["period_ms"]["max"] == pytest.approx(1.5, abs=0.01)
+
+
+def test_period_column_has_one_row_per_cycle_and_nan_where_unknown():
+    runner, _, _ = make({3: 1_500_000})
+    runner.run(max_cycles=10)
+    col = runner.period_column_ms(runner.cycles + 2)
+    assert np.isnan(col[0]) and np.isnan(col[-2:]).all()
+    assert col[4] == pytest.approx(2.0, abs=0.01)  # the skip after tick 3
+    assert np.allclose(np.delete(col[1:runner.cycles], 3), 1.0, atol=0.01)
+
+
+_REALTIME_CHILD = """
+import ctypes, json, os
+from common.runner import acquire_realtime, release_realtime
+libc = ctypes.CDLL(None)
+got = acquire_realtime(7, 0)
+during = {"policy": os.sched_getscheduler(0), "cpus": sorted(os.sched_getaffinity(0)),
+          "slack_ns": libc.prctl(30, 0, 0, 0, 0)}  # PR_GET_TIMERSLACK
+release_realtime(got)
+after = {"policy": os.sched_getscheduler(0), "nice": os.nice(0)}
+print(json.dumps({"got": got, "during": during, "after": after}))
 """
 
 
-@pytest.mark.slow
-def test_a_late_signal_never_turns_a_clean_exit_into_a_death_by_signal():
-    """SIGINTs every 2 ms while a process ends: it still exits with its own code.
-
-    With a plain ``sys.exit`` (the stop handler still installed) the same child died of
-    SIGINT (-2) 80 times out of 80, with one SIGINT every 5 ms.
-    """
-    import signal
+def test_realtime_setup_is_granted_or_reported_and_undone():
+    """In a child process (the test runner keeps its scheduler): what is granted holds."""
+    import json
+    import os
     import subprocess
     import sys
-    import time
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
-    codes = []
-    for _ in range(5):
-        child = subprocess.Popen([sys.executable, "-c", _EXITING_CHILD], cwd=root,
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
-        assert child.stdout.readline().strip() == b"ready"
-        deadline = time.monotonic() + 30.0
-        while child.poll() is None and time.monotonic() < deadline:
-            try:
-                child.send_signal(signal.SIGINT)
-            except ProcessLookupError:
-                break
-            time.sleep(0.002)
-        codes.append(child.wait(10))
-    assert codes == [3] * 5
+    out = subprocess.run([sys.executable, "-c", _REALTIME_CHILD], capture_output=True,
+                         text=True, cwd=Path(__file__).resolve().parents[1], check=True)  # fmt: skip
+    r = json.loads(out.stdout)
+    got, during, after = r["got"], r["during"], r["after"]
+    if got["sched_fifo"] == 7:
+        assert during["policy"] == os.SCHED_FIFO
+    else:  # refused (no root, no CAP_SYS_NICE): said so, and the policy is untouched
+        assert got["sched_fifo"].startswith("refused") and during["policy"] == os.SCHED_OTHER
+    if got["timerslack_ns"] == 1:  # (a SCHED_FIFO thread gets 0 from recent kernels)
+        assert during["slack_ns"] <= 1  # down from the default 50 us
+    if got["cpu"] == 0:
+        assert during["cpus"] == [0]
+    # After the loop: back to the normal scheduler, at a lower priority.
+    assert after["policy"] == os.SCHED_OTHER and after["nice"] >= 10
+
+
+def test_a_refused_scheduler_is_reported_and_never_undone(monkeypatch):
+    from common import runner as R
+
+    calls = []
+
+    def refuse(*_a):
+        calls.append("set")
+        raise PermissionError
+
+    monkeypatch.setattr(R.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(R.os, "sched_setaffinity", refuse)
+    monkeypatch.setattr(R.os, "nice", lambda _n: 0)
+    got = R.acquire_realtime(50, 1)
+    assert got["sched_fifo"] == "refused: PermissionError" == got["cpu"]
+    R.release_realtime(got)
+    assert calls == ["set", "set"]  # nothing to undo: release did not call it again

@@ -18,10 +18,6 @@ import zenoh
 from common.errors import ConfigError, DecodeError
 from common.messages import MasterState, decode_master_state, encode
 from common.transport import (
-    MASTER_SLAVE_FORCE,
-    MASTER_STATE,
-    SLAVE_FORCE,
-    SLAVE_MASTER_STATE,
     LatestSubscriber,
     control_publisher,
     free_tcp_endpoint,
@@ -29,9 +25,15 @@ from common.transport import (
     session_config,
     wait_for_matching,
 )
+from deploy import topology
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 10.0
+
+MASTER_STATE, SLAVE_FORCE, SLAVE_MASTER_STATE, MASTER_SLAVE_FORCE = (
+    topology.load().keys[n]
+    for n in ("master_state", "slave_force", "slave_master_state", "master_slave_force")
+)
 
 
 def _poll(fn, timeout_s: float = TIMEOUT_S, poll_s: float = 0.002):
@@ -211,14 +213,19 @@ def test_deep_subscriber_keeps_the_last_samples_in_order(
 
 
 def test_start_announcement_shares_the_origin_exactly_on_one_host() -> None:
-    from common.runner import decode_start, encode_start, host_clock_id, start_origin_ns
+    import dataclasses
 
-    got = decode_start(encode_start(origin_ns=5_000_000, period_ns=1_000_000, now_ns=1_000_000))
-    assert got == (4_000_000, 1_000_000, 5_000_000, host_clock_id())
+    from common.messages import StartAnnouncement, decode_start, encode_start
+    from common.runner import host_clock_id, start_origin_ns
+
+    buf = encode_start(origin_ns=5_000_000, period_ns=1_000_000, now_ns=1_000_000,
+                       clock_id=host_clock_id())  # fmt: skip
+    got = decode_start(buf)
+    assert got == StartAnnouncement(4_000_000, 1_000_000, 5_000_000, host_clock_id())
     # Same clock: the absolute origin, whenever the announcement was read.
     assert host_clock_id() and start_origin_ns(got, received_ns=3_000_000) == 5_000_000
     # Another host's clock: the time remaining at sending, from receipt.
-    other = (*got[:3], "another-host")
+    other = dataclasses.replace(got, clock_id="another-host")
     assert start_origin_ns(other, received_ns=3_000_000) == 7_000_000
     for bad in (b"garbage", msgpack.packb([1, 99, 1, 1, 1]), msgpack.packb([1, 99, 1, 0, 1, ""])):
         assert decode_start(bad) is None

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from common.config import ScenarioConfig, load_toml
+from common.config import ScenarioConfig, load_toml, replace_path, validate
 from common.errors import ConfigError
 
 HERE = Path(__file__).resolve().parent
@@ -32,3 +32,31 @@ def path_of(name_or_path: str) -> Path:
 def resolve(name_or_path: str) -> ScenarioConfig:
     """Load a shipped scenario by name, or a scenario TOML file by path."""
     return load_toml(path_of(name_or_path))
+
+
+def with_overrides(
+    config: ScenarioConfig,
+    *,
+    td_s: float | None = None,
+    duration_s: float | None = None,
+    seed: int | None = None,
+    source: str = "<command line>",
+) -> ScenarioConfig:
+    """``config`` with the command line's overrides, checked like a scenario file.
+
+    ``td_s``: a constant one-way delay in both directions (``--td``); ``seed``: the seed
+    of every random source (``--seed``).
+    """
+    if td_s is not None:
+        if not td_s >= 0:
+            raise ConfigError(source, "--td", f"must be >= 0, got {td_s}")
+        for direction in ("m2s", "s2m"):
+            config = replace_path(config, f"channel.{direction}.model", "constant", source)
+            config = replace_path(config, f"channel.{direction}.delay_s", float(td_s), source)
+    if duration_s is not None:
+        config = replace_path(config, "duration_s", float(duration_s), "--duration")
+    if seed is not None:
+        config = replace_path(config, "seed", int(seed), "--seed")
+        config = replace_path(config, "channel.seed", int(seed), "--seed")
+    validate(config, source)
+    return config

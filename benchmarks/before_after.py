@@ -1,0 +1,82 @@
+"""This checkout against an earlier commit, on the same machine in one run, interleaved.
+
+For each of ``--repeat`` rounds, in alternating order: a lockstep ``teleop sim`` (the
+real-time factor of its loop) and a real-time ``teleop demo`` without live telemetry
+(each station's loop period p99 and step time p99). The earlier commit runs from a
+temporary ``git worktree`` with this checkout's interpreter. Prints medians and the
+ratio after / before; asserts nothing.
+
+    .venv/bin/python benchmarks/before_after.py REV [--repeat 3] [--demo-s 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _teleop(tree: Path, *args: str) -> None:
+    """``teleop ARGS`` from the checkout ``tree`` (its own modules, this interpreter)."""
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=tree,
+                          capture_output=True, text=True)  # fmt: skip
+    if proc.returncode != 0:
+        raise SystemExit(f"{tree}: teleop {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
+
+
+def measure(tree: Path, out: Path, scenario: str, demo_s: float) -> dict[str, float]:
+    """One lockstep run and one real-time demo from ``tree``: the figures compared."""
+    _teleop(tree, "sim", "--scenario", scenario, "--out", str(out / "sim"), "--no-figures")
+    sim = json.loads((out / "sim" / "metrics.json").read_text())
+    _teleop(tree, "demo", "--scenario", scenario, "--duration", str(demo_s),
+            "--out", str(out / "demo"), "--no-figures")  # fmt: skip
+    demo = json.loads((out / "demo" / "metrics.json").read_text())
+    got = {"lockstep RT factor": sim["realtime_factor"]}
+    for role in ("master", "slave"):
+        timing = demo["timing"][role]
+        got[f"{role} period p99 ms"] = timing["period_ms"]["p99"]
+        got[f"{role} step p99 us"] = timing["step_us"]["p99"]
+    return got
+
+
+def main() -> int:
+    """Interleave the two checkouts and print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("rev", help="the earlier commit (e.g. a hash or HEAD~3)")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--demo-s", type=float, default=20.0, help="real-time demo length, s")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory(prefix="teleop-before-after-") as tmp:
+        before = Path(tmp) / "before"
+        subprocess.run(["git", "worktree", "add", "--detach", str(before), args.rev],
+                       cwd=ROOT, check=True, capture_output=True)  # fmt: skip
+        try:
+            runs: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
+            for i in range(args.repeat):
+                order = [("before", before), ("after", ROOT)]
+                for name, tree in order if i % 2 == 0 else order[::-1]:
+                    out = Path(tmp) / f"{name}-{i}"
+                    runs[name].append(measure(tree, out, args.scenario, args.demo_s))
+                    print(f"round {i + 1}/{args.repeat} {name}: {runs[name][-1]}", flush=True)
+        finally:
+            subprocess.run(["git", "worktree", "remove", "--force", str(before)], cwd=ROOT,
+                           capture_output=True)  # fmt: skip
+    print(f"\n{args.scenario}, {args.repeat} rounds interleaved, medians "
+          f"(before = {args.rev}, after = this checkout)")  # fmt: skip
+    print(f"{'':24} {'before':>10} {'after':>10} {'after/before':>13}")
+    for key in runs["before"][0]:
+        b = statistics.median(r[key] for r in runs["before"])
+        a = statistics.median(r[key] for r in runs["after"])
+        print(f"{key:24} {b:10.3f} {a:10.3f} {a / b:13.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""One station side, stepped once per tick by every driver: the tick written once.
+
+A :class:`Side` owns what lies between a station's link ends: the playout buffer, the
+node (station cycle + device) and the cycle log. Per tick it takes what its inbound link
+end delivered, pushes it into the playout buffer, ticks the node with the sample due,
+hands the node's sample to its outbound link end and logs the cycle. Lockstep (one
+process or split), replay and the real-time station processes all call :meth:`Side.step`;
+they differ only in their link ends and in who owns time (docs/ARCHITECTURE.md).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from common.telemetry import CycleLog
+
+
+class Inbound(Protocol):
+    """A link end that delivers the peer's samples."""
+
+    def arrivals(self, t_ns: int) -> Iterable[tuple[int, Any]]:
+        """``(arrival_ns, message)`` for every sample that came since the last call."""
+        ...
+
+
+class Outbound(Protocol):
+    """A link end that carries this side's samples to the peer."""
+
+    def send(self, t_ns: int, msg: Any) -> None:
+        """Hand over ``msg``, produced by the tick at ``t_ns``; never blocks."""
+        ...
+
+
+class Node(Protocol):
+    """A station cycle with its device: ``tick`` once per period, ``record`` its row."""
+
+    record: tuple[float, ...]
+
+    def tick(self, t_ns: int, inbox: Any) -> Any:
+        """One period at ``t_ns`` with the peer sample due (or None); the outgoing sample."""
+        ...
+
+
+class Playout(Protocol):
+    """What a side needs of a playout buffer (:mod:`common.playout`)."""
+
+    newest_seq: int
+    hold_ns: int
+
+    def push(self, t_ns: int, msg: Any) -> bool:
+        """Accept a sample that arrived at ``t_ns``; False when it is dropped."""
+        ...
+
+    def pop(self, t_ns: int) -> Any:
+        """The sample due at ``t_ns``, or None."""
+        ...
+
+
+class Discard:
+    """An outbound end that drops everything (replay: the peer is replayed from its log)."""
+
+    def send(self, t_ns: int, msg: Any) -> None:
+        """Drop ``msg``."""
+
+
+DELIVERY_COLUMNS = ("rx_newest_seq", "rx_accepted", "playout_hold_ms")
+"""What the playout buffer knew when it chose, per tick (audited by deploy.delivery_audit)."""
+
+
+class Side:
+    """A station's node between its two link ends, with its playout buffer and logs.
+
+    ``log_buffer``: optional float64 ``(n_cycles, len(columns))`` array to log into (shared
+    memory, read by the live sender); ``committed_cell``: an int64 cell that gets the
+    log's committed row count after each tick, for that reader.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        columns: Sequence[str],
+        n_cycles: int,
+        inbound: Inbound,
+        outbound: Outbound,
+        playout: Playout,
+        *,
+        log_buffer: np.ndarray | None = None,
+        committed_cell: np.ndarray | None = None,
+    ) -> None:
+        self.node = node
+        self.inbound = inbound
+        self.outbound = outbound
+        self.playout = playout
+        self.log = CycleLog(columns, n_cycles, buffer=log_buffer)
+        self.committed_cell = committed_cell
+        self.accepted = 0
+        # Preallocated like the log, and faulted in now, not in the loop.
+        self._newest_seq = np.full(n_cycles, -1, dtype=np.int64)
+        self._accepted = np.zeros(n_cycles, dtype=np.int64)
+        self._hold_ns = np.zeros(n_cycles, dtype=np.int64)
+
+    def step(self, t_ns: int) -> Any:
+        """One tick at ``t_ns``: receive, choose the due sample, tick, send, log."""
+        playout = self.playout
+        for arrival_ns, msg in self.inbound.arrivals(t_ns):
+            if playout.push(arrival_ns, msg):
+                self.accepted += 1
+        log = self.log
+        i = log.size
+        if i < self._hold_ns.shape[0]:
+            self._newest_seq[i] = playout.newest_seq
+            self._accepted[i] = self.accepted
+            self._hold_ns[i] = playout.hold_ns
+        node = self.node
+        out = node.tick(t_ns, playout.pop(t_ns))
+        self.outbound.send(t_ns, out)
+        log.append(node.record)
+        if self.committed_cell is not None:
+            self.committed_cell[0] = log.committed
+        return out
+
+    def flush(self) -> None:
+        """Commit the staged rows (a reader of ``log_buffer`` then sees every cycle)."""
+        self.log.flush()
+        if self.committed_cell is not None:
+            self.committed_cell[0] = self.log.committed
+
+    def table(self) -> dict[str, np.ndarray]:
+        """The node's columns, one row per tick so far (views, no copy)."""
+        return self.log.table()
+
+    def delivery_table(self) -> dict[str, np.ndarray]:
+        """Per tick, before choosing: newest seq accepted, count accepted, hold (ms)."""
+        n = self.log.size
+        return {
+            "rx_newest_seq": self._newest_seq[:n],
+            "rx_accepted": self._accepted[:n],
+            "playout_hold_ms": self._hold_ns[:n] * 1e-6,
+        }
+
+
+def drive(sides: Sequence[Side], n_cycles: int, period_ns: int, progress: Any = None) -> None:
+    """Step ``sides`` in order on ticks ``0 .. n_cycles - 1`` of a simulated clock.
+
+    ``progress(k, n_cycles)``, when given, is called about 200 times over the run.
+    """
+    every = max(1, n_cycles // 200)
+    for k in range(n_cycles):
+        t_ns = k * period_ns
+        for side in sides:
+            side.step(t_ns)
+        if progress is not None and k % every == 0:
+            progress(k, n_cycles)

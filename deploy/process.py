@@ -1,0 +1,135 @@
+"""What the three real-time processes share: arguments, signals, start-up waits, output.
+
+The processes themselves are composed in :mod:`deploy.station` (master, slave) and
+:mod:`deploy.channel_process`; ``teleop master|slave|channel`` and the launcher
+(:mod:`deploy.realtime`) start them as ``python -m deploy.cli <role>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from common.config import ScenarioConfig
+from common.errors import ConfigError
+from deploy.scenarios import resolve, with_overrides
+
+DEFAULT_FIFO_PRIORITY = 50
+"""Asked for by every real-time process; without root or CAP_SYS_NICE it is refused and
+the loop runs under the normal scheduler (reported at start-up either way)."""
+
+START_LEAD_S = 0.3
+"""Time between the channel's start announcement and grid point 0."""
+
+EXIT_BAD_INPUT = 2
+EXIT_PEER_TIMEOUT = 3
+MIN_FREE_OUT_BYTES = 64 * 2**20
+"""Space ``--out`` must have at start: a 10 min run's logs with room to spare."""
+
+
+def add_process_args(parser: argparse.ArgumentParser) -> None:
+    """Arguments every real-time process takes."""
+    a = parser.add_argument
+    a("--scenario", default="paper-td0", help="shipped scenario name or a scenario TOML path")
+    a("--id", default="default", help="teleop id: the key prefix shared by one pair")
+    a("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
+    a("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
+    a("--zenoh-config", default=None, help="Zenoh JSON5 config file, under the flags above")
+    a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    a("--out", default=None, help="directory for this process's table and summary")
+    a("--peer-timeout", type=float, default=10.0, help="give up waiting for peers after s")
+    a("--fifo", type=int, default=DEFAULT_FIFO_PRIORITY,
+      help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off)")
+    a("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    a("--quiet", action="store_true", help="no status lines on stderr")
+    a("--rerun-url", default=None, help="stream live telemetry to this rerun gRPC URL or .rrd")
+    a("--recording-id", default=None, help="rerun recording id shared by the three processes")
+    a("--live-interval", type=float, default=0.1, help="seconds between live telemetry batches")
+
+
+def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:
+    """The scenario of ``--scenario`` with ``--duration`` (and the channel's ``--td``)."""
+    return with_overrides(resolve(args.scenario), td_s=td_s, duration_s=args.duration)
+
+
+def check_out_dir(out: str | None) -> None:
+    """Refuse an ``--out`` that cannot be written or is nearly full, before the loop."""
+    if out is None:
+        return
+    path = Path(out)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(out, "--out", f"cannot create the directory: {exc.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(out, "--out", "the directory is not writable")
+    free = shutil.disk_usage(path).free
+    if free < MIN_FREE_OUT_BYTES:
+        raise ConfigError(out, "--out", f"only {free / 2**20:.0f} MiB free (need 64 MiB)")
+
+
+def stop_event_on_signals() -> threading.Event:
+    """An event set by SIGINT or SIGTERM (the loop polls it every cycle)."""
+    stop = threading.Event()
+
+    def handler(_signum: int, _frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def exit_ignoring_late_signals(code: int) -> None:
+    """Exit with ``code``; a SIGINT or SIGTERM that comes once the work is done (outputs
+    written, sessions closed) no longer turns a clean exit into a death by signal. A
+    launcher that stops everything at the end of a run races with exactly that: with the
+    stop handler still installed, a SIGINT during the interpreter's shutdown killed the
+    process (tests/test_runner.py).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    sys.exit(code)
+
+
+def wait_until(
+    ready: Callable[[], bool], timeout_s: float, stop: threading.Event, poll_s: float
+) -> str:
+    """Poll ``ready`` until it holds: ``"ready"``, ``"stopped"`` or ``"timeout"``.
+
+    Start-up only: it sleeps ``poll_s`` between polls.
+    """
+    deadline = time.monotonic() + timeout_s
+    while not ready():
+        if stop.is_set():
+            return "stopped"
+        if time.monotonic() > deadline:
+            return "timeout"
+        time.sleep(poll_s)
+    return "ready"
+
+
+def log(quiet: bool, role: str, text: str) -> None:
+    """One status line on stderr (start-up and shutdown only, never in the loop)."""
+    if not quiet:
+        print(f"[{role}] {text}", file=sys.stderr, flush=True)
+
+
+def start_live(
+    args: argparse.Namespace, role: str, feed: dict[str, Any], arrays: dict[str, Any]
+) -> Any:
+    """The live telemetry sender child of one process, or None without ``--rerun-url``."""
+    if not args.rerun_url:
+        return None
+    from common.live import LiveProcess
+
+    rid = args.recording_id or f"teleop-{args.id}"
+    return LiveProcess(role, args.rerun_url, rid, feed, arrays, args.live_interval).start()
