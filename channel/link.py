@@ -198,7 +198,7 @@ class Link(Generic[T]):
         self.delivered += len(released)
         return released
 
-    def arrivals(self, t_ns: int) -> list[tuple[int, T]] | tuple[()]:
+    def arrivals(self, t_ns: int) -> list[tuple[int, T]] | tuple[tuple[int, T], ...]:
         """:meth:`release` as a station side's inbound end sees it: ``(t_ns, message)``.
 
         Each sample arrives on the tick that drains it (:class:`common.side.Inbound`).
@@ -207,6 +207,8 @@ class Link(Generic[T]):
         if not released:
             return ()
         self.delivered += len(released)
+        if len(released) == 1:  # the usual tick: no list to build
+            return ((t_ns, released[0]),)
         return [(t_ns, msg) for msg in released]
 
     def log_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

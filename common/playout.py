@@ -49,6 +49,7 @@ class PlayoutBuffer(Generic[M]):
     __slots__ = (
         "max_extra_ns",
         "hold_ns",
+        "accepted",
         "stale",
         "superseded",
         "overflowed",
@@ -69,6 +70,7 @@ class PlayoutBuffer(Generic[M]):
     def reset(self) -> None:
         """Forget every sample and every delay seen, and zero the counters."""
         self._forget()
+        self.accepted = 0
         self.stale = 0
         self.superseded = 0
         self.overflowed = 0
@@ -81,6 +83,7 @@ class PlayoutBuffer(Generic[M]):
                 return False
             self._forget()
         self._last_seq = msg.seq
+        self.accepted += 1
         d = t_ns - msg.t_send_ns
         if self._min is None or d < self._min:
             self._min = d
@@ -123,16 +126,18 @@ class PassThrough(Generic[M]):
     Replay's playout: the recorded run's buffer already chose the tick of every sample.
     """
 
-    __slots__ = ("newest_seq", "hold_ns", "_msg")
+    __slots__ = ("newest_seq", "hold_ns", "accepted", "_msg")
 
     def __init__(self) -> None:
         self.newest_seq = -1
         self.hold_ns = 0
+        self.accepted = 0
         self._msg: M | None = None
 
     def push(self, t_ns: int, msg: M) -> bool:
         """Take ``msg``; it is handed out by the next :meth:`pop`."""
         self.newest_seq = msg.seq
+        self.accepted += 1
         self._msg = msg
         return True
 

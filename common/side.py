@@ -49,6 +49,7 @@ class Playout(Protocol):
 
     newest_seq: int
     hold_ns: int
+    accepted: int
 
     def push(self, t_ns: int, msg: Any) -> bool:
         """Accept a sample that arrived at ``t_ns``; False when it is dropped."""
@@ -75,7 +76,8 @@ class Side:
 
     ``log_buffer``: optional float64 ``(n_cycles, len(columns))`` array to log into (shared
     memory, read by the live sender); ``committed_cell``: an int64 cell that gets the
-    log's committed row count after each tick, for that reader.
+    log's committed row count after each tick, for that reader; ``audit``: also log what
+    the playout buffer knew at each tick (:meth:`delivery_table`).
     """
 
     def __init__(
@@ -89,6 +91,7 @@ class Side:
         *,
         log_buffer: np.ndarray | None = None,
         committed_cell: np.ndarray | None = None,
+        audit: bool = False,
     ) -> None:
         self.node = node
         self.inbound = inbound
@@ -96,24 +99,20 @@ class Side:
         self.playout = playout
         self.log = CycleLog(columns, n_cycles, buffer=log_buffer)
         self.committed_cell = committed_cell
-        self.accepted = 0
-        # Preallocated like the log, and faulted in now, not in the loop.
-        self._newest_seq = np.full(n_cycles, -1, dtype=np.int64)
-        self._accepted = np.zeros(n_cycles, dtype=np.int64)
-        self._hold_ns = np.zeros(n_cycles, dtype=np.int64)
+        # Per tick (rows as the log's): newest seq accepted, count accepted, hold (ns).
+        # Preallocated and faulted in now, not in the loop; only where asked for.
+        self._audit = np.full((n_cycles, 3), -1, dtype=np.int64) if audit else None
 
     def step(self, t_ns: int) -> Any:
         """One tick at ``t_ns``: receive, choose the due sample, tick, send, log."""
         playout = self.playout
+        push = playout.push
         for arrival_ns, msg in self.inbound.arrivals(t_ns):
-            if playout.push(arrival_ns, msg):
-                self.accepted += 1
+            push(arrival_ns, msg)
         log = self.log
-        i = log.size
-        if i < self._hold_ns.shape[0]:
-            self._newest_seq[i] = playout.newest_seq
-            self._accepted[i] = self.accepted
-            self._hold_ns[i] = playout.hold_ns
+        audit = self._audit
+        if audit is not None and log.size < audit.shape[0]:
+            audit[log.size] = (playout.newest_seq, playout.accepted, playout.hold_ns)
         node = self.node
         out = node.tick(t_ns, playout.pop(t_ns))
         self.outbound.send(t_ns, out)
@@ -133,12 +132,17 @@ class Side:
         return self.log.table()
 
     def delivery_table(self) -> dict[str, np.ndarray]:
-        """Per tick, before choosing: newest seq accepted, count accepted, hold (ms)."""
-        n = self.log.size
+        """Per tick, before choosing: newest seq accepted, count accepted, hold (ms).
+
+        Only for a side made with ``audit=True``.
+        """
+        if self._audit is None:
+            raise ValueError("this side keeps no delivery audit (audit=False)")
+        rows = self._audit[: self.log.size]
         return {
-            "rx_newest_seq": self._newest_seq[:n],
-            "rx_accepted": self._accepted[:n],
-            "playout_hold_ms": self._hold_ns[:n] * 1e-6,
+            "rx_newest_seq": rows[:, 0].copy(),
+            "rx_accepted": rows[:, 1].copy(),
+            "playout_hold_ms": rows[:, 2] * 1e-6,
         }
 
 

@@ -105,7 +105,7 @@ def main(role: str, argv: list[str] | None = None) -> int:
             kind.make_node(config), kind.columns, n_cycles, inbound, outbound,
             PlayoutBuffer(round(config.playout.max_extra_s * 1e9)),
             log_buffer=live.array("rows") if live else None,
-            committed_cell=live.block.count_cell(0) if live else None,
+            committed_cell=live.block.count_cell(0) if live else None, audit=True,
         )  # fmt: skip
         runner = _run(config, args, role, side, live, origin_ns, stop)
         live_summary = live.stop() if live is not None else None
@@ -205,7 +205,7 @@ def _report(
     write_table(out / f"{role}.parquet", {**side.table(), "period_ms": runner.period_column_ms(n),
                                           **side.delivery_table()})  # fmt: skip
     playout = side.playout
-    link = {"received": inbound.received, "accepted": side.accepted,
+    link = {"received": inbound.received, "accepted": side.playout.accepted,
             "rejected": inbound.rejected, "published": outbound.published,
             "stale": playout.stale, "superseded": playout.superseded,
             "playout_hold_ms": playout.hold_ns / 1e6, "reject_reasons": inbound.reasons}  # fmt: skip

@@ -61,7 +61,7 @@ def test_a_tick_receives_chooses_ticks_sends_and_logs_in_that_order():
     node, out = EchoNode(), Collect()
     cell = np.zeros(1, dtype=np.int64)
     side = Side(node, ("t", "got"), 6, ListIn(arrivals), out, PlayoutBuffer(PERIOD_NS),
-                committed_cell=cell)  # fmt: skip
+                committed_cell=cell, audit=True)  # fmt: skip
     drive((side,), 6, PERIOD_NS)
     assert [m.seq if m else None for m in node.inboxes] == [None, None, 0, 1, 2, None]
     assert [(t, m.seq) for t, m in out.sent] == [(k * PERIOD_NS, k) for k in range(6)]
