@@ -15,6 +15,7 @@ LOCAL_WORLD_ALIGNED convention, so J qd is the end-effector velocity in the base
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,6 +157,30 @@ class ArmWorkspace:
     def inverse_kinematics(self, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
         """Joint angles placing the tool at ``x`` (closed form; see :func:`ik_yaw_pitch_pitch`)."""
         return ik_yaw_pitch_pitch(self.params, np.asarray(x, dtype=float)[None, :], elbow_up)[0]
+
+
+class Reach:
+    """The positions a yaw-pitch-pitch arm reaches, less a margin from its singularities.
+
+    The tool is within ``[|l1 - l2| + margin, l1 + l2 - margin]`` of the shoulder (the
+    elbow neither folded nor stretched), at least ``margin`` off the waist axis, and not
+    below the base plane z = 0.
+    """
+
+    def __init__(self, params: ArmParameters, margin_m: float) -> None:
+        l1, l2 = params.upper_arm_m, params.forearm_m
+        self.shoulder_z = params.shoulder_height_m
+        self.r_min = abs(l1 - l2) + margin_m
+        self.r_max = l1 + l2 - margin_m
+        self.rho_min = margin_m
+
+    def contains(self, x: tuple[float, float, float]) -> bool:
+        """Whether the tool may be sent to ``x`` (base frame, m)."""
+        rho2 = x[0] * x[0] + x[1] * x[1]
+        h = x[2] - self.shoulder_z
+        r = math.sqrt(rho2 + h * h)
+        return (x[2] >= 0.0 and self.r_min <= r <= self.r_max
+                and rho2 >= self.rho_min * self.rho_min)  # fmt: skip
 
 
 def ik_yaw_pitch_pitch(params: ArmParameters, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:

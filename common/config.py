@@ -184,6 +184,38 @@ class OperatorConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """Fault handling of both stations (:mod:`common.safety`): what a station applies.
+
+    A station watches its peer from its own tick times: past ``peer_timeout_periods``
+    without a good sample, or after ``bad_burst`` invalid samples in a row, the slave
+    holds where it is and the master fades the rendered force to zero over ``fade_s``;
+    they re-engage after ``rejoin_samples`` good samples in a row, the slave reaching
+    the reference at ``rejoin_speed_m_per_s``. A sample whose reference (k_p x_m) leaves
+    the slave's reach (less ``workspace_margin_m``), jumps faster than
+    ``max_reference_speed_m_per_s`` from the last good one, or carries a velocity or
+    acceleration beyond the bounds below, or whose force exceeds ``max_force_n``, is
+    counted and dropped. Every torque command is finite, within ``*_torque_limit_nm``
+    (the actuators' peak torques) and steps by at most ``*_torque_step_nm`` a tick.
+    """
+
+    peer_timeout_periods: int = positive(20)
+    rejoin_samples: int = positive(10)
+    bad_burst: int = positive(5)
+    fade_s: float = positive(0.05)
+    rejoin_speed_m_per_s: float = positive(0.1)
+    workspace_margin_m: float = nonnegative(0.02)
+    max_reference_speed_m_per_s: float = positive(0.5)
+    max_reference_velocity_m_per_s: float = positive(0.5)
+    max_reference_acceleration_m_per_s2: float = positive(50.0)
+    max_force_n: float = positive(50.0)
+    master_torque_limit_nm: Vec3 = positive((1.2, 1.2, 1.2))
+    master_torque_step_nm: Vec3 = positive((0.05, 0.05, 0.05))
+    slave_torque_limit_nm: Vec3 = positive((15.0, 30.0, 15.0))
+    slave_torque_step_nm: Vec3 = positive((0.5, 0.5, 0.5))
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     """One experiment: every part's config plus run length, loop period and seed."""
 
@@ -197,6 +229,7 @@ class ScenarioConfig:
     channel: ChannelConfig = field(default_factory=ChannelConfig)
     playout: PlayoutConfig = field(default_factory=PlayoutConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
 
 # --------------------------------------------------------------------------- loading

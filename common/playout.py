@@ -14,8 +14,11 @@ the "virtual time delay" of Kosuge et al. (1996):
   ``max_extra_ns``; a sample later than that is due on arrival;
 - each tick takes the newest due sample (older due ones are counted as superseded);
 - a sample older than one already pushed (reordered by the network) is stale: dropped
-  and counted, the newer one stays in force; a jump back by more than ``RESTART_SEQS``
-  means the peer restarted, and the buffer starts afresh.
+  and counted, the newer one stays in force; a seq that goes back while the send time
+  goes on, or a jump back by more than ``RESTART_SEQS``, means the peer restarted, and
+  the buffer starts afresh;
+- a sample stamped after it arrived (a clock or a sender that lies) is rejected and
+  counted (``future``): it never lowers the hold.
 
 While the jitter stays within ``max_extra_ns``, exactly one sample is due per tick, from
 the first on. (A hold that instead grew to the largest delay seen would change once a
@@ -50,10 +53,12 @@ class PlayoutBuffer(Generic[M]):
         "max_extra_ns",
         "hold_ns",
         "accepted",
+        "future",
         "stale",
         "superseded",
         "overflowed",
         "_last_seq",
+        "_last_t_send_ns",
         "_min",
         "_q",
     )
@@ -71,20 +76,27 @@ class PlayoutBuffer(Generic[M]):
         """Forget every sample and every delay seen, and zero the counters."""
         self._forget()
         self.accepted = 0
+        self.future = 0
         self.stale = 0
         self.superseded = 0
         self.overflowed = 0
 
     def push(self, t_ns: int, msg: M) -> bool:
-        """A sample arrived at tick ``t_ns``; False if it was stale and dropped."""
+        """A sample arrived at tick ``t_ns``; False if it was dropped (stale or future)."""
+        d = t_ns - msg.t_send_ns
+        if d < 0:
+            self.future += 1
+            return False
         if msg.seq <= self._last_seq:
-            if msg.seq > self._last_seq - RESTART_SEQS:
+            restarted = (msg.t_send_ns > self._last_t_send_ns
+                         or msg.seq <= self._last_seq - RESTART_SEQS)  # fmt: skip
+            if not restarted:
                 self.stale += 1
                 return False
             self._forget()
         self._last_seq = msg.seq
+        self._last_t_send_ns = msg.t_send_ns
         self.accepted += 1
-        d = t_ns - msg.t_send_ns
         if self._min is None or d < self._min:
             self._min = d
             self.hold_ns = d + self.max_extra_ns
@@ -113,6 +125,7 @@ class PlayoutBuffer(Generic[M]):
     def _forget(self) -> None:
         self._q.clear()
         self._last_seq = -1
+        self._last_t_send_ns = -(2**63)
         self._min: int | None = None
         self.hold_ns = 0
 

@@ -54,6 +54,7 @@ def blueprint():
                 series("slave torques (N m)", "/slave/tau"),
                 series("delay each sample got (s)", "/channel/**", "/slave/rx_delay_s"),
                 series("loop periods (ms)", "/master/period_ms", "/slave/period_ms"),
+                series("mode: 0 engaged, 1 hold, 2 fault", "/master/mode", "/slave/mode"),
                 grid_columns=2,
             ),
             column_shares=[2, 3],
@@ -196,7 +197,7 @@ def write_recording(
         lambda: send_joint_series(rec, "/slave/tau", slave, "tau"),
         lambda: send_joint_series(rec, "/slave/q_s", slave, "q_s"),
         *(
-            lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms"))
+            lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms", "mode"))
             for p, t in (("/master", master), ("/slave", slave))
         ),
         *(lambda d=d: _send_channel(rec, channel, d) for d in ("m2s", "s2m")),
@@ -243,7 +244,7 @@ def send_master_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
     send_series(rec, "/master", table, MASTER_SERIES)
     send_joint_series(rec, "/master/tau_m", table, "tau_m")
     send_scalar(rec, "/master/phase", table["t"], table["phase"])
-    _send_optional(rec, "/master", table, ("rx_delay_s", "period_ms"))
+    _send_optional(rec, "/master", table, ("rx_delay_s", "period_ms", "mode"))
     s = _stride_rows(first_row, len(table["t"]))
     if s.size:
         x_m = _vectors(table, "x_m")[s] * position_scale
@@ -261,7 +262,7 @@ def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
     send_series(rec, "/slave", table, SLAVE_SERIES)
     send_joint_series(rec, "/slave/tau", table, "tau")
     send_joint_series(rec, "/slave/q_s", table, "q_s")
-    _send_optional(rec, "/slave", table, ("rx_delay_s", "period_ms"))
+    _send_optional(rec, "/slave", table, ("rx_delay_s", "period_ms", "mode"))
     s = _stride_rows(first_row, len(table["t"]))
     if s.size:
         idx = [rr.TimeColumn(TIMELINE, duration=table["t"][s])]

@@ -37,6 +37,8 @@ MASTER_COLUMNS: tuple[str, ...] = (
     *vec("xd_true_m"),
     *vec("f_h"),
     *vec("f_e_delayed"),
+    "mode",
+    "rx_invalid",
 )
 SLAVE_COLUMNS: tuple[str, ...] = (
     "t",
@@ -48,7 +50,10 @@ SLAVE_COLUMNS: tuple[str, ...] = (
     *vec("iq"),
     *vec("omega"),
     *joints("tau"),
+    "mode",
+    "rx_invalid",
 )
+_MODES = (("engaged", 0), ("hold", 1), ("fault", 2))  # common.safety.Mode
 
 
 # --------------------------------------------------------------------------- loading
@@ -323,7 +328,7 @@ def compute_metrics(
     period_s: float | None = None,
     impedance: tuple[Sequence[float], Sequence[float], Sequence[float]] | None = None,
 ) -> dict[str, Any]:
-    """Metrics blocks ``tracking, contact, transparency, differentiator, sliding, chatter``.
+    """Metrics blocks: tracking, contact, transparency, differentiator, sliding, chatter, safety.
 
     - tracking: RMS / max of |x_s - x_ref| over slave samples with f_e == 0 (all axes)
       and t > ``settle_s`` (free motion).
@@ -335,6 +340,7 @@ def compute_metrics(
     - sliding: per-axis RMS of I_q and Omega_r over the whole run, and of I_q from
       t = ``settle_s`` on (the sliding mode I_q = 0, once engaged and settled).
     - chatter: :func:`torque_chatter` of tau_1..3 (period from ``t`` unless given).
+    - safety: per station, cycles per mode, peer losses, invalid samples dropped.
     - impedance (with ``impedance`` = (Ms, Bs, Ks)): per-axis RMS of the logged x~ minus
       :func:`impedance_prediction` from t = ``settle_s``: how closely the closed loop
       realises the target impedance (16).
@@ -353,10 +359,20 @@ def compute_metrics(
         "sliding": _sliding_metrics(slave, t_s, settle_s),
         "chatter": torque_chatter(stack(slave, joints("tau")), period_s or _period(t_s)),
     }
-    # Runs written before xd_ref was logged have no x~' to start the model from.
-    if impedance is not None and "xd_true_s_x" in slave and "xd_ref_x" in slave:
+    out["safety"] = {"master": _safety_metrics(master), "slave": _safety_metrics(slave)}
+    if impedance is not None:
         out["impedance"] = _impedance_metrics(slave, t_s, x_s, x_ref, impedance, settle_s)
     return out
+
+
+def _safety_metrics(table: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Cycles per mode (common.safety.Mode), losses of the peer, invalid samples."""
+    mode = np.asarray(table["mode"])
+    return {
+        "cycles": {name: int(np.count_nonzero(mode == m)) for name, m in _MODES},
+        "peer_losses": int(np.count_nonzero((mode[1:] == 1) & (mode[:-1] == 0))),
+        "invalid_samples": int(table["rx_invalid"][-1]) if mode.size else 0,
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> int:

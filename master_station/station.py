@@ -3,10 +3,18 @@
 One cycle, given the time, the device's joint angles, the force sensor's F_h and the
 slave force due this tick from the playout buffer (or None):
 
-1. forward kinematics x_m = f(q_m) and the Jacobian;
-2. Levant differentiator (11) on x_m: xd_hat_m, xdd_hat_m;
-3. impedance law (14)-(15) with the last good F_e^Td (zero before the first one);
-4. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m.
+1. the slave sample checked (``|F_e| <= max_force_n`` per axis) and the watchdog told;
+2. forward kinematics x_m = f(q_m) and the Jacobian;
+3. Levant differentiator (11) on x_m: xd_hat_m, xdd_hat_m;
+4. impedance law (14)-(15) with the last good F_e^Td times the force gain, and the
+   torque guard (finite, saturated, rate-limited);
+5. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m.
+
+Modes (:class:`common.safety.Mode`): ENGAGED renders the slave's force from its first
+good sample on. When the slave is lost (no good sample for the timeout, or a burst of
+invalid ones) the master HOLDs: the rendered force fades to zero over ``fade_s`` and
+the impedance stays; after a run of good samples it fades back in. A non-finite
+reading or a singular device is a FAULT (latched): no torque.
 
 Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COLUMNS``.
 """
@@ -18,8 +26,11 @@ import numpy as np
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
+from common import vec3 as v
+from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
+from common.safety import Mode, PeerWatchdog, TorqueGuard, all_finite
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
 from master_station.phantom import PHANTOM_PREMIUM_1_0
@@ -33,8 +44,9 @@ COLUMNS = (
     + vector_columns("f_e_delayed")
     + joint_columns("q_m")
     + joint_columns("tau_m")
-    + ["rx_delay_s", "rx_seq"]
+    + ["rx_delay_s", "rx_seq", "mode", "rx_invalid"]
 )
+_ZERO = (0.0, 0.0, 0.0)
 
 
 class MasterStation:
@@ -47,38 +59,82 @@ class MasterStation:
         self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
         self.differentiator = LevantDifferentiator(config.master.differentiator)
         self.controller = MasterImpedanceController(config.master, self.arm)
+        self.safety = config.safety
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()
 
     def reset(self) -> None:
-        """Forget every estimate and the last force received."""
+        """Forget every estimate, the peer and the last force received."""
+        safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.f_e_delayed: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self.watchdog = PeerWatchdog(round(safety.peer_timeout_periods * self.period_s * 1e9),
+                                     safety.rejoin_samples, safety.bad_burst)  # fmt: skip
+        self.guard = TorqueGuard(safety.master_torque_limit_nm, safety.master_torque_step_nm)
+        self.mode = Mode.HOLD
+        self.gain = 0.0  # of the rendered force: 1 engaged, fading to 0 in HOLD
+        self.f_e_last: tuple[float, float, float] = _ZERO  # the last good F_e^Td
+        self.f_e_delayed: tuple[float, float, float] = _ZERO  # what is rendered
+        self.invalid = 0
         self.rx_delay_s = float("nan")
         self.rx_seq = -1  # seq of the slave sample in force; -1 before the first
         self.seq = 0
         self.interval.reset()
 
+    def valid(self, msg: SlaveForce) -> bool:
+        """Whether a slave force may be rendered: every axis within ``max_force_n``."""
+        bound = self.safety.max_force_n
+        return all(-bound <= f <= bound for f in msg.f_e)  # NaN fails too
+
     def cycle(
         self, t_ns: int, q_m: np.ndarray, f_h: np.ndarray, inbox: SlaveForce | None
     ) -> tuple[np.ndarray, MasterState]:
         """One control period: joint torques for the device and the sample for the slave."""
-        if inbox is not None:
-            self.f_e_delayed = inbox.f_e
+        good = None if inbox is None else self.valid(inbox)
+        if good:
+            self.f_e_last = inbox.f_e
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
             self.rx_seq = inbox.seq
+        elif good is not None:
+            self.invalid += 1
+        alive = self.watchdog.observe(t_ns, good)
         dt = self.interval(t_ns)
+        self._fade(alive, dt)
         x_np, jac = self.arm.forward(q_m)
         x = tuple(x_np.tolist())
         f = f_h.tolist() if isinstance(f_h, np.ndarray) else f_h
         _, w1, w2 = self.differentiator.step(x, dt)
-        tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed)
+        tau = self._torque(q_m, x, jac, w1, f)
         msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
         self.seq += 1
 
         self.record = (
-            t_ns * 1e-9, *x, *w1, *w2, *f, *self.f_e_delayed, *q_m.tolist(), *tau.tolist(),
-            self.rx_delay_s, self.rx_seq,
+            t_ns * 1e-9, *x, *w1, *w2, *f, *self.f_e_delayed, *q_m.tolist(), *tau,
+            self.rx_delay_s, self.rx_seq, float(self.mode), float(self.invalid),
         )  # fmt: skip
-        return tau, msg
+        return np.array(tau), msg
+
+    def _fade(self, alive: bool, dt: float) -> None:
+        """The mode, and the force gain: 1 from the first sample, ramps after a loss."""
+        if self.mode is Mode.FAULT:
+            return
+        if alive and self.mode is Mode.HOLD and self.watchdog.losses == 0:
+            self.gain = 1.0  # the first join: nothing was rendered before
+        rate = dt / self.safety.fade_s
+        self.gain = min(1.0, self.gain + rate) if alive else max(0.0, self.gain - rate)
+        self.mode = Mode.ENGAGED if alive else Mode.HOLD
+        g = self.gain
+        self.f_e_delayed = self.f_e_last if g == 1.0 else v.scale(g, self.f_e_last)
+
+    def _torque(self, q_m: np.ndarray, x: tuple, jac: np.ndarray, w1: tuple,
+                f: list[float]) -> list[float]:  # fmt: skip
+        """The law's torques through the guard; none in FAULT."""
+        if self.mode is not Mode.FAULT:
+            try:
+                tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed).tolist()
+                if all_finite(tau) and all_finite(x) and all_finite(f):
+                    return self.guard.apply(tau)
+            except SingularityError:
+                pass
+            self.mode = Mode.FAULT
+        return self.guard.apply([0.0, 0.0, 0.0])

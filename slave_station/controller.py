@@ -27,6 +27,13 @@ set, I_ep(t0) computed and the integrals cleared, so that I_q(t0) = F_e(t0) (zer
 contact) by construction and no reaching phase remains. The integrals advance by
 explicit Euler over the time that actually elapsed between steps.
 
+Holding (the station's HOLD mode, :mod:`common.safety`): with the references still
+(xd_ref = xdd_ref = 0) and the integrals frozen, C = int F + Ki int int sign(I_q) is a
+constant, so (18) gives xd_r = -Ms^-1 (Bs x~ + C) and its derivative xdd_r = -Ms^-1 Bs x~'
+(the F and Ki int sign(I_q) terms of (19) are the derivatives of the frozen integrals).
+With Omega -> 0 the arm settles at x~ = -C / Bs: :meth:`hold_point` places the reference
+so that this is where the arm is. Nothing winds up while the peer is away.
+
 Cartesian arithmetic uses :mod:`common.vec3` (tuples); numpy only crosses into Pinocchio.
 """
 
@@ -94,6 +101,11 @@ class SosmImpedanceController:
         # int F of (18)/(22): departs from the paper's int_0^t (= 0 at t0), bumpless start.
         self.int_f = v.scale(-1.0, v.add(v.mul(self.ms, ed), v.mul(self.bs, e)))
 
+    def hold_point(self, x_s: Sequence[float]) -> tuple[float, float, float]:
+        """The still reference at which the held law (integrals frozen) keeps the arm at x_s."""
+        c = v.add(self.int_f, v.mul(self.ki, self.int2_sign))
+        return tuple(x + ci / b for x, ci, b in zip(x_s, c, self.bs, strict=True))  # type: ignore[return-value]
+
     def step(
         self,
         t_s: float,
@@ -107,13 +119,16 @@ class SosmImpedanceController:
         xdd_ref: Sequence[float],
         f_e: Sequence[float],
         dt: float,
-    ) -> np.ndarray:
+        hold: bool = False,
+    ) -> list[float]:
         """Joint torques tau_s (N m) for one cycle; references are k_p times the master's.
 
         ``dt`` is the time since the previous step: the integrals first advance over it
         (explicit Euler, with the integrands of that step), then the law is evaluated.
+        ``hold``: the integrals stay frozen and (19) is the derivative of the frozen (18)
+        (module docstring); the references must then be still.
         """
-        if self.engaged:  # the integrals of (18)-(19): explicit Euler (left rectangle)
+        if self.engaged and not hold:  # the integrals of (18)-(19): explicit Euler
             self.int_f = v.add(self.int_f, v.scale(dt, self._last_f))
             self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
             self.int_sign = v.add(self.int_sign, v.scale(dt, self._last_sign))
@@ -132,8 +147,10 @@ class SosmImpedanceController:
         ki_int1 = v.mul(self.ki, self.int_sign)
         # eq. (18): nominal reference velocity xd_r
         xd_r = v.sub(xd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, e), self.int_f, ki_int2)))
-        # eq. (19): xdd_r in closed form, not a numerical derivative of xd_r
-        xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
+        if hold:  # d/dt of the held (18): the integrals are constant
+            xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.mul(self.bs, ed)))
+        else:  # eq. (19): xdd_r in closed form, not a numerical derivative of xd_r
+            xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
         self.omega = v.sub(xd_s, xd_r)  # eq. (22), its first form: Omega = xd_s - xd_r
 
         # Cartesian -> joint space, eq. (24) with the terms of (5); (20) from the model.
@@ -152,7 +169,7 @@ class SosmImpedanceController:
 
         self._last_f = f_t
         self._last_sign = self._sign(self.iq, dt)
-        return np.array(tau)
+        return tau
 
     def _sign(self, iq: Sequence[float], h: float) -> tuple[float, float, float]:
         """sign(I_q) of (18)-(19) integrated over the next step: explicit, or implicit.

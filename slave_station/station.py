@@ -1,14 +1,23 @@
-"""Slave station cycle: sense, estimate, control, publish. Pure: no clock, no I/O.
+"""Slave station cycle: sense, estimate, check, control, publish. Pure: no clock, no I/O.
 
 One cycle, given the time, the encoder angles, the wrist force F_e and the master sample
 due this tick from the playout buffer (or None):
 
 1. forward kinematics x_s = f(q_s) and the Jacobian;
 2. Levant differentiator (11) on x_s: xd_hat_s, xdd_hat_s;
-3. references k_p x_m^Td, k_p xd_m^Td, k_p xdd_m^Td from the last good master sample
-   (before the first one: hold the pose the slave had when it started);
-4. SOSM impedance law (18)-(25);
-5. the outgoing sample (7) for the master: F_e.
+3. the master sample checked (:meth:`SlaveStation.valid`) and the peer watchdog told;
+4. references k_p x_m^Td, k_p xd_m^Td, k_p xdd_m^Td from the last good master sample;
+5. SOSM impedance law (18)-(25), and the torque guard (finite, saturated, rate-limited);
+6. the outgoing sample (7) for the master: F_e.
+
+Modes (:class:`common.safety.Mode`). Before the first master sample the slave holds
+the pose it started in; it engages on the first good sample. When the master is lost
+(no good sample for the timeout, or a burst of invalid ones) it HOLDs: still references
+at :meth:`~slave_station.controller.SosmImpedanceController.hold_point`, integrals
+frozen, so that it stays where it is, in contact or not. It re-engages after a run of
+good samples: the sliding surface re-based (I_q(t0) and the vanishing term restarted)
+and the reference brought from where the arm is to k_p x_m at ``rejoin_speed_m_per_s``.
+A non-finite reading or a singular arm is a FAULT (latched): gravity compensation only.
 
 Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COLUMNS``.
 """
@@ -18,11 +27,13 @@ from __future__ import annotations
 import numpy as np
 
 from common import vec3 as v
-from common.arm import ArmWorkspace
+from common.arm import ArmWorkspace, Reach
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
+from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
+from common.safety import Mode, PeerWatchdog, TorqueGuard, all_finite
 from common.telemetry import joint_columns, vector_columns
 from slave_station.catalyst import CATALYST_5
 from slave_station.controller import SosmImpedanceController
@@ -39,8 +50,32 @@ COLUMNS = (
     + vector_columns("omega")
     + joint_columns("tau")
     + joint_columns("q_s")
-    + ["rx_delay_s", "rx_seq", "engaged"]
+    + ["rx_delay_s", "rx_seq", "engaged", "mode", "rx_invalid"]
 )
+_ZERO = (0.0, 0.0, 0.0)
+REJOIN_MIN_S = 0.1
+"""Shortest re-engagement blend: the references' rates stay small even for a short way."""
+_PEAK_RATE = 1.875  # max of the quintic blend's slope, ds/dtau, at tau = 1/2
+
+
+def _blend(x_from: tuple, x: tuple, xd: tuple, xdd: tuple, tau: float, duration: float
+           ) -> tuple[tuple, tuple, tuple]:  # fmt: skip
+    """References going from the still ``x_from`` into the moving (x, xd, xdd).
+
+    ``(1 - s) x_from + s x`` with the quintic s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5, whose
+    first two derivatives vanish at both ends: position, velocity and acceleration
+    references are continuous on entry (still) and on exit (the master's). The way left
+    is covered at most ``_PEAK_RATE * distance / duration`` faster than the master moves.
+    """
+    s = tau * tau * tau * (10.0 + tau * (-15.0 + 6.0 * tau))
+    s1 = 30.0 * tau * tau * (1.0 - tau) ** 2 / duration
+    s2 = 60.0 * tau * (1.0 - tau) * (1.0 - 2.0 * tau) / (duration * duration)
+    gap = v.sub(x, x_from)
+    return (
+        v.add(x_from, v.scale(s, gap)),
+        v.add(v.scale(s, xd), v.scale(s1, gap)),
+        v.add3(v.scale(s, xdd), v.scale(2.0 * s1, xd), v.scale(s2, gap)),
+    )
 
 
 class SlaveStation:
@@ -54,21 +89,58 @@ class SlaveStation:
         self.arm = ArmWorkspace(CATALYST_5)
         self.differentiator = LevantDifferentiator(config.slave.differentiator)
         self.controller = SosmImpedanceController(config.slave, self.arm)
+        self.safety = config.safety
+        self.reach = Reach(CATALYST_5, config.safety.workspace_margin_m)
+        self.ks = tuple(config.slave.stiffness_n_per_m)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()
 
     def reset(self) -> None:
-        """Forget every estimate, the references and the sliding-mode state."""
+        """Forget every estimate, the references, the peer and the sliding-mode state."""
+        safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.x_ref: tuple[float, float, float] | None = None
-        self.xd_ref = (0.0, 0.0, 0.0)
-        self.xdd_ref = (0.0, 0.0, 0.0)
-        self.have_master = False
+        self.watchdog = PeerWatchdog(round(safety.peer_timeout_periods * self.period_s * 1e9),
+                                     safety.rejoin_samples, safety.bad_burst)  # fmt: skip
+        self.guard = TorqueGuard(safety.slave_torque_limit_nm, safety.slave_torque_step_nm)
+        self.mode = Mode.HOLD
+        self.x_ref: tuple[float, float, float] | None = None  # reference in force
+        self.xd_ref = _ZERO
+        self.xdd_ref = _ZERO
+        self.held = False  # HOLD after an engagement: the frozen law
+        # Re-engaging: (t0 s, duration s, the held reference), blended into k_p x_m.
+        self._blend: tuple[float, float, tuple[float, float, float]] | None = None
+        self._target: MasterState | None = None  # the last good master sample
+        self._seen: MasterState | None = None  # the last that passed the static checks
+        self.invalid = 0
         self.rx_delay_s = float("nan")
         self.rx_seq = -1  # seq of the master sample in force; -1 before the first
         self.seq = 0
         self.interval.reset()
+
+    def valid(self, msg: MasterState) -> bool:
+        """Whether a master sample may drive the arm: reachable, plausible, no jump.
+
+        The reference k_p x_m must lie in the arm's reach (with margin), its velocity and
+        acceleration within bounds, and it may move from the last good sample (the last
+        plausible one while not engaged, so that a peer that came back elsewhere can
+        rejoin) no faster than ``max_reference_speed_m_per_s``.
+        """
+        s, kp = self.safety, self.kp
+        x = v.scale(kp, msg.x_m)
+        # Written as "not <=" so that a NaN fails every check.
+        if not (
+            self.reach.contains(x)
+            and v.norm(v.scale(kp, msg.xd_m)) <= s.max_reference_velocity_m_per_s
+            and v.norm(v.scale(kp, msg.xdd_m)) <= s.max_reference_acceleration_m_per_s2
+        ):
+            return False
+        last = self._target if self.mode is Mode.ENGAGED else self._seen
+        self._seen = msg
+        if last is None:
+            return True
+        dt_s = max(msg.t_send_ns - last.t_send_ns, round(self.period_s * 1e9)) * 1e-9
+        return v.norm(v.sub(x, v.scale(kp, last.x_m))) <= s.max_reference_speed_m_per_s * dt_s
 
     def cycle(
         self, t_ns: int, q_s: np.ndarray, f_e: np.ndarray, inbox: MasterState | None
@@ -80,27 +152,75 @@ class SlaveStation:
         x_s = x_np.tolist()
         f = f_e.tolist()
         _, w1, w2 = self.differentiator.step(x_s, dt)
-        if inbox is not None:
-            # eq. (9): the references are k_p times the delayed master sample (6).
-            self.x_ref = v.scale(self.kp, inbox.x_m)
-            self.xd_ref = v.scale(self.kp, inbox.xd_m)
-            self.xdd_ref = v.scale(self.kp, inbox.xdd_m)
+        if self.x_ref is None:  # no master yet: hold the initial pose
+            self.x_ref = tuple(x_s)
+        good = None if inbox is None else self.valid(inbox)
+        if good:
+            self._target = inbox
             self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
             self.rx_seq = inbox.seq
-            if not self.have_master:  # engage on the first master sample
-                self.have_master = True
-                self.controller.reset()
-        elif self.x_ref is None:  # no master yet: hold the initial pose
-            self.x_ref = tuple(x_s)
-        tau = self.controller.step(
-            t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref, self.xdd_ref, f, dt
-        )
+        elif good is not None:
+            self.invalid += 1
+        alive = self.watchdog.observe(t_ns, good)
+        if self.mode is not Mode.FAULT:
+            self._set_mode(alive, x_s, t_s)
+            self._references(t_s)
+        tau = self._torque(t_s, q_s, x_s, jac, w1, w2, f, dt)
         msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f))
         self.seq += 1
 
         self.record = (
             t_s, *x_s, *self.x_ref, *self.xd_ref, *w1, *w2, *f, *self.controller.iq,
-            *self.controller.omega, *tau.tolist(), *q_s.tolist(), self.rx_delay_s, self.rx_seq,
-            1.0 if self.have_master else 0.0,
+            *self.controller.omega, *tau, *q_s.tolist(), self.rx_delay_s, self.rx_seq,
+            1.0 if self.mode is Mode.ENGAGED else 0.0, float(self.mode), float(self.invalid),
         )  # fmt: skip
-        return tau, msg
+        return np.array(tau), msg
+
+    def _set_mode(self, alive: bool, x_s: list[float], t_s: float) -> None:
+        """ENGAGED while the master is alive, HOLD otherwise; the transitions' work."""
+        if alive and self.mode is Mode.HOLD:
+            if self.held:  # re-engage: from the held reference, blended into k_p x_m
+                distance = v.norm(v.sub(v.scale(self.kp, self._target.x_m), self.x_ref))
+                duration = max(REJOIN_MIN_S, _PEAK_RATE * distance / self.safety.rejoin_speed_m_per_s)
+                self._blend = (t_s, duration, self.x_ref)
+            self.mode, self.held = Mode.ENGAGED, False
+            self.controller.reset()  # (re-)engage: I_q(t0) and the vanishing term afresh
+        elif not alive and self.mode is Mode.ENGAGED:
+            self.mode, self.held, self._blend = Mode.HOLD, True, None
+            self.x_ref = self.controller.hold_point(x_s)
+
+    def _references(self, t_s: float) -> None:
+        """The references of this tick, eq. (9), for the mode (and the re-engagement)."""
+        if self.mode is Mode.HOLD:
+            if self.held:
+                self.xd_ref = self.xdd_ref = _ZERO
+            return
+        m, kp = self._target, self.kp
+        # eq. (9): the references are k_p times the delayed master sample (6).
+        x, xd, xdd = v.scale(kp, m.x_m), v.scale(kp, m.xd_m), v.scale(kp, m.xdd_m)
+        if self._blend is not None:
+            t0, duration, x_from = self._blend
+            tau = (t_s - t0) / duration
+            if tau < 1.0:
+                x, xd, xdd = _blend(x_from, x, xd, xdd, tau, duration)
+            else:
+                self._blend = None
+        self.x_ref, self.xd_ref, self.xdd_ref = x, xd, xdd
+
+    def _torque(self, t_s: float, q_s: np.ndarray, x_s: list[float], jac: np.ndarray,
+                w1: tuple, w2: tuple, f: list[float], dt: float) -> list[float]:  # fmt: skip
+        """The law's torques through the guard; the safe torque in FAULT."""
+        if self.mode is not Mode.FAULT:
+            try:
+                tau = self.controller.step(t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref,
+                                           self.xdd_ref, f, dt, hold=self.held)  # fmt: skip
+                if all_finite(tau) and all_finite(x_s) and all_finite(f):
+                    return self.guard.apply(tau)
+            except SingularityError:
+                pass
+            self.mode = Mode.FAULT
+        try:  # gravity compensation only, where it can still be computed
+            tau = self.arm.gravity(q_s).tolist()
+        except Exception:  # noqa: BLE001 - a broken state must still give a command
+            tau = [0.0, 0.0, 0.0]
+        return self.guard.apply(tau if all_finite(tau) else [0.0, 0.0, 0.0])

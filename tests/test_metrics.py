@@ -49,6 +49,16 @@ def write(path, table: dict[str, np.ndarray]) -> None:
 # --------------------------------------------------------------------------- blocks
 
 
+def test_safety_counts_modes_losses_and_invalid_samples():
+    master, slave = zero_tables(10)
+    slave["mode"] = np.array([1, 0, 0, 1, 1, 0, 0, 1, 2, 2], dtype=float)
+    slave["rx_invalid"] = np.array([0, 0, 0, 1, 2, 2, 2, 3, 3, 3], dtype=float)
+    got = metrics(master, slave)["safety"]
+    assert got["slave"] == {"cycles": {"engaged": 4, "hold": 4, "fault": 2}, "peer_losses": 2,
+                            "invalid_samples": 3}  # fmt: skip
+    assert got["master"]["cycles"] == {"engaged": 10, "hold": 0, "fault": 0}
+
+
 def test_blocks_are_exactly_the_contract():
     m = metrics(*zero_tables())
     assert list(m) == [
@@ -58,6 +68,7 @@ def test_blocks_are_exactly_the_contract():
         "differentiator",
         "sliding",
         "chatter",
+        "safety",
     ]
     assert set(m["tracking"]) == {"rmse_free_m", "max_free_m"}
     assert set(m["contact"]) == {"fraction", "mean_force_n", "max_penetration_m"}

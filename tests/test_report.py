@@ -62,6 +62,8 @@ def synthetic_run(duration_s: float = 4.0, delay_s: float = 0.2, seed: int = 0):
     master["rx_delay_s"] = np.full(n, delay_s)
     for table in (master, slave):
         table["rx_seq"] = np.maximum(np.arange(n) - lag, -1).astype(np.float64)
+        table["mode"] = np.where(np.arange(n) < lag, 1.0, 0.0)  # HOLD until the first sample
+        table["rx_invalid"] = np.zeros(n)
 
     def put(table, name, arr, suffixes=("x", "y", "z")):
         for k, s in enumerate(suffixes):
