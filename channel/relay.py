@@ -30,15 +30,79 @@ LOG_COLUMNS = ("seq", "t_in_s", "t_out_s", "delay_s")
 """Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost."""
 
 
+QUEUE_DEPTH = 256
+"""Arrivals one direction holds between two service passes; the oldest go first."""
+PER_PASS = 64
+"""Arrivals one direction admits per service pass: a flood never makes a pass long."""
+RATE_PER_PERIOD = 4.0
+"""Samples a second a direction admits, sustained, in loop periods: 4 per period."""
+BURST = 32
+MAX_SEQ_JUMP = 1000
+"""A seq this far ahead of the last one forwarded is suspicious until confirmed."""
+ADOPT_AFTER = 10
+"""Samples in sequence that confirm a jump ahead (a peer back after a long loss)."""
+
+
+class Admission:
+    """What a direction lets in: a token bucket on arrivals, and a watch on seq jumps.
+
+    ``admit(t_in)`` spends a token (``rate_hz`` a second, at most ``burst`` saved): a flood
+    is cut before it is even decoded. ``in_sequence(seq)`` refuses a seq more than
+    :data:`MAX_SEQ_JUMP` ahead of the last one forwarded, until :data:`ADOPT_AFTER`
+    samples in sequence confirm the new numbering, so that a stream stamped far ahead
+    cannot make the stations drop the real one as stale. Going back (a restarted peer,
+    or reordering) is left to the stations' playout buffers.
+    """
+
+    __slots__ = ("rate_per_ns", "burst", "tokens", "t_last", "last_seq", "candidate", "confirmed")
+
+    def __init__(self, rate_hz: float, burst: int) -> None:
+        self.rate_per_ns = rate_hz * 1e-9
+        self.burst = float(burst)
+        self.tokens = float(burst)
+        self.t_last: int | None = None
+        self.last_seq = -1
+        self.candidate = -1
+        self.confirmed = 0
+
+    def admit(self, t_in: int) -> bool:
+        """Whether an arrival at ``t_in`` (ns) gets a token."""
+        if self.t_last is not None:
+            self.tokens = min(self.burst, self.tokens + (t_in - self.t_last) * self.rate_per_ns)
+        self.t_last = t_in
+        if self.tokens >= 1.0:
+            self.tokens -= 1.0
+            return True
+        return False
+
+    def in_sequence(self, seq: int) -> bool:
+        """Whether a decoded sample numbered ``seq`` may be forwarded."""
+        if self.last_seq < 0 or seq <= self.last_seq + MAX_SEQ_JUMP:
+            self.last_seq = max(self.last_seq, seq)
+            return True
+        if 0 < seq - self.candidate <= ADOPT_AFTER:
+            self.confirmed += 1
+        else:
+            self.confirmed = 1
+        self.candidate = seq
+        if self.confirmed >= ADOPT_AFTER:
+            self.last_seq = seq
+            return True
+        return False
+
+
 class Direction:
     """One direction of the relay: arrival queue, validation, publishing, log and counters.
 
     When a sample leaves is its :class:`~channel.link.DelayScheduler`'s business
     (``scheduler``), run on ``clock`` (``time.perf_counter_ns`` unless injected; it
-    stamps the arrivals too). Counters (``counts``): ``received`` (arrivals),
-    ``rejected`` (failed validation, never forwarded), ``lost`` (dropped by the model),
+    stamps the arrivals too); what comes in, its :class:`Admission`'s. Counters
+    (``counts``): ``received`` (arrivals), ``overflowed`` (dropped from a full queue),
+    ``rate_limited`` (over the admission rate), ``rejected`` (failed validation),
+    ``suspicious`` (a seq jump not confirmed), ``lost`` (dropped by the model),
     ``relayed`` (published), ``reordered`` (published with a lower seq than one before)
-    and ``log_dropped`` (samples past the log capacity, not logged).
+    and ``log_dropped`` (samples past the log capacity, not logged). Only relayed
+    samples are published.
     """
 
     def __init__(self, name: str, config: ScenarioConfig, decode: Any, capacity: int) -> None:
@@ -49,7 +113,11 @@ class Direction:
         self.scheduler: DelayScheduler[tuple[int, int, bytes]] = DelayScheduler(self.model)
         self.decode = decode
         self.clock: Callable[[], int] = time.perf_counter_ns
-        self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=100_000)
+        self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=QUEUE_DEPTH)
+        self.admission = Admission(RATE_PER_PERIOD / config.period_s, BURST)
+        self.overflowed = 0
+        self.rate_limited = 0
+        self.suspicious = 0
         self.log = np.full((capacity, 4), np.nan)
         self.n_log = 0
         self.n_log_cell: np.ndarray | None = None  # shared copy of n_log (live telemetry)
@@ -64,13 +132,17 @@ class Direction:
     def counts(self) -> dict[str, int]:
         """The counters, in summary order (see the class docstring)."""
         sched = self.scheduler
-        return {"received": self.received, "rejected": self.rejected, "lost": sched.lost,
-                "relayed": self.relayed, "reordered": sched.reordered,
-                "log_dropped": self.log_dropped}  # fmt: skip
+        return {"received": self.received, "overflowed": self.overflowed,
+                "rate_limited": self.rate_limited, "rejected": self.rejected,
+                "suspicious": self.suspicious, "lost": sched.lost, "relayed": self.relayed,
+                "reordered": sched.reordered, "log_dropped": self.log_dropped}  # fmt: skip
 
     def on_sample(self, sample: Any) -> None:
         """Zenoh callback: stamp, queue and wake the relay loop; never blocks Zenoh's thread."""
-        self.arrivals.append((self.clock(), sample.payload.to_bytes()))
+        arrivals = self.arrivals
+        if len(arrivals) == QUEUE_DEPTH:
+            self.overflowed += 1  # the append below pushes the oldest out
+        arrivals.append((self.clock(), sample.payload.to_bytes()))
         if self.wake is not None:
             self.wake.set()
 
@@ -100,22 +172,36 @@ class Direction:
         if self.n_log_cell is not None:
             self.n_log_cell[0] = n + 1
 
-    def service(self, origin: int) -> None:
-        """Schedule new arrivals, then publish every sample that is due on the clock."""
+    def service(self, origin: int) -> bool:
+        """Admit up to :data:`PER_PASS` arrivals, publish every sample that is due.
+
+        Returns whether arrivals are still waiting (the loop then comes back at once).
+        """
         arrivals, sched, decode = self.arrivals, self.scheduler, self.decode
-        while arrivals:
+        admission = self.admission
+        for _ in range(min(len(arrivals), PER_PASS)):
             t_in, buf = arrivals.popleft()
             self.received += 1
+            if not admission.admit(t_in):
+                self.rate_limited += 1
+                continue
             try:
                 seq = decode(buf).seq
             except DecodeError:
                 self.rejected += 1
                 continue
+            if not admission.in_sequence(seq):
+                self.suspicious += 1
+                continue
             if sched.schedule(t_in, seq, (seq, t_in, buf)) is None:
                 self._log(seq, t_in, None, origin)
-        if not len(sched):
-            return
-        clock, pub = self.clock, self.pub
+        if len(sched):
+            self._publish_due(origin)
+        return bool(arrivals)
+
+    def _publish_due(self, origin: int) -> None:
+        """Publish every held sample whose release time has come, logging each."""
+        clock, pub, sched = self.clock, self.pub, self.scheduler
         # The clock is read per sample: before each release (in drain) and after its put.
         for seq, t_in, buf in sched.drain(clock):
             pub.put(buf)
@@ -184,10 +270,13 @@ class RelayLoop:
             t0 = clock()
             if self.housekeeping is not None:
                 self.housekeeping()
+            pending = False
             for d in self.directions:
-                d.service(self.origin_ns)
+                pending = d.service(self.origin_ns) or pending
             steps[n % cap] = clock() - t0
             n += 1
+            if pending:  # a burst is being admitted a slice at a time: no wait in between
+                continue
             due = [t for t in (d.next_release_ns() for d in self.directions) if t is not None]
             now = clock()
             target = min([now + 1_000_000, *due])

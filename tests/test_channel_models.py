@@ -380,7 +380,9 @@ def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
 
     assert direction.pub.out == from_link  # same samples, same order, same release ticks
     c = direction.counts
-    assert list(c) == ["received", "rejected", "lost", "relayed", "reordered", "log_dropped"]
+    assert list(c) == ["received", "overflowed", "rate_limited", "rejected", "suspicious",
+                       "lost", "relayed", "reordered", "log_dropped"]  # fmt: skip
+    assert c["overflowed"] == c["rate_limited"] == c["suspicious"] == 0
     assert c["received"] - c["rejected"] == link.sent == n
     assert c["rejected"] == n // 50
     assert (c["lost"], c["relayed"], c["reordered"]) == (link.lost, link.delivered, link.reordered)
@@ -413,3 +415,46 @@ def test_relay_direction_reads_the_clock_per_sample() -> None:
     t_out = direction.log[:5, 2] * 1e9
     assert [s for s, _ in direction.pub.out] == list(range(5))
     assert np.allclose(np.diff(t_out), 2_000, rtol=0, atol=1e-3)  # release check + t_out read
+
+
+def test_a_flood_is_cut_before_decoding_and_never_makes_a_pass_long() -> None:
+    """100k valid-looking samples in 0.1 s: bounded queue, bounded passes, all counted."""
+    from channel import relay
+
+    config = ScenarioConfig(period_s=PERIOD_S)
+    clock = _FakeClock()
+    direction = relay.Direction("m2s", config, decode_master_state, 1000)
+    direction.clock = clock
+    direction.pub = _FakePub(clock)
+    passes = 0
+    for k in range(100_000):
+        clock.now = k * 1_000  # 1 us apart: a thousand times the loop rate
+        direction.on_sample(_Sample(_wire(k)))
+        if k % 100 == 99:  # the relay loop wakes now and then, as under load
+            while direction.service(0):
+                passes += 1
+            passes += 1
+    c = direction.counts
+    admitted = c["received"] - c["rate_limited"]
+    assert c["received"] + c["overflowed"] == 100_000  # every arrival accounted for
+    # Admitted at the configured rate (4 a period) plus the burst, never more.
+    assert admitted <= relay.RATE_PER_PERIOD * 100 + relay.BURST + 1
+    assert c["relayed"] == admitted and c["reordered"] == 0
+    assert passes <= 100_000 // relay.PER_PASS + 1000
+
+
+def test_a_seq_jump_ahead_is_held_until_confirmed_and_cannot_lock_out_the_real_stream() -> None:
+    from channel.relay import ADOPT_AFTER, MAX_SEQ_JUMP, Admission
+
+    adm = Admission(rate_hz=1e9, burst=10)
+    assert all(adm.in_sequence(s) for s in range(100))
+    forged = 100 + 10 * MAX_SEQ_JUMP
+    assert not adm.in_sequence(forged)  # one far ahead: suspicious
+    assert all(adm.in_sequence(s) for s in range(100, 110))  # the real stream goes on
+    assert not adm.in_sequence(forged + 7)  # scattered forgeries never confirm
+    assert adm.in_sequence(5)  # going back (a restarted peer) is the playout's call
+    # A real jump (the peer back after a long loss) is adopted once it holds up.
+    back = [110 + 2 * MAX_SEQ_JUMP + i for i in range(ADOPT_AFTER)]
+    got = [adm.in_sequence(s) for s in back]
+    assert got == [False] * (ADOPT_AFTER - 1) + [True]
+    assert adm.in_sequence(back[-1] + 1)

@@ -1,9 +1,8 @@
-"""The fault matrix in lockstep: lost peers, outages, absurd samples, restarts, fuzz.
+"""The fault matrix in lockstep (deploy/faults.py): lost peers, outages, absurd samples,
+restarts, and a fuzz of the decoders and station cycles.
 
-Deterministic: the real stations, nodes, playout buffers and lockstep links, stepped
-through the same :class:`common.side.Side` as every driver, with the faults injected
-into the inbound link ends. paper-td0, faults about 7 s in, while the slave presses on
-the plane along the circle (F_e about -2.5 N).
+paper-td0, faults about 7 s in, while the slave presses on the plane along the circle
+(F_e about -2.5 N).
 """
 
 from __future__ import annotations
@@ -21,7 +20,8 @@ from common.messages import MasterState, SlaveForce, decode_master_state, decode
 from common.playout import PlayoutBuffer
 from common.safety import Mode
 from common.side import Discard, Side
-from deploy.lockstep import _links
+from deploy.faults import first_after, joints, ns, rewrite_first, vec
+from deploy.faults import run as fault_run
 from deploy.scenarios import resolve
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -33,59 +33,18 @@ FAULT_S = 7.0
 CONFIG = replace_path(resolve("paper-td0"), "duration_s", 25.0)
 SAFETY = CONFIG.safety
 TIMEOUT_NS = SAFETY.peer_timeout_periods * PERIOD_NS
+_ns = ns
 
 
-class Faulty:
-    """An inbound end around a lockstep link: drops arrivals in windows, rewrites some."""
-
-    def __init__(self, link, drop=(), rewrite=None) -> None:
-        self.link, self.drop, self.rewrite = link, drop, rewrite
-
-    def arrivals(self, t_ns: int):
-        out = []
-        for a, m in self.link.arrivals(t_ns):
-            if any(t0 <= a < t1 for t0, t1 in self.drop):
-                continue
-            m = self.rewrite(a, m) if self.rewrite else m
-            if m is not None:
-                out.append((a, m))
-        return out
-
-
-def _ns(t_s: float) -> int:
-    return round(t_s * 1e9)
-
-
-def run(end_s: float, m2s_drop=(), s2m_drop=(), m2s_rewrite=None, s2m_rewrite=None,
-        restart_master_s=None):  # fmt: skip
-    """Both sides for ``end_s`` with the faults; their tables and playout buffers."""
-    n = round(end_s * 1e3)
-    m2s, s2m = _links(CONFIG, n)
-    extra = round(CONFIG.playout.max_extra_s * 1e9)
-    master = Side(MasterNode(CONFIG), MASTER_COLUMNS, n, Faulty(s2m, s2m_drop, s2m_rewrite),
-                  m2s, PlayoutBuffer(extra))  # fmt: skip
-    slave = Side(SlaveNode(CONFIG), SLAVE_COLUMNS, n, Faulty(m2s, m2s_drop, m2s_rewrite),
-                 s2m, PlayoutBuffer(extra))  # fmt: skip
-    for k in range(n):
-        t = k * PERIOD_NS
-        if restart_master_s is not None and t == _ns(restart_master_s):
-            master.node = MasterNode(CONFIG)  # a fresh process: seq from 0, its start pose
-        master.step(t)
-        slave.step(t)
-    return master.table(), slave.table(), master.playout, slave.playout
+def run(end_s: float, **faults):
+    """Both sides of paper-td0 for ``end_s`` with the faults (deploy.faults.run)."""
+    r = fault_run(CONFIG, end_s, **faults)
+    return r.master, r.slave, r.master_playout, r.slave_playout
 
 
 @pytest.fixture(scope="module")
 def clean():
     return run(13.0)
-
-
-def vec(table, name):
-    return np.stack([table[f"{name}_{a}"] for a in "xyz"], axis=1)
-
-
-def joints(table, name):
-    return np.stack([table[f"{name}_{j}"] for j in (1, 2, 3)], axis=1)
 
 
 def assert_commands_safe(master, slave, master_restart: int | None = None) -> None:
@@ -115,10 +74,6 @@ def first(mask: np.ndarray) -> int:
     idx = np.flatnonzero(mask)
     assert idx.size, "never"
     return int(idx[0])
-
-
-def first_after(mask: np.ndarray, k: int) -> int:
-    return k + first(mask[k:])
 
 
 def test_the_clean_run_is_engaged_throughout_and_in_contact_at_the_fault_time(clean):
@@ -182,27 +137,14 @@ def test_reengagement_after_a_three_second_outage_is_bumpless():
     assert_commands_safe(master, slave)
 
 
-def _rewrite_window(t0_s: float, count: int, change):
-    """Rewrite ``count`` samples arriving from ``t0_s``."""
-    done = []
-
-    def rewrite(a, m):
-        if a >= _ns(t0_s) and len(done) < count:
-            done.append(a)
-            return change(a, m)
-        return m
-
-    return rewrite
-
-
 ABSURD = {
-    "x_m = 10 m": dict(m2s_rewrite=_rewrite_window(
+    "x_m = 10 m": dict(m2s_rewrite=rewrite_first(
         FAULT_S, 5, lambda a, m: dataclasses.replace(m, x_m=(10.0, 10.0, 10.0)))),
-    "NaN state": dict(m2s_rewrite=_rewrite_window(
+    "NaN state": dict(m2s_rewrite=rewrite_first(
         FAULT_S, 5, lambda a, m: dataclasses.replace(m, xd_m=(float("nan"),) * 3))),
-    "F_e = 1e4 N": dict(s2m_rewrite=_rewrite_window(
+    "F_e = 1e4 N": dict(s2m_rewrite=rewrite_first(
         FAULT_S, 5, lambda a, m: dataclasses.replace(m, f_e=(0.0, 0.0, 1e4)))),
-    "stamped in the future": dict(m2s_rewrite=_rewrite_window(
+    "stamped in the future": dict(m2s_rewrite=rewrite_first(
         FAULT_S, 5, lambda a, m: dataclasses.replace(m, t_send_ns=a + 10**9))),
 }  # fmt: skip
 
