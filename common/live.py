@@ -15,9 +15,13 @@ and the same ``recording_id`` (given by the demo), so the viewer sees one record
 The sink is a rerun gRPC URL (``rerun+http://host:port/proxy``, a viewer or a server)
 or, for tests and offline use, a file (``file:///path.rrd`` or a path ending ``.rrd``;
 ``{role}`` in it is replaced by the process's role, one file each).
-A batch that fails to send is counted in :attr:`LiveTelemetry.dropped` (rows) and
-skipped; the loop is never told and never waits. At exit the parent sets ``done``; the
-child sends the rest, flushes, prints its summary and exits (:meth:`LiveProcess.stop`).
+Rows count as sent only once a flush confirms they left: rerun never raises on a send,
+only on a flush (``gRPC connection severed`` once the sink is gone). A batch that fails,
+or that a severed sink lost, is counted in :attr:`LiveTelemetry.dropped` (rows), and so
+is every row after the sink is lost; the loop is never told and never waits. At exit the
+parent sets ``done``; the child sends the rest, flushes, prints its summary and exits
+(:meth:`LiveProcess.stop`). The same block feeds the disk log writer
+(:mod:`deploy.log_writer`), which has its own ``done`` slot.
 """
 
 from __future__ import annotations
@@ -39,8 +43,13 @@ PATH_EVERY_S = 1.0
 """How often the growing tool paths are re-sent (as one strip each)."""
 
 HEADER_SLOTS = 8
-"""int64 slots at the start of a shared block: ``DONE`` then one row count per log."""
+"""int64 slots at the start of a shared block: ``DONE``, one row count per log (slots 1
+to :data:`MAX_LOGS`), then ``WRITER_DONE``."""
 DONE = 0
+MAX_LOGS = 5
+WRITER_DONE = 6
+"""Set by the parent for the log writer: 1 = the loop ended, write the rest and close;
+2 = no run happened, write nothing."""
 SUMMARY_PREFIX = "LIVE_SUMMARY "
 STOP_TIMEOUT_S = 5.0
 _ALIGN = 64
@@ -207,6 +216,8 @@ class LiveTelemetry:
         self.flush_timeout_s = flush_timeout_s
         self.sent = 0
         self.dropped = 0
+        self.unconfirmed = 0  # rows handed to rerun, not yet confirmed by a flush
+        self.sink_lost = False
         self.batches = 0
         self.busy_s = 0.0
         self.errors: list[str] = []
@@ -221,31 +232,66 @@ class LiveTelemetry:
             self.rec = None
         return self
 
-    def once(self) -> None:
-        """Send the feed's new rows (or skip them as dropped)."""
+    def once(self, confirm_timeout_s: float | None = None) -> None:
+        """Send the feed's new rows (or skip them as dropped), then confirm them."""
         if self.rec is None:
             self.dropped += self.feed.skip()
             return
         t0 = time.perf_counter()
         try:
-            self.sent += self.feed.poll(self.rec)
+            self.unconfirmed += self.feed.poll(self.rec)
             self.batches += 1
-            self.busy_s += time.perf_counter() - t0
         except Exception as exc:
-            if len(self.errors) < 10:
-                self.errors.append(repr(exc)[:200])
+            self._error(repr(exc))
             self.dropped += self.feed.skip()
+        # A short wait: a slow sink keeps its rows unconfirmed until a later pass.
+        wait = self.interval_s / 2 if confirm_timeout_s is None else confirm_timeout_s
+        self.confirm(wait, final=confirm_timeout_s is not None)
+        self.busy_s += time.perf_counter() - t0
+
+    def confirm(self, timeout_s: float, final: bool = False) -> None:
+        """Flush: rows that left count as sent; a severed sink drops them, and every row
+        after it (the stream is dropped). ``final``: a timeout drops them too."""
+        if self.rec is None or not self.unconfirmed:
+            return
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except Exception as exc:
+            timed_out = "timed out" in str(exc)
+            if timed_out and not final:
+                return
+            self._error(f"flush: {exc!r}")
+            self.dropped += self.unconfirmed
+            self.unconfirmed = 0
+            if not timed_out:
+                self._lose_sink()
+            return
+        self.sent += self.unconfirmed
+        self.unconfirmed = 0
+
+    def _lose_sink(self) -> None:
+        # rerun does not reconnect a severed gRPC sink: stop sending into it.
+        self.sink_lost = True
+        rec, self.rec = self.rec, None
+        try:
+            rec.disconnect()
+        except Exception:
+            pass
+
+    def _error(self, text: str) -> None:
+        if len(self.errors) < 10:
+            self.errors.append(text[:200])
 
     def finish(self) -> dict[str, Any]:
-        """Send what is left, flush, disconnect; returns the counters."""
+        """Send what is left, flush (rows it cannot confirm are dropped), disconnect."""
         self.feed.final = True
-        self.once()
+        self.once(confirm_timeout_s=self.flush_timeout_s)
         if self.rec is not None:
             try:
                 self.rec.flush(timeout_sec=self.flush_timeout_s)
                 self.rec.disconnect()
             except Exception as exc:
-                self.errors.append(f"flush: {exc!r}"[:200])
+                self._error(f"flush: {exc!r}")
         return self.summary()
 
     def summary(self) -> dict[str, Any]:
@@ -255,6 +301,7 @@ class LiveTelemetry:
             "recording_id": self.recording_id,
             "sent_rows": self.sent,
             "dropped_rows": self.dropped,
+            "sink_lost": self.sink_lost,
             "batches": self.batches,
             "busy_s": self.busy_s,
             "errors": self.errors,
@@ -281,13 +328,7 @@ class SharedBlock:
 
     def __init__(self, spec: dict[str, ArraySpec], name: str | None = None) -> None:
         self.spec = spec
-        layout: list[tuple[str, int]] = []
-        off_bytes = HEADER_SLOTS * 8
-        for key, a in spec.items():
-            off_bytes = -(-off_bytes // _ALIGN) * _ALIGN
-            layout.append((key, off_bytes))
-            off_bytes += int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize
-        size_bytes = max(off_bytes, 1)
+        layout, size_bytes = self.layout(spec)
         if name is None:
             self.shm = _Shm(create=True, size=size_bytes)
         else:
@@ -307,6 +348,17 @@ class SharedBlock:
                 arr[...] = a["fill"] if a.get("fill") is not None else 0
             self.arrays[key] = arr
 
+    @staticmethod
+    def layout(spec: dict[str, ArraySpec]) -> tuple[list[tuple[str, int]], int]:
+        """Each array's byte offset (aligned) and the block's size in bytes."""
+        layout: list[tuple[str, int]] = []
+        off_bytes = HEADER_SLOTS * 8
+        for key, a in spec.items():
+            off_bytes = -(-off_bytes // _ALIGN) * _ALIGN
+            layout.append((key, off_bytes))
+            off_bytes += int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize
+        return layout, max(off_bytes, 1)
+
     @property
     def name(self) -> str:
         """The block's system name (what a child attaches to)."""
@@ -314,6 +366,8 @@ class SharedBlock:
 
     def count_cell(self, i: int) -> np.ndarray:
         """A one-slot view of header slot ``1 + i``: the row count of log ``i``."""
+        if not 0 <= i < MAX_LOGS:
+            raise IndexError(f"log index {i} outside 0..{MAX_LOGS - 1}")
         return self.header[1 + i : 2 + i]
 
     def release(self) -> None:
@@ -329,19 +383,23 @@ class LiveProcess:
 
     ``feed`` describes the child's feed (``{"kind": "station", "columns": [...], "kp": ..,
     "plane_z_m": ..}`` or ``{"kind": "channel", "directions": ["m2s", "s2m"]}``); ``arrays``
-    the shared arrays (station: ``rows``, ``period_ns``; channel: ``log_<direction>``).
+    the shared arrays (station: ``rows``, ``period_ns``; channel: ``log_<direction>``) to
+    create and own, or an existing :class:`SharedBlock` holding them (shared with the log
+    writer; its creator unlinks it).
     """
 
     def __init__(self, role: str, url: str, recording_id: str, feed: dict[str, Any],
-                 arrays: dict[str, ArraySpec], interval_s: float = 0.1) -> None:  # fmt: skip
+                 arrays: dict[str, ArraySpec] | SharedBlock,
+                 interval_s: float = 0.1) -> None:  # fmt: skip
         self.role = role
         self.url = url
         self.recording_id = recording_id
         self.interval_s = interval_s
-        self.block = SharedBlock(arrays)
+        self.owns_block = not isinstance(arrays, SharedBlock)
+        self.block = arrays if isinstance(arrays, SharedBlock) else SharedBlock(arrays)
         self.cfg = {"role": role, "url": url, "recording_id": recording_id,
-                    "interval_s": interval_s, "shm": self.block.name, "arrays": arrays,
-                    "feed": feed}  # fmt: skip
+                    "interval_s": interval_s, "shm": self.block.name,
+                    "arrays": self.block.spec, "feed": feed}  # fmt: skip
         self.proc: subprocess.Popen[str] | None = None
         self.result: dict[str, Any] | None = None
 
@@ -351,13 +409,7 @@ class LiveProcess:
 
     def start(self) -> LiveProcess:
         """Start the child (it opens the stream while the loop gets ready)."""
-        root = str(Path(__file__).resolve().parents[1])
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "common.live_sender", json.dumps(self.cfg)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=root,
-        )  # fmt: skip
+        self.proc = start_child("common.live_sender", self.cfg)
         return self
 
     def stop(self) -> dict[str, Any]:
@@ -374,11 +426,7 @@ class LiveProcess:
                 self.proc.kill()
                 out, _ = self.proc.communicate()
                 errors.append(f"sender killed after {STOP_TIMEOUT_S:g} s")
-        got: dict[str, Any] | None = None
-        for line in reversed((out or "").splitlines()):
-            if line.startswith(SUMMARY_PREFIX):
-                got = json.loads(line[len(SUMMARY_PREFIX) :])
-                break
+        got = read_summary(out)
         if got is None:
             rc = None if self.proc is None else self.proc.returncode
             errors.append(f"no summary from the sender (exit {rc})")
@@ -386,9 +434,29 @@ class LiveProcess:
                    "dropped_rows": self._unsent(), "batches": 0, "busy_s": 0.0,
                    "errors": []}  # fmt: skip
         got["errors"] = list(got.get("errors", [])) + errors
-        self.block.release()
+        if self.owns_block:
+            self.block.release()
         self.result = got
         return got
 
     def _unsent(self) -> int:
-        return int(self.block.header[1:].sum())
+        return int(self.block.header[1 : 1 + MAX_LOGS].sum())
+
+
+def start_child(module: str, cfg: dict[str, Any]) -> subprocess.Popen[str]:
+    """Start ``python -m module CONFIG_JSON`` from the repository root; stdout piped."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
+    return subprocess.Popen(
+        [sys.executable, "-m", module, json.dumps(cfg)],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=root,
+    )  # fmt: skip
+
+
+def read_summary(out: str | None) -> dict[str, Any] | None:
+    """The last ``SUMMARY_PREFIX {json}`` line a child printed, or None."""
+    for line in reversed((out or "").splitlines()):
+        if line.startswith(SUMMARY_PREFIX):
+            return json.loads(line[len(SUMMARY_PREFIX) :])
+    return None

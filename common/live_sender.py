@@ -1,9 +1,11 @@
 """Live telemetry sender child: ``python -m common.live_sender CONFIG_JSON``.
 
-Started by :class:`common.live.LiveProcess`; runs at ``nice`` 10 and ``SCHED_IDLE`` (where
-granted) in its own interpreter, attaches to the parent's shared block, sends new rows
-every ``interval_s`` until the parent sets ``done`` (or goes away), then sends the rest,
-flushes and prints its summary on one ``LIVE_SUMMARY {json}`` line.
+Started by :class:`common.live.LiveProcess`; runs at ``nice`` 10 and, once rerun is
+imported, ``SCHED_IDLE`` (where granted) in its own interpreter, attaches to the
+parent's shared block, sends new rows every ``interval_s`` until the parent sets
+``done`` (or goes away), then sends the rest, flushes and prints its summary on one
+``LIVE_SUMMARY {json}`` line. Rows count as sent once a flush confirms them; a lost
+sink's rows are counted as dropped (:class:`common.live.LiveTelemetry`).
 """
 
 from __future__ import annotations
@@ -55,8 +57,15 @@ def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[
 def main(argv: list[str] | None = None) -> int:
     """Attach, stream until done, print the summary; exit 0."""
     cfg = json.loads((sys.argv[1:] if argv is None else argv)[0])
-    try:  # before rerun starts its threads, so that they inherit it
+    try:
         os.nice(10)
+    except OSError:
+        pass
+    # Loaded at nice 10, while the loop waits for its peers: at SCHED_IDLE the import
+    # alone (seconds of CPU) could wait the whole run on a busy host.
+    import rerun  # noqa: F401
+
+    try:  # before rerun starts its threads (at open), so that they inherit it
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (OSError, AttributeError):
         pass
@@ -72,7 +81,10 @@ def main(argv: list[str] | None = None) -> int:
         sender.once()
     refresh()
     summary = sender.finish()
-    print(SUMMARY_PREFIX + json.dumps(summary), flush=True)
+    try:
+        print(SUMMARY_PREFIX + json.dumps(summary), flush=True)
+    except BrokenPipeError:  # the parent is gone (killed): nobody reads it
+        pass
     return 0
 
 

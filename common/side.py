@@ -77,7 +77,8 @@ class Side:
     ``log_buffer``: optional float64 ``(n_cycles, len(columns))`` array to log into (shared
     memory, read by the live sender); ``committed_cell``: an int64 cell that gets the
     log's committed row count after each tick, for that reader; ``audit``: also log what
-    the playout buffer knew at each tick (:meth:`delivery_table`).
+    the playout buffer knew at each tick (:meth:`delivery_table`), into ``audit_buffer``
+    when given (int64 ``(n_cycles, 3)``, filled with -1, e.g. shared with the log writer).
     """
 
     def __init__(
@@ -92,6 +93,7 @@ class Side:
         log_buffer: np.ndarray | None = None,
         committed_cell: np.ndarray | None = None,
         audit: bool = False,
+        audit_buffer: np.ndarray | None = None,
     ) -> None:
         self.node = node
         self.inbound = inbound
@@ -101,7 +103,13 @@ class Side:
         self.committed_cell = committed_cell
         # Per tick (rows as the log's): newest seq accepted, count accepted, hold (ns).
         # Preallocated and faulted in now, not in the loop; only where asked for.
-        self._audit = np.full((n_cycles, 3), -1, dtype=np.int64) if audit else None
+        self._audit: np.ndarray | None = None
+        if audit:
+            self._audit = (
+                np.full((n_cycles, 3), -1, dtype=np.int64) if audit_buffer is None else audit_buffer
+            )
+            if self._audit.shape != (n_cycles, 3) or self._audit.dtype != np.int64:
+                raise ValueError(f"audit_buffer must be int64 {(n_cycles, 3)}")
 
     def step(self, t_ns: int) -> Any:
         """One tick at ``t_ns``: receive, choose the due sample, tick, send, log."""

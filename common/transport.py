@@ -12,13 +12,20 @@ import json
 import re
 import socket
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Final
 
+import msgpack
 import zenoh
 
 from common.errors import ConfigError, DecodeError
-from common.messages import encode
+from common.messages import (
+    KIND_START,
+    SCHEMA_VERSION,
+    StartAnnouncement,
+    decode_start,
+    encode,
+)
 
 INBOX_DEPTH: Final = 64
 """Samples a station's subscriber ring keeps between two cycles."""
@@ -35,12 +42,16 @@ def session_config(
     connect: list[str],
     mode: str | None = "peer",
     multicast_scouting: bool | None = False,
+    overrides: Mapping[str, object] | None = None,
 ) -> zenoh.Config:
     """Build a Zenoh config: the JSON5 file if given, then these overrides on top.
 
-    Empty ``listen``/``connect`` lists and ``None`` for ``mode``/``multicast_scouting``
-    leave the file's (or Zenoh's default) value alone. Raises ``ConfigError`` for an
-    unreadable file or a value Zenoh refuses (bad endpoint, unknown mode).
+    An empty ``listen`` list means listen nowhere (Zenoh's own default for a peer is a
+    random port on every interface) unless the file says where; an empty ``connect``
+    and ``None`` for ``mode``/``multicast_scouting`` leave the file's (or Zenoh's
+    default) value alone. ``overrides``: further config paths and values (the TLS and
+    access control of :func:`deploy.keys.zenoh_overrides`). Raises ``ConfigError`` for
+    an unreadable file or a value Zenoh refuses (bad endpoint, unknown mode).
     """
     source = config_file or "<zenoh overrides>"
     if config_file:
@@ -52,16 +63,17 @@ def session_config(
         cfg = zenoh.Config()
     if mode is not None and mode not in _MODES:
         raise ConfigError(source, "mode", f"must be one of {list(_MODES)}, got {mode!r}")
-    overrides: list[tuple[str, object]] = []
+    changes: list[tuple[str, object]] = []
     if mode is not None:
-        overrides.append(("mode", mode))
-    if listen:
-        overrides.append(("listen/endpoints", list(listen)))
+        changes.append(("mode", mode))
+    if listen or not config_file:
+        changes.append(("listen/endpoints", list(listen)))
     if connect:
-        overrides.append(("connect/endpoints", list(connect)))
+        changes.append(("connect/endpoints", list(connect)))
     if multicast_scouting is not None:
-        overrides.append(("scouting/multicast/enabled", bool(multicast_scouting)))
-    for path, value in overrides:
+        changes.append(("scouting/multicast/enabled", bool(multicast_scouting)))
+    changes += list((overrides or {}).items())
+    for path, value in changes:
         try:
             cfg.insert_json5(path, json.dumps(value))
         except zenoh.ZError as exc:
@@ -209,3 +221,33 @@ class ZenohOutbound:
         """Encode and put ``msg`` (a congested link drops it: ``CongestionControl.DROP``)."""
         self.publisher.put(encode(msg))
         self.published += 1
+
+
+def decode_grid(buf: bytes) -> StartAnnouncement | None:
+    """A start announcement, also of a grid that began long ago; None for anything else.
+
+    :func:`common.messages.decode_start` bounds the time left to +-10 s: right for a start
+    ahead, wrong for the answer a station (re)joining a running grid gets, whose point 0
+    may lie minutes behind. Same layout and checks, the time left bounded to a day.
+    """
+    got = decode_start(buf)
+    if got is not None:
+        return got
+    try:
+        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=64, max_bin_len=0, max_map_len=0)
+    except Exception:  # garbage on the control key: ignore it
+        return None
+    if (
+        isinstance(arr, list)
+        and len(arr) == 6
+        and arr[:2] == [SCHEMA_VERSION, KIND_START]
+        and all(type(v) is int for v in arr[2:5])
+        and abs(arr[2]) < _DAY_NS
+        and arr[3] > 0
+        and isinstance(arr[5], str)
+    ):
+        return StartAnnouncement(arr[2], arr[3], arr[4], arr[5])
+    return None
+
+
+_DAY_NS: Final = 86_400 * 10**9

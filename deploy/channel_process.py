@@ -3,8 +3,10 @@
 ``teleop channel`` (``python -m deploy.cli channel``). It subscribes to each station's
 output, holds every sample for its model delay and publishes it on the other station's
 input (:mod:`channel.relay`). Once both stations subscribe it announces a common grid
-origin on the start key, so that both loops tick on one grid. Exit 0 at the end of the
-duration (plus the longest delay and a second) or on SIGINT/SIGTERM, 2 on bad input,
+origin on the start key, so that both loops tick on one grid, and it answers every start
+request with that grid for the whole run (a station restarted mid-run joins it). Exit 0
+at the end of the duration (plus the longest delay and a second) or on SIGINT/SIGTERM,
+1 when the relay loop raised (logs and a ``crashed`` record written), 2 on bad input,
 3 when a station does not show up within ``--peer-timeout``.
 """
 
@@ -22,17 +24,23 @@ from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, encode_start
 from common.runner import acquire_realtime, host_clock_id, release_realtime
-from common.transport import control_publisher, session_config
+from common.transport import LatestSubscriber, control_publisher, session_config
 from deploy import topology
 from deploy.process import (
     EXIT_BAD_INPUT,
+    EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
     START_LEAD_S,
+    Children,
     add_process_args,
     check_out_dir,
+    crash_record,
     log,
+    open_block,
     process_config,
+    say_crashed,
     start_live,
+    start_writer,
     stop_event_on_signals,
     wait_until,
 )
@@ -59,12 +67,13 @@ def main(argv: list[str] | None = None) -> int:
         zcfg = session_config(args.zenoh_config, args.listen, args.connect)
         topo = topology.load()
         check_out_dir(args.out)
+        capacity = round(config.duration_s / config.period_s) + 10_000
+        dirs = tuple(Direction(d.name, config, DECODERS[d.name], capacity)
+                     for d in topo.directions)  # fmt: skip
+        children = _start_children(args, dirs, capacity)
     except TeleopError as exc:
         print(f"[channel] error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    capacity = round(config.duration_s / config.period_s) + 10_000
-    dirs = tuple(Direction(d.name, config, DECODERS[d.name], capacity) for d in topo.directions)
-    live = _start_live(args, dirs, capacity)
     import zenoh
 
     with zenoh.open(zcfg) as session:
@@ -74,29 +83,72 @@ def main(argv: list[str] | None = None) -> int:
             subs.append(session.declare_subscriber(source, d.on_sample))
             d.pub = control_publisher(session, sink)
         start_pub = session.declare_publisher(topo.start_key(args.id))
+        requests = LatestSubscriber(session, topo.start_request_key(args.id), depth=8)
         code = _wait_for_stations(args, dirs, stop)
         if code is not None:
-            if live is not None:
-                live.stop()
+            children.discard()
             return code
-        loop = _relay(config, args, dirs, start_pub, stop)
-        live_summary = live.stop() if live is not None else None
+        loop, crashed = _relay(config, args, dirs, Announcer(start_pub, requests), stop)
+        live_summary = children.finish()
+        requests.close()
         for s in subs:
             s.undeclare()
-    _report(args, dirs, loop, live_summary)
+    _report(args, dirs, loop, children, live_summary, crashed)
+    if crashed is not None:
+        say_crashed("channel", crashed.pop("exception"), args.debug)
+        return EXIT_CRASHED
     return 0
 
 
-def _start_live(args: argparse.Namespace, dirs: tuple[Direction, ...], capacity: int) -> Any:
-    """The live sender child, reading each direction's delay log from shared memory."""
-    if not args.rerun_url:
-        return None
+def _start_children(args: argparse.Namespace, dirs: tuple[Direction, ...], capacity: int
+                    ) -> Children:  # fmt: skip
+    """The log writer and live sender, reading each direction's delay log from shared memory."""
     spec = {"shape": [capacity, len(LOG_COLUMNS)], "dtype": "float64", "fill": float("nan")}
-    feed = {"kind": "channel", "directions": [d.name for d in dirs]}
-    live = start_live(args, "channel", feed, {f"log_{d.name}": spec for d in dirs})
+    block = open_block(args, {f"log_{d.name}": spec for d in dirs})
+    if block is None:
+        return Children(None, None, None)
     for i, d in enumerate(dirs):
-        d.share_log(live.array(f"log_{d.name}"), live.block.count_cell(i))
-    return live
+        d.share_log(block.arrays[f"log_{d.name}"], block.count_cell(i))
+    names = [d.name for d in dirs]
+    writer_feed = {"kind": "channel", "directions": names, "columns": list(LOG_COLUMNS)}
+    live_feed = {"kind": "channel", "directions": names}
+    return Children(start_writer(args, "channel", writer_feed, block),
+                    start_live(args, "channel", live_feed, block), block)  # fmt: skip
+
+
+class Announcer:
+    """The start announcement: every 5 ms in the grid's first second, then on request.
+
+    A station waiting for the grid asks on the start-request key; every request is
+    answered with the current grid (same origin) for the whole run, so a station that
+    starts or restarts late joins the running grid.
+    """
+
+    def __init__(self, pub: Any, requests: LatestSubscriber) -> None:
+        self.pub = pub
+        self.requests = requests
+        self.origin_ns = 0
+        self.period_ns = 0
+        self.next_ns = 0
+        self.until_ns = 0
+        self.answered = 0
+
+    def set_grid(self, origin_ns: int, period_ns: int) -> None:
+        """The grid to announce, from now on."""
+        self.origin_ns, self.period_ns = origin_ns, period_ns
+        self.until_ns = origin_ns + round(ANNOUNCE_FOR_S * 1e9)
+
+    def __call__(self) -> None:
+        """Housekeeping of the relay loop: announce when due or asked."""
+        now = time.perf_counter_ns()
+        asked = False
+        while self.requests.try_take() is not None:  # drained: one answer per pass
+            asked = True
+        if asked:
+            self.answered += 1
+        if asked or self.next_ns <= now < self.until_ns:
+            self.pub.put(encode_start(self.origin_ns, self.period_ns, now, host_clock_id()))
+            self.next_ns = now + ANNOUNCE_EVERY_NS
 
 
 def _wait_for_stations(
@@ -122,46 +174,55 @@ def _relay(
     config: ScenarioConfig,
     args: argparse.Namespace,
     dirs: tuple[Direction, ...],
-    start_pub: Any,
+    announcer: Announcer,
     stop: threading.Event,
-) -> RelayLoop:
-    """Announce the grid for a second and relay until the run's end or ``stop``."""
+) -> tuple[RelayLoop, dict[str, Any] | None]:
+    """Announce the grid and relay until the run's end or ``stop``; the loop and, if it
+    raised, the ``crashed`` record."""
     origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
     period_ns = round(config.period_s * 1e9)
-    announce_until = origin + round(ANNOUNCE_FOR_S * 1e9)
+    announcer.set_grid(origin, period_ns)
     longest_s = max(d.model.max_delay_s for d in dirs)
     end_ns = origin + round((config.duration_s + longest_s + 1.0) * 1e9)
-    next_announce = [0]
-
-    def announce() -> None:
-        now = time.perf_counter_ns()
-        if next_announce[0] <= now < announce_until:
-            start_pub.put(encode_start(origin, period_ns, now, host_clock_id()))
-            next_announce[0] = now + ANNOUNCE_EVERY_NS
-
-    loop = RelayLoop(dirs, origin, spin_us=args.spin_us, housekeeping=announce)
+    loop = RelayLoop(dirs, origin, spin_us=args.spin_us, housekeeping=announcer)
     got = acquire_realtime(args.fifo or None, args.cpu)
     delays = ", ".join(f"{d.name} {d.model.nominal_delay_s * 1e3:g} ms" for d in dirs)
     log(args.quiet, "channel", f"stations present; {delays}, os={got}")
-    loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
+    crashed = None
+    try:
+        loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
+    except Exception as exc:
+        k = (time.perf_counter_ns() - origin) // period_ns
+        crashed = {**crash_record(exc, loop.cycles, k * period_ns * 1e-9), "exception": exc}
     release_realtime(got)
-    return loop
+    return loop, crashed
 
 
 def _report(
-    args: argparse.Namespace, dirs: tuple[Direction, ...], loop: RelayLoop, live: dict | None
+    args: argparse.Namespace,
+    dirs: tuple[Direction, ...],
+    loop: RelayLoop,
+    children: Children,
+    live: dict | None,
+    crashed: dict[str, Any] | None,
 ) -> None:
-    """The closing status line, and the per-direction logs + ``channel.json`` under --out."""
+    """The closing status line, and the per-direction logs + ``channel.json`` under --out
+    (the logs by the log writer child; here only where it failed)."""
     link = {d.name: d.summary() for d in dirs}
     summary = {"role": "channel", "timing": loop.timing_summary(), "link": link, "live": live,
                "telemetry_dropped": live["dropped_rows"] if live else 0}  # fmt: skip
-    log(args.quiet, "channel", "stopped: " + ", ".join(
-        f"{n} p99 {b['measured_delay_ms']['p99']} ms" for n, b in link.items()))  # fmt: skip
+    if crashed is None:
+        log(args.quiet, "channel", "stopped: " + ", ".join(
+            f"{n} p99 {b['measured_delay_ms']['p99']} ms" for n, b in link.items()))  # fmt: skip
+    else:
+        summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
+    summary["log"] = writer = children.close()
     if not args.out:
         return
     out = Path(args.out)
-    for d in dirs:
-        rows = d.log[: d.n_log]
-        write_table(out / f"channel_{d.name}.parquet",
-                    {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)})  # fmt: skip
+    if writer is None or not writer["ok"]:
+        for d in dirs:
+            rows = d.log[: d.n_log]
+            write_table(out / f"channel_{d.name}.parquet",
+                        {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)})  # fmt: skip
     write_json(out / "channel.json", summary)

@@ -29,6 +29,7 @@ the loop runs under the normal scheduler (reported at start-up either way)."""
 START_LEAD_S = 0.3
 """Time between the channel's start announcement and grid point 0."""
 
+EXIT_CRASHED = 1
 EXIT_BAD_INPUT = 2
 EXIT_PEER_TIMEOUT = 3
 MIN_FREE_OUT_BYTES = 64 * 2**20
@@ -53,6 +54,7 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     a("--rerun-url", default=None, help="stream live telemetry to this rerun gRPC URL or .rrd")
     a("--recording-id", default=None, help="rerun recording id shared by the three processes")
     a("--live-interval", type=float, default=0.1, help="seconds between live telemetry batches")
+    a("--debug", action="store_true", help="print the traceback of a crash, not one line")
 
 
 def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:
@@ -123,13 +125,91 @@ def log(quiet: bool, role: str, text: str) -> None:
         print(f"[{role}] {text}", file=sys.stderr, flush=True)
 
 
-def start_live(
-    args: argparse.Namespace, role: str, feed: dict[str, Any], arrays: dict[str, Any]
-) -> Any:
+def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
+    """The shared block the loop logs into, when a child reads it (``--out``, the log
+    writer; ``--rerun-url``, the live sender); None otherwise. Refuses (ConfigError)
+    where ``/dev/shm`` lacks the room: a full tmpfs would kill the process (SIGBUS) as
+    the block's pages are touched.
+    """
+    if not (args.out or args.rerun_url):
+        return None
+    from common.live import SharedBlock
+
+    need = SharedBlock.layout(arrays)[1]
+    shm = Path("/dev/shm")
+    if shm.is_dir() and shutil.disk_usage(shm).free < need:
+        free = shutil.disk_usage(shm).free
+        raise ConfigError(str(shm), "shared memory", f"{free / 2**20:.0f} MiB free, the run's "
+                          f"logs need {need / 2**20:.0f} MiB (shorter --duration?)")  # fmt: skip
+    return SharedBlock(arrays)
+
+
+def start_live(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
     """The live telemetry sender child of one process, or None without ``--rerun-url``."""
     if not args.rerun_url:
         return None
     from common.live import LiveProcess
 
     rid = args.recording_id or f"teleop-{args.id}"
-    return LiveProcess(role, args.rerun_url, rid, feed, arrays, args.live_interval).start()
+    return LiveProcess(role, args.rerun_url, rid, feed, block, args.live_interval).start()
+
+
+def start_writer(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
+    """The disk log writer child of one process (:mod:`deploy.log_writer`), or None
+    without ``--out``."""
+    if not args.out:
+        return None
+    from deploy.log_writer import LogWriter
+
+    return LogWriter(role, args.out, block, feed).start()
+
+
+def crash_record(exc: BaseException, cycle: int, t_s: float | None) -> dict[str, Any]:
+    """The ``crashed`` record of a summary: why, at which cycle, when on the grid."""
+    return {"reason": f"{type(exc).__name__}: {exc}", "cycle": cycle, "t_s": t_s}
+
+
+def say_crashed(role: str, exc: BaseException, debug: bool) -> None:
+    """One line on stderr, ``[<role>] crashed: <reason>``; the traceback with ``--debug``."""
+    if debug:
+        import traceback
+
+        traceback.print_exception(exc, file=sys.stderr)
+    reason = str(exc).splitlines()[0] if str(exc) else ""
+    print(f"[{role}] crashed: {type(exc).__name__}: {reason}", file=sys.stderr, flush=True)
+
+
+class Children:
+    """A process's log writer and live sender (either may be None) over one shared block."""
+
+    def __init__(self, writer: Any, live: Any, block: Any) -> None:
+        self.writer = writer
+        self.live = live
+        self.block = block
+
+    def discard(self) -> None:
+        """No run happened: stop both, write no file, unlink the block."""
+        from deploy.log_writer import DISCARD
+
+        if self.writer is not None:
+            self.writer.stop(DISCARD)
+        if self.live is not None:
+            self.live.stop()
+        self._release()
+
+    def finish(self) -> dict[str, Any] | None:
+        """The loop ended: the writer starts on the rest (not waited for here), the live
+        sender sends its rest; returns the live sender's summary."""
+        if self.writer is not None:
+            self.writer.finish()
+        return self.live.stop() if self.live is not None else None
+
+    def close(self) -> dict[str, Any] | None:
+        """Wait for the writer's files, unlink the block; the writer's summary."""
+        got = self.writer.stop() if self.writer is not None else None
+        self._release()
+        return got
+
+    def _release(self) -> None:
+        if self.block is not None:
+            self.block.release()

@@ -1,17 +1,23 @@
 """``teleop demo``: master, channel and slave as three OS processes over loopback Zenoh.
 
 The channel listens on a free loopback TCP port, the stations connect to it; each
-process runs its own real-time loop and writes its own output at exit. This module then
-gathers those outputs into one run directory (see DESIGN.md, "Run output") and adds the
-real-time facts to ``metrics.json``: ``mode: "realtime"``, per-station ``timing``, per
-direction ``link`` (measured one-way delay vs configured, lost, reordered, rejected) and
-``telemetry_dropped``.
+process runs its own real-time loop, streams its log to disk as it runs (a child process,
+:mod:`deploy.log_writer`) and writes its summary at exit. This module then gathers those
+outputs into one run directory (see DESIGN.md, "Run output") and adds the real-time facts
+to ``metrics.json``: ``mode: "realtime"``, per-station ``timing``, per direction ``link``
+(measured one-way delay vs configured, lost, reordered, rejected) and
+``telemetry_dropped``. The processes die with the launcher (``PR_SET_PDEATHSIG``: they
+get SIGTERM, stop and write); SIGINT or SIGTERM of ``teleop demo`` stops them and writes
+the run from what they left.
 """
 
 from __future__ import annotations
 
 import argparse
+import ctypes
+import functools
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -41,14 +47,42 @@ def process_command(role: str, *args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", role, *args]
 
 
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """In the forked child, before exec: SIGTERM when the launcher dies (kill -9 too).
+
+    SIGTERM, not SIGKILL: the process then stops its loop and writes its outputs. A
+    launcher that died before the call is caught by the parent pid check. Only simple
+    work here (the libc handle is loaded before the fork).
+    """
+    if _LIBC is not None:
+        _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
+def _libc() -> Any:
+    try:
+        return ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+    except OSError:
+        return None
+
+
+_LIBC = _libc()
+
+
 def spawn(role: str, args: list[str], log_dir: Path) -> subprocess.Popen:
-    """Start one process; its stdout+stderr go to ``log_dir/<role>.log``."""
+    """Start one process; its stdout+stderr go to ``log_dir/<role>.log``; it gets SIGTERM
+    when the launcher's thread that started it dies (``PR_SET_PDEATHSIG``)."""
     log_dir.mkdir(parents=True, exist_ok=True)
     log = open(log_dir / f"{role}.log", "wb")  # noqa: SIM115 - closed with the process
     root = Path(__file__).resolve().parent.parent
     return subprocess.Popen(
-        process_command(role, *args), stdout=log, stderr=subprocess.STDOUT, cwd=root
-    )
+        process_command(role, *args), stdout=log, stderr=subprocess.STDOUT, cwd=root,
+        preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+    )  # fmt: skip
 
 
 def launch(
@@ -162,7 +196,7 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
     )
 
 
-def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 3.0) -> dict[str, int]:
+def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> dict[str, int]:
     """SIGINT every live process, wait, SIGKILL what is left; returns exit codes."""
     for p in procs.values():
         if p.poll() is None:
@@ -252,14 +286,32 @@ def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bo
     }
     write_run_dir(out, config, got["master"], got["slave"], run_metrics,
                   channel=got["channel"], figures=figures)  # fmt: skip
+    copy_raw(out, work_dir)
+    return out
+
+
+def copy_raw(out: Path, work_dir: Path) -> Path:
+    """The processes' own files (tables, summaries, logs) under ``out/processes``."""
     raw = out / "processes"
-    raw.mkdir(exist_ok=True)
+    raw.mkdir(parents=True, exist_ok=True)
     for f in work_dir.iterdir():
-        if f.is_file():
+        if f.is_file() and not f.name.startswith("."):  # not a writer's .partial file
             shutil.copy2(f, raw / f.name)
         elif f.name == "logs":
             shutil.copytree(f, raw / "logs", dirs_exist_ok=True)
-    return out
+    return raw
+
+
+def save_run(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -> str | None:
+    """:func:`write_outputs`; where the processes left too little to gather (one was
+    killed, say), their raw files alone are copied. None, or why it could not gather.
+    """
+    try:
+        write_outputs(out, config, work_dir, figures)
+        return None
+    except (TeleopError, OSError, KeyError, ValueError) as exc:
+        copy_raw(out, work_dir)
+        return f"{type(exc).__name__}: {exc}"
 
 
 def _demo_parser() -> argparse.ArgumentParser:
@@ -337,6 +389,10 @@ def _linger(seconds: float) -> None:
         pass
 
 
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
 def main_demo(argv: list[str] | None = None) -> int:
     """``teleop demo``: run the three processes locally, write one run directory."""
     args = _demo_parser().parse_args(argv)
@@ -356,6 +412,8 @@ def main_demo(argv: list[str] | None = None) -> int:
     except ViewerError as exc:
         print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
         return 1
+    # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
+    signal.signal(signal.SIGTERM, _interrupt)
     procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
                    rerun_url=rerun_url, recording_id=recording_id)  # fmt: skip
@@ -364,10 +422,12 @@ def main_demo(argv: list[str] | None = None) -> int:
     finally:
         codes = terminate(procs)
     bad = {r: c for r, c in codes.items() if c != 0}
-    if bad:
-        print(f"teleop demo: processes failed {bad}; logs in {work / 'logs'}", file=sys.stderr)
+    problem = save_run(out, config, work, figures=not args.no_figures)
+    if bad or problem:
+        print(f"teleop demo: processes failed {bad}; logs in {work / 'logs'}; what they left "
+              f"is in {out}" + (f" (not gathered: {problem})" if problem else ""),
+              file=sys.stderr)  # fmt: skip
         return 1
-    write_outputs(out, config, work, figures=not args.no_figures)
     shutil.rmtree(work, ignore_errors=True)
     _print_summary(json.loads((out / "metrics.json").read_text()))
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)

@@ -2,8 +2,12 @@
 
 ``teleop master`` / ``teleop slave`` (``python -m deploy.cli master|slave``). The process
 waits for the channel's start announcement, then steps the side on the announced grid
-until the duration ends or SIGINT/SIGTERM comes. Exit 0 then, 2 on bad input, 3 when the
-channel does not show up within ``--peer-timeout``.
+until the duration ends or SIGINT/SIGTERM comes. Exit 0 then, 1 when the loop raised
+(safe torque commanded, the log and a ``crashed`` record written, one line on stderr),
+2 on bad input, 3 when the channel does not show up within ``--peer-timeout``. A station
+asks for the grid until the channel answers, so one started or restarted mid-run joins
+the running grid. With ``--out`` a child writes the log to disk every second
+(:mod:`deploy.log_writer`): a kill -9 loses at most the last second.
 """
 
 from __future__ import annotations
@@ -21,7 +25,7 @@ from typing import Any
 from common.arm import ArmParameters
 from common.config import ScenarioConfig
 from common.errors import TeleopError
-from common.messages import decode_master_state, decode_slave_force, decode_start
+from common.messages import decode_master_state, decode_slave_force
 from common.playout import PlayoutBuffer
 from common.runner import DEFAULT_CAPACITY, RealtimeRunner, start_origin_ns
 from common.side import Side
@@ -31,17 +35,24 @@ from common.transport import (
     ZenohInbound,
     ZenohOutbound,
     control_publisher,
+    decode_grid,
     session_config,
 )
 from deploy import topology
 from deploy.process import (
     EXIT_BAD_INPUT,
+    EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
+    Children,
     add_process_args,
     check_out_dir,
+    crash_record,
     log,
+    open_block,
     process_config,
+    say_crashed,
     start_live,
+    start_writer,
     stop_event_on_signals,
     wait_until,
 )
@@ -63,6 +74,9 @@ class StationKind:
     drawn_arm: ArmParameters | None  # the arm the live 3D scene draws, if any
 
 
+REQUEST_EVERY_S = 0.05
+"""How often a station waiting for the grid asks the channel for it."""
+
 STATIONS = {
     "master": StationKind(MasterNode, tuple(MASTER_COLUMNS), decode_slave_force, None),
     "slave": StationKind(SlaveNode, tuple(SLAVE_COLUMNS), decode_master_state, CATALYST_5),
@@ -81,71 +95,107 @@ def main(role: str, argv: list[str] | None = None) -> int:
         zcfg = session_config(args.zenoh_config, args.listen, args.connect)
         out_key, in_key = topology.load().station_keys(args.id, role)
         check_out_dir(args.out)
+        node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
+        n_cycles = max(1, round(config.duration_s / config.period_s))
+        block = open_block(args, _shared_arrays(kind, n_cycles))
     except TeleopError as exc:
         print(f"[{role}] error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    n_cycles = max(1, round(config.duration_s / config.period_s))
-    # The live sender child starts now, so that it opens its stream while we wait for
-    # the channel, not inside the short lead before grid point 0.
-    live = start_live(args, role, _live_feed(config, kind), _live_arrays(kind, n_cycles))
+    # The children start now, so that they are up while we wait for the channel, not
+    # inside the short lead before grid point 0.
+    writer_feed = {"kind": "station", "columns": list(kind.columns)}
+    children = Children(start_writer(args, role, writer_feed, block),
+                        start_live(args, role, _live_feed(config, kind), block), block)  # fmt: skip
     import zenoh
 
     with zenoh.open(zcfg) as session:
         pub = control_publisher(session, out_key)
         sub = LatestSubscriber(session, in_key, depth=INBOX_DEPTH)
-        outcome, origin_ns = _await_start(session, args, role, pub, stop)
+        outcome, origin_ns, heard = _await_start(session, args, role, pub, stop)
         if outcome != "ready":
-            if live is not None:
-                live.stop()
-            return 0 if outcome == "stopped" else _no_channel(args, role, out_key, pub)
+            children.discard()
+            return 0 if outcome == "stopped" else _no_channel(args, role, out_key, pub, heard)
         inbound = ZenohInbound(sub, kind.decode, round(config.period_s * 1e9))
         inbound.origin_ns = origin_ns
         outbound = ZenohOutbound(pub)
-        side = Side(
-            kind.make_node(config), kind.columns, n_cycles, inbound, outbound,
-            PlayoutBuffer(round(config.playout.max_extra_s * 1e9)),
-            log_buffer=live.array("rows") if live else None,
-            committed_cell=live.block.count_cell(0) if live else None, audit=True,
-        )  # fmt: skip
-        runner = _run(config, args, role, side, live, origin_ns, stop)
-        live_summary = live.stop() if live is not None else None
+        side = _side(node, kind, config, n_cycles, inbound, outbound, block)
+        runner, crashed = _run(config, args, role, side, block, origin_ns, stop)
+        live_summary = children.finish()
         # The channel may still be relaying in real time: do the rest at a lower priority
         # so that this burst of work does not delay its releases.
         runner.release_os()
         sub.close()
         pub.undeclare()
-    _report(args, role, side, runner, inbound, outbound, live_summary)
+    _report(args, role, side, runner, inbound, outbound, children, live_summary, crashed)
+    if crashed is not None:
+        say_crashed(role, crashed.pop("exception"), args.debug)
+        return EXIT_CRASHED
     return 0
+
+
+def _side(node: Any, kind: StationKind, config: ScenarioConfig, n_cycles: int,
+          inbound: ZenohInbound, outbound: ZenohOutbound, block: Any) -> Side:  # fmt: skip
+    """The station's side, logging into the shared block where there is one."""
+    return Side(
+        node, kind.columns, n_cycles, inbound, outbound,
+        PlayoutBuffer(round(config.playout.max_extra_s * 1e9)),
+        log_buffer=block.arrays["rows"] if block else None,
+        committed_cell=block.count_cell(0) if block else None, audit=True,
+        audit_buffer=block.arrays["audit"] if block else None,
+    )  # fmt: skip
 
 
 def _await_start(
     session: Any, args: argparse.Namespace, role: str, pub: Any, stop: threading.Event
-) -> tuple[str, int]:
-    """``("ready", grid point 0)`` once the channel announced it and subscribes to us;
-    else ``("stopped" | "timeout", 0)``."""
-    start = LatestSubscriber(session, topology.load().start_key(args.id))
+) -> tuple[str, int, bool]:
+    """``("ready", grid point 0, True)`` once the channel announced the grid and subscribes
+    to us; else ``("stopped" | "timeout", 0, whether an announcement came)``.
+
+    The grid is asked for every :data:`REQUEST_EVERY_S` on the start-request key: the
+    channel answers each request for the whole run, so a late or restarted station joins.
+    """
+    topo = topology.load()
+    start = LatestSubscriber(session, topo.start_key(args.id))
+    ask = session.declare_publisher(topo.start_request_key(args.id))
     log(args.quiet, role, f"waiting for the channel (id {args.id!r})")
     origin: list[int] = []
+    heard = [False]
+    next_ask = [0.0]
 
     def started() -> bool:
+        """Ask when due; True once an announcement came and the channel subscribes."""
+        now = time.monotonic()
+        if now >= next_ask[0]:
+            ask.put(role.encode())
+            next_ask[0] = now + REQUEST_EVERY_S
         buf = start.try_take()
-        got = decode_start(buf) if buf is not None else None
-        if got is not None and pub.matching_status.matching:
-            origin.append(start_origin_ns(got, time.perf_counter_ns()))
+        got = decode_grid(buf) if buf is not None else None
+        if got is not None:
+            heard[0] = True
+            if pub.matching_status.matching:
+                origin.append(start_origin_ns(got, time.perf_counter_ns()))
         return bool(origin)
 
     outcome = wait_until(started, args.peer_timeout, stop, poll_s=0.001)
     start.close()
-    return outcome, origin[0] if origin else 0
+    ask.undeclare()
+    return outcome, origin[0] if origin else 0, heard[0]
 
 
-def _no_channel(args: argparse.Namespace, role: str, out_key: str, pub: Any) -> int:
-    print(
-        f"[{role}] error: no channel within {args.peer_timeout:g} s "
-        f"(publisher {out_key} unmatched={not pub.matching_status.matching}); "
-        "is `teleop channel` running with matching --id and endpoints?",
-        file=sys.stderr,
-    )
+def _no_channel(args: argparse.Namespace, role: str, out_key: str, pub: Any, heard: bool) -> int:
+    """Say what was missing after ``--peer-timeout``: the announcement, the subscriber."""
+    matched = bool(pub.matching_status.matching)
+    request_key = topology.load().start_request_key(args.id)
+    if not heard and not matched:
+        what = (f"no start announcement and no subscriber on {out_key}; is `teleop channel` "
+                "running with matching --id and endpoints?")  # fmt: skip
+    elif not heard:
+        what = (f"{out_key} has a subscriber but no start announcement answered the requests "
+                f"on {request_key} (the channel's run is over?)")  # fmt: skip
+    else:
+        what = (f"a start announcement came but nothing subscribes to {out_key} "
+                "(the channel's topology or --id differs?)")  # fmt: skip
+    print(f"[{role}] error: no channel within {args.peer_timeout:g} s: {what}", file=sys.stderr)
     return EXIT_PEER_TIMEOUT
 
 
@@ -154,22 +204,34 @@ def _run(
     args: argparse.Namespace,
     role: str,
     side: Side,
-    live: Any,
+    block: Any,
     origin_ns: int,
     stop: threading.Event,
-) -> RealtimeRunner:
-    """Step ``side`` on the runner's grid from ``origin_ns`` until the end or ``stop``."""
+) -> tuple[RealtimeRunner, dict[str, Any] | None]:
+    """Step ``side`` on the runner's grid from ``origin_ns`` until the end or ``stop``;
+    returns the runner and, if the loop raised, the ``crashed`` record (safe torque set).
+    """
     runner = RealtimeRunner(
         config.period_s, side.step, fifo_priority=args.fifo or None, cpu=args.cpu, name=role,
-        period_ns_buffer=live.array("period_ns") if live else None,
+        period_ns_buffer=block.arrays["period_ns"] if block else None,
     )  # fmt: skip
     got = runner.setup_os()
-    wait_ms = (origin_ns - time.perf_counter_ns()) / 1e6
+    now = time.perf_counter_ns()
+    wait_ms = (origin_ns - now) / 1e6
     n_cycles = side.log.capacity
-    log(args.quiet, role, f"start in {wait_ms:.0f} ms, {n_cycles} cycles, os={got}")
-    runner.run(stop, n_cycles, start_ns=origin_ns)
-    side.flush()  # the last rows were staged: the live sender sends them too
-    return runner
+    joining = "" if wait_ms >= 0 else f", joining the running grid at t = {-wait_ms / 1e3:.3f} s"
+    log(args.quiet, role, f"start in {wait_ms:.0f} ms{joining}, {n_cycles} cycles, os={got}")
+    crashed = None
+    try:
+        runner.run(stop, n_cycles, start_ns=origin_ns)
+    except Exception as exc:
+        side.node.halt()  # the safe torque, before anything else
+        runner.cycles = side.log.size  # run() raised before it stored its count
+        k = (time.perf_counter_ns() - origin_ns) // runner.period_ns
+        crashed = {**crash_record(exc, side.log.size, k * runner.period_ns * 1e-9),
+                   "exception": exc}  # fmt: skip
+    side.flush()  # the last rows were staged: the children write them too
+    return runner, crashed
 
 
 def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
@@ -179,8 +241,10 @@ def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
             "plane_z_m": float(config.environment.plane_z_m), "arm": arm}  # fmt: skip
 
 
-def _live_arrays(kind: StationKind, n_cycles: int) -> dict[str, Any]:
+def _shared_arrays(kind: StationKind, n_cycles: int) -> dict[str, Any]:
+    """The loop's logs in the shared block: cycle rows, delivery audit, loop periods."""
     return {"rows": {"shape": [n_cycles, len(kind.columns)], "dtype": "float64", "order": "F"},
+            "audit": {"shape": [n_cycles, 3], "dtype": "int64", "fill": -1},
             "period_ns": {"shape": [DEFAULT_CAPACITY], "dtype": "int64"}}  # fmt: skip
 
 
@@ -191,25 +255,36 @@ def _report(
     runner: RealtimeRunner,
     inbound: ZenohInbound,
     outbound: ZenohOutbound,
+    children: Children,
     live_summary: dict | None,
+    crashed: dict[str, Any] | None,
 ) -> None:
-    """The closing status line, and ``<role>.parquet`` + ``<role>.json`` under ``--out``."""
+    """The closing status line, and ``<role>.parquet`` + ``<role>.json`` under ``--out``.
+
+    The log writer child has written the table; only where it failed is it written here.
+    """
     timing = runner.timing_summary()
-    log(args.quiet, role, f"stopped after {runner.cycles} cycles: period p99 "
-        f"{timing['period_ms']['p99']} ms, overruns {runner.overruns}, "
-        f"rejected {inbound.rejected}")  # fmt: skip
+    if crashed is None:
+        log(args.quiet, role, f"stopped after {runner.cycles} cycles: period p99 "
+            f"{timing['period_ms']['p99']} ms, overruns {runner.overruns}, "
+            f"rejected {inbound.rejected}")  # fmt: skip
+    writer_summary = children.close()
     if not args.out:
         return
     out = Path(args.out)
-    n = side.log.size
-    write_table(out / f"{role}.parquet", {**side.table(), "period_ms": runner.period_column_ms(n),
-                                          **side.delivery_table()})  # fmt: skip
+    if writer_summary is None or not writer_summary["ok"]:  # the child failed: write it here
+        period_ms = runner.period_column_ms(side.log.size)
+        write_table(out / f"{role}.parquet",
+                    {**side.table(), "period_ms": period_ms, **side.delivery_table()})  # fmt: skip
     playout = side.playout
     link = {"received": inbound.received, "accepted": side.playout.accepted,
             "rejected": inbound.rejected, "published": outbound.published,
             "stale": playout.stale, "superseded": playout.superseded,
-            "playout_hold_ms": playout.hold_ns / 1e6, "reject_reasons": inbound.reasons}  # fmt: skip
+            "playout_hold_ms": playout.hold_ns / 1e6,
+            "reject_reasons": inbound.reasons}  # fmt: skip
     dropped = side.log.dropped + (live_summary["dropped_rows"] if live_summary else 0)
-    write_json(out / f"{role}.json", {"role": role, "timing": timing, "link": link,
-                                      "telemetry_dropped": dropped, "live": live_summary,
-                                      "cycles": runner.cycles})  # fmt: skip
+    summary = {"role": role, "timing": timing, "link": link, "telemetry_dropped": dropped,
+               "live": live_summary, "cycles": runner.cycles, "log": writer_summary}  # fmt: skip
+    if crashed is not None:
+        summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
+    write_json(out / f"{role}.json", summary)

@@ -49,6 +49,10 @@ class Topology:
         """The control key of the start announcement."""
         return key(teleop_id, self.keys["start"])
 
+    def start_request_key(self, teleop_id: str) -> str:
+        """The control key a waiting station asks on; the channel answers on the start key."""
+        return key(teleop_id, self.keys["start_request"])
+
     def ends(self, direction: Direction) -> tuple[str, str]:
         """``(sender, receiver)``: the station roles at both ends of a direction."""
         sender = next(r for r, (out, _) in self.stations.items() if out == direction.source)

@@ -63,3 +63,8 @@ class MasterNode:
             float(self.operator.phase),
         )
         return msg
+
+    def halt(self) -> None:
+        """Command the safe torque: zero, held on the device from now on."""
+        f_h = self._held[1] if self._held is not None else [0.0, 0.0, 0.0]
+        self._held = ([0.0, 0.0, 0.0], f_h)  # the hand is the operator's, not commanded

@@ -43,3 +43,7 @@ class SlaveNode:
         _, xd_true = self.robot.true_tool()
         self.record = (*self.station.record, *xd_true.tolist())
         return msg
+
+    def halt(self) -> None:
+        """Command the safe torque: zero, held on the robot from now on."""
+        self._tau = [0.0, 0.0, 0.0]

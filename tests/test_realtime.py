@@ -66,11 +66,18 @@ def _wait_started(work: Path, roles=("master", "slave"), timeout_s: float = 30.0
     )
 
 
-def _wait_ticking(endpoint: str, teleop_id: str, timeout_s: float = 20.0) -> None:
+def _listening_stations() -> tuple[dict[str, list[str]], list[str]]:
+    """Launch arguments that make each station listen (they listen nowhere by default:
+    the channel does not route between peers), and the endpoints to reach them at."""
+    eps = {r: free_tcp_endpoint() for r in ("master", "slave")}
+    return {r: ["--listen", e] for r, e in eps.items()}, list(eps.values())
+
+
+def _wait_ticking(endpoints: list[str], teleop_id: str, timeout_s: float = 20.0) -> None:
     """Until both stations' loops run: a sample of each, heard on the wire."""
     import zenoh
 
-    with zenoh.open(session_config(None, [], [endpoint])) as session:
+    with zenoh.open(session_config(None, [], endpoints)) as session:
         subs = [LatestSubscriber(session, key(teleop_id, n)) for n in (MASTER_STATE, SLAVE_FORCE)]
         heard = [False, False]
         deadline = time.monotonic() + timeout_s
@@ -140,10 +147,12 @@ def test_start_order_does_not_matter_and_sigint_ends_all(tmp_path: Path) -> None
     process that ignores the signal).
     """
     endpoint = free_tcp_endpoint()
+    extra, stations = _listening_stations()
     procs = launch("paper-td0", tmp_path, duration_s=60.0, teleop_id="t2", endpoint=endpoint,
-                   order=("master", "slave", "channel"), peer_timeout_s=PEER_TIMEOUT_S)
+                   order=("master", "slave", "channel"), peer_timeout_s=PEER_TIMEOUT_S,
+                   extra=extra)  # fmt: skip
     try:
-        _wait_ticking(endpoint, "t2", timeout_s=PEER_TIMEOUT_S + 10)
+        _wait_ticking(stations, "t2", timeout_s=PEER_TIMEOUT_S + 10)
         assert all(p.poll() is None for p in procs.values())
         for p in procs.values():
             p.send_signal(signal.SIGINT)
@@ -159,15 +168,16 @@ def test_bad_messages_are_rejected_and_the_run_goes_on(tmp_path: Path) -> None:
     import zenoh
 
     endpoint = free_tcp_endpoint()
+    extra, stations = _listening_stations()
     procs = launch("paper-td0", tmp_path, duration_s=3.0, teleop_id="t3", endpoint=endpoint,
-                   peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+                   peer_timeout_s=PEER_TIMEOUT_S, extra=extra)  # fmt: skip
     nan_force = encode(SlaveForce(seq=10**9, t_send_ns=0, f_e=(math.nan, 0.0, 0.0)))
     nan_state = encode(MasterState(10**9, 0, (math.nan, 0, 0), (0, 0, 0), (0, 0, 0)))
     wrong_version = msgpack.packb([99, 2, 0, 0, 0.0, 0.0, 0.0])
     bad = [b"\xc1garbage", wrong_version, nan_force, nan_state, b""]
     try:
         _wait_started(tmp_path, timeout_s=PEER_TIMEOUT_S)
-        with zenoh.open(session_config(None, [], [endpoint])) as session:
+        with zenoh.open(session_config(None, [], [endpoint, *stations])) as session:
             pubs = [
                 session.declare_publisher(key("t3", n))
                 for n in (MASTER_STATE, SLAVE_MASTER_STATE, MASTER_SLAVE_FORCE)
