@@ -13,10 +13,11 @@ the "virtual time delay" of Kosuge et al. (1996):
 - a sample is due ``hold`` after it was sent, hold = the smallest d seen plus
   ``max_extra_ns``; a sample later than that is due on arrival;
 - each tick takes the newest due sample (older due ones are counted as superseded);
-- a sample older than one already pushed (reordered by the network) is stale: dropped
-  and counted, the newer one stays in force; a seq that goes back while the send time
-  goes on, or a jump back by more than ``RESTART_SEQS``, means the peer restarted, and
-  the buffer starts afresh;
+- a sample not sent after the last one pushed (reordered by the network, duplicated, or
+  replayed by someone) is stale: dropped and counted, the newer one stays in force;
+  the send time decides, so that a stream numbered ahead cannot push the real one out;
+  a seq that goes back while the send time goes on, or a jump back by more than
+  ``RESTART_SEQS``, means the peer restarted, and the buffer starts afresh;
 - a sample stamped after it arrived (a clock or a sender that lies) is rejected and
   counted (``future``): it never lowers the hold.
 
@@ -87,13 +88,16 @@ class PlayoutBuffer(Generic[M]):
         if d < 0:
             self.future += 1
             return False
-        if msg.seq <= self._last_seq:
-            restarted = (msg.t_send_ns > self._last_t_send_ns
-                         or msg.seq <= self._last_seq - RESTART_SEQS)  # fmt: skip
-            if not restarted:
-                self.stale += 1
-                return False
+        if msg.t_send_ns > self._last_t_send_ns:  # later than any so far: fresh
+            if msg.seq <= self._last_seq:  # numbered from the start again: a restart
+                self._forget()
+        elif msg.t_send_ns == self._last_t_send_ns and msg.seq > self._last_seq:
+            pass  # sent in the same instant, numbered after: fresh
+        elif msg.seq <= self._last_seq - RESTART_SEQS:  # restarted on another grid
             self._forget()
+        else:  # not sent after the last one: reordered, duplicated, or replayed
+            self.stale += 1
+            return False
         self._last_seq = msg.seq
         self._last_t_send_ns = msg.t_send_ns
         self.accepted += 1

@@ -43,6 +43,7 @@ from deploy.process import (
     start_writer,
     stop_event_on_signals,
     wait_until,
+    zenoh_security,
 )
 from deploy.tables import write_json, write_table
 
@@ -64,7 +65,8 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_event_on_signals()
     try:
         config = process_config(args, td_s=args.td)
-        zcfg = session_config(args.zenoh_config, args.listen, args.connect)
+        zcfg = session_config(args.zenoh_config, args.listen, args.connect,
+                              overrides=zenoh_security(args, "channel"))
         topo = topology.load()
         check_out_dir(args.out)
         capacity = round(config.duration_s / config.period_s) + 10_000

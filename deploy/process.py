@@ -8,6 +8,7 @@ The processes themselves are composed in :mod:`deploy.station` (master, slave) a
 from __future__ import annotations
 
 import argparse
+import ipaddress
 import os
 import shutil
 import signal
@@ -20,6 +21,7 @@ from typing import Any
 
 from common.config import ScenarioConfig
 from common.errors import ConfigError
+from deploy import keys
 from deploy.scenarios import resolve, with_overrides
 
 DEFAULT_FIFO_PRIORITY = 50
@@ -55,6 +57,42 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     a("--recording-id", default=None, help="rerun recording id shared by the three processes")
     a("--live-interval", type=float, default=0.1, help="seconds between live telemetry batches")
     a("--debug", action="store_true", help="print the traceback of a crash, not one line")
+    a("--keys", default=None,
+      help="key directory of `teleop keys init`: mutual TLS and access rules on every link")
+    a("--insecure", action="store_true",
+      help="allow plain TCP to or from another host, without keys (not for a real robot)")
+
+
+def _loopback(endpoint: str) -> bool:
+    host = endpoint.split("/", 1)[-1].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def zenoh_security(args: argparse.Namespace, role: str) -> dict[str, Any] | None:
+    """The Zenoh settings that secure this process, from ``--keys`` (None: plain).
+
+    With keys every endpoint must be ``tls/``. Without keys a non-loopback endpoint is
+    refused unless ``--insecure`` says so: on one host plain TCP stays on loopback.
+    """
+    endpoints = [*args.listen, *args.connect]
+    if args.keys:
+        keys.check(Path(args.keys), role)
+        plain = [e for e in endpoints if not e.startswith("tls/")]
+        if plain:
+            raise ConfigError(plain[0], "--listen/--connect", "with --keys, endpoints are tls/...")
+        return keys.zenoh_overrides(Path(args.keys), role)
+    remote = [e for e in endpoints if not _loopback(e)]
+    if remote and not args.insecure:
+        raise ConfigError(remote[0], "--listen/--connect",
+                          "not loopback and no --keys: make keys with `teleop keys init DIR "
+                          "--host ADDRESS`, copy them to both hosts and pass --keys DIR "
+                          "(or --insecure, never for a real robot)")  # fmt: skip
+    return None
 
 
 def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:

@@ -98,15 +98,23 @@ def launch(
     extra: dict[str, list[str]] | None = None,
     rerun_url: str | None = None,
     recording_id: str | None = None,
+    keys_dir: Path | None = None,
 ) -> dict[str, subprocess.Popen]:
     """Start the three processes (in ``order``) writing into ``work_dir``.
 
     With ``rerun_url`` every process streams live telemetry there, all under one
-    ``recording_id`` (generated when not given).
+    ``recording_id`` (generated when not given). With ``keys_dir`` (``teleop keys init``)
+    every link is mutual TLS under the access rules, on a ``tls/localhost`` endpoint
+    unless ``endpoint`` says otherwise.
     """
-    endpoint = endpoint or free_tcp_endpoint()
+    if endpoint is None:
+        endpoint = free_tcp_endpoint()
+        if keys_dir is not None:
+            endpoint = "tls/localhost:" + endpoint.rsplit(":", 1)[1]
     common = ["--scenario", scenario, "--id", teleop_id, "--out", str(work_dir),
               "--peer-timeout", str(peer_timeout_s)]  # fmt: skip
+    if keys_dir is not None:
+        common += ["--keys", str(keys_dir)]
     if rerun_url:
         common += ["--rerun-url", rerun_url,
                    "--recording-id", recording_id or new_recording_id()]  # fmt: skip
@@ -150,11 +158,12 @@ class ViewerError(RuntimeError):
     """The requested viewer could not be started."""
 
 
-def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
+def start_viewer(kind: str, recording_id: str, bind: str = "127.0.0.1"
+                 ) -> tuple[str | None, object]:  # fmt: skip
     """Start the live sink for ``--viewer``: returns ``(rerun_url, handle)``.
 
-    ``web``: a gRPC server in this process (kept alive by ``handle``, a recording
-    stream) and the web viewer served next to it; prints the viewer's URL.
+    ``web``: rerun's gRPC server and web viewer in a child process (``handle``) bound to
+    ``bind`` (loopback by default); prints the viewer's URL.
     ``native``: spawns the desktop viewer and connects to its proxy (the topology's
     ``viewer_port``); raises :class:`ViewerError` when no ``rerun`` viewer can run here.
     """
@@ -163,15 +172,7 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
     import rerun as rr
 
     if kind == "web":
-        rec = rr.RecordingStream("teleop", recording_id=recording_id)
-        url = rec.serve_grpc(grpc_port=_free_port())
-        web_port = _free_port()
-        rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=url)
-        from urllib.parse import quote
-
-        print(f"teleop demo: web viewer at http://127.0.0.1:{web_port}/?url={quote(url, safe='')}"
-              f"  (gRPC {url})", file=sys.stderr, flush=True)  # fmt: skip
-        return url, rec
+        return _serve_web(bind)
     # native
     exe = Path(sys.executable).with_name("rerun")
     exe_path = str(exe) if exe.exists() else shutil.which("rerun")
@@ -194,6 +195,31 @@ def start_viewer(kind: str, recording_id: str) -> tuple[str | None, object]:
     raise ViewerError(
         f"the rerun viewer did not come up on port {port} (no display? try --viewer web)"
     )
+
+
+def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
+    """rerun's gRPC proxy and web viewer, bound to ``bind``, in their own process group."""
+    exe = Path(sys.executable).with_name("rerun")
+    exe_path = str(exe) if exe.exists() else shutil.which("rerun")
+    if exe_path is None:
+        raise ViewerError("no `rerun` binary found (pip install rerun-sdk provides it)")
+    grpc_port, web_port = _free_port(), _free_port()
+    proc = subprocess.Popen([exe_path, "--serve-web", "--bind", bind, "--port", str(grpc_port),
+                             "--web-viewer-port", str(web_port)], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
+    deadline = time.monotonic() + 15.0
+    while not (_port_open(host, grpc_port) and _port_open(host, web_port)):
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise ViewerError(f"the rerun web viewer did not come up on {bind}")
+        time.sleep(0.1)
+    from urllib.parse import quote
+
+    url = f"rerun+http://{host}:{grpc_port}/proxy"
+    print(f"teleop demo: web viewer at http://{host}:{web_port}/?url={quote(url, safe='')}"
+          f"  (gRPC {url})", file=sys.stderr, flush=True)  # fmt: skip
+    return url, proc
 
 
 def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> dict[str, int]:
@@ -330,7 +356,28 @@ def _demo_parser() -> argparse.ArgumentParser:
       help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
     a("--linger", type=float, default=0.0,
       help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C)")
+    a("--viewer-bind", default="127.0.0.1",
+      help="address the web viewer listens on (default loopback only)")
+    a("--keys", default=None,
+      help="key directory (`teleop keys init`); default: made on first use in "
+           "~/.local/share/teleop/keys")
+    a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
     return parser
+
+
+def _demo_keys(args: argparse.Namespace) -> Path | None:
+    """The demo's key directory: ``--keys``, or the per-user one (made on first use)."""
+    if args.insecure:
+        return None
+    if args.keys:
+        return Path(args.keys)
+    from deploy import keys
+
+    d = keys.default_dir()
+    if not (d / "ca.pem").exists():
+        keys.init(d)
+        print(f"teleop demo: made keys for this user in {d}", file=sys.stderr)
+    return d
 
 
 def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None, object]:
@@ -338,7 +385,7 @@ def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None,
     if args.rerun_url is not None or args.viewer == "none":
         return args.rerun_url, None
     try:
-        return start_viewer(args.viewer, recording_id)
+        return start_viewer(args.viewer, recording_id, bind=args.viewer_bind)
     except ViewerError:
         raise
     except Exception as exc:  # web server failed: the demo still runs, no live view
@@ -408,15 +455,32 @@ def main_demo(argv: list[str] | None = None) -> int:
           f"out {out}", file=sys.stderr)  # fmt: skip
     recording_id = new_recording_id()
     try:
+        keys_dir = _demo_keys(args)
         rerun_url, viewer_handle = _live_sink(args, recording_id)
+    except TeleopError as exc:
+        print(f"teleop demo: error: {exc}", file=sys.stderr)
+        return 2
     except ViewerError as exc:
         print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
         return 1
+    try:
+        return _run_demo(args, config, out, work, recording_id, rerun_url, keys_dir,
+                         viewer_handle)  # fmt: skip
+    finally:
+        if isinstance(viewer_handle, subprocess.Popen):  # the web viewer's process group
+            os.killpg(viewer_handle.pid, signal.SIGTERM)
+            viewer_handle.wait(5)
+
+
+def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work: Path,
+              recording_id: str, rerun_url: str | None, keys_dir: Path | None,
+              viewer: object) -> int:  # fmt: skip
+    """Launch, supervise, gather the run into ``out``, print the summary."""
     # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
     signal.signal(signal.SIGTERM, _interrupt)
     procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
-                   rerun_url=rerun_url, recording_id=recording_id)  # fmt: skip
+                   rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir)  # fmt: skip
     try:
         interrupted = _supervise(procs, config.duration_s, args.peer_timeout + 10.0)
     finally:
@@ -431,9 +495,8 @@ def main_demo(argv: list[str] | None = None) -> int:
     shutil.rmtree(work, ignore_errors=True)
     _print_summary(json.loads((out / "metrics.json").read_text()))
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
-    if viewer_handle is not None and args.linger:
+    if viewer is not None and args.linger:
         _linger(args.linger)
-    del viewer_handle
     return 0
 
 

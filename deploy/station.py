@@ -55,6 +55,7 @@ from deploy.process import (
     start_writer,
     stop_event_on_signals,
     wait_until,
+    zenoh_security,
 )
 from deploy.tables import write_json, write_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
@@ -92,7 +93,8 @@ def main(role: str, argv: list[str] | None = None) -> int:
     kind = STATIONS[role]
     try:
         config = process_config(args)
-        zcfg = session_config(args.zenoh_config, args.listen, args.connect)
+        zcfg = session_config(args.zenoh_config, args.listen, args.connect,
+                              overrides=zenoh_security(args, role))
         out_key, in_key = topology.load().station_keys(args.id, role)
         check_out_dir(args.out)
         node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop

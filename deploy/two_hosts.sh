@@ -2,8 +2,10 @@
 # Two hosts on one machine: network namespaces "host a" (operator side) and "host b"
 # (robot side), joined by a veth pair, as a dress rehearsal of a two-machine deployment.
 # Which process runs on which host, the addresses and the port come from
-# deploy/topology.toml. Needs root (ip netns). On real machines run the same commands,
-# one host each, with the real addresses.
+# deploy/topology.toml. Every link is mutual TLS with keys made for this run
+# (`teleop keys init`, the listener's address in its certificate). Needs root (ip netns).
+# On real machines run the same commands, one host each, with the real addresses and
+# the same key directory copied to both hosts (README, Security).
 #
 #   sudo deploy/two_hosts.sh [DURATION_S] [OUT_DIR]
 #
@@ -17,8 +19,11 @@ cd "$root"
 eval "$("$py" -m deploy.topology --shell)"  # port, listener, addr_a/b, roles_a/b, listener_host
 ns_a="teleop-a-$$"; ns_b="teleop-b-$$"
 
+keys="$(mktemp -d)/keys"
+
 cleanup() {
   kill $(jobs -p) 2>/dev/null || true
+  rm -rf "$(dirname "$keys")"
   ip netns del "$ns_a" 2>/dev/null || true
   ip netns del "$ns_b" 2>/dev/null || true
 }
@@ -32,8 +37,9 @@ for ns in "$ns_a" "$ns_b"; do ip -n "$ns" link set lo up; done
 ip -n "$ns_a" link set "veth-$$a" up; ip -n "$ns_b" link set "veth-$$b" up
 
 mkdir -p "$out"
-listen_addr="addr_$listener_host"; endpoint="tcp/${!listen_addr}:$port"
-common=(--scenario paper-td0 --id twohosts --duration "$duration" --out "$out")
+listen_addr="addr_$listener_host"; endpoint="tls/${!listen_addr}:$port"
+"$py" -m deploy.cli keys init "$keys" --host "${!listen_addr}" >/dev/null
+common=(--scenario paper-td0 --id twohosts --duration "$duration" --out "$out" --keys "$keys")
 for host in a b; do
   ns="ns_$host"; roles="roles_$host"
   for role in ${!roles}; do

@@ -120,7 +120,7 @@ class SosmImpedanceController:
         f_e: Sequence[float],
         dt: float,
         hold: bool = False,
-    ) -> list[float]:
+    ) -> tuple[float, float, float]:
         """Joint torques tau_s (N m) for one cycle; references are k_p times the master's.
 
         ``dt`` is the time since the previous step: the integrals first advance over it
@@ -153,7 +153,15 @@ class SosmImpedanceController:
             xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
         self.omega = v.sub(xd_s, xd_r)  # eq. (22), its first form: Omega = xd_s - xd_r
 
-        # Cartesian -> joint space, eq. (24) with the terms of (5); (20) from the model.
+        tau = self._joint_torques(q, jac, xd_s, xd_r, xdd_r, f_e)
+        self._last_f = f_t
+        self._last_sign = self._sign(self.iq, dt)
+        return tau
+
+    def _joint_torques(self, q: np.ndarray, jac: np.ndarray, xd_s: Sequence[float],
+                       xd_r: Sequence[float], xdd_r: Sequence[float],
+                       f_e: Sequence[float]) -> tuple[float, float, float]:  # fmt: skip
+        """Eq. (24) in joint space with the terms of (5); (20) from the model, not a regressor."""
         j = jac.tolist()
         j_inv = v.inv(j, self.arm.min_abs_det)
         qd_hat = np.array(v.matvec(j_inv, xd_s))
@@ -165,11 +173,7 @@ class SosmImpedanceController:
         g = self.arm.gravity(q).tolist()
         wrench = v.sub(f_e, v.mul(self.kg, self.omega))  # F_e - Kg Omega of (24)
         # eq. (24) in joint space: tau_s = J^T F_s, as (15) on the master
-        tau = v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
-
-        self._last_f = f_t
-        self._last_sign = self._sign(self.iq, dt)
-        return tau
+        return v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
 
     def _sign(self, iq: Sequence[float], h: float) -> tuple[float, float, float]:
         """sign(I_q) of (18)-(19) integrated over the next step: explicit, or implicit.
