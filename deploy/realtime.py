@@ -158,8 +158,7 @@ class ViewerError(RuntimeError):
     """The requested viewer could not be started."""
 
 
-def start_viewer(kind: str, recording_id: str, bind: str = "127.0.0.1"
-                 ) -> tuple[str | None, object]:  # fmt: skip
+def start_viewer(kind: str, bind: str = "127.0.0.1") -> tuple[str | None, object]:
     """Start the live sink for ``--viewer``: returns ``(rerun_url, handle)``.
 
     ``web``: rerun's gRPC server and web viewer in a child process (``handle``) bound to
@@ -169,40 +168,39 @@ def start_viewer(kind: str, recording_id: str, bind: str = "127.0.0.1"
     """
     if kind == "none":
         return None, None
-    import rerun as rr
-
     if kind == "web":
         return _serve_web(bind)
-    # native
-    exe = Path(sys.executable).with_name("rerun")
-    exe_path = str(exe) if exe.exists() else shutil.which("rerun")
-    if exe_path is None:
-        raise ViewerError("no `rerun` viewer binary found (pip install rerun-sdk provides it)")
+    # native: the desktop viewer, its proxy bound to ``bind`` too
+    exe_path = _rerun_binary()
     port = topology.load().viewer_port
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if _port_open("127.0.0.1", port):
         return url, None  # a viewer is already there
-    try:
-        rr.init("teleop", recording_id=recording_id)
-        rr.spawn(connect=False, executable_path=exe_path)
-    except Exception as exc:
-        raise ViewerError(f"could not spawn the rerun viewer: {exc}") from exc
+    proc = subprocess.Popen([exe_path, "--bind", bind, "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)  # fmt: skip
     deadline = time.monotonic() + 8.0
-    while time.monotonic() < deadline:
+    while time.monotonic() < deadline and proc.poll() is None:
         if _port_open("127.0.0.1", port):
-            return url, None
+            return url, None  # the desktop viewer outlives the demo, as a user expects
         time.sleep(0.2)
+    proc.kill()
     raise ViewerError(
         f"the rerun viewer did not come up on port {port} (no display? try --viewer web)"
     )
 
 
-def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
-    """rerun's gRPC proxy and web viewer, bound to ``bind``, in their own process group."""
+def _rerun_binary() -> str:
     exe = Path(sys.executable).with_name("rerun")
     exe_path = str(exe) if exe.exists() else shutil.which("rerun")
     if exe_path is None:
-        raise ViewerError("no `rerun` binary found (pip install rerun-sdk provides it)")
+        raise ViewerError("no `rerun` viewer binary found (pip install rerun-sdk provides it)")
+    return exe_path
+
+
+def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
+    """rerun's gRPC proxy and web viewer, bound to ``bind``, in their own process group."""
+    exe_path = _rerun_binary()
     grpc_port, web_port = _free_port(), _free_port()
     proc = subprocess.Popen([exe_path, "--serve-web", "--bind", bind, "--port", str(grpc_port),
                              "--web-viewer-port", str(web_port)], stdout=subprocess.DEVNULL,
@@ -385,7 +383,7 @@ def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None,
     if args.rerun_url is not None or args.viewer == "none":
         return args.rerun_url, None
     try:
-        return start_viewer(args.viewer, recording_id, bind=args.viewer_bind)
+        return start_viewer(args.viewer, bind=args.viewer_bind)
     except ViewerError:
         raise
     except Exception as exc:  # web server failed: the demo still runs, no live view

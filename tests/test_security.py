@@ -223,3 +223,29 @@ def test_a_flood_from_an_authorised_peer_is_cut_and_adopts_nothing_out_of_order(
     master = read_table(tmp_path / "master.parquet")
     rx = master["rx_seq"][master["rx_seq"] >= 0]
     assert np.all(np.diff(rx) >= 0)  # nothing adopted out of order
+
+
+def test_the_web_viewer_listens_on_loopback_only():
+    import signal
+
+    from deploy.realtime import start_viewer
+
+    url, proc = start_viewer("web")
+    try:
+        group = [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
+                 and _pgrp(int(p.name)) == proc.pid]  # fmt: skip
+        seen = [s for pid in group for s in _listening(pid)]
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(10)
+    assert len(seen) >= 2, seen  # the gRPC proxy and the web server
+    assert all(a in ("127.0.0.1", "::1") for a, _ in seen), seen
+    assert url.startswith("rerun+http://127.0.0.1:")
+
+
+def _pgrp(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[2])
+    except (OSError, IndexError, ValueError):
+        return None
+
