@@ -187,8 +187,8 @@ class OperatorConfig:
 class SafetyConfig:
     """Fault handling of both stations (:mod:`common.safety`): what a station applies.
 
-    A station watches its peer from its own tick times: past ``peer_timeout_periods``
-    without a good sample, or after ``bad_burst`` invalid samples in a row, the slave
+    A station watches its peer from its own ticks: past ``peer_timeout_periods`` of its
+    ticks in a row without a good sample, or after ``bad_burst`` invalid samples in a row, the slave
     holds where it is and the master fades the rendered force to zero over ``fade_s``;
     they re-engage after ``rejoin_samples`` good samples in a row, the slave reaching
     the reference at ``rejoin_speed_m_per_s``. A sample whose reference (k_p x_m) leaves

@@ -27,38 +27,42 @@ class Mode(IntEnum):
 
 
 class PeerWatchdog:
-    """Peer alive or not, from the tick times of good and bad samples.
+    """Peer alive or not, from the station's own ticks with and without good samples.
 
-    Alive from the first good sample. Lost when no good sample came for more than
-    ``timeout_ns`` or ``bad_burst`` invalid ones came in a row; alive again after
+    Alive from the first good sample. Lost when ``timeout_ticks`` ticks in a row brought
+    no good sample, or ``bad_burst`` invalid ones came in a row; alive again after
     ``rejoin_samples`` good ones in a row. ``losses`` counts the transitions to lost.
+    The age is counted in the station's own ticks, not in time: a stall of the station's
+    own loop (the ticks it skipped) is not the peer's silence.
     """
 
-    __slots__ = ("timeout_ns", "rejoin", "burst", "alive", "last_good_ns", "good_run",
-                 "bad_run", "losses", "ever")  # fmt: skip
+    __slots__ = ("timeout", "rejoin", "burst", "alive", "silent", "good_run", "bad_run",
+                 "losses", "ever")  # fmt: skip
 
-    def __init__(self, timeout_ns: int, rejoin_samples: int, bad_burst: int) -> None:
-        self.timeout_ns = timeout_ns
+    def __init__(self, timeout_ticks: int, rejoin_samples: int, bad_burst: int) -> None:
+        self.timeout = timeout_ticks
         self.rejoin = rejoin_samples
         self.burst = bad_burst
         self.alive = False
         self.ever = False  # a first good sample came: the peer joined once
-        self.last_good_ns = 0
+        self.silent = 0  # ticks since the last good sample
         self.good_run = 0
         self.bad_run = 0
         self.losses = 0
 
-    def observe(self, t_ns: int, good: bool | None) -> bool:
+    def observe(self, good: bool | None) -> bool:
         """One tick: a good sample (True), an invalid one (False) or none; alive now?"""
         if good:
-            self.last_good_ns = t_ns
+            self.silent = 0
             self.good_run += 1
             self.bad_run = 0
-        elif good is not None:
-            self.bad_run += 1
-            self.good_run = 0
+        else:
+            self.silent += 1
+            if good is not None:
+                self.bad_run += 1
+                self.good_run = 0
         if self.alive:
-            if t_ns - self.last_good_ns > self.timeout_ns or self.bad_run >= self.burst:
+            if self.silent > self.timeout or self.bad_run >= self.burst:
                 self.alive = False
                 self.good_run = 0
                 self.losses += 1

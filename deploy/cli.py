@@ -6,7 +6,8 @@ Subcommands:
 - ``teleop report DIR``: redraw a run directory's figures;
 - ``teleop passivity``: conditions (34)-(37) per axis over frequency;
 - ``teleop replay DIR``: re-run a run directory on its own recorded schedule, compare;
-- ``teleop master|slave|channel|demo``: the distributed real-time runtime.
+- ``teleop master|slave|channel|demo``: the distributed real-time runtime;
+- ``teleop keys init DIR``: the keys of a pair (mutual TLS and access rules).
 
 Exit status: 0 success, 1 a run failed, 2 bad input (config, scenario, arguments), with
 a message naming the file and key; nothing is written on bad input.
@@ -42,6 +43,7 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
 
 def cmd_sim(args: argparse.Namespace) -> int:
     """Lockstep run of a scenario into a run directory."""
+    t_setup = time.perf_counter()
     from deploy.lockstep import run_lockstep
     from deploy.rundir import write_run_dir
 
@@ -75,6 +77,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
         "link": {"m2s": _link_counters(result.m2s), "s2m": _link_counters(result.s2m)},
     }
     t_write = time.perf_counter()
+    timings: dict[str, float] = {}
     write_run_dir(
         out,
         config,
@@ -83,11 +86,27 @@ def cmd_sim(args: argparse.Namespace) -> int:
         run_metrics,
         channel=_channel_table(result),
         figures=not args.no_figures,
+        timings=timings,
     )
     metrics = json.loads((out / "metrics.json").read_text())
-    print(f"wrote {out} in {time.perf_counter() - t_write:.1f} s", file=sys.stderr)
+    write_s = time.perf_counter() - t_write
+    print(f"wrote {out} in {write_s:.1f} s", file=sys.stderr)
+    _print_timings(t_setup, result.wall_s, write_s, timings)
     print(json.dumps(_summary(metrics), indent=2))
+    # The process exits next: its final collections would walk every object of
+    # matplotlib, rerun and pyarrow (~0.2-0.4 s) to free memory the OS takes back anyway.
+    import gc
+
+    gc.freeze()
     return EXIT_OK
+
+
+def _print_timings(t_setup: float, loop_s: float, write_s: float, stages: dict[str, float]) -> None:
+    """One stderr line of where the time went, for benchmarks/sim_total.py to read."""
+    setup_s = time.perf_counter() - t_setup - loop_s - write_s  # imports, start-up, tables
+    line = {"setup_s": setup_s, "loop_s": loop_s, "write_s": write_s}
+    line.update({f"{k}_s": v for k, v in stages.items()})
+    print("timings " + json.dumps({k: round(v, 4) for k, v in line.items()}), file=sys.stderr)
 
 
 def _link_counters(link) -> dict:
@@ -194,6 +213,7 @@ _REALTIME = {
     "slave": "real-time slave station (see `teleop slave -h`)",
     "channel": "real-time channel relay between the stations (see `teleop channel -h`)",
     "demo": "the three real-time processes on this host, one run directory",
+    "keys": "make the keys of a pair: a CA and the master, slave, channel certificates",
 }
 
 
@@ -203,6 +223,10 @@ def run_realtime(command: str, argv: list[str]) -> int:
         from deploy.station import main as station_main
 
         return station_main(command, argv)
+    if command == "keys":
+        from deploy.keys import main as keys_main
+
+        return keys_main(argv)
     if command == "channel":
         from deploy.channel_process import main as channel_main
 

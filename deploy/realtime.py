@@ -475,7 +475,10 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
               viewer: object) -> int:  # fmt: skip
     """Launch, supervise, gather the run into ``out``, print the summary."""
     # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
+    # SIGINT too, set here: a demo started in the background of a script inherits it
+    # ignored, and would otherwise run on.
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, _interrupt)
     procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
                    rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir)  # fmt: skip

@@ -1,16 +1,22 @@
 """The paper's figures (Figs. 5-12) and a few diagnostic ones, drawn from a run directory.
 
 Post-processing only, with matplotlib's Agg canvas (no pyplot, no display, no global
-state): call :func:`make_figures` after a run, never from inside the loop. Long runs are
-decimated per bucket to their min and max (so chatter envelopes survive) before drawing.
+state): call :func:`make_figures` after a run, never from inside the loop. Long traces
+are thinned to the first, min, max and last sample of each pixel column before drawing
+(so chatter envelopes and spikes survive), and two processes draw where there are two
+cores.
 """
 
 from __future__ import annotations
 
 import gc
 import math
+import multiprocessing
+import os
+import signal
 import tomllib
-from collections.abc import Sequence
+import traceback
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -185,6 +191,58 @@ def decimate(t: np.ndarray, y: np.ndarray, max_points: int = MAX_POINTS) -> tupl
     return t[idx], y[idx]
 
 
+COLUMN_FACTOR = 8
+"""A trace is thinned per pixel column only when it has this many points per column."""
+
+
+def minmax_per_column(
+    t: np.ndarray, y: np.ndarray, columns: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(t, y)`` thinned to each of ``columns`` time bins' first, min, max and last sample.
+
+    The bins split ``[t[0], t[-1]]`` evenly, like the pixel columns the trace is drawn
+    into, so every column keeps its vertical extent (a one-sample spike stays) and the
+    joins to its neighbours; the kept samples stay in time order. NaN samples are
+    passed over for the extremes, but each bin keeps its first one, so a gap stays a
+    gap. A trace of fewer than ``COLUMN_FACTOR * columns`` points, or whose t is not
+    increasing and finite, is returned as it is.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    n = len(t)
+    if columns < 1 or n < COLUMN_FACTOR * columns or y.shape != t.shape:
+        return t, y
+    span = t[-1] - t[0]
+    if not (math.isfinite(span) and span > 0) or np.any(np.diff(t) < 0):
+        return t, y
+    col = np.minimum(((t - t[0]) * (columns / span)).astype(np.int64), columns - 1)
+    starts = np.flatnonzero(np.r_[True, col[1:] != col[:-1]])  # t sorted: runs of one bin
+    ends = np.r_[starts[1:], n] - 1
+    keep = [starts, ends, _first_where(y, starts, np.fmin), _first_where(y, starts, np.fmax)]
+    nan = np.flatnonzero(np.isnan(y))
+    if nan.size:
+        keep.append(nan[np.unique(col[nan], return_index=True)[1]])
+    idx = np.unique(np.concatenate([k[k >= 0] for k in keep]))
+    return t[idx], y[idx]
+
+
+def _first_where(y: np.ndarray, starts: np.ndarray, reduce: np.ufunc) -> np.ndarray:
+    """Per run of ``y`` starting at ``starts``: index of its first ``reduce`` extreme, or -1."""
+    extreme = reduce.reduceat(y, starts)  # fmin/fmax: NaN only where a run is all NaN
+    run = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(y)]))
+    hits = np.flatnonzero(y == extreme[run])
+    out = np.full(len(starts), -1, dtype=np.int64)
+    first_run, first_hit = np.unique(run[hits], return_index=True)
+    out[first_run] = hits[first_hit]
+    return out
+
+
+def _columns(ax) -> int:
+    """Pixel columns of ``ax``'s plotting area (before any draw: from its position)."""
+    fig = ax.get_figure()
+    return int(ax.get_position().width * fig.get_figwidth() * fig.dpi)
+
+
 def _stride(n: int, max_points: int = MAX_POINTS) -> slice:
     return slice(None, None, max(1, int(math.ceil(n / max_points))))
 
@@ -212,16 +270,16 @@ def _new_figure(figsize: tuple[float, float], **margins: float):
 
 
 def _save(fig, path: Path) -> Path:
+    # No fig.clear(): it clears every Axes first (milliseconds each); the figure's reference
+    # cycles are freed by the gc.collect() that FigureJob runs after each figure.
     fig.savefig(path, dpi=DPI)
-    # A figure's artists hold reference cycles, freed only when the collector runs: on a
-    # 180 s run, eight figures left to it raised the peak memory by about 90 MB.
-    fig.clear()
-    gc.collect()
     return path
 
 
 def _line(ax, t, y, **kw) -> None:
-    td, yd = decimate(t, y)
+    # Agg draws a 16,000-point line in ~13 ms, its ~1,400 per-column extremes in under
+    # 1 ms, to nearly the same pixels (tests/test_report.py compares them).
+    td, yd = minmax_per_column(t, y, _columns(ax))
     ax.plot(td, yd, **kw)
 
 
@@ -609,6 +667,174 @@ def _cartesian_tracking(
     )
 
 
+DRAW_ORDER = (
+    "differentiator.png",
+    "cartesian_tracking.png",
+    "impedance.png",
+    "sliding.png",
+    "torques.png",
+    "delivery.png",
+    "joint_tracking.png",
+    "joint_error.png",
+    "paths_3d.png",
+    "forces.png",
+)
+"""FIGURE_NAMES, costliest first: the order the drawing processes take them in."""
+
+Draw = Callable[[], Path | None]
+
+
+class FigureJob:
+    """A run's figures being drawn by a forked helper now and by this process on finish()."""
+
+    # Each process takes the next undrawn figure of DRAW_ORDER, so the helper (which
+    # starts at once) and the caller (which joins once its own work is done) balance.
+
+    def __init__(self, draws: dict[str, Draw], workers: int) -> None:
+        self._draws = draws
+        self._order = [n for n in DRAW_ORDER if n in draws]
+        self._helper: Any = None
+        self._taken = 0
+        # The collector skips every object alive now (~90,000: the modules, the tables):
+        # each gc.collect() after a figure walks that figure's objects only, and a
+        # forked helper does not copy the parent's pages by touching their gc headers.
+        gc.freeze()
+        try:
+            if workers > 1 and len(self._order) > 1 and _can_fork():
+                self._fork()
+        except BaseException:
+            gc.unfreeze()
+            raise
+
+    def _fork(self) -> None:
+        ctx = multiprocessing.get_context("fork")  # the tables are shared, not pickled
+        self._next = ctx.Value("i", 0)
+        self._recv, send = ctx.Pipe(duplex=False)
+        self._helper = ctx.Process(target=self._helper_main, args=(send,), daemon=True)
+        self._helper.start()
+        send.close()
+
+    def _take(self) -> str | None:
+        """The next figure nobody has taken yet, or None."""
+        if self._helper is None:
+            i, self._taken = self._taken, self._taken + 1
+        else:
+            with self._next.get_lock():
+                i = self._next.value
+                self._next.value = i + 1
+        return self._order[i] if i < len(self._order) else None
+
+    def _draw_share(self) -> dict[str, Path | None]:
+        done: dict[str, Path | None] = {}
+        while (name := self._take()) is not None:
+            done[name] = self._draws[name]()
+            # A figure's artists hold reference cycles, freed only when the collector
+            # runs (before decimation per pixel column, eight figures left to it raised
+            # the peak of a 180 s run by ~90 MB).
+            gc.collect()
+        return done
+
+    def _helper_main(self, send: Any) -> None:
+        # The caller's SIGTERM handler (a station's stop flag) must not keep cancel() waiting.
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        try:
+            send.send(("ok", self._draw_share()))
+        except BaseException as exc:  # sent back, raised by finish() in the parent
+            text = "".join(traceback.format_exception(exc))
+            send.send(("error", f"figure helper failed:\n{text}"))
+
+    def finish(self) -> list[Path]:
+        """Draw what is left here, wait for the helper; the paths in FIGURE_NAMES order."""
+        try:
+            done = self._draw_share()
+            if self._helper is not None:
+                done.update(self._helper_result())
+        finally:
+            self.cancel()
+        return [p for n in FIGURE_NAMES if (p := done.get(n)) is not None]
+
+    def _helper_result(self) -> dict[str, Path | None]:
+        """What the helper drew, once it has exited; raises what it failed with."""
+        try:
+            status, payload = self._recv.recv()
+        except EOFError:
+            status, payload = "error", None
+        self._helper.join()  # it exits right after sending
+        if status != "ok":
+            raise RuntimeError(payload or f"figure helper died ({self._helper.exitcode})")
+        return payload
+
+    def cancel(self) -> None:
+        """Stop the helper if it still runs (a failed run); safe to call twice."""
+        if self._helper is not None:
+            if self._helper.is_alive():
+                self._helper.terminate()
+                self._helper.join(5.0)
+                if self._helper.is_alive():
+                    self._helper.kill()
+            self._helper.join()
+            self._recv.close()
+            self._helper = None
+        gc.unfreeze()
+
+
+def _can_fork() -> bool:
+    """Whether a helper can be forked here (POSIX, not from a daemonic process)."""
+    return (
+        "fork" in multiprocessing.get_all_start_methods()
+        and not multiprocessing.current_process().daemon
+    )
+
+
+def start_figures(
+    run_dir: str | Path,
+    *,
+    title: str | None = None,
+    plane_z_m: float | None = None,
+    force_scale: float | None = None,
+    transient_s: float = 0.5,
+    tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
+    workers: int | None = None,
+) -> FigureJob:
+    """Start drawing the figures of :func:`make_figures`; ``.finish()`` returns the paths.
+
+    With ``workers`` > 1 (default: 2 where there are two cores) a forked helper draws
+    while the caller does other work (writing the rest of a run directory).
+    """
+    run_dir = Path(run_dir)
+    master, slave = _report_tables(run_dir, tables)
+    info = run_info(run_dir)
+    head = heading(run_dir, title, info)
+    plane = _first(plane_z_m, info["plane_z_m"])
+    if plane is None:
+        plane = infer_plane_z(slave)
+    k_f = float(_first(force_scale, info["force_scale"], 1.0))
+    out = run_dir / "figures"
+    out.mkdir(parents=True, exist_ok=True)
+    m, s = master, slave
+    draws: dict[str, Draw] = {
+        "paths_3d.png": lambda: _paths_3d(out / "paths_3d.png", m, s, head, plane),
+        "joint_tracking.png": lambda: _stacked_joints(
+            out / "joint_tracking.png", s, head, error=False
+        ),
+        "joint_error.png": lambda: _stacked_joints(out / "joint_error.png", s, head, error=True),
+        "forces.png": lambda: _forces(out / "forces.png", m, s, head, k_f),
+        "differentiator.png": lambda: _differentiator(
+            out / "differentiator.png", m, s, head, transient_s
+        ),
+        "sliding.png": lambda: _sliding(out / "sliding.png", s, head),
+        "torques.png": lambda: _torques(out / "torques.png", m, s, head),
+        "cartesian_tracking.png": lambda: _cartesian_tracking(
+            out / "cartesian_tracking.png", m, s, head
+        ),
+        "delivery.png": lambda: _delivery(out / "delivery.png", m, s, head),
+        "impedance.png": lambda: _impedance(out / "impedance.png", s, head, info["impedance"]),
+    }
+    if workers is None:
+        workers = min(2, os.cpu_count() or 1)
+    return FigureJob(draws, workers)
+
+
 def make_figures(
     run_dir: str | Path,
     *,
@@ -617,6 +843,7 @@ def make_figures(
     force_scale: float | None = None,
     transient_s: float = 0.5,
     tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
+    workers: int | None = None,
 ) -> list[Path]:
     """Draw the run's figures into ``run_dir/figures/`` and return their paths.
 
@@ -630,34 +857,20 @@ def make_figures(
 
     ``title`` replaces the "scenario, T_d" heading otherwise built from metrics.json /
     config.toml. ``plane_z_m`` and ``force_scale`` default to the run's config, then to
-    a fit of the contact samples and to 1.0. Raises :class:`RunTableError` naming the
-    file and column when a table or a column the figures need is missing.
+    a fit of the contact samples and to 1.0. ``workers``: processes drawing (default 2
+    where there are two cores; 1 draws here only). Raises :class:`RunTableError`
+    naming the file and column when a table or a column the figures need is missing.
     """
-    run_dir = Path(run_dir)
-    master, slave = _report_tables(run_dir, tables)
-    info = run_info(run_dir)
-    title = heading(run_dir, title, info)
-    plane = _first(plane_z_m, info["plane_z_m"])
-    if plane is None:
-        plane = infer_plane_z(slave)
-    k_f = float(_first(force_scale, info["force_scale"], 1.0))
-
-    out = run_dir / "figures"
-    out.mkdir(parents=True, exist_ok=True)
-    # Drawn one at a time, in FIGURE_NAMES order: _save frees each before the next.
-    paths = [
-        _paths_3d(out / "paths_3d.png", master, slave, title, plane),
-        _stacked_joints(out / "joint_tracking.png", slave, title, error=False),
-        _stacked_joints(out / "joint_error.png", slave, title, error=True),
-        _forces(out / "forces.png", master, slave, title, k_f),
-        _differentiator(out / "differentiator.png", master, slave, title, transient_s),
-        _sliding(out / "sliding.png", slave, title),
-        _torques(out / "torques.png", master, slave, title),
-        _cartesian_tracking(out / "cartesian_tracking.png", master, slave, title),
-        _delivery(out / "delivery.png", master, slave, title),
-        _impedance(out / "impedance.png", slave, title, info["impedance"]),
-    ]
-    return [p for p in paths if p is not None]
+    job = start_figures(
+        run_dir,
+        title=title,
+        plane_z_m=plane_z_m,
+        force_scale=force_scale,
+        transient_s=transient_s,
+        tables=tables,
+        workers=workers,
+    )
+    return job.finish()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

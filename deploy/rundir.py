@@ -10,20 +10,23 @@ from __future__ import annotations
 
 import json
 import shutil
-from collections.abc import Mapping
+import time
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
-from common.recording import write_recording
 from deploy.metrics import compute_metrics, slave_impedance
-from deploy.report import make_figures
+from deploy.report import FigureJob, start_figures
 from deploy.tables import write_table
 from slave_station.catalyst import CATALYST_5
+
+# pyarrow and rerun (common.recording) are imported where used: ~0.4 s that a forked
+# figure helper, started first, overlaps, instead of the CLI paying it before the loop.
 
 
 def with_joint_reference(slave: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -36,6 +39,17 @@ def with_joint_reference(slave: Mapping[str, np.ndarray]) -> dict[str, np.ndarra
     return out
 
 
+@contextmanager
+def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
+    """Add the wall time of the block to ``timings[stage]`` (when timings is given)."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    finally:
+        if timings is not None:
+            timings[stage] = timings.get(stage, 0.0) + time.perf_counter() - t0
+
+
 def write_run_dir(
     out_dir: str | Path,
     config: ScenarioConfig,
@@ -44,23 +58,60 @@ def write_run_dir(
     run_metrics: Mapping[str, Any],
     channel: Mapping[str, np.ndarray] | None = None,
     figures: bool = True,
+    timings: dict[str, float] | None = None,
 ) -> Path:
     """Write the whole run directory and return its path.
 
     ``run_metrics`` holds the run's own facts (scenario, mode, td_s, wall_s, ...); the
-    data-derived blocks are added here.
+    data-derived blocks are added here. ``timings``, when given, receives the wall
+    seconds of each stage (tables, metrics, recording, figures: the wait for them after
+    the rest, which they overlap).
     """
     final = Path(out_dir)
     partial = final.with_name(final.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
+    job: FigureJob | None = None
     try:
         slave = with_joint_reference(slave)
+        # The figures read their heading and the plane from config.toml: it goes first.
+        (partial / "config.toml").write_text(to_toml(config), encoding="utf-8")
+        if figures:
+            with _timed(timings, "figures"):
+                job = start_figures(partial, tables=(master, slave))
+        _write_data(partial, config, master, slave, run_metrics, channel or {}, timings)
+        if job is not None:
+            with _timed(timings, "figures"):
+                job.finish()
+    except BaseException:
+        if job is not None:
+            job.cancel()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    if final.exists():
+        shutil.rmtree(final)
+    partial.rename(final)
+    return final
+
+
+def _write_data(
+    partial: Path,
+    config: ScenarioConfig,
+    master: Mapping[str, np.ndarray],
+    slave: Mapping[str, np.ndarray],
+    run_metrics: Mapping[str, Any],
+    channel: Mapping[str, np.ndarray],
+    timings: dict[str, float] | None,
+) -> None:
+    """The tables, metrics.json and recording.rrd of a run directory."""
+    with _timed(timings, "tables"):
+        import pyarrow as pa
+
         write_table(partial / "master.parquet", master)
         write_table(partial / "slave.parquet", slave)
         pa.default_memory_pool().release_unused()  # the encoder's buffers, ~70 MB on 180 s
-        (partial / "config.toml").write_text(to_toml(config), encoding="utf-8")
+    with _timed(timings, "metrics"):
         metrics = dict(run_metrics)
         metrics.update(
             compute_metrics(
@@ -76,21 +127,15 @@ def write_run_dir(
         metrics["force_scale"] = config.master.force_scale
         text = json.dumps(metrics, indent=2) + "\n"
         (partial / "metrics.json").write_text(text, encoding="utf-8")
+    with _timed(timings, "recording"):
+        from common.recording import write_recording
+
         write_recording(
             str(partial / "recording.rrd"),
             master,
             slave,
-            channel or {},
+            channel,
             CATALYST_5,
             config.slave.position_scale,
             config.environment.plane_z_m,
         )
-        if figures:
-            make_figures(partial, tables=(master, slave))
-    except BaseException:
-        shutil.rmtree(partial, ignore_errors=True)
-        raise
-    if final.exists():
-        shutil.rmtree(final)
-    partial.rename(final)
-    return final

@@ -68,8 +68,8 @@ class MasterStation:
         safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.watchdog = PeerWatchdog(round(safety.peer_timeout_periods * self.period_s * 1e9),
-                                     safety.rejoin_samples, safety.bad_burst)  # fmt: skip
+        self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
+                                     safety.bad_burst)  # fmt: skip
         self.guard = TorqueGuard(safety.master_torque_limit_nm, safety.master_torque_step_nm)
         self.mode = Mode.HOLD
         self.gain = 0.0  # of the rendered force: 1 engaged, fading to 0 in HOLD
@@ -97,7 +97,7 @@ class MasterStation:
             self.rx_seq = inbox.seq
         elif good is not None:
             self.invalid += 1
-        alive = self.watchdog.observe(t_ns, good)
+        alive = self.watchdog.observe(good)
         dt = self.interval(t_ns)
         self._fade(alive, dt)
         x_np, jac = self.arm.forward(q_m)

@@ -100,8 +100,8 @@ class SlaveStation:
         safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.watchdog = PeerWatchdog(round(safety.peer_timeout_periods * self.period_s * 1e9),
-                                     safety.rejoin_samples, safety.bad_burst)  # fmt: skip
+        self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
+                                     safety.bad_burst)  # fmt: skip
         self.guard = TorqueGuard(safety.slave_torque_limit_nm, safety.slave_torque_step_nm)
         self.mode = Mode.HOLD
         self.x_ref: tuple[float, float, float] | None = None  # reference in force
@@ -161,7 +161,7 @@ class SlaveStation:
             self.rx_seq = inbox.seq
         elif good is not None:
             self.invalid += 1
-        alive = self.watchdog.observe(t_ns, good)
+        alive = self.watchdog.observe(good)
         if self.mode is not Mode.FAULT:
             self._set_mode(alive, x_s, t_s)
             self._references(t_s)

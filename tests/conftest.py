@@ -72,3 +72,21 @@ def check_station_run(
         n_cycles = round(duration_s * 1e9 / period_ns)
         assert timing["first_index"] + info["cycles"] + timing["skipped"] >= n_cycles
     return info
+
+
+def following_rows(slave: dict) -> np.ndarray:
+    """Rows on which the slave's reference is k_p times the master sample it names.
+
+    From its first engagement on, until it first leaves ENGAGED: a HOLD (its peer went
+    quiet for the timeout, as a stalled VM can make it in real time) holds the reference
+    still, and the re-engagement blends it back (common.safety, slave_station.station).
+    """
+    mode, rx = np.asarray(slave["mode"]), np.asarray(slave["rx_seq"])
+    engaged = np.flatnonzero(mode == 0)
+    rows = np.zeros(len(mode), dtype=bool)
+    if engaged.size:
+        after = np.flatnonzero(mode[engaged[0]:] != 0)
+        end = engaged[0] + after[0] if after.size else len(mode)
+        rows[engaged[0]:end] = True
+    return rows & (rx >= 0)
+

@@ -105,3 +105,21 @@ def test_paper_gains_realise_the_impedance_at_1ms(paper_runs):
     assert max(m["impedance"]["x_tilde_minus_model_rms_m"]) < 1e-3, m["impedance"]
     assert m["differentiator"]["slave_vel_rmse_mps"] < 5e-4
     assert max(m["sliding"]["iq_rms_settled"]) < 1.0
+
+
+def test_figures_of_the_run_are_a_redraw_of_its_tables(paper_runs, tmp_path):
+    """The figures `teleop sim` drew from its held tables, two processes at once, are
+    those one process draws from the Parquet files it wrote."""
+    from PIL import Image
+
+    from deploy.report import make_figures
+
+    run = paper_runs["paper-td0"]
+    copy = tmp_path / "redraw"
+    copy.mkdir()
+    for f in ("master.parquet", "slave.parquet", "config.toml", "metrics.json"):
+        (copy / f).write_bytes((run / f).read_bytes())
+    for path in make_figures(copy, workers=1):
+        with Image.open(path) as a, Image.open(run / "figures" / path.name) as b:
+            assert a.size == b.size, path.name
+            assert a.tobytes() == b.tobytes(), path.name

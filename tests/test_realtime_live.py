@@ -25,7 +25,7 @@ from deploy.realtime import gather, launch, main_demo, terminate
 from deploy.tables import read_table
 from deploy.replay import arrival_rows
 from deploy.scenarios import resolve
-from tests.conftest import check_station_run, station_json
+from tests.conftest import check_station_run, following_rows, station_json
 
 pytestmark = pytest.mark.slow
 
@@ -267,8 +267,9 @@ def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:
     b = np.stack([m_rt[f"x_m_{c}"][i_rt[keep]] for c in "xyz"], axis=1)
     assert keep.sum() > 0 and np.max(np.linalg.norm(a - b, axis=1)) < 2e-3
     kp = rt_and_ls["config"].slave.position_scale
-    used = s_rt["rx_seq"] >= 0
+    used = following_rows(s_rt)
     seq = s_rt["rx_seq"][used].astype(np.int64)
+    assert used.sum() > 1000
     for c in "xyz":
         assert np.array_equal(s_rt[f"x_ref_{c}"][used], kp * m_rt[f"x_m_{c}"][seq]), c
     assert met_ls["contact"]["fraction"] > 0.1 and met_rt["contact"]["fraction"] > 0.0

@@ -11,13 +11,17 @@ import pyarrow.parquet as pq
 import pytest
 
 from common.errors import TeleopError
+from deploy import report
 from deploy.report import (
+    COLUMN_FACTOR,
     FIGURE_NAMES,
     MAX_POINTS,
+    FigureJob,
     decimate,
     heading,
     infer_plane_z,
     make_figures,
+    minmax_per_column,
     run_info,
 )
 
@@ -213,3 +217,86 @@ def test_plane_height_is_inferred_from_contact():
     assert infer_plane_z(slave) == pytest.approx(PLANE_Z, abs=1e-9)
     slave["f_e_z"][:] = 0.0
     assert infer_plane_z(slave) is None
+
+
+def _bins(t: np.ndarray, columns: int) -> np.ndarray:
+    """The pixel column of each sample, as minmax_per_column splits [t0, t1]."""
+    col = ((t - t[0]) * (columns / (t[-1] - t[0]))).astype(np.int64)
+    return np.minimum(col, columns - 1)
+
+
+def test_minmax_per_column_keeps_each_columns_ends_and_extremes():
+    rng = np.random.default_rng(1)
+    n, columns = 25_000, 300
+    t = np.arange(n) * PERIOD
+    y = np.sin(t) + 0.05 * rng.standard_normal(n)
+    y[12_345] = 9.0  # one-sample spikes
+    y[20_001] = -7.0
+    td, yd = minmax_per_column(t, y, columns)
+    assert len(td) <= 4 * columns and len(td) == len(yd)
+    assert np.all(np.diff(td) > 0)  # time order, no sample twice
+    assert td[0] == t[0] and td[-1] == t[-1] and yd[0] == y[0] and yd[-1] == y[-1]
+    kept = np.searchsorted(t, td)
+    np.testing.assert_array_equal(t[kept], td)  # samples of the trace, not new points
+    np.testing.assert_array_equal(y[kept], yd)
+    col, kept_col = _bins(t, columns), _bins(t, columns)[kept]
+    for c in range(columns):
+        span = np.flatnonzero(col == c)
+        mine = kept[kept_col == c]
+        for i in (span[0], span[-1], span[np.argmin(y[span])], span[np.argmax(y[span])]):
+            assert i in mine, (c, i)
+    assert 9.0 in yd and -7.0 in yd
+
+
+def test_minmax_per_column_leaves_short_traces_and_keeps_gaps():
+    t = np.arange(1000) * PERIOD
+    y = np.cos(t)
+    for columns in (len(t) // COLUMN_FACTOR + 1, 5000):  # under COLUMN_FACTOR per column
+        td, yd = minmax_per_column(t, y, columns)
+        np.testing.assert_array_equal(td, t)
+        np.testing.assert_array_equal(yd, y)
+    y[400:450] = np.nan  # a gap in the trace: stays one (a NaN is kept in its columns)
+    td, yd = minmax_per_column(t, y, 100)
+    assert len(td) < len(t) and np.isnan(yd[(td >= t[400]) & (td < t[450])]).any()
+    assert np.isfinite(yd[(td < t[400]) | (td >= t[450])]).all()
+
+
+def _pixels(path) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"), dtype=np.float64)
+
+
+def test_decimated_figure_looks_like_the_full_one(tmp_path, monkeypatch):
+    """torques.png of a 25 s run (a 200 Hz chatter, one-sample spikes) drawn both ways."""
+    master, slave = synthetic_run(25.0)
+    slave["tau_2"][7_777] += 15.0
+    slave["tau_1"][15_000] -= 4.0
+    thin = report._torques(tmp_path / "thin.png", master, slave, "test")
+    monkeypatch.setattr(report, "COLUMN_FACTOR", 10**9)  # every sample drawn
+    full = report._torques(tmp_path / "full.png", master, slave, "test")
+    a, b = _pixels(thin), _pixels(full)
+    assert a.shape == b.shape
+    diff = np.abs(a - b)
+    assert diff.mean() < 0.5, diff.mean()  # out of 255
+    assert (diff.max(axis=2) > 64).mean() < 0.005  # a few edge pixels of the traces
+
+
+def test_figures_drawn_by_two_processes_are_those_drawn_by_one(drawn, tmp_path):
+    run_dir, paths = drawn
+    one = write_run(tmp_path / "one", *synthetic_run())
+    for p, q in zip(paths, make_figures(one, workers=1), strict=True):
+        assert p.name == q.name
+        np.testing.assert_array_equal(_pixels(p), _pixels(q), err_msg=p.name)
+
+
+def test_a_figure_failing_in_the_helper_fails_the_job():
+    def boom():
+        raise ZeroDivisionError("no figure")
+
+    # The helper takes sliding.png (nothing to draw), then forces.png, before finish().
+    job = FigureJob({"sliding.png": lambda: None, "forces.png": boom}, workers=2)
+    with pytest.raises((RuntimeError, ZeroDivisionError), match="no figure"):
+        job.finish()
+    job.cancel()  # a second call is harmless

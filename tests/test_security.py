@@ -25,7 +25,7 @@ from common.transport import control_publisher, free_tcp_endpoint, key, session_
 from deploy import keys, topology
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
-from tests.conftest import check_station_run
+from tests.conftest import check_station_run, following_rows
 
 pytestmark = pytest.mark.slow
 
@@ -84,7 +84,7 @@ def _intrude(kind: str, endpoint: str, key_dirs, teleop_id: str, seconds: float)
 def _reference_is_the_masters(work: Path, kp: float) -> None:
     master, slave = read_table(work / "master.parquet"), read_table(work / "slave.parquet")
     rx = slave["rx_seq"].astype(int)
-    on = rx >= 0
+    on = following_rows(slave)
     assert on.sum() > 1000
     for a in "xyz":
         assert np.array_equal(slave[f"x_ref_{a}"][on], kp * master[f"x_m_{a}"][rx[on]])

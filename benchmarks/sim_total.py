@@ -1,0 +1,84 @@
+"""Total wall time of `teleop sim` against its loop time, and where the rest goes.
+
+Runs `teleop sim` in a child process N times and prints, per run and as median
+(min-max): the total wall time seen from outside, the loop time (``wall_s`` of
+metrics.json), the lockstep start-up (``startup_s``), the ratio total / loop, and the
+stages the child reports on its ``timings`` stderr line (setup before the loop, the
+tables, metrics, recording and the wait for the figures). "other" is what no stage
+covers: interpreter start-up, the CLI's imports and process exit. Nothing is asserted.
+
+    .venv/bin/python benchmarks/sim_total.py [--scenario paper-td0] [--repeat 3]
+        [--root DIR]  # another checkout, e.g. the code before a change
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMNS = ("total", "loop", "startup", "ratio", "setup", "write", "tables", "metrics",
+           "recording", "figures", "other")  # fmt: skip
+
+
+def run_once(root: Path, scenario: str, out: Path, extra: list[str]) -> dict[str, float]:
+    """One `teleop sim` in a child process: its times in seconds, by stage."""
+    cmd = [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)]
+    t0 = time.perf_counter()
+    proc = subprocess.run([*cmd, *extra], cwd=root, capture_output=True, text=True)
+    total = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"teleop sim failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
+    metrics = json.loads((out / "metrics.json").read_text())
+    row = {"total": total, "loop": metrics["wall_s"], "startup": metrics.get("startup_s")}
+    row["ratio"] = total / row["loop"]
+    for line in proc.stderr.splitlines():
+        if line.startswith("wrote ") and line.endswith(" s"):  # "wrote DIR in 4.4 s"
+            row["write"] = float(line.rsplit(" ", 2)[1])
+        if line.startswith("timings "):  # absent from a checkout that predates it
+            stages = json.loads(line.removeprefix("timings "))
+            row.update({k.removesuffix("_s"): v for k, v in stages.items()})
+            row["other"] = total - stages["setup_s"] - stages["loop_s"] - stages["write_s"]
+    return row
+
+
+def _fmt(values: list[float]) -> str:
+    if not values:
+        return "-"
+    if len(values) == 1:
+        return f"{values[0]:.3f}"
+    return f"{statistics.median(values):.3f} ({min(values):.3f}-{max(values):.3f})"
+
+
+def main() -> None:
+    """Run the benchmark and print its table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--root", type=Path, default=ROOT, help="checkout to run (default: this)")
+    parser.add_argument("--no-figures", action="store_true")
+    args = parser.parse_args()
+    extra = ["--no-figures"] if args.no_figures else []
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeat):
+            row = run_once(args.root.resolve(), args.scenario, Path(tmp) / f"run{i}", extra)
+            rows.append(row)
+            print(f"run {i + 1}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
+                                               if v is not None))  # fmt: skip
+    print(f"\nteleop sim --scenario {args.scenario}, {args.root.resolve()}, {args.repeat} runs, "
+          "seconds, median (min-max):")  # fmt: skip
+    for key in COLUMNS:
+        values = [r[key] for r in rows if r.get(key) is not None]
+        if values:
+            print(f"  {key:<10} {_fmt(values)}")
+
+
+if __name__ == "__main__":
+    main()
