@@ -91,29 +91,31 @@ class TorqueGuard:
         self.non_finite = 0
 
     def apply(self, tau: Sequence[float]) -> list[float]:
-        """The command to send for the wanted torques ``tau``."""
+        """The command to send for the wanted torques ``tau`` (three joints)."""
+        t0, t1, t2 = tau
         last = self.last
-        out = []
-        changed = False
-        for i, t in enumerate(tau):
-            prev = 0.0 if last is None else last[i]
-            if not math.isfinite(t):
-                self.non_finite += 1
-                t = prev
-                changed = True
-            lim = self.limit[i]
-            c = -lim if t < -lim else lim if t > lim else t
-            if last is not None:
-                s = self.step[i]
-                c = prev - s if c < prev - s else prev + s if c > prev + s else c
-            changed = changed or c != t
-            out.append(c)
-        if changed:
+        if not finite3(tau):  # the rare path: each bad component replaced by the last
+            prev = last or (0.0, 0.0, 0.0)
+            fixed = [t if math.isfinite(t) else p for t, p in zip(tau, prev, strict=True)]
+            self.non_finite += sum(1 for t in tau if not math.isfinite(t))
+            t0, t1, t2 = fixed
+        l0, l1, l2 = self.limit
+        c0 = -l0 if t0 < -l0 else l0 if t0 > l0 else t0
+        c1 = -l1 if t1 < -l1 else l1 if t1 > l1 else t1
+        c2 = -l2 if t2 < -l2 else l2 if t2 > l2 else t2
+        if last is not None:
+            (p0, p1, p2), (s0, s1, s2) = last, self.step
+            c0 = p0 - s0 if c0 < p0 - s0 else p0 + s0 if c0 > p0 + s0 else c0
+            c1 = p1 - s1 if c1 < p1 - s1 else p1 + s1 if c1 > p1 + s1 else c1
+            c2 = p2 - s2 if c2 < p2 - s2 else p2 + s2 if c2 > p2 + s2 else c2
+        if c0 != tau[0] or c1 != tau[1] or c2 != tau[2]:
             self.clipped += 1
-        self.last = tuple(out)
+        out = [c0, c1, c2]
+        self.last = (c0, c1, c2)
         return out
 
 
-def all_finite(values: Sequence[float]) -> bool:
-    """Whether every value is a finite float."""
-    return all(math.isfinite(x) for x in values)
+def finite3(v: Sequence[float]) -> bool:
+    """Whether a 3-vector is finite: its sum is (an inf or a NaN anywhere makes it NaN or
+    inf; so would components beyond 1e308, which no state of these arms has)."""
+    return math.isfinite(v[0] + v[1] + v[2])

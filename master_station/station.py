@@ -21,6 +21,8 @@ Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COL
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common.arm import ArmWorkspace
@@ -30,7 +32,7 @@ from common import vec3 as v
 from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
-from common.safety import Mode, PeerWatchdog, TorqueGuard, all_finite
+from common.safety import Mode, PeerWatchdog, TorqueGuard
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
 from master_station.phantom import PHANTOM_PREMIUM_1_0
@@ -83,8 +85,9 @@ class MasterStation:
 
     def valid(self, msg: SlaveForce) -> bool:
         """Whether a slave force may be rendered: every axis within ``max_force_n``."""
-        bound = self.safety.max_force_n
-        return all(-bound <= f <= bound for f in msg.f_e)  # NaN fails too
+        b = self.safety.max_force_n
+        f0, f1, f2 = msg.f_e
+        return -b <= f0 <= b and -b <= f1 <= b and -b <= f2 <= b  # NaN fails too
 
     def cycle(
         self, t_ns: int, q_m: np.ndarray, f_h: np.ndarray, inbox: SlaveForce | None
@@ -132,7 +135,7 @@ class MasterStation:
         if self.mode is not Mode.FAULT:
             try:
                 tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed).tolist()
-                if all_finite(tau) and all_finite(x) and all_finite(f):
+                if math.isfinite(sum(x) + sum(f)):  # the state; the guard checks tau
                     return self.guard.apply(tau)
             except SingularityError:
                 pass

@@ -24,6 +24,8 @@ Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COL
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from common import vec3 as v
@@ -33,7 +35,7 @@ from common.differentiator import LevantDifferentiator
 from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
-from common.safety import Mode, PeerWatchdog, TorqueGuard, all_finite
+from common.safety import Mode, PeerWatchdog, TorqueGuard, finite3
 from common.telemetry import joint_columns, vector_columns
 from slave_station.catalyst import CATALYST_5
 from slave_station.controller import SosmImpedanceController
@@ -84,6 +86,7 @@ class SlaveStation:
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.period_s = config.period_s
+        self._period_ns = round(config.period_s * 1e9)
         self.interval = SampleInterval(config.period_s)
         self.kp = config.slave.position_scale
         self.arm = ArmWorkspace(CATALYST_5)
@@ -127,20 +130,19 @@ class SlaveStation:
         rejoin) no faster than ``max_reference_speed_m_per_s``.
         """
         s, kp = self.safety, self.kp
-        x = v.scale(kp, msg.x_m)
         # Written as "not <=" so that a NaN fails every check.
         if not (
-            self.reach.contains(x)
-            and v.norm(v.scale(kp, msg.xd_m)) <= s.max_reference_velocity_m_per_s
-            and v.norm(v.scale(kp, msg.xdd_m)) <= s.max_reference_acceleration_m_per_s2
+            self.reach.contains(v.scale(kp, msg.x_m))
+            and kp * v.norm(msg.xd_m) <= s.max_reference_velocity_m_per_s
+            and kp * v.norm(msg.xdd_m) <= s.max_reference_acceleration_m_per_s2
         ):
             return False
         last = self._target if self.mode is Mode.ENGAGED else self._seen
         self._seen = msg
         if last is None:
             return True
-        dt_s = max(msg.t_send_ns - last.t_send_ns, round(self.period_s * 1e9)) * 1e-9
-        return v.norm(v.sub(x, v.scale(kp, last.x_m))) <= s.max_reference_speed_m_per_s * dt_s
+        dt_ns = max(msg.t_send_ns - last.t_send_ns, self._period_ns)
+        return kp * v.norm(v.sub(msg.x_m, last.x_m)) <= s.max_reference_speed_m_per_s * dt_ns * 1e-9
 
     def cycle(
         self, t_ns: int, q_s: np.ndarray, f_e: np.ndarray, inbox: MasterState | None
@@ -214,7 +216,7 @@ class SlaveStation:
             try:
                 tau = self.controller.step(t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref,
                                            self.xdd_ref, f, dt, hold=self.held)  # fmt: skip
-                if all_finite(tau) and all_finite(x_s) and all_finite(f):
+                if math.isfinite(sum(x_s) + sum(f)):  # the state; the guard checks tau
                     return self.guard.apply(tau)
             except SingularityError:
                 pass
@@ -223,4 +225,4 @@ class SlaveStation:
             tau = self.arm.gravity(q_s).tolist()
         except Exception:  # noqa: BLE001 - a broken state must still give a command
             tau = [0.0, 0.0, 0.0]
-        return self.guard.apply(tau if all_finite(tau) else [0.0, 0.0, 0.0])
+        return self.guard.apply(tau if finite3(tau) else [0.0, 0.0, 0.0])
