@@ -214,7 +214,8 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     audit = audit_delivery(master, slave, relayed, round(config.period_s * 1e9), drawn_s)
     assert audit["violations"] == [], audit
     kp = config.slave.position_scale
-    used = slave["rx_seq"] >= 0
+    used = following_rows(slave)
+    assert used.sum() > 100
     assert np.array_equal(slave["x_ref_x"][used], kp * master["x_m_x"][slave["rx_seq"][used].astype(int)])
 
 
