@@ -74,19 +74,26 @@ def check_station_run(
     return info
 
 
-def following_rows(slave: dict) -> np.ndarray:
-    """Rows on which the slave's reference is k_p times the master sample it names.
-
-    From its first engagement on, until it first leaves ENGAGED: a HOLD (its peer went
-    quiet for the timeout, as a stalled VM can make it in real time) holds the reference
-    still, and the re-engagement blends it back (common.safety, slave_station.station).
+def check_follows_master(slave: dict, master: dict, kp: float) -> int:
+    """The slave's reference is k_p times the master sample it names (bit for bit) on
+    every ENGAGED tick, but for the blend that re-engages after a HOLD (a peer quiet for
+    the timeout, as a stalled VM can make it in real time; common.safety): from the first
+    engagement on, and in each later engaged stretch from the end of its blend on.
+    Returns the ticks checked.
     """
-    mode, rx = np.asarray(slave["mode"]), np.asarray(slave["rx_seq"])
-    engaged = np.flatnonzero(mode == 0)
-    rows = np.zeros(len(mode), dtype=bool)
-    if engaged.size:
-        after = np.flatnonzero(mode[engaged[0]:] != 0)
-        end = engaged[0] + after[0] if after.size else len(mode)
-        rows[engaged[0]:end] = True
-    return rows & (rx >= 0)
-
+    mode, rx = np.asarray(slave["mode"]), np.asarray(slave["rx_seq"]).astype(np.int64)
+    on = (mode == 0) & (rx >= 0)
+    equal = np.zeros(len(mode), dtype=bool)
+    equal[on] = np.all([slave[f"x_ref_{a}"][on] == kp * master[f"x_m_{a}"][rx[on]]
+                        for a in "xyz"], axis=0)  # fmt: skip
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], on.astype(np.int8), [0]))))
+    checked = 0
+    for n, (start, end) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
+        hits = np.flatnonzero(equal[start:end])
+        if n == 0:  # the first engagement has no blend
+            assert hits.size and hits[0] == 0, "the first engagement does not follow"
+        if hits.size:
+            assert equal[start + hits[0]:end].all(), f"left the master's reference at {start}"
+            checked += end - start - hits[0]
+    assert checked > 0
+    return checked

@@ -25,7 +25,7 @@ from deploy.realtime import gather, launch, main_demo, terminate
 from deploy.tables import read_table
 from deploy.replay import arrival_rows
 from deploy.scenarios import resolve
-from tests.conftest import check_station_run, following_rows, station_json
+from tests.conftest import check_follows_master, check_station_run, station_json
 
 pytestmark = pytest.mark.slow
 
@@ -214,9 +214,7 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     audit = audit_delivery(master, slave, relayed, round(config.period_s * 1e9), drawn_s)
     assert audit["violations"] == [], audit
     kp = config.slave.position_scale
-    used = following_rows(slave)
-    assert used.sum() > 100
-    assert np.array_equal(slave["x_ref_x"][used], kp * master["x_m_x"][slave["rx_seq"][used].astype(int)])
+    check_follows_master(slave, master, kp)
 
 
 @pytest.fixture(scope="module")
@@ -268,11 +266,7 @@ def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:
     b = np.stack([m_rt[f"x_m_{c}"][i_rt[keep]] for c in "xyz"], axis=1)
     assert keep.sum() > 0 and np.max(np.linalg.norm(a - b, axis=1)) < 2e-3
     kp = rt_and_ls["config"].slave.position_scale
-    used = following_rows(s_rt)
-    seq = s_rt["rx_seq"][used].astype(np.int64)
-    assert used.sum() > 1000
-    for c in "xyz":
-        assert np.array_equal(s_rt[f"x_ref_{c}"][used], kp * m_rt[f"x_m_{c}"][seq]), c
+    check_follows_master(s_rt, m_rt, kp)
     assert met_ls["contact"]["fraction"] > 0.1 and met_rt["contact"]["fraction"] > 0.0
 
 

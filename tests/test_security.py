@@ -25,7 +25,7 @@ from common.transport import control_publisher, free_tcp_endpoint, key, session_
 from deploy import keys, topology
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
-from tests.conftest import check_station_run, following_rows
+from tests.conftest import check_follows_master, check_station_run
 
 pytestmark = pytest.mark.slow
 
@@ -83,11 +83,8 @@ def _intrude(kind: str, endpoint: str, key_dirs, teleop_id: str, seconds: float)
 
 def _reference_is_the_masters(work: Path, kp: float) -> None:
     master, slave = read_table(work / "master.parquet"), read_table(work / "slave.parquet")
+    check_follows_master(slave, master, kp)
     rx = slave["rx_seq"].astype(int)
-    on = following_rows(slave)
-    assert on.sum() > 1000
-    for a in "xyz":
-        assert np.array_equal(slave[f"x_ref_{a}"][on], kp * master[f"x_m_{a}"][rx[on]])
     assert slave["rx_invalid"].max() == 0 and rx.max() < len(master["t"])
 
 
