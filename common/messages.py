@@ -165,8 +165,12 @@ def encode_start(origin_ns: int, period_ns: int, now_ns: int, clock_id: str) -> 
     )  # fmt: skip
 
 
+_DAY_NS: Final = 86_400 * 10**9
+
+
 def decode_start(buf: bytes) -> StartAnnouncement | None:
-    """A start announcement, or None for anything else on the control key."""
+    """A start announcement (also of a grid that began long ago: the answer a station
+    joining a running pair gets), or None for anything else on the control key."""
     try:
         arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=64, max_bin_len=0, max_map_len=0)
     except Exception:  # garbage on the control key: ignore it
@@ -176,7 +180,7 @@ def decode_start(buf: bytes) -> StartAnnouncement | None:
         and len(arr) == 6
         and arr[:2] == [SCHEMA_VERSION, KIND_START]
         and all(type(v) is int for v in arr[2:5])
-        and -(10**10) < arr[2] < 10**10
+        and abs(arr[2]) < _DAY_NS  # ahead of a start, or behind a grid running for long
         and arr[3] > 0
         and isinstance(arr[5], str)
     ):

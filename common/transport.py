@@ -15,17 +15,10 @@ import time
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any, Final
 
-import msgpack
 import zenoh
 
 from common.errors import ConfigError, DecodeError
-from common.messages import (
-    KIND_START,
-    SCHEMA_VERSION,
-    StartAnnouncement,
-    decode_start,
-    encode,
-)
+from common.messages import encode
 
 INBOX_DEPTH: Final = 64
 """Samples a station's subscriber ring keeps between two cycles."""
@@ -223,31 +216,3 @@ class ZenohOutbound:
         self.published += 1
 
 
-def decode_grid(buf: bytes) -> StartAnnouncement | None:
-    """A start announcement, also of a grid that began long ago; None for anything else.
-
-    :func:`common.messages.decode_start` bounds the time left to +-10 s: right for a start
-    ahead, wrong for the answer a station (re)joining a running grid gets, whose point 0
-    may lie minutes behind. Same layout and checks, the time left bounded to a day.
-    """
-    got = decode_start(buf)
-    if got is not None:
-        return got
-    try:
-        arr = msgpack.unpackb(buf, max_array_len=8, max_str_len=64, max_bin_len=0, max_map_len=0)
-    except Exception:  # garbage on the control key: ignore it
-        return None
-    if (
-        isinstance(arr, list)
-        and len(arr) == 6
-        and arr[:2] == [SCHEMA_VERSION, KIND_START]
-        and all(type(v) is int for v in arr[2:5])
-        and abs(arr[2]) < _DAY_NS
-        and arr[3] > 0
-        and isinstance(arr[5], str)
-    ):
-        return StartAnnouncement(arr[2], arr[3], arr[4], arr[5])
-    return None
-
-
-_DAY_NS: Final = 86_400 * 10**9

@@ -25,7 +25,7 @@ from typing import Any
 from common.arm import ArmParameters
 from common.config import ScenarioConfig
 from common.errors import TeleopError
-from common.messages import decode_master_state, decode_slave_force
+from common.messages import decode_master_state, decode_slave_force, decode_start
 from common.playout import PlayoutBuffer
 from common.runner import DEFAULT_CAPACITY, RealtimeRunner, start_origin_ns
 from common.side import Side
@@ -35,7 +35,6 @@ from common.transport import (
     ZenohInbound,
     ZenohOutbound,
     control_publisher,
-    decode_grid,
     session_config,
 )
 from deploy import topology
@@ -171,7 +170,7 @@ def _await_start(
             ask.put(role.encode())
             next_ask[0] = now + REQUEST_EVERY_S
         buf = start.try_take()
-        got = decode_grid(buf) if buf is not None else None
+        got = decode_start(buf) if buf is not None else None
         if got is not None:
             heard[0] = True
             if pub.matching_status.matching:

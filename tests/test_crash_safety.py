@@ -24,7 +24,8 @@ import pytest
 
 from common.live import SharedBlock
 from common.runner import start_origin_ns
-from common.transport import LatestSubscriber, decode_grid, free_tcp_endpoint, session_config
+from common.messages import decode_start
+from common.transport import LatestSubscriber, free_tcp_endpoint, session_config
 from deploy import topology
 from deploy.log_writer import FINISH, LogWriter
 from deploy.realtime import launch, terminate
@@ -60,7 +61,7 @@ def _grid_origin(endpoint: str, teleop_id: str, timeout_s: float = 40.0) -> int:
                 ask.put(b"test")
                 time.sleep(0.05)
                 buf = start.try_take()
-                got = decode_grid(buf) if buf is not None else None
+                got = decode_start(buf) if buf is not None else None
                 if got is not None:
                     return start_origin_ns(got, time.perf_counter_ns())
         finally:
@@ -426,12 +427,12 @@ def test_the_answer_to_a_late_joiner_decodes_however_old_the_grid() -> None:
 
     now = 10**15
     old = encode_start(now - 60 * 10**9, 1_000_000, now, "boot")  # a grid a minute old
-    assert decode_start(old) is None  # the start check refuses it: +-10 s
-    got = decode_grid(old)
+    got = decode_start(old)  # a station joining late gets it: accepted
     assert got is not None and got.origin_ns == now - 60 * 10**9 and got.remaining_ns == -60 * 10**9
-    assert decode_grid(encode_start(now + 10**8, 1_000_000, now, "boot")) == decode_start(
-        encode_start(now + 10**8, 1_000_000, now, "boot"))
-    assert decode_grid(b"\xc1garbage") is None
+    ahead = decode_start(encode_start(now + 10**8, 1_000_000, now, "boot"))
+    assert ahead is not None and ahead.remaining_ns == 10**8
+    assert decode_start(encode_start(now - 2 * 86_400 * 10**9, 1_000_000, now, "boot")) is None
+    assert decode_start(b"\xc1garbage") is None
 
 
 @pytest.mark.slow
