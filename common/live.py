@@ -417,19 +417,8 @@ class LiveProcess:
         if self.result is not None:
             return self.result
         self.block.header[DONE] = 1
-        errors: list[str] = []
-        out = ""
-        if self.proc is not None:
-            try:
-                out, _ = self.proc.communicate(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                out, _ = self.proc.communicate()
-                errors.append(f"sender killed after {STOP_TIMEOUT_S:g} s")
-        got = read_summary(out)
+        got, errors = wait_summary(self.proc, "sender", STOP_TIMEOUT_S)
         if got is None:
-            rc = None if self.proc is None else self.proc.returncode
-            errors.append(f"no summary from the sender (exit {rc})")
             got = {"url": self.url, "recording_id": self.recording_id, "sent_rows": 0,
                    "dropped_rows": self._unsent(), "batches": 0, "busy_s": 0.0,
                    "errors": []}  # fmt: skip
@@ -452,6 +441,24 @@ def start_child(module: str, cfg: dict[str, Any]) -> subprocess.Popen[str]:
         [sys.executable, "-m", module, json.dumps(cfg)],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=root,
     )  # fmt: skip
+
+
+def wait_summary(proc: subprocess.Popen[str] | None, what: str, timeout_s: float
+                 ) -> tuple[dict[str, Any] | None, list[str]]:  # fmt: skip
+    """Wait for a child (killed after ``timeout_s``); its summary, and what went wrong."""
+    out, errors = "", []
+    if proc is not None:
+        try:
+            out, _ = proc.communicate(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out, _ = proc.communicate()
+            errors.append(f"{what} killed after {timeout_s:g} s")
+    got = read_summary(out)
+    if got is None:
+        rc = None if proc is None else proc.returncode
+        errors.append(f"no summary from the {what} (exit {rc})")
+    return got, errors
 
 
 def read_summary(out: str | None) -> dict[str, Any] | None:

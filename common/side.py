@@ -67,10 +67,6 @@ class Discard:
         """Drop ``msg``."""
 
 
-DELIVERY_COLUMNS = ("rx_newest_seq", "rx_accepted", "playout_hold_ms")
-"""What the playout buffer knew when it chose, per tick (audited by deploy.delivery_audit)."""
-
-
 class Side:
     """A station's node between its two link ends, with its playout buffer and logs.
 

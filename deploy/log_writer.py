@@ -32,7 +32,7 @@ from common.live import (
     SUMMARY_PREFIX,
     WRITER_DONE,
     SharedBlock,
-    read_summary,
+    wait_summary,
     start_child,
 )
 
@@ -307,18 +307,8 @@ class LogWriter:
         if self.result is not None:
             return self.result
         self.finish(mode)
-        out, errors = "", []
-        if self.proc is not None:
-            try:
-                out, _ = self.proc.communicate(timeout=STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                out, _ = self.proc.communicate()
-                errors.append(f"writer killed after {STOP_TIMEOUT_S:g} s")
-        got = read_summary(out)
+        got, errors = wait_summary(self.proc, "writer", STOP_TIMEOUT_S)
         if got is None:
-            rc = None if self.proc is None else self.proc.returncode
-            errors.append(f"no summary from the writer (exit {rc})")
             got = {"files": {}, "failed": [], "errors": []}
         got["errors"] = list(got["errors"]) + errors
         got["ok"] = not got["failed"] and not errors
