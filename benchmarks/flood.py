@@ -6,7 +6,7 @@ it can for ``--flood-s``. Prints, per direction, the channel's added delay p50/p
 over the flood window and outside it, and what the channel admitted, cut and relayed.
 Measures; asserts nothing.
 
-    .venv/bin/python benchmarks/flood.py [--duration 8] [--flood-s 3]
+    .venv/bin/python benchmarks/flood.py [--duration 8] [--flood-s 3] [--flooder-fifo 30]
 """
 
 from __future__ import annotations
@@ -28,18 +28,32 @@ from deploy import keys, topology  # noqa: E402
 from deploy.realtime import launch, terminate  # noqa: E402
 from deploy.tables import read_table  # noqa: E402
 
+FLOOD_SEQ0 = 1 << 40
+"""The flood's first seq: far from the real slave's, so the two can be told apart in the
+channel's log (a seq jump the channel first counts as suspicious, then adopts)."""
 
-def flood(endpoint: str, key_dir: Path, teleop_id: str, seconds: float) -> tuple[float, float, int]:
-    """Put slave samples as fast as possible; (start, end) on the monotonic clock, count."""
+
+def flood(endpoint: str, key_dir: Path, teleop_id: str, seconds: float, fifo: int
+          ) -> tuple[float, float, int]:  # fmt: skip
+    """Put slave samples as fast as possible; (start, end) on the monotonic clock, count.
+
+    A flooder with ``fifo`` > 0 asks for SCHED_FIFO (below the pair's I/O threads at the
+    default priorities): it floods about as hard as a peer on another host could, and
+    starves the machine's best-effort work (the kernel's own softirq threads included).
+    """
     import zenoh
+
+    from common.runner import acquire_realtime
 
     cfg = session_config(None, [], [endpoint], overrides=keys.zenoh_overrides(key_dir, "slave"))
     with zenoh.open(cfg) as session:
         pub = control_publisher(session, key(teleop_id, topology.load().keys["slave_force"]))
+        if fifo:
+            acquire_realtime(fifo, None)
         t0, n = time.monotonic(), 0
         while time.monotonic() < t0 + seconds:
             n += 1
-            pub.put(encode(SlaveForce(n, 0, (0.0, 0.0, -1.0))))
+            pub.put(encode(SlaveForce(FLOOD_SEQ0 + n, 0, (0.0, 0.0, -1.0))))
         return t0, time.monotonic(), n
 
 
@@ -48,6 +62,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=8.0)
     parser.add_argument("--flood-s", type=float, default=3.0)
+    parser.add_argument("--flooder-fifo", type=int, default=0,
+                        help="SCHED_FIFO priority of the flooder (0: a normal process)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work, key_dir = Path(tmp) / "run", keys.init(Path(tmp) / "keys")
@@ -59,7 +75,7 @@ def main() -> int:
                 time.sleep(0.1)
             t_start = time.monotonic()
             time.sleep(1.0)
-            f0, f1, n = flood(endpoint, key_dir, "flood", args.flood_s)
+            f0, f1, n = flood(endpoint, key_dir, "flood", args.flood_s, args.flooder_fifo)
             codes = {r: p.wait(60) for r, p in procs.items()}
         finally:
             terminate(procs)
@@ -68,7 +84,7 @@ def main() -> int:
         window = (f0 - t_start + 0.3, f1 - t_start + 0.3)  # grid 0 is ~0.3 s after start
         for d in ("m2s", "s2m"):
             log = read_table(work / f"channel_{d}.parquet")
-            ok = np.isfinite(log["delay_s"])
+            ok = np.isfinite(log["delay_s"]) & (log["seq"] < FLOOD_SEQ0)  # the real samples
             inside = ok & (log["t_in_s"] >= window[0]) & (log["t_in_s"] <= window[1])
             for name, m in (("during the flood", inside), ("outside it", ok & ~inside)):
                 ms = log["delay_s"][m] * 1e3
@@ -76,6 +92,8 @@ def main() -> int:
                     print(f"{d} {name:17} added delay p50 {np.percentile(ms, 50):6.3f} p99 "
                           f"{np.percentile(ms, 99):6.3f} max {ms.max():7.3f} ms ({ms.size})")
             c = link[d]
+            print(f"{d} real samples relayed during the flood: {int(inside.sum())} of "
+                  f"{round((window[1] - window[0]) * 1e3)} ticks")
             print(f"{d} received {c['received']} rate-limited {c['rate_limited']} overflowed "
                   f"{c['overflowed']} relayed {c['relayed']}")
     return 0

@@ -1,6 +1,6 @@
 """The real-time relay: holds every sample for its model delay, then publishes it.
 
-A Zenoh callback (:meth:`Direction.on_sample`) only stamps the arrival
+A Zenoh callback (:meth:`Direction.on_sample`) only admits and stamps the arrival
 (``perf_counter_ns``), appends it to a deque and wakes the channel's own timer
 (:class:`RelayLoop`: event-driven, spinning only just before a due release). The loop
 validates each arrival (bad ones are counted, never forwarded) and hands it to the same
@@ -34,9 +34,10 @@ QUEUE_DEPTH = 256
 """Arrivals one direction holds between two service passes; the oldest go first."""
 PER_PASS = 64
 """Arrivals one direction admits per service pass: a flood never makes a pass long."""
-RATE_PER_PERIOD = 4.0
-"""Samples a second a direction admits, sustained, in loop periods: 4 per period."""
-BURST = 32
+RATE_PER_PERIOD = 2.0
+"""Samples a direction admits, sustained, per loop period: twice the stations' rate."""
+BURST = 100
+"""Tokens saved: the backlog of a 100 ms transport stall at the loop rate passes whole."""
 MAX_SEQ_JUMP = 1000
 """A seq this far ahead of the last one forwarded is suspicious until confirmed."""
 ADOPT_AFTER = 10
@@ -138,13 +139,23 @@ class Direction:
                 "reordered": sched.reordered, "log_dropped": self.log_dropped}  # fmt: skip
 
     def on_sample(self, sample: Any) -> None:
-        """Zenoh callback: stamp, queue and wake the relay loop; never blocks Zenoh's thread."""
+        """Zenoh callback: admit, stamp, queue and wake the relay loop; never blocks.
+
+        The rate limit is applied here, before the payload is even copied: a flood costs
+        the channel a clock read and a counter per sample, and never wakes the loop.
+        """
+        self.received += 1
+        t_in = self.clock()
+        if not self.admission.admit(t_in):
+            self.rate_limited += 1
+            return
         arrivals = self.arrivals
         if len(arrivals) == QUEUE_DEPTH:
             self.overflowed += 1  # the append below pushes the oldest out
-        arrivals.append((self.clock(), sample.payload.to_bytes()))
-        if self.wake is not None:
-            self.wake.set()
+        arrivals.append((t_in, sample.payload.to_bytes()))
+        wake = self.wake
+        if wake is not None and not wake.is_set():
+            wake.set()
 
     def share_log(self, log: np.ndarray, n_log_cell: np.ndarray) -> None:
         """Log into ``log`` (same shape, NaN-filled, e.g. shared) and mirror ``n_log``."""
@@ -173,7 +184,7 @@ class Direction:
             self.n_log_cell[0] = n + 1
 
     def service(self, origin: int) -> bool:
-        """Admit up to :data:`PER_PASS` arrivals, publish every sample that is due.
+        """Take up to :data:`PER_PASS` admitted arrivals, publish every sample that is due.
 
         Returns whether arrivals are still waiting (the loop then comes back at once).
         """
@@ -181,10 +192,6 @@ class Direction:
         admission = self.admission
         for _ in range(min(len(arrivals), PER_PASS)):
             t_in, buf = arrivals.popleft()
-            self.received += 1
-            if not admission.admit(t_in):
-                self.rate_limited += 1
-                continue
             try:
                 seq = decode(buf).seq
             except DecodeError:

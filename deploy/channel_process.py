@@ -27,6 +27,7 @@ from common.runner import acquire_realtime, host_clock_id, release_realtime
 from common.transport import LatestSubscriber, control_publisher, session_config
 from deploy import topology
 from deploy.process import (
+    DEFAULT_FIFO_PRIORITY,
     EXIT_BAD_INPUT,
     EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
@@ -53,6 +54,11 @@ ANNOUNCE_FOR_S = 1.0
 ANNOUNCE_EVERY_NS = 5_000_000
 
 
+CHANNEL_FIFO_PRIORITY = DEFAULT_FIFO_PRIORITY + 5
+"""Above the stations' loops: the channel is the network, whose few microseconds a sample
+should not wait behind a station's step."""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the channel process; returns its exit status."""
     parser = argparse.ArgumentParser(prog="teleop channel", description=__doc__.splitlines()[0])
@@ -61,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="constant one-way delay in both directions, s")  # fmt: skip
     parser.add_argument("--spin-us", type=float, default=60.0,
                         help="spin this long before a due release instead of sleeping, us")  # fmt: skip
+    parser.set_defaults(fifo=CHANNEL_FIFO_PRIORITY)
     args = parser.parse_args(argv)
     stop = stop_event_on_signals()
     try:

@@ -417,8 +417,8 @@ def test_relay_direction_reads_the_clock_per_sample() -> None:
     assert np.allclose(np.diff(t_out), 2_000, rtol=0, atol=1e-3)  # release check + t_out read
 
 
-def test_a_flood_is_cut_before_decoding_and_never_makes_a_pass_long() -> None:
-    """100k valid-looking samples in 0.1 s: bounded queue, bounded passes, all counted."""
+def test_a_flood_is_cut_in_the_callback_and_never_makes_a_pass_long() -> None:
+    """100k valid-looking samples in 0.1 s: cut before a copy, bounded passes, all counted."""
     from channel import relay
 
     config = ScenarioConfig(period_s=PERIOD_S)
@@ -435,12 +435,31 @@ def test_a_flood_is_cut_before_decoding_and_never_makes_a_pass_long() -> None:
                 passes += 1
             passes += 1
     c = direction.counts
+    assert c["received"] == 100_000
     admitted = c["received"] - c["rate_limited"]
-    assert c["received"] + c["overflowed"] == 100_000  # every arrival accounted for
-    # Admitted at the configured rate (4 a period) plus the burst, never more.
+    # Admitted at the configured rate (twice the loop rate) plus the burst, never more.
     assert admitted <= relay.RATE_PER_PERIOD * 100 + relay.BURST + 1
-    assert c["relayed"] == admitted and c["reordered"] == 0
+    assert c["relayed"] == admitted and c["reordered"] == c["overflowed"] == 0
     assert passes <= 100_000 // relay.PER_PASS + 1000
+
+
+def test_a_full_queue_drops_the_oldest_admitted_and_counts_them() -> None:
+    from channel import relay
+
+    config = ScenarioConfig(period_s=PERIOD_S)
+    clock = _FakeClock()
+    direction = relay.Direction("m2s", config, decode_master_state, 1000)
+    direction.clock = clock
+    direction.pub = _FakePub(clock)
+    n = relay.QUEUE_DEPTH + 40
+    for k in range(n):  # at the loop rate (all admitted), while the relay loop is stalled
+        clock.now = k * round(PERIOD_S * 1e9)
+        direction.on_sample(_Sample(_wire(k)))
+    while direction.service(0):
+        pass
+    c = direction.counts
+    assert c["received"] == n and c["rate_limited"] == 0 and c["overflowed"] == 40
+    assert [s for s, _ in direction.pub.out] == list(range(40, n))  # the newest kept, in order
 
 
 def test_a_seq_jump_ahead_is_held_until_confirmed_and_cannot_lock_out_the_real_stream() -> None:

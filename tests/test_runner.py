@@ -125,14 +125,21 @@ def test_period_column_has_one_row_per_cycle_and_nan_where_unknown():
 
 
 _REALTIME_CHILD = """
-import ctypes, json, os
+import ctypes, json, os, zenoh
 from common.runner import acquire_realtime, release_realtime
+from common.transport import session_config
 libc = ctypes.CDLL(None)
-got = acquire_realtime(7, 0)
+session = zenoh.open(session_config(None, [], []))  # Zenoh's runtime threads now run
+got = acquire_realtime(17, 0)
+io = {t: [os.sched_getscheduler(t), os.sched_getparam(t).sched_priority]
+      for t in got["io_threads"]}
+names = sorted({open(f"/proc/self/task/{t}/comm").read().strip().split("-")[0] for t in io})
 during = {"policy": os.sched_getscheduler(0), "cpus": sorted(os.sched_getaffinity(0)),
-          "slack_ns": libc.prctl(30, 0, 0, 0, 0)}  # PR_GET_TIMERSLACK
+          "slack_ns": libc.prctl(30, 0, 0, 0, 0), "io": list(io.values()), "names": names}
 release_realtime(got)
-after = {"policy": os.sched_getscheduler(0), "nice": os.nice(0)}
+after = {"policy": os.sched_getscheduler(0), "nice": os.nice(0),
+         "io": sorted({os.sched_getscheduler(t) for t in io})}
+session.close()
 print(json.dumps({"got": got, "during": during, "after": after}))
 """
 
@@ -149,10 +156,16 @@ def test_realtime_setup_is_granted_or_reported_and_undone():
                          text=True, cwd=Path(__file__).resolve().parents[1], check=True)  # fmt: skip
     r = json.loads(out.stdout)
     got, during, after = r["got"], r["during"], r["after"]
-    if got["sched_fifo"] == 7:
+    if got["sched_fifo"] == 17:
         assert during["policy"] == os.SCHED_FIFO
+        # Zenoh's threads run SCHED_FIFO too, below the loop (no GIL holder preemptible
+        # by best-effort work), and go back with it.
+        assert during["io"] and all(io == [os.SCHED_FIFO, 7] for io in during["io"])
+        assert set(during["names"]) <= {"app", "net", "acc", "rx", "tx"}
+        assert after["io"] == [os.SCHED_OTHER]
     else:  # refused (no root, no CAP_SYS_NICE): said so, and the policy is untouched
         assert got["sched_fifo"].startswith("refused") and during["policy"] == os.SCHED_OTHER
+        assert got["io_threads"] == []
     if got["timerslack_ns"] == 1:  # (a SCHED_FIFO thread gets 0 from recent kernels)
         assert during["slack_ns"] <= 1  # down from the default 50 us
     if got["cpu"] == 0:
