@@ -9,6 +9,9 @@ covers: interpreter start-up, the CLI's imports and process exit. Nothing is ass
 
     .venv/bin/python benchmarks/sim_total.py [--scenario paper-td0] [--repeat 3]
         [--root DIR]  # another checkout, e.g. the code before a change
+        [--baseline DIR]  # also that checkout, its runs alternating with --root's
+
+On a shared machine, ``--baseline`` gives both checkouts the same background load.
 """
 
 from __future__ import annotations
@@ -56,28 +59,40 @@ def _fmt(values: list[float]) -> str:
     return f"{statistics.median(values):.3f} ({min(values):.3f}-{max(values):.3f})"
 
 
-def main() -> None:
-    """Run the benchmark and print its table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-td0")
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument("--root", type=Path, default=ROOT, help="checkout to run (default: this)")
-    parser.add_argument("--no-figures", action="store_true")
-    args = parser.parse_args()
-    extra = ["--no-figures"] if args.no_figures else []
-    rows = []
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.repeat):
-            row = run_once(args.root.resolve(), args.scenario, Path(tmp) / f"run{i}", extra)
-            rows.append(row)
-            print(f"run {i + 1}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
-                                               if v is not None))  # fmt: skip
-    print(f"\nteleop sim --scenario {args.scenario}, {args.root.resolve()}, {args.repeat} runs, "
+def _table(rows: list[dict[str, float]], scenario: str, root: Path) -> None:
+    """The median (min-max) of each stage over ``rows``, one line each."""
+    print(f"\nteleop sim --scenario {scenario}, {root}, {len(rows)} runs, "
           "seconds, median (min-max):")  # fmt: skip
     for key in COLUMNS:
         values = [r[key] for r in rows if r.get(key) is not None]
         if values:
             print(f"  {key:<10} {_fmt(values)}")
+
+
+def main() -> None:
+    """Run the benchmark and print its table (one per checkout)."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--root", type=Path, default=ROOT, help="checkout to run (default: this)")
+    parser.add_argument("--baseline", type=Path, default=None,
+                        help="a second checkout, run alternately with --root")  # fmt: skip
+    parser.add_argument("--no-figures", action="store_true")
+    args = parser.parse_args()
+    extra = ["--no-figures"] if args.no_figures else []
+    roots = [r.resolve() for r in ([args.baseline] if args.baseline else []) + [args.root]]
+    rows: dict[Path, list[dict[str, float]]] = {r: [] for r in roots}
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeat):
+            for root in roots:
+                out = Path(tmp) / f"run{i}-{roots.index(root)}"
+                row = run_once(root, args.scenario, out, extra)
+                rows[root].append(row)
+                name = f" {root}" if len(roots) > 1 else ""
+                print(f"run {i + 1}{name}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
+                                                         if v is not None))  # fmt: skip
+    for root in roots:
+        _table(rows[root], args.scenario, root)
 
 
 if __name__ == "__main__":

@@ -109,6 +109,7 @@ class Direction:
     def __init__(self, name: str, config: ScenarioConfig, decode: Any, capacity: int) -> None:
         link = getattr(config.channel, name)
         self.name = name
+        self.period_s = config.period_s
         self.model = make_delay_model(link, config.period_s, config.channel.seed, name)
         # Items held: (seq, t_in, buf).
         self.scheduler: DelayScheduler[tuple[int, int, bytes]] = DelayScheduler(self.model)

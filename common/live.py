@@ -4,7 +4,7 @@ The loop's logs live in one shared-memory block per process (:class:`SharedBlock
 int64 header (``done`` flag, then each log's row count, one aligned store by the loop
 after each append) and the arrays themselves (a station's :class:`~common.telemetry.CycleLog`
 rows and the runner's loop periods; the channel's two delay logs). A child
-(``python -m common.live_sender``, ``nice`` 10, its own interpreter and GIL) attaches by
+(``python -m common.live_sender``, its own interpreter and GIL) attaches by
 name, and every ``interval_s`` (100 ms) sends the rows appended since its last pass (rows
 below a count are complete: the loop writes a row before it bumps the count) with
 ``send_columns`` -- one call per entity per batch, never ``rr.log`` per cycle, nothing on
@@ -41,6 +41,8 @@ import numpy as np
 
 PATH_EVERY_S = 1.0
 """How often the growing tool paths are re-sent (as one strip each)."""
+MAX_LAGS = 100_000
+"""Lag samples a sender keeps (one per pass: 10 a second, hours of run)."""
 
 HEADER_SLOTS = 8
 """int64 slots at the start of a shared block: ``DONE``, one row count per log (slots 1
@@ -83,8 +85,10 @@ class StationFeed:
     """
 
     def __init__(self, role: str, cycle_log: Any, kp: float, plane_z_m: float,
-                 periods_ns: np.ndarray | None = None, arm: Any = None) -> None:  # fmt: skip
+                 periods_ns: np.ndarray | None = None, arm: Any = None,
+                 rates: Any = None) -> None:  # fmt: skip
         self.role = role
+        self.rates = rates if rates is not None else LiveRates()
         self.arm = arm
         self.log = cycle_log
         self.periods_ns = periods_ns  # the runner's ring of loop periods; streamed when set
@@ -108,25 +112,36 @@ class StationFeed:
         self.period_cursor = max(self.period_cursor, n - 1)
         return skipped
 
+    def lag_s(self) -> float | None:
+        """How far the stream is behind the loop: the loop's newest row's time minus the
+        newest sent row's (s); None before anything was sent."""
+        n, c = self.log.size, self.cursor
+        if c == 0 or n == 0:
+            return None
+        return float(self.log.column("t", n - 1, n)[0] - self.log.column("t", c - 1, c)[0])
+
     def poll(self, rec: Any) -> int:
-        """Send the rows appended since the last call; returns rows sent."""
+        """Send the rows appended since the last call, in whole buckets (the rest too once
+        the loop has ended); returns rows sent."""
         from common import recording as R
 
         if not self.started:
             self.started = True
             if self.arm is not None:
                 R.log_static_scene(rec, self.plane_z_m)
-        n = self.log.size
-        a = self.cursor
+        a, bucket = self.cursor, self.rates.bucket
+        n = self.log.size if self.final else a + (self.log.size - a) // bucket * bucket
         sent = 0
         if n > a:
             rows = self.log.rows(a, n)
             table = {c: rows[:, i] for i, c in enumerate(self.log.columns)}
             self.cursor = n
             if self.arm is None:
-                R.send_master_rows(rec, table, self.kp, first_row=a, path=self.path)
+                R.send_master_rows(rec, table, self.kp, first_row=a, path=self.path,
+                                   rates=self.rates)  # fmt: skip
             else:
-                R.send_slave_rows(rec, table, self.arm, first_row=a, path=self.path)
+                R.send_slave_rows(rec, table, self.arm, first_row=a, path=self.path,
+                                  rates=self.rates)  # fmt: skip
             t_last = float(table["t"][-1])
             if t_last >= self.next_path_t and self.path:
                 self.next_path_t = t_last + PATH_EVERY_S
@@ -147,8 +162,30 @@ class StationFeed:
 
         idx = np.arange(a, b) % buf.shape[0]
         t = self.log.column("t", a, b)
-        R.send_scalar(rec, f"/{self.role}/period_ms", t, buf[idx] * 1e-6)
+        # Decimated like the series: the longest period of each bucket stays visible.
+        d = R.decimate({"t": t, "p": buf[idx] * 1e-6}, self.rates.bucket)
+        R.send_scalar(rec, f"/{self.role}/period_ms", d["t"], d["p"])
         self.period_cursor = b
+
+
+@dataclass(frozen=True)
+class LiveRates:
+    """How much of a 1 kHz log the live stream carries: a person, not the record.
+
+    ``bucket``: rows per min/max pair of the time series (10: 100 Hz); ``scene_stride``:
+    rows per frame of the arm, tool and force in the 3D scene (33: 30 Hz).
+    """
+
+    bucket: int = 10
+    scene_stride: int = 33
+
+    @classmethod
+    def from_hz(cls, period_s: float, series_hz: float, scene_hz: float) -> LiveRates:
+        """Rates in Hz, for a loop of ``period_s``, as row counts (at least 1)."""
+        if series_hz <= 0 or scene_hz <= 0:
+            raise ValueError(f"live rates must be > 0 Hz, got {series_hz:g} and {scene_hz:g}")
+        return cls(max(1, round(1.0 / (series_hz * period_s))),
+                   max(1, round(1.0 / (scene_hz * period_s))))  # fmt: skip
 
 
 @dataclass
@@ -161,12 +198,22 @@ class DirectionLog:
 
 
 class ChannelFeed:
-    """New per-sample log rows of the channel's two directions: the delay each got."""
+    """New per-sample log rows of the channel's two directions: the delay each got
+    (min/max per ``bucket`` samples), each lost sample, and the configured delay."""
 
-    def __init__(self, directions: list[Any]) -> None:
+    def __init__(self, directions: list[Any], configured_s: dict[str, float] | None = None,
+                 bucket: int = 10) -> None:  # fmt: skip
         self.dirs = directions
         self.cursors = [0 for _ in directions]
+        self.configured_s = configured_s or {}
+        self.bucket = bucket
         self.final = False
+
+    def lag_s(self) -> float | None:
+        """The newest arrival's time minus the newest sent one's, over both directions."""
+        lags = [float(d.log[d.n_log - 1, 1] - d.log[c - 1, 1])
+                for d, c in zip(self.dirs, self.cursors, strict=True) if c > 0]  # fmt: skip
+        return max(lags) if lags else None
 
     def pending(self) -> int:
         """Delay-log rows not sent yet, over both directions."""
@@ -184,14 +231,19 @@ class ChannelFeed:
 
         sent = 0
         for i, d in enumerate(self.dirs):
-            n, a = d.n_log, self.cursors[i]
+            a = self.cursors[i]
+            n = d.n_log if self.final else a + (d.n_log - a) // self.bucket * self.bucket
             if n <= a:
                 continue
             rows = d.log[a:n].copy()
             self.cursors[i] = n
             keep = np.isfinite(rows[:, 3])
             if keep.any():
-                R.send_scalar(rec, f"/channel/{d.name}/delay_s", rows[keep, 1], rows[keep, 3])
+                got = R.decimate({"t": rows[keep, 1], "d": rows[keep, 3]}, self.bucket)
+                R.send_scalar(rec, f"/channel/{d.name}/delay_s", got["t"], got["d"])
+            if d.name in self.configured_s:
+                R.send_scalar(rec, f"/channel/{d.name}/configured_delay_s", rows[[0, -1], 1],
+                              np.full(2, self.configured_s[d.name]))  # fmt: skip
             lost = ~keep
             if lost.any():
                 R.send_scalar(rec, f"/channel/{d.name}/lost", rows[lost, 1],
@@ -203,12 +255,16 @@ class ChannelFeed:
 class LiveTelemetry:
     """The sender (run in the child): :meth:`once` sends what ``feed`` has new.
 
-    ``sent`` and ``dropped`` count rows; a failed batch is skipped and counted.
+    ``sent`` and ``dropped`` count rows; a failed batch is skipped and counted. After
+    each pass it measures its lag (:meth:`_measure_lag`): the loop's newest row's time
+    minus the newest row it sent, reported as p50/p99/max in :meth:`summary`.
     """
 
     def __init__(self, role: str, url: str, recording_id: str, feed: Any,
-                 interval_s: float = 0.1, flush_timeout_s: float = 3.0) -> None:  # fmt: skip
+                 interval_s: float = 0.1, flush_timeout_s: float = 3.0,
+                 refresh: Any = None) -> None:  # fmt: skip
         self.role = role
+        self.refresh = refresh  # loads the loop's row counts into the feed (the child's)
         self.url = url
         self.recording_id = recording_id
         self.feed = feed
@@ -219,12 +275,15 @@ class LiveTelemetry:
         self.unconfirmed = 0  # rows handed to rerun, not yet confirmed by a flush
         self.sink_lost = False
         self.batches = 0
-        self.busy_s = 0.0
+        self.busy_s = 0.0  # wall time in passes (waits on a slow sink included)
+        self._opened = (time.perf_counter(), time.process_time())
+        self.lags_s: list[float] = []  # after each send: the loop's newest row's age in it
         self.errors: list[str] = []
         self.rec: Any = None
 
     def open(self) -> LiveTelemetry:
         """Open the stream; without a sink, run on and count every row as dropped."""
+        self._opened = (time.perf_counter(), time.process_time())
         try:
             self.rec = open_stream(self.url.replace("{role}", self.role), self.recording_id)
         except Exception as exc:
@@ -248,6 +307,15 @@ class LiveTelemetry:
         wait = self.interval_s / 2 if confirm_timeout_s is None else confirm_timeout_s
         self.confirm(wait, final=confirm_timeout_s is not None)
         self.busy_s += time.perf_counter() - t0
+        self._measure_lag()
+
+    def _measure_lag(self) -> None:
+        """The loop's newest row (counts loaded again now) against the newest sent."""
+        if self.refresh is not None:
+            self.refresh()
+        lag = self.feed.lag_s()
+        if lag is not None and len(self.lags_s) < MAX_LAGS:
+            self.lags_s.append(lag)
 
     def confirm(self, timeout_s: float, final: bool = False) -> None:
         """Flush: rows that left count as sent; a severed sink drops them, and every row
@@ -304,8 +372,21 @@ class LiveTelemetry:
             "sink_lost": self.sink_lost,
             "batches": self.batches,
             "busy_s": self.busy_s,
+            # CPU of the whole sender (rerun's threads too) since open, against wall time
+            "cpu_s": time.process_time() - self._opened[1],
+            "wall_s": time.perf_counter() - self._opened[0],
+            "lag_s": lag_percentiles(self.lags_s),
             "errors": self.errors,
         }
+
+
+def lag_percentiles(lags_s: list[float]) -> dict[str, float | None]:
+    """p50, p99 and max of a sender's lags (s); None where it never sent."""
+    if not lags_s:
+        return {"p50": None, "p99": None, "max": None, "passes": 0}
+    a = np.asarray(lags_s)
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": float(p50), "p99": float(p99), "max": float(a.max()), "passes": int(a.size)}
 
 
 class _Shm(SharedMemory):

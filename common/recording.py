@@ -14,6 +14,7 @@ import numpy as np
 import rerun as rr
 
 from common.arm import ArmParameters, build_model
+from common.live import LiveRates
 from common.telemetry import joint_columns, stack_columns, vector_columns
 
 TIMELINE = "sim_time"
@@ -21,6 +22,10 @@ TIMELINE = "sim_time"
 MASTER_SERIES = ("x_m", "xd_hat_m", "xd_true_m", "xdd_hat_m", "f_h", "f_e_delayed", "x_d")
 SLAVE_SERIES = ("x_s", "x_ref", "xd_hat_s", "xd_true_s", "xdd_hat_s", "f_e", "iq", "omega")
 SCENE_STRIDE = 20  # 3D scene every 20 cycles (50 Hz) keeps the recording small
+LIVE_MASTER_SERIES = ("f_h", "f_e_delayed")
+LIVE_SLAVE_SERIES = ("x_s", "x_ref", "xd_hat_s", "xd_true_s", "f_e", "iq", "omega")
+"""What the live stream carries: what the layout shows (recording.rrd keeps everything).
+Each entity is a chunk per batch the viewer must index: fewer is what keeps it live."""
 
 
 def open_recording(path: str, application_id: str = "teleop") -> rr.RecordingStream:
@@ -30,31 +35,36 @@ def open_recording(path: str, application_id: str = "teleop") -> rr.RecordingStr
     return rec
 
 
+SCENE_VIEW = "slave arm, plane, paths (master x k_p)"
+SERIES_VIEWS = (
+    ("slave x_s vs k_p x_m delayed (m)", ("/slave/x_s", "/slave/x_ref")),
+    ("forces: F_h, F_e^Td, F_e (N)", ("/master/f_h", "/master/f_e_delayed", "/slave/f_e")),
+    ("sliding variable I_q (N)", ("/slave/iq",)),
+    ("extended error Omega (m/s)", ("/slave/omega",)),
+    ("velocity: estimate vs truth (m/s)", ("/slave/xd_hat_s", "/slave/xd_true_s")),
+    ("slave torques (N m)", ("/slave/tau",)),
+    ("link delay: configured vs each sample's (s)", ("/channel/**", "/slave/rx_delay_s")),
+    ("loop periods (ms)", ("/master/period_ms", "/slave/period_ms")),
+    ("mode: 0 engaged, 1 hold, 2 fault", ("/master/mode", "/slave/mode")),
+)
+"""The curated layout's time-series views: title, entity paths."""
+
+
+def view_names() -> list[str]:
+    """The titles of the curated layout's views (what a viewer showing it lists)."""
+    return [SCENE_VIEW, *(name for name, _ in SERIES_VIEWS)]
+
+
 def blueprint():
     """The viewer layout: the 3D scene on the left, the signals that matter on the right."""
     import rerun.blueprint as rrb
 
-    def series(name: str, *paths: str) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
-
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="slave arm, plane, paths (master x k_p)", origin="/world"),
+            rrb.Spatial3DView(name=SCENE_VIEW, origin="/world"),
             rrb.Grid(
-                series("slave x_s vs k_p x_m delayed (m)", "/slave/x_s", "/slave/x_ref"),
-                series(
-                    "forces: F_h, F_e^Td, F_e (N)",
-                    "/master/f_h",
-                    "/master/f_e_delayed",
-                    "/slave/f_e",
-                ),
-                series("sliding variable I_q (N)", "/slave/iq"),
-                series("extended error Omega (m/s)", "/slave/omega"),
-                series("velocity: estimate vs truth (m/s)", "/slave/xd_hat_s", "/slave/xd_true_s"),
-                series("slave torques (N m)", "/slave/tau"),
-                series("delay each sample got (s)", "/channel/**", "/slave/rx_delay_s"),
-                series("loop periods (ms)", "/master/period_ms", "/slave/period_ms"),
-                series("mode: 0 engaged, 1 hold, 2 fault", "/master/mode", "/slave/mode"),
+                *(rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+                  for name, paths in SERIES_VIEWS),  # fmt: skip
                 grid_columns=2,
             ),
             column_shares=[2, 3],
@@ -82,6 +92,34 @@ def _vectors(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
 
 def _joints(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
     return stack_columns(table, joint_columns(name))
+
+
+def decimate(table: Mapping[str, np.ndarray], bucket: int) -> dict[str, np.ndarray]:
+    """Two rows per ``bucket`` rows: each column's min and max over the bucket.
+
+    The pair is stamped at the bucket's first and last time, in the order the column went
+    (min first where it rose, max first where it fell), so a smooth signal keeps its shape
+    and a one-cycle spike stays visible at a tenth of the rows (``bucket`` 10). NaNs are
+    ignored (a bucket of NaN stays NaN). A last partial bucket counts as one bucket;
+    ``bucket`` <= 1 returns the table as it is.
+    """
+    n = len(table["t"])
+    if bucket <= 1 or n == 0:
+        return dict(table)
+    starts = np.arange(0, n, bucket)
+    ends = np.minimum(starts + bucket, n) - 1
+    out: dict[str, np.ndarray] = {}
+    for name, col in table.items():
+        col = np.asarray(col, dtype=float)
+        if name == "t":
+            out[name] = np.column_stack([col[starts], col[ends]]).ravel()
+            continue
+        with np.errstate(invalid="ignore"):
+            lo, hi = np.fmin.reduceat(col, starts), np.fmax.reduceat(col, starts)
+        rising = col[ends] >= col[starts]
+        first, second = np.where(rising, lo, hi), np.where(rising, hi, lo)
+        out[name] = np.column_stack([first, second]).ravel()
+    return out
 
 
 def send_series(
@@ -231,21 +269,20 @@ def _send_optional(rec: rr.RecordingStream, prefix: str, table: Mapping[str, np.
                 send_scalar(rec, f"{prefix}/{name}", table["t"][keep], values[keep])
 
 
-def _stride_rows(first_row: int, n: int) -> np.ndarray:
+def _stride_rows(first_row: int, n: int, stride: int = SCENE_STRIDE) -> np.ndarray:
     """Indices (into a chunk starting at global row ``first_row``) on the scene stride."""
-    start = (-first_row) % SCENE_STRIDE
-    return np.arange(start, n, SCENE_STRIDE)
+    start = (-first_row) % stride
+    return np.arange(start, n, stride)
 
 
 def send_master_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
-                     position_scale: float, first_row: int = 0,
-                     path: list | None = None) -> None:  # fmt: skip
-    """A chunk of master rows: the /master series and the scaled tool in /world."""
-    send_series(rec, "/master", table, MASTER_SERIES)
-    send_joint_series(rec, "/master/tau_m", table, "tau_m")
-    send_scalar(rec, "/master/phase", table["t"], table["phase"])
-    _send_optional(rec, "/master", table, ("rx_delay_s", "period_ms", "mode"))
-    s = _stride_rows(first_row, len(table["t"]))
+                     position_scale: float, first_row: int = 0, path: list | None = None,
+                     rates: LiveRates = LiveRates()) -> None:  # fmt: skip
+    """A chunk of master rows: the shown /master series (decimated), the tool in /world."""
+    series = decimate(table, rates.bucket)
+    send_series(rec, "/master", series, LIVE_MASTER_SERIES)
+    _send_optional(rec, "/master", series, ("mode",))
+    s = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
     if s.size:
         x_m = _vectors(table, "x_m")[s] * position_scale
         rec.send_columns("/world/master/tool_scaled",
@@ -256,14 +293,15 @@ def send_master_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
 
 
 def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
-                    slave_params: ArmParameters, first_row: int = 0,
-                    path: list | None = None) -> None:  # fmt: skip
-    """A chunk of slave rows: the /slave series and the arm, tool and force in /world."""
-    send_series(rec, "/slave", table, SLAVE_SERIES)
-    send_joint_series(rec, "/slave/tau", table, "tau")
-    send_joint_series(rec, "/slave/q_s", table, "q_s")
-    _send_optional(rec, "/slave", table, ("rx_delay_s", "period_ms", "mode"))
-    s = _stride_rows(first_row, len(table["t"]))
+                    slave_params: ArmParameters, first_row: int = 0, path: list | None = None,
+                    rates: LiveRates = LiveRates()) -> None:  # fmt: skip
+    """A chunk of slave rows: the shown /slave series (decimated); arm, tool, force in
+    /world."""
+    series = decimate(table, rates.bucket)
+    send_series(rec, "/slave", series, LIVE_SLAVE_SERIES)
+    send_joint_series(rec, "/slave/tau", series, "tau")
+    _send_optional(rec, "/slave", series, ("rx_delay_s", "mode"))
+    s = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
     if s.size:
         idx = [rr.TimeColumn(TIMELINE, duration=table["t"][s])]
         pts = arm_points(slave_params, _joints(table, "q_s")[s])

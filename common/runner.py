@@ -187,6 +187,7 @@ class RealtimeRunner:
         self.last_index = -1
         self.obtained: dict[str, Any] = {}
         self.wall_s = 0.0
+        self.origin_ns: int | None = None
 
     def setup_os(self) -> dict[str, Any]:
         """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity; return what was granted."""
@@ -224,6 +225,7 @@ class RealtimeRunner:
 
         now = clock()
         origin = now if start_ns is None else start_ns
+        self.origin_ns = origin
         k = 0 if now <= origin else -(-(now - origin) // period)
         self.first_index = k
         deadline = origin + k * period
@@ -283,6 +285,7 @@ class RealtimeRunner:
             "skipped": int(self.skipped),
             "first_index": int(self.first_index),
             "wall_s": self.wall_s,
+            "origin_ns": self.origin_ns,  # grid point 0 on perf_counter_ns (CLOCK_MONOTONIC)
             "os": self.obtained,
         }
 

@@ -46,6 +46,7 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
+from deploy.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 
 DECODERS = {"m2s": decode_master_state, "s2m": decode_slave_force}
@@ -59,16 +60,24 @@ CHANNEL_FIFO_PRIORITY = DEFAULT_FIFO_PRIORITY + 5
 should not wait behind a station's step."""
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Run the channel process; returns its exit status."""
+def build_parser() -> argparse.ArgumentParser:
+    """The arguments of ``teleop channel``: those of every process, its own, ``--json``."""
     parser = argparse.ArgumentParser(prog="teleop channel", description=__doc__.splitlines()[0])
     add_process_args(parser)
     parser.add_argument("--td", type=float, default=None,
-                        help="constant one-way delay in both directions, s")  # fmt: skip
+                        help="constant one-way delay in both directions, s "
+                             "(default: the scenario's)")  # fmt: skip
     parser.add_argument("--spin-us", type=float, default=60.0,
-                        help="spin this long before a due release instead of sleeping, us")  # fmt: skip
+                        help="spin this long before a due release instead of sleeping, us "
+                             "(default: %(default)s)")  # fmt: skip
+    add_json_arg(parser)
     parser.set_defaults(fifo=CHANNEL_FIFO_PRIORITY)
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the channel process; returns its exit status."""
+    args = build_parser().parse_args(argv)
     stop = stop_event_on_signals()
     try:
         config = process_config(args, td_s=args.td)
@@ -102,7 +111,8 @@ def main(argv: list[str] | None = None) -> int:
         requests.close()
         for s in subs:
             s.undeclare()
-    _report(args, dirs, loop, children, live_summary, crashed)
+    info = _report(args, dirs, loop, children, live_summary, crashed)
+    emit("channel", info, args.out, as_json=args.json)
     if crashed is not None:
         say_crashed("channel", crashed.pop("exception"), args.debug)
         return EXIT_CRASHED
@@ -120,7 +130,8 @@ def _start_children(args: argparse.Namespace, dirs: tuple[Direction, ...], capac
         d.share_log(block.arrays[f"log_{d.name}"], block.count_cell(i))
     names = [d.name for d in dirs]
     writer_feed = {"kind": "channel", "directions": names, "columns": list(LOG_COLUMNS)}
-    live_feed = {"kind": "channel", "directions": names}
+    live_feed = {"kind": "channel", "directions": names, "period_s": dirs[0].period_s,
+                 "configured_delay_s": {d.name: d.model.nominal_delay_s for d in dirs}}
     return Children(start_writer(args, "channel", writer_feed, block),
                     start_live(args, "channel", live_feed, block), block)  # fmt: skip
 
@@ -214,9 +225,9 @@ def _report(
     children: Children,
     live: dict | None,
     crashed: dict[str, Any] | None,
-) -> None:
+) -> dict[str, Any]:
     """The closing status line, and the per-direction logs + ``channel.json`` under --out
-    (the logs by the log writer child; here only where it failed)."""
+    (the logs by the log writer child; here only where it failed); returns that summary."""
     link = {d.name: d.summary() for d in dirs}
     summary = {"role": "channel", "timing": loop.timing_summary(), "link": link, "live": live,
                "telemetry_dropped": live["dropped_rows"] if live else 0}  # fmt: skip
@@ -227,7 +238,7 @@ def _report(
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
     summary["log"] = writer = children.close()
     if not args.out:
-        return
+        return summary
     out = Path(args.out)
     if writer is None or not writer["ok"]:
         for d in dirs:
@@ -235,3 +246,4 @@ def _report(
             write_table(out / f"channel_{d.name}.parquet",
                         {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)})  # fmt: skip
     write_json(out / "channel.json", summary)
+    return summary

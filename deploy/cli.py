@@ -9,6 +9,10 @@ Subcommands:
 - ``teleop master|slave|channel|demo``: the distributed real-time runtime;
 - ``teleop keys init DIR``: the keys of a pair (mutual TLS and access rules).
 
+A run (sim, demo, master, slave, channel, replay) ends with a short table on stdout
+(:mod:`deploy.summary`); with ``--json`` it prints its full metrics as JSON instead.
+Progress and status lines go to stderr.
+
 Exit status: 0 success, 1 a run failed, 2 bad input (config, scenario, arguments), with
 a message naming the file and key; nothing is written on bad input.
 """
@@ -25,6 +29,7 @@ from pathlib import Path
 from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
 from deploy.progress import Progress
+from deploy.summary import add_json_arg, emit
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -92,7 +97,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     write_s = time.perf_counter() - t_write
     print(f"wrote {out} in {write_s:.1f} s", file=sys.stderr)
     _print_timings(t_setup, result.wall_s, write_s, timings)
-    print(json.dumps(_summary(metrics), indent=2))
+    emit("sim", metrics, out, as_json=args.json)
     # The process exits next: its final collections would walk every object of
     # matplotlib, rerun and pyarrow (~0.2-0.4 s) to free memory the OS takes back anyway.
     import gc
@@ -130,21 +135,6 @@ def _channel_table(result) -> dict:
     return out
 
 
-def _summary(metrics: dict) -> dict:
-    keys = (
-        "scenario",
-        "td_s",
-        "duration_s",
-        "wall_s",
-        "realtime_factor",
-        "tracking",
-        "contact",
-        "transparency",
-        "differentiator",
-    )
-    return {k: metrics.get(k) for k in keys}
-
-
 def cmd_report(args: argparse.Namespace) -> int:
     """Redraw the figures of a run directory."""
     from deploy.report import make_figures
@@ -180,7 +170,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
     from deploy.tables import read_table
-    from deploy.replay import max_deviation, replay
+    from deploy.replay import compare, replay
 
     run_dir = Path(args.run_dir)
     paths = [run_dir / n for n in ("config.toml", "master.parquet", "slave.parquet")]
@@ -193,17 +183,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
         replayed = replay(config, *recorded)
     except ValueError as exc:
         raise ConfigError(str(run_dir), "<run directory>", str(exc)) from None
-    worst_all = 0.0
-    for role, rec, rep in zip(("master", "slave"), recorded, replayed, strict=True):
-        deviation = max_deviation(rec, rep)
-        worst = max(deviation, key=deviation.get)
-        worst_all = max(worst_all, deviation[worst])
-        print(f"{role}: {len(rep['t'])} cycles, {len(deviation)} columns, "
-              f"largest deviation {deviation[worst]:.3g} ({worst})")  # fmt: skip
-    if worst_all > args.tolerance:
+    result = compare(recorded, replayed, args.tolerance)
+    emit("replay", result, run_dir, as_json=args.json)
+    if not result["reproduced"]:
         print(f"not reproduced: deviation above {args.tolerance:g}", file=sys.stderr)
         return EXIT_FAILED
-    print("reproduced: the run is its stations' code on this schedule")
     return EXIT_OK
 
 
@@ -236,53 +220,72 @@ def run_realtime(command: str, argv: list[str]) -> int:
     return main_demo(argv)
 
 
+def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> None:
+    """``--scenario``, ``--td``, ``--duration``, ``--seed`` (see :func:`scenario_from_args`)."""
+    p.add_argument("--scenario", default=default,
+                   help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path "
+                        "(default: %(default)s)")  # fmt: skip
+    p.add_argument("--td", type=float,
+                   help="constant one-way delay in both directions, s (default: the scenario's)")
+    p.add_argument("--duration", type=float, help="simulated duration, s (default: the scenario's)")
+    p.add_argument("--seed", type=int, help="seed of every random source (default: the scenario's)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``teleop``."""
     parser = argparse.ArgumentParser(prog="teleop", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
 
-    def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> None:
-        p.add_argument(
-            "--scenario",
-            default=default,
-            help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path",
-        )
-        p.add_argument("--td", type=float, help="constant one-way delay in both directions, s")
-        p.add_argument("--duration", type=float, help="simulated duration, s")
-        p.add_argument("--seed", type=int, help="seed of every random source")
-
     p = sub.add_parser("sim", help="lockstep run of a scenario, faster than real time")
     scenario_args(p)
-    p.add_argument("--out", help="run directory (default runs/<scenario>-<time>)")
-    p.add_argument("--no-figures", action="store_true", help="skip drawing figures")
+    p.add_argument("--out", help="run directory (default: runs/<scenario>-<time>)")
+    p.add_argument("--no-figures", action="store_true",
+                   help="skip drawing the figures (the tables, metrics and recording are written)")
     p.add_argument(
         "--one-process",
         action="store_true",
         help="tick both sides in this process (default: two, where the scenario allows)",
     )
+    add_json_arg(p)
     p.set_defaults(func=cmd_sim)
 
     p = sub.add_parser("report", help="redraw the figures of a run directory")
-    p.add_argument("run_dir")
+    p.add_argument("run_dir", help="run directory of `teleop sim` or `teleop demo`")
     p.set_defaults(func=cmd_report)
 
     p = sub.add_parser("passivity", help="passivity conditions (34)-(37) per axis")
     scenario_args(p)
-    p.add_argument("--json", action="store_true", help="print JSON per axis")
-    p.add_argument("--out", help="plot path (default runs/passivity-<scenario>.png)")
+    p.add_argument("--json", action="store_true", help="print JSON per axis instead of the table")
+    p.add_argument("--out", help="plot path (default: runs/passivity-<scenario>.png)")
     p.set_defaults(func=cmd_passivity)
 
     p = sub.add_parser("replay", help="re-run a run directory on its recorded schedule")
-    p.add_argument("run_dir")
-    p.add_argument(
-        "--tolerance", type=float, default=0.0, help="largest deviation accepted (default 0)"
-    )
+    p.add_argument("run_dir", help="run directory of `teleop sim` or `teleop demo`")
+    p.add_argument("--tolerance", type=float, default=0.0,
+                   help="largest deviation accepted (default: %(default)s, bit for bit)")
+    add_json_arg(p)
     p.set_defaults(func=cmd_replay)
 
     for name, text in _REALTIME.items():
         p = sub.add_parser(name, help=text, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER)
+        p.add_argument("rest", nargs=argparse.REMAINDER,
+                       help=f"arguments of the process (see `teleop {name} -h`)")
     return parser
+
+
+def subcommand_parsers() -> dict[str, argparse.ArgumentParser]:
+    """Every subcommand's own parser: those of :func:`build_parser`, and for the real-time
+    processes (which parse their own arguments) the parser each builds."""
+    from deploy.channel_process import build_parser as channel_parser
+    from deploy.keys import build_parser as keys_parser
+    from deploy.realtime import demo_parser
+    from deploy.station import build_parser as station_parser
+
+    sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    parsers = dict(sub.choices)
+    parsers.update(master=station_parser("master"), slave=station_parser("slave"),
+                   channel=channel_parser(), demo=demo_parser(), keys=keys_parser())
+    return parsers
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -160,8 +160,10 @@ def outage_figures(config: ScenarioConfig, at_s: float, outage_s: float = 3.0) -
 def main(argv: list[str] | None = None) -> int:
     """Print the fault matrix of a scenario."""
     parser = argparse.ArgumentParser(prog="python -m deploy.faults", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-td0", help="scenario name or TOML path")
-    parser.add_argument("--at", type=float, default=7.0, help="fault time, s (paper-td0: in contact)")
+    parser.add_argument("--scenario", default="paper-td0",
+                        help="scenario name or TOML path (default: %(default)s)")
+    parser.add_argument("--at", type=float, default=7.0,
+                        help="fault time, s (default: %(default)s, paper-td0: in contact)")
     args = parser.parse_args(argv)
     config = with_overrides(resolve(args.scenario), duration_s=args.at + 10.0)
     rows = {f"{lost} lost": lost_peer_figures(config, args.at, lost)

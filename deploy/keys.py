@@ -170,15 +170,21 @@ def default_dir() -> Path:
     return Path(base) / "teleop" / "keys"
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``teleop keys init DIR [--host H ...]``."""
+def build_parser() -> argparse.ArgumentParser:
+    """The arguments of ``teleop keys``."""
     parser = argparse.ArgumentParser(prog="teleop keys", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="action", required=True)
+    sub = parser.add_subparsers(dest="action", required=True, help="what to do")
     p = sub.add_parser("init", help="make a CA and the master, slave and channel key pairs")
     p.add_argument("dir", help="directory to make the keys in (must not hold keys yet)")
     p.add_argument("--host", action="append", default=[],
-                   help="name or address the channel is reached at (repeatable)")  # fmt: skip
-    args = parser.parse_args(argv)
+                   help="name or address the channel is reached at, put in its certificate "
+                        "(repeatable; localhost and 127.0.0.1 always are)")  # fmt: skip
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``teleop keys init DIR [--host H ...]``."""
+    args = build_parser().parse_args(argv)
     try:
         out = init(Path(args.dir), args.host)
     except ConfigError as exc:

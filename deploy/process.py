@@ -8,6 +8,7 @@ The processes themselves are composed in :mod:`deploy.station` (master, slave) a
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import ipaddress
 import os
 import shutil
@@ -41,24 +42,41 @@ MIN_FREE_OUT_BYTES = 64 * 2**20
 def add_process_args(parser: argparse.ArgumentParser) -> None:
     """Arguments every real-time process takes."""
     a = parser.add_argument
-    a("--scenario", default="paper-td0", help="shipped scenario name or a scenario TOML path")
-    a("--id", default="default", help="teleop id: the key prefix shared by one pair")
-    a("--listen", action="append", default=[], help="Zenoh endpoint to listen on (repeatable)")
-    a("--connect", action="append", default=[], help="Zenoh endpoint to connect to (repeatable)")
-    a("--zenoh-config", default=None, help="Zenoh JSON5 config file, under the flags above")
+    a("--scenario", default="paper-td0",
+      help="shipped scenario name or a scenario TOML path (default: %(default)s)")
+    a("--id", default="default",
+      help="teleop id: the key prefix shared by one pair (default: %(default)s)")
+    a("--listen", action="append", default=[],
+      help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    a("--connect", action="append", default=[],
+      help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    a("--zenoh-config", default=None,
+      help="Zenoh JSON5 config file; the flags above and --keys apply over it")
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
-    a("--out", default=None, help="directory for this process's table and summary")
-    a("--peer-timeout", type=float, default=10.0, help="give up waiting for peers after s")
+    a("--out", default=None,
+      help="directory for this process's table and summary (default: nothing written)")
+    a("--peer-timeout", type=float, default=10.0,
+      help="give up waiting for peers after this many seconds (default: %(default)s)")
     a("--fifo", type=int, default=DEFAULT_FIFO_PRIORITY,
-      help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off)")
-    a("--cpu", type=int, default=None, help="pin the loop to this CPU")
+      help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off; "
+           "default: %(default)s)")
+    a("--cpu", type=int, default=None, help="pin the loop to this CPU (default: not pinned)")
     a("--quiet", action="store_true", help="no status lines on stderr")
-    a("--rerun-url", default=None, help="stream live telemetry to this rerun gRPC URL or .rrd")
-    a("--recording-id", default=None, help="rerun recording id shared by the three processes")
-    a("--live-interval", type=float, default=0.1, help="seconds between live telemetry batches")
+    a("--rerun-url", default=None,
+      help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)")
+    a("--recording-id", default=None,
+      help="rerun recording id shared by the three processes (default: teleop-<id>)")
+    a("--live-interval", type=float, default=0.25,
+      help="seconds between live telemetry batches (default: %(default)s)")
+    a("--live-hz", type=_positive, default=100.0,
+      help="rate of the live time series, as min/max pairs (default: %(default)s Hz; "
+           "the Parquet logs and recording.rrd keep every cycle)")
+    a("--live-scene-hz", type=_positive, default=30.0,
+      help="frame rate of the live 3D scene (default: %(default)s Hz)")
     a("--debug", action="store_true", help="print the traceback of a crash, not one line")
     a("--keys", default=None,
-      help="key directory of `teleop keys init`: mutual TLS and access rules on every link")
+      help="key directory of `teleop keys init`: mutual TLS and access rules on every link "
+           "(default: none: plain TCP, on loopback only unless --insecure)")
     a("--insecure", action="store_true",
       help="allow plain TCP to or from another host, without keys (not for a real robot)")
 
@@ -182,13 +200,28 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
     return SharedBlock(arrays)
 
 
+def _positive(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value > 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return value
+
+
 def start_live(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
     """The live telemetry sender child of one process, or None without ``--rerun-url``."""
     if not args.rerun_url:
         return None
     from common.live import LiveProcess
 
+    from common.live import LiveRates
+
     rid = args.recording_id or f"teleop-{args.id}"
+    rates = LiveRates.from_hz(feed["period_s"], args.live_hz, args.live_scene_hz)
+    feed = {**feed, "rates": dataclasses.asdict(rates)}
     return LiveProcess(role, args.rerun_url, rid, feed, block, args.live_interval).start()
 
 

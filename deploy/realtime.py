@@ -37,6 +37,7 @@ from deploy.delivery_audit import audit_delivery
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
 from deploy.scenarios import resolve, with_overrides
+from deploy.summary import add_json_arg, emit
 from deploy.tables import read_table
 
 ROLES = topology.ROLES
@@ -338,28 +339,36 @@ def save_run(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -
         return f"{type(exc).__name__}: {exc}"
 
 
-def _demo_parser() -> argparse.ArgumentParser:
+def demo_parser() -> argparse.ArgumentParser:
+    """The arguments of ``teleop demo``."""
     parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
     a = parser.add_argument
-    a("--scenario", default="paper-td0", help="shipped scenario name or a scenario TOML path")
-    a("--td", type=float, default=None, help="constant one-way delay in both directions, s")
+    a("--scenario", default="paper-td0",
+      help="shipped scenario name or a scenario TOML path (default: %(default)s)")
+    a("--td", type=float, default=None,
+      help="constant one-way delay in both directions, s (default: the scenario's)")
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
-    a("--out", default=None, help="run directory (default runs/demo-<time>)")
-    a("--id", default="demo", help="teleop id: the key prefix of this pair")
+    a("--out", default=None, help="run directory (default: runs/demo-<time>)")
+    a("--id", default="demo", help="teleop id: the key prefix of this pair (default: %(default)s)")
     a("--viewer", choices=("none", "web", "native"), default="none",
-      help="live view: none, the web viewer (prints its URL) or the desktop viewer")
-    a("--no-figures", action="store_true", help="skip drawing the figures")
-    a("--peer-timeout", type=float, default=10.0, help="give up waiting for peers after s")
+      help="live view: none, the web viewer (prints its URL) or the desktop viewer "
+           "(default: %(default)s)")
+    a("--no-figures", action="store_true",
+      help="skip drawing the figures (the tables, metrics and recording are written)")
+    a("--peer-timeout", type=float, default=10.0,
+      help="give up waiting for peers after this many seconds (default: %(default)s)")
     a("--rerun-url", default=None,
       help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
     a("--linger", type=float, default=0.0,
-      help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C)")
+      help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C; "
+           "default: %(default)s)")
     a("--viewer-bind", default="127.0.0.1",
-      help="address the web viewer listens on (default loopback only)")
+      help="address the web viewer listens on (default: %(default)s, loopback only)")
     a("--keys", default=None,
       help="key directory (`teleop keys init`); default: made on first use in "
            "~/.local/share/teleop/keys")
     a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
+    add_json_arg(parser)
     return parser
 
 
@@ -410,18 +419,6 @@ def _supervise(procs: dict[str, subprocess.Popen], duration_s: float, slack_s: f
         return True
 
 
-def _print_summary(metrics: dict[str, Any]) -> None:
-    short = {
-        "timing": {r: {"period_ms": t["period_ms"], "late": t["late"],
-                       "overruns": t["overruns"]} for r, t in metrics["timing"].items()
-                   if r != "channel"},
-        "link": {d: {"configured_delay_ms": b["configured_delay_ms"],
-                     "measured_delay_ms": b["measured_delay_ms"], "lost": b["lost"],
-                     "rejected": b["rejected"]} for d, b in metrics["link"].items()},
-    }  # fmt: skip
-    print(json.dumps(short, indent=2))
-
-
 def _linger(seconds: float) -> None:
     print("teleop demo: still serving the web viewer"
           + (" (Ctrl-C to stop)" if seconds < 0 else f" for {seconds:g} s"),
@@ -440,7 +437,7 @@ def _interrupt(_signum: int, _frame: object) -> None:
 
 def main_demo(argv: list[str] | None = None) -> int:
     """``teleop demo``: run the three processes locally, write one run directory."""
-    args = _demo_parser().parse_args(argv)
+    args = demo_parser().parse_args(argv)
     try:
         config = effective_config(args.scenario, args.td, args.duration)
     except TeleopError as exc:
@@ -494,7 +491,7 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
               file=sys.stderr)  # fmt: skip
         return 1
     shutil.rmtree(work, ignore_errors=True)
-    _print_summary(json.loads((out / "metrics.json").read_text()))
+    emit("demo", json.loads((out / "metrics.json").read_text()), out, as_json=args.json)
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
     if viewer is not None and args.linger:
         _linger(args.linger)

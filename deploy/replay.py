@@ -14,7 +14,7 @@ of the same scenario is a difference of delivery, and the replay shows which.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -134,4 +134,26 @@ def max_deviation(recorded: Table, replayed: Table) -> dict[str, float]:
             d = np.abs(a[:n] - b[:n])
             d[np.isnan(a[:n]) & np.isnan(b[:n])] = 0.0
             out[name] = float(np.nanmax(d, initial=0.0)) if not np.isnan(d).any() else np.inf
+    return out
+
+
+def compare(recorded: Sequence[Table], replayed: Sequence[Table],
+            tolerance: float) -> dict:  # fmt: skip
+    """The replay's metrics: per station its cycles, columns, per-column deviation and the
+    largest; the largest over both and whether it is within ``tolerance``."""
+    out: dict = {"tolerance": tolerance}
+    worst_all = 0.0
+    for role, rec, rep in zip(("master", "slave"), recorded, replayed, strict=True):
+        deviation = max_deviation(rec, rep)
+        worst = max(deviation, key=deviation.get) if deviation else None
+        value = deviation[worst] if worst is not None else 0.0
+        worst_all = max(worst_all, value)
+        out[role] = {
+            "cycles": len(rep["t"]),
+            "columns": len(deviation),
+            "largest": {"column": worst, "deviation": value},
+            "deviation": deviation,
+        }
+    out["largest_deviation"] = worst_all
+    out["reproduced"] = bool(worst_all <= tolerance)
     return out

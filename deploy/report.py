@@ -3,8 +3,8 @@
 Post-processing only, with matplotlib's Agg canvas (no pyplot, no display, no global
 state): call :func:`make_figures` after a run, never from inside the loop. Long traces
 are thinned to the first, min, max and last sample of each pixel column before drawing
-(so chatter envelopes and spikes survive), and two processes draw where there are two
-cores.
+(so chatter envelopes and spikes survive), and two forked processes draw where there
+are two cores (:class:`FigureJob`).
 """
 
 from __future__ import annotations
@@ -250,6 +250,24 @@ def _stride(n: int, max_points: int = MAX_POINTS) -> slice:
 # --------------------------------------------------------------------------- drawing
 
 
+def _warm_matplotlib() -> None:
+    """Import matplotlib's Figure, Agg and 3-D Axes and draw one tiny figure, here.
+
+    The first figure helper runs it before it forks the others, so that they inherit the
+    modules, the fonts and the mathtext parser (~0.45 s) instead of loading them again.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from mpl_toolkits.mplot3d import Axes3D  # noqa: F401 - registers the "3d" projection
+
+    fig = Figure(figsize=(1.0, 1.0), dpi=DPI)
+    ax = fig.add_subplot()
+    ax.plot([0.0, 1.0], [0.0, 1.0], label="$x_s$")
+    ax.set_title("$x_s$ (m)")
+    ax.legend()
+    FigureCanvasAgg(fig).draw()
+
+
 def _new_figure(figsize: tuple[float, float], **margins: float):
     """A bare Agg-ready Figure with fixed margins (constrained layout costs ~0.5 s each)."""
     from matplotlib.figure import Figure
@@ -269,11 +287,37 @@ def _new_figure(figsize: tuple[float, float], **margins: float):
     return fig
 
 
+PNG_COMPRESS_LEVEL = 1
+"""zlib level of the PNGs: Pillow's default 6 spends ~30 % more on encoding (~0.1 s for
+the ten figures) for files ~8-12 % smaller; the pixels are the same."""
+
+
 def _save(fig, path: Path) -> Path:
+    """Render ``fig`` to the PNG ``path`` (titles pinned first, see :func:`_pin_titles`)."""
     # No fig.clear(): it clears every Axes first (milliseconds each); the figure's reference
     # cycles are freed by the gc.collect() that FigureJob runs after each figure.
-    fig.savefig(path, dpi=DPI)
+    _pin_titles(fig)
+    fig.savefig(path, dpi=DPI, pil_kwargs={"compress_level": PNG_COMPRESS_LEVEL})
     return path
+
+
+def _pin_titles(fig) -> None:
+    """Fix each 2-D Axes title at its default place where nothing can push it up.
+
+    An automatically placed title costs its Axes a second tick layout at draw time
+    (~10 ms each) only to find it needs no move: its x axis is at the bottom, so just
+    a y offset text ("1e-3", "+0.1") could overlap it. A title is pinned (y = 1, the
+    same pixels) unless the y formatter has an offset for the ticks it will draw.
+    """
+    for ax in fig.axes:
+        if ax.name != "rectilinear" or not ax.get_title():
+            continue
+        if ax.xaxis.get_ticks_position() != "bottom" or ax.xaxis.get_label_position() != "bottom":
+            continue
+        formatter = ax.yaxis.get_major_formatter()
+        formatter.set_locs(ax.yaxis.get_majorticklocs())  # as the draw will, from the limits
+        if not formatter.get_offset():
+            ax.set_title(ax.get_title(), y=1.0)
 
 
 def _line(ax, t, y, **kw) -> None:
@@ -685,15 +729,25 @@ Draw = Callable[[], Path | None]
 
 
 class FigureJob:
-    """A run's figures being drawn by a forked helper now and by this process on finish()."""
+    """A run's figures, drawn by forked helpers while the caller works on.
 
-    # Each process takes the next undrawn figure of DRAW_ORDER, so the helper (which
-    # starts at once) and the caller (which joins once its own work is done) balance.
+    With ``workers`` > 1 one helper is forked at once: it runs ``warm`` (matplotlib's
+    import, its fonts and mathtext parser, ~0.45 s, while the caller writes the rest
+    of the run) and then forks the other ``workers - 1``, which inherit all of it
+    instead of loading it again. Each helper takes the next undrawn figure of
+    DRAW_ORDER (costliest first), so they balance; :meth:`finish` waits for them and
+    raises what any of them failed with. With one worker (or where no fork is
+    possible) :meth:`finish` draws every figure here.
+    """
 
-    def __init__(self, draws: dict[str, Draw], workers: int) -> None:
+    def __init__(
+        self, draws: dict[str, Draw], workers: int, warm: Callable[[], None] | None = None
+    ) -> None:
         self._draws = draws
         self._order = [n for n in DRAW_ORDER if n in draws]
+        self._warm = warm if warm is not None else (lambda: None)
         self._helper: Any = None
+        self._recvs: list[Any] = []
         self._taken = 0
         # The collector skips every object alive now (~90,000: the modules, the tables):
         # each gc.collect() after a figure walks that figure's objects only, and a
@@ -701,18 +755,22 @@ class FigureJob:
         gc.freeze()
         try:
             if workers > 1 and len(self._order) > 1 and _can_fork():
-                self._fork()
+                self._fork(min(workers, len(self._order)))
         except BaseException:
             gc.unfreeze()
             raise
 
-    def _fork(self) -> None:
+    def _fork(self, workers: int) -> None:
+        """The first helper, with one result pipe per helper it will be and will fork."""
         ctx = multiprocessing.get_context("fork")  # the tables are shared, not pickled
         self._next = ctx.Value("i", 0)
-        self._recv, send = ctx.Pipe(duplex=False)
-        self._helper = ctx.Process(target=self._helper_main, args=(send,), daemon=True)
+        pipes = [ctx.Pipe(duplex=False) for _ in range(workers)]
+        self._recvs = [recv for recv, _ in pipes]
+        sends = [send for _, send in pipes]
+        self._helper = ctx.Process(target=self._helper_main, args=(sends,), daemon=True)
         self._helper.start()
-        send.close()
+        for send in sends:
+            send.close()
 
     def _take(self) -> str | None:
         """The next figure nobody has taken yet, or None."""
@@ -734,48 +792,107 @@ class FigureJob:
             gc.collect()
         return done
 
-    def _helper_main(self, send: Any) -> None:
-        # The caller's SIGTERM handler (a station's stop flag) must not keep cancel() waiting.
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    def _serve(self, send: Any) -> None:
+        """Draw figures until none is left; send back their paths or the failure."""
         try:
-            send.send(("ok", self._draw_share()))
+            result: tuple[str, Any] = ("ok", self._draw_share())
         except BaseException as exc:  # sent back, raised by finish() in the parent
-            text = "".join(traceback.format_exception(exc))
-            send.send(("error", f"figure helper failed:\n{text}"))
+            result = _failure(exc)
+        send.send(result)
+
+    def _helper_main(self, sends: list[Any]) -> None:
+        """The first helper: warm up, fork the others, draw; then reap the others."""
+        pids: list[int] = []
+
+        def stop(_signum: int, _frame: Any) -> None:  # cancel(): the others go too
+            for pid in pids:
+                os.kill(pid, signal.SIGKILL)
+            os._exit(1)
+
+        # Not the caller's SIGTERM handler (a station's stop flag): cancel() must not wait.
+        signal.signal(signal.SIGTERM, stop)
+        try:
+            self._warm()
+            gc.freeze()  # what warm() loaded, like the parent's objects before the fork
+            for send in sends[1:]:
+                pids.append(_fork_call(lambda s=send: self._serve(s), keep=send, close=sends))
+                send.close()
+        except BaseException as exc:
+            sends[0].send(_failure(exc))
+        else:
+            self._serve(sends[0])
+        for pid in pids:
+            os.waitpid(pid, 0)
 
     def finish(self) -> list[Path]:
-        """Draw what is left here, wait for the helper; the paths in FIGURE_NAMES order."""
+        """Wait for the helpers (or draw here); the paths in FIGURE_NAMES order."""
         try:
-            done = self._draw_share()
-            if self._helper is not None:
-                done.update(self._helper_result())
+            done = self._draw_share() if self._helper is None else self._helper_results()
         finally:
             self.cancel()
         return [p for n in FIGURE_NAMES if (p := done.get(n)) is not None]
 
-    def _helper_result(self) -> dict[str, Path | None]:
-        """What the helper drew, once it has exited; raises what it failed with."""
-        try:
-            status, payload = self._recv.recv()
-        except EOFError:
-            status, payload = "error", None
-        self._helper.join()  # it exits right after sending
-        if status != "ok":
-            raise RuntimeError(payload or f"figure helper died ({self._helper.exitcode})")
-        return payload
+    def _helper_results(self) -> dict[str, Path | None]:
+        """What the helpers drew, once they have exited; raises what one failed with."""
+        results = []
+        for recv in self._recvs:
+            try:
+                results.append(recv.recv())
+            except EOFError:  # died before sending (killed, crashed)
+                results.append(("died", None))
+        self._helper.join()  # it exits once it has reaped the others
+        errors = [payload for status, payload in results if status == "error"]
+        if errors:
+            raise RuntimeError(errors[0])
+        if any(status != "ok" for status, _ in results):
+            raise RuntimeError(f"figure helper died (exit code {self._helper.exitcode})")
+        done: dict[str, Path | None] = {}
+        for _, payload in results:
+            done.update(payload)
+        return done
 
     def cancel(self) -> None:
-        """Stop the helper if it still runs (a failed run); safe to call twice."""
+        """Stop the helpers if they still run (a failed run); safe to call twice."""
         if self._helper is not None:
             if self._helper.is_alive():
-                self._helper.terminate()
+                self._helper.terminate()  # which kills the helpers it forked
                 self._helper.join(5.0)
                 if self._helper.is_alive():
                     self._helper.kill()
             self._helper.join()
-            self._recv.close()
+            for recv in self._recvs:
+                recv.close()
             self._helper = None
         gc.unfreeze()
+
+
+def _failure(exc: BaseException) -> tuple[str, str]:
+    """The message a helper sends back for ``exc``: its traceback, for finish() to raise."""
+    return ("error", "figure helper failed:\n" + "".join(traceback.format_exception(exc)))
+
+
+def _fork_call(target: Callable[[], None], keep: Any, close: Sequence[Any]) -> int:
+    """Fork a process that runs ``target`` and exits; its pid.
+
+    The child closes the pipe ends in ``close`` but ``keep`` (so that the parent reads
+    EOF from a helper that died) and leaves by ``os._exit``, skipping its parent's
+    exit handlers (multiprocessing's, which would run a second time).
+    """
+    pid = os.fork()
+    if pid:
+        return pid
+    code = 1
+    try:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for conn in close:
+            if conn is not keep:
+                conn.close()
+        target()
+        code = 0
+    except BaseException:
+        traceback.print_exc()
+    finally:
+        os._exit(code)
 
 
 def _can_fork() -> bool:
@@ -798,8 +915,9 @@ def start_figures(
 ) -> FigureJob:
     """Start drawing the figures of :func:`make_figures`; ``.finish()`` returns the paths.
 
-    With ``workers`` > 1 (default: 2 where there are two cores) a forked helper draws
-    while the caller does other work (writing the rest of a run directory).
+    With ``workers`` > 1 (default: 2 where there are two cores) that many forked
+    helpers draw while the caller does other work (writing the rest of a run
+    directory); the caller itself draws only where it cannot fork (see FigureJob).
     """
     run_dir = Path(run_dir)
     master, slave = _report_tables(run_dir, tables)
@@ -832,7 +950,7 @@ def start_figures(
     }
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
-    return FigureJob(draws, workers)
+    return FigureJob(draws, workers, warm=_warm_matplotlib)
 
 
 def make_figures(

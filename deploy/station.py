@@ -56,6 +56,7 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
+from deploy.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -83,11 +84,17 @@ STATIONS = {
 }
 
 
-def main(role: str, argv: list[str] | None = None) -> int:
-    """Run one station process (``role``: master or slave); returns its exit status."""
+def build_parser(role: str) -> argparse.ArgumentParser:
+    """The arguments of ``teleop <role>``: those of every process, and ``--json``."""
     parser = argparse.ArgumentParser(prog=f"teleop {role}", description=__doc__.splitlines()[0])
     add_process_args(parser)
-    args = parser.parse_args(argv)
+    add_json_arg(parser)
+    return parser
+
+
+def main(role: str, argv: list[str] | None = None) -> int:
+    """Run one station process (``role``: master or slave); returns its exit status."""
+    args = build_parser(role).parse_args(argv)
     stop = stop_event_on_signals()
     kind = STATIONS[role]
     try:
@@ -127,7 +134,8 @@ def main(role: str, argv: list[str] | None = None) -> int:
         runner.release_os()
         sub.close()
         pub.undeclare()
-    _report(args, role, side, runner, inbound, outbound, children, live_summary, crashed)
+    info = _report(args, role, side, runner, inbound, outbound, children, live_summary, crashed)
+    emit(role, info, args.out, as_json=args.json)
     if crashed is not None:
         say_crashed(role, crashed.pop("exception"), args.debug)
         return EXIT_CRASHED
@@ -237,7 +245,7 @@ def _run(
 
 def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
     arm = dataclasses.asdict(kind.drawn_arm) if kind.drawn_arm is not None else None
-    return {"kind": "station", "columns": list(kind.columns),
+    return {"kind": "station", "columns": list(kind.columns), "period_s": config.period_s,
             "kp": float(config.slave.position_scale),
             "plane_z_m": float(config.environment.plane_z_m), "arm": arm}  # fmt: skip
 
@@ -259,8 +267,9 @@ def _report(
     children: Children,
     live_summary: dict | None,
     crashed: dict[str, Any] | None,
-) -> None:
-    """The closing status line, and ``<role>.parquet`` + ``<role>.json`` under ``--out``.
+) -> dict[str, Any]:
+    """The closing status line, and ``<role>.parquet`` + ``<role>.json`` under ``--out``;
+    returns that summary (built with or without ``--out``).
 
     The log writer child has written the table; only where it failed is it written here.
     """
@@ -270,12 +279,9 @@ def _report(
             f"{timing['period_ms']['p99']} ms, overruns {runner.overruns}, "
             f"rejected {inbound.rejected}")  # fmt: skip
     writer_summary = children.close()
-    if not args.out:
-        return
-    out = Path(args.out)
-    if writer_summary is None or not writer_summary["ok"]:  # the child failed: write it here
+    if args.out and (writer_summary is None or not writer_summary["ok"]):  # the child failed
         period_ms = runner.period_column_ms(side.log.size)
-        write_table(out / f"{role}.parquet",
+        write_table(Path(args.out) / f"{role}.parquet",
                     {**side.table(), "period_ms": period_ms, **side.delivery_table()})  # fmt: skip
     playout = side.playout
     link = {"received": inbound.received, "accepted": side.playout.accepted,
@@ -288,4 +294,6 @@ def _report(
                "live": live_summary, "cycles": runner.cycles, "log": writer_summary}  # fmt: skip
     if crashed is not None:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
-    write_json(out / f"{role}.json", summary)
+    if args.out:
+        write_json(Path(args.out) / f"{role}.json", summary)
+    return summary

@@ -394,7 +394,7 @@ def test_a_lost_rerun_sink_is_counted_as_dropped_rows(tmp_path: Path) -> None:
         procs = launch("paper-td0", tmp_path, duration_s=8.0, teleop_id="sink", endpoint=endpoint,
                        rerun_url=url, peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
         origin = _grid_origin(endpoint, "sink")
-        # The senders run SCHED_IDLE: on a host busy with other work they may take seconds
+        # The senders run best-effort: on a host busy with other work they may take seconds
         # to connect (or get no CPU until the loop ends); the sink dies once they stream,
         # or at 6 s. What is asserted below holds either way.
         _wait_connections(port, 3, until_ns=origin + 6 * 10**9)
@@ -409,7 +409,7 @@ def test_a_lost_rerun_sink_is_counted_as_dropped_rows(tmp_path: Path) -> None:
         info = _json(tmp_path / f"{role}.json")
         live = info["live"]
         assert live["dropped_rows"] > 0, live
-        # The sender saw the sink go, unless it was starved (it runs SCHED_IDLE) and killed
+        # The sender saw the sink go, unless it was starved (it runs best-effort) and killed
         # at the end, when every row it had not confirmed is counted as dropped.
         assert live.get("sink_lost") or "sender killed after 5 s" in live["errors"], live
         assert info["telemetry_dropped"] >= live["dropped_rows"]
@@ -460,6 +460,9 @@ class _Feed:
     def skip(self) -> int:
         n, self.n = self.n, 0
         return n
+
+    def lag_s(self) -> float | None:
+        return None
 
 
 class _Rec:

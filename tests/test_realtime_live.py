@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from common.live import LiveRates
+
 from deploy.delivery_audit import audit_delivery
 from deploy.realtime import gather, launch, main_demo, terminate
 from deploy.tables import read_table
@@ -61,7 +63,7 @@ def _rows_per_entity(path: Path) -> tuple[dict[str, int], list]:
             return {}, []
 
 
-EXPECTED = ["/master/x_m", "/master/f_h", "/master/f_e_delayed", "/master/period_ms",
+EXPECTED = ["/master/f_h", "/master/f_e_delayed", "/master/period_ms",
             "/slave/x_s", "/slave/x_ref", "/slave/f_e", "/slave/iq", "/slave/omega",
             "/slave/tau", "/slave/xd_hat_s", "/slave/period_ms",
             "/channel/m2s/delay_s", "/channel/s2m/delay_s"]  # fmt: skip
@@ -69,9 +71,10 @@ SCENE = ["/world/plane", "/world/slave/arm", "/world/slave/tool",
          "/world/master/tool_scaled", "/world/slave/contact_force"]  # fmt: skip
 
 
-def _check_entities(rows: dict[str, int], infos: dict[str, dict]) -> None:
+def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 1) -> None:
     """Every row each process produced is in the recording: one per station cycle (a
-    period from the second cycle on), one per sample the channel relayed.
+    period from the second cycle on), one per sample the channel relayed; in the live
+    stream, a min/max pair per ``bucket`` of them (and not more: it is decimated).
     """
     for name in EXPECTED:
         role = name.split("/")[1]
@@ -81,8 +84,12 @@ def _check_entities(rows: dict[str, int], infos: dict[str, dict]) -> None:
             want = infos[role]["cycles"] - (1 if name.endswith("period_ms") else 0)
         # A live sender starved of CPU drops and counts (the loop never waits on it):
         # every row is in the recording or counted as dropped, none lost uncounted.
-        dropped = (infos[role].get("live") or {}).get("dropped_rows", 0)
-        assert rows.get(name, 0) + dropped >= want, (name, rows.get(name), dropped, want)
+        live = infos[role].get("live") or {}
+        dropped = live.get("dropped_rows", 0)
+        got = rows.get(name, 0) * bucket / 2 if bucket > 1 else rows.get(name, 0)
+        assert got + dropped >= want, (name, rows.get(name), dropped, want)
+        if bucket > 1:  # at most one partial bucket per batch
+            assert rows.get(name, 0) <= 2 * (want / bucket + live["batches"] + 1), name
     for name in SCENE:
         assert name in rows, name
 
@@ -155,7 +162,10 @@ def test_live_stream_reaches_one_grpc_recording(tmp_path: Path) -> None:
     ids = {(r.application_id, r.recording_id) for r in recordings if r.kind == "recording"}
     # One recording for all three, unless a starved sender got nothing through (counted).
     assert ids == {("teleop", "rid-live-test")} or not any(rows.values())
-    _check_entities(rows, infos)
+    _check_entities(rows, infos, bucket=LiveRates().bucket)
+    for info in infos.values():  # each sender measured how far behind the loop it was
+        lag = info["live"]["lag_s"]
+        assert lag["passes"] > 0 and 0 <= lag["p50"] <= lag["p99"] <= lag["max"]
 
 
 ORDERS = [("slave", "master", "channel"), ("master", "slave", "channel"),

@@ -300,3 +300,111 @@ def test_a_figure_failing_in_the_helper_fails_the_job():
     with pytest.raises((RuntimeError, ZeroDivisionError), match="no figure"):
         job.finish()
     job.cancel()  # a second call is harmless
+
+
+def _pid_draw(tmp_path, name, seconds=0.0):
+    """A draw that records the pid drawing it (in tmp_path/name) and sleeps."""
+    import os
+    import time
+
+    def draw():
+        (tmp_path / name).write_text(str(os.getpid()))
+        time.sleep(seconds)
+        return tmp_path / name
+
+    return draw
+
+
+def test_helpers_share_one_warm_up_and_draw_everything(tmp_path):
+    import os
+
+    names = ["differentiator.png", "torques.png", "forces.png", "sliding.png"]
+    warmed = tmp_path / "warm"
+
+    def warm():
+        with warmed.open("a") as f:
+            f.write(f"{os.getpid()}\n")
+
+    job = FigureJob({n: _pid_draw(tmp_path, n, 0.05) for n in names}, workers=2, warm=warm)
+    paths = job.finish()
+    assert [p.name for p in paths] == [n for n in FIGURE_NAMES if n in names]
+    drawers = {int((tmp_path / n).read_text()) for n in names}
+    warmers = [int(x) for x in warmed.read_text().split()]
+    assert len(warmers) == 1 and warmers[0] != os.getpid()  # once, in the first helper
+    assert os.getpid() not in drawers and len(drawers) <= 2
+
+
+def test_a_failing_warm_up_fails_the_job():
+    def warm():
+        raise OSError("no fonts")
+
+    job = FigureJob({"sliding.png": lambda: None, "forces.png": lambda: None}, workers=2,
+                    warm=warm)
+    with pytest.raises(RuntimeError, match="no fonts"):
+        job.finish()
+
+
+def test_a_helper_that_dies_fails_the_job():
+    import os
+
+    def die():
+        os._exit(3)
+
+    # Whichever helper takes forces.png exits without a word: finish() must not hang.
+    job = FigureJob({"sliding.png": lambda: None, "forces.png": die}, workers=2)
+    with pytest.raises(RuntimeError, match="figure helper died"):
+        job.finish()
+
+
+def test_cancel_stops_every_helper(tmp_path):
+    import os
+    import time
+
+    names = ["differentiator.png", "torques.png", "forces.png"]
+    job = FigureJob({n: _pid_draw(tmp_path, n, 60.0) for n in names}, workers=2)
+    deadline = time.monotonic() + 30.0
+    while sum((tmp_path / n).exists() for n in names) < 2 and time.monotonic() < deadline:
+        time.sleep(0.02)
+    pids = {int((tmp_path / n).read_text()) for n in names if (tmp_path / n).exists()}
+    assert len(pids) == 2
+    job.cancel()
+    for pid in pids:  # the second helper is the first one's child: reaped by it, or by init
+        while time.monotonic() < deadline:
+            try:
+                os.kill(pid, 0)
+            except ProcessLookupError:
+                break
+            if _zombie(pid):
+                break
+            time.sleep(0.02)
+        else:
+            pytest.fail(f"helper {pid} still runs after cancel()")
+
+
+def _zombie(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] == "Z"
+    except OSError:
+        return True
+
+
+def test_titles_are_pinned_only_where_no_offset_text_could_push_them(tmp_path):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(4.0, 3.0), dpi=report.DPI)
+    plain, offset = fig.subplots(1, 2)
+    plain.plot([0.0, 1.0], [0.0, 1.0])
+    offset.plot([0.0, 1.0], [1000.0, 1000.001])  # drawn with a "+1e3" offset text
+    for ax in (plain, offset):
+        ax.set_title("a title")
+    report._pin_titles(fig)
+    assert plain._autotitlepos is False and offset._autotitlepos is True
+
+
+def test_pinned_titles_draw_the_same_pixels(tmp_path, monkeypatch):
+    master, slave = synthetic_run(2.0)
+    pinned = report._sliding(tmp_path / "pinned.png", slave, "test")
+    monkeypatch.setattr(report, "_pin_titles", lambda fig: None)
+    auto = report._sliding(tmp_path / "auto.png", slave, "test")
+    np.testing.assert_array_equal(_pixels(pinned), _pixels(auto))
