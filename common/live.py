@@ -76,6 +76,26 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
     return rec
 
 
+@dataclass(frozen=True)
+class LiveRates:
+    """How much of a 1 kHz log the live stream carries: a person, not the record.
+
+    ``bucket``: rows per min/max pair of the time series (10: 100 Hz); ``scene_stride``:
+    rows per frame of the arm, tool and force in the 3D scene (33: 30 Hz).
+    """
+
+    bucket: int = 10
+    scene_stride: int = 33
+
+    @classmethod
+    def from_hz(cls, period_s: float, series_hz: float, scene_hz: float) -> LiveRates:
+        """Rates in Hz, for a loop of ``period_s``, as row counts (at least 1)."""
+        if series_hz <= 0 or scene_hz <= 0:
+            raise ValueError(f"live rates must be > 0 Hz, got {series_hz:g} and {scene_hz:g}")
+        return cls(max(1, round(1.0 / (series_hz * period_s))),
+                   max(1, round(1.0 / (scene_hz * period_s))))  # fmt: skip
+
+
 class StationFeed:
     """New rows of a station's :class:`~common.telemetry.CycleLog` (+ loop periods).
 
@@ -168,26 +188,6 @@ class StationFeed:
         self.period_cursor = b
 
 
-@dataclass(frozen=True)
-class LiveRates:
-    """How much of a 1 kHz log the live stream carries: a person, not the record.
-
-    ``bucket``: rows per min/max pair of the time series (10: 100 Hz); ``scene_stride``:
-    rows per frame of the arm, tool and force in the 3D scene (33: 30 Hz).
-    """
-
-    bucket: int = 10
-    scene_stride: int = 33
-
-    @classmethod
-    def from_hz(cls, period_s: float, series_hz: float, scene_hz: float) -> LiveRates:
-        """Rates in Hz, for a loop of ``period_s``, as row counts (at least 1)."""
-        if series_hz <= 0 or scene_hz <= 0:
-            raise ValueError(f"live rates must be > 0 Hz, got {series_hz:g} and {scene_hz:g}")
-        return cls(max(1, round(1.0 / (series_hz * period_s))),
-                   max(1, round(1.0 / (scene_hz * period_s))))  # fmt: skip
-
-
 @dataclass
 class DirectionLog:
     """What :class:`ChannelFeed` reads of a channel direction: name, log rows, row count."""
@@ -264,7 +264,7 @@ class LiveTelemetry:
                  interval_s: float = 0.1, flush_timeout_s: float = 3.0,
                  refresh: Any = None) -> None:  # fmt: skip
         self.role = role
-        self.refresh = refresh  # loads the loop's row counts into the feed (the child's)
+        self.refresh = refresh  # loads the loop's row counts into the feed (each pass)
         self.url = url
         self.recording_id = recording_id
         self.feed = feed
@@ -293,6 +293,8 @@ class LiveTelemetry:
 
     def once(self, confirm_timeout_s: float | None = None) -> None:
         """Send the feed's new rows (or skip them as dropped), then confirm them."""
+        if self.refresh is not None:
+            self.refresh()
         if self.rec is None:
             self.dropped += self.feed.skip()
             return

@@ -71,9 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                            interval_s=interval_s, refresh=refresh).open()  # fmt: skip
     while not block.header[DONE] and os.getppid() == parent_pid:
         time.sleep(interval_s)
-        refresh()
         sender.once()
-    refresh()
     summary = sender.finish()
     try:
         print(SUMMARY_PREFIX + json.dumps(summary), flush=True)

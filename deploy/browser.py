@@ -16,12 +16,14 @@ holds, as .rrd bytes.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import os
 import shutil
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -200,59 +202,43 @@ def _dup_to(read_fd: int, write_fd: int) -> None:
 
 def blueprint_views(rbl: bytes) -> list[str]:
     """The view titles of a blueprint (``save_blueprint`` bytes)."""
-    reader = _reader(rbl, "blueprint.rbl")
     names: list[str] = []
-    stores = reader.blueprints()
-    if not stores:
-        return names
-    for chunk in reader.stream(store=stores[0]):
-        batch = chunk.to_record_batch()
-        if "ViewBlueprint:display_name" in batch.schema.names:
-            for cell in batch.column("ViewBlueprint:display_name").to_pylist():
-                names.extend(cell or [])
+    with _rrd(rbl) as reader:
+        for store in reader.blueprints()[:1]:
+            for chunk in reader.stream(store=store):
+                batch = chunk.to_record_batch()
+                if "ViewBlueprint:display_name" in batch.schema.names:
+                    for cell in batch.column("ViewBlueprint:display_name").to_pylist():
+                        names.extend(cell or [])
     return names
 
 
 def newest_time_s(rrd: bytes, timeline: str = "sim_time") -> float | None:
     """The latest ``timeline`` time (s) in a recording (``save_recording`` bytes)."""
-    reader = _reader(rrd, "recording.rrd")
     newest = None
-    for chunk in reader.stream():
-        if chunk.is_static:
-            continue
-        batch = chunk.to_record_batch()
-        if timeline in batch.schema.names and batch.num_rows:
-            t = batch.column(timeline).cast("int64").to_numpy(zero_copy_only=False).max()
-            newest = t * 1e-9 if newest is None else max(newest, t * 1e-9)
+    with _rrd(rrd) as reader:
+        for chunk in filter(lambda c: not c.is_static, reader.stream()):
+            batch = chunk.to_record_batch()
+            if timeline not in batch.schema.names or not batch.num_rows:
+                continue
+            t = batch.column(timeline).cast("int64").to_numpy(zero_copy_only=False).max() * 1e-9
+            newest = t if newest is None else max(newest, t)
     return newest
 
 
-def _reader(data: bytes, name: str) -> Any:
+@contextlib.contextmanager
+def _rrd(data: bytes) -> Iterator[Any]:
+    """rerun's reader over ``data``, in a temporary file removed afterwards."""
     import warnings
 
     from rerun.chunk import RrdReader
 
-    path = Path(tempfile.mkdtemp(prefix="teleop-rrd-")) / name
-    path.write_bytes(data)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return _Loaded(RrdReader(str(path)), path)
-
-
-class _Loaded:
-    """An RrdReader over a temporary file, removed once read."""
-
-    def __init__(self, reader: Any, path: Path) -> None:
-        self.reader, self.path = reader, path
-
-    def blueprints(self) -> list[Any]:
-        return self.reader.blueprints()
-
-    def stream(self, store: Any = None) -> Any:
-        try:
-            yield from self.reader.stream(store=store)
-        finally:
-            shutil.rmtree(self.path.parent, ignore_errors=True)
+    with tempfile.TemporaryDirectory(prefix="teleop-rrd-") as tmp:
+        path = Path(tmp) / "data.rrd"
+        path.write_bytes(data)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield RrdReader(str(path))
 
 
 # ---------------------------------------------------------------------- a demo, watched

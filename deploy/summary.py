@@ -73,6 +73,12 @@ def directions(metrics: Any) -> tuple[str, ...]:
     return names or DIRECTIONS
 
 
+def pairs(link: Any, names: Sequence[str], a: str, b: str, sep: str) -> str:
+    """Two counts per direction, "m2s 3 / 0, s2m 1 / 0": ``a`` and ``b`` of each."""
+    return ", ".join(f"{d} {num(get(link, f'{d}.{a}'), fmt='d')}{sep}"
+                     f"{num(get(link, f'{d}.{b}'), fmt='d')}" for d in names)  # fmt: skip
+
+
 def text(value: Any) -> str:
     """A path or a word, or :data:`MISSING`."""
     return MISSING if value is None or value == "" else str(value)
@@ -124,8 +130,7 @@ def sim_lines(metrics: Any, out: str | Path | None = None) -> list[str]:
     names = directions(metrics)
     what = (f"{num(get(metrics, 'duration_s'), 's', fmt='g')} lockstep, "
             f"{num(get(metrics, 'realtime_factor'), fmt='.3g')}x real time")  # fmt: skip
-    lost = ", ".join(f"{d} {num(get(metrics, f'link.{d}.lost'), fmt='d')} of "
-                     f"{num(get(metrics, f'link.{d}.sent'), fmt='d')}" for d in names)  # fmt: skip
+    lost = pairs(get(metrics, "link"), names, "lost", "sent", " of ")
     return table(_title("sim", metrics, what), [
         *control_rows(metrics),
         ("link delay", per(get(metrics, "td_s"), names, "", "ms", 1e3, "g") + " (configured)"),
@@ -140,8 +145,7 @@ def demo_lines(metrics: Any, out: str | Path | None = None) -> list[str]:
     link = get(metrics, "link")
     timing = get(metrics, "timing")
     configured = " / ".join(num(get(link, f"{d}.configured_delay_ms"), fmt="g") for d in names)
-    loss = ", ".join(f"{d} {num(get(link, f'{d}.lost'), fmt='d')} / "
-                     f"{num(get(link, f'{d}.rejected'), fmt='d')}" for d in names)  # fmt: skip
+    loss = pairs(link, names, "lost", "rejected", " / ")
     what = f"{num(get(metrics, 'duration_s'), 's', fmt='g')} real time"
     return table(_title("demo", metrics, what), [
         *control_rows(metrics),
@@ -182,10 +186,8 @@ def channel_lines(summary: Any, out: str | Path | None = None) -> list[str]:
     """The table of ``teleop channel``, from the summary it writes as ``channel.json``."""
     names = directions(summary)
     link = get(summary, "link")
-    relayed = ", ".join(f"{d} {num(get(link, f'{d}.relayed'), fmt='d')} of "
-                        f"{num(get(link, f'{d}.received'), fmt='d')}" for d in names)  # fmt: skip
-    loss = ", ".join(f"{d} {num(get(link, f'{d}.lost'), fmt='d')} / "
-                     f"{num(get(link, f'{d}.rejected'), fmt='d')}" for d in names)  # fmt: skip
+    relayed = pairs(link, names, "relayed", "received", " of ")
+    loss = pairs(link, names, "lost", "rejected", " / ")
     title = (f"teleop channel: {num(get(summary, 'timing.cycles'), fmt='d')} cycles, "
              f"{num(get(summary, 'timing.wall_s'), 's')}")  # fmt: skip
     return table(title, [
@@ -242,9 +244,9 @@ def add_json_arg(parser: argparse.ArgumentParser) -> None:
 
 def to_json(metrics: Any) -> str:
     """The metrics as JSON text (NaN and inf as null, as in the files they come from)."""
-    from deploy.tables import _json_clean  # numpy: not loaded before a table is printed
+    from deploy.tables import json_clean  # numpy: not loaded before a table is printed
 
-    return json.dumps(_json_clean(metrics), indent=2)
+    return json.dumps(json_clean(metrics), indent=2)
 
 
 def emit(command: str, metrics: Any, out: str | Path | None = None, as_json: bool = False,

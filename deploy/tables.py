@@ -69,11 +69,11 @@ def read_table(path: str | Path, required: Iterable[str] = ()) -> Table:
         raise RunTableError(path, f"cannot read parquet: {exc}") from None
 
 
-def _json_clean(v: Any) -> Any:
+def json_clean(v: Any) -> Any:
     if isinstance(v, dict):
-        return {str(k): _json_clean(x) for k, x in v.items()}
+        return {str(k): json_clean(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_json_clean(x) for x in v]
+        return [json_clean(x) for x in v]
     if isinstance(v, float | np.floating):
         return float(v) if math.isfinite(v) else None
     if isinstance(v, np.integer):
@@ -85,5 +85,5 @@ def write_json(path: Path, data: Mapping[str, Any]) -> None:
     """Write JSON (NaN and inf become null), atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(_json_clean(dict(data)), indent=2) + "\n")
+    tmp.write_text(json.dumps(json_clean(dict(data)), indent=2) + "\n")
     os.replace(tmp, path)

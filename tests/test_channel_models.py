@@ -332,6 +332,17 @@ class _FakeClock:
         return self.now
 
 
+def _fake_direction(config: ScenarioConfig, capacity: int):
+    """A relay's m2s direction on a fake clock, publishing to a fake publisher."""
+    from channel.relay import Direction
+
+    clock = _FakeClock()
+    direction = Direction("m2s", config, decode_master_state, capacity)
+    direction.clock = clock
+    direction.pub = _FakePub(clock)
+    return direction, clock
+
+
 class _Sample:
     def __init__(self, buf: bytes) -> None:
         self.payload = self
@@ -348,17 +359,12 @@ def _wire(seq: int) -> bytes:
 
 @pytest.mark.parametrize("reorder", [False, True])
 def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
-    from channel.relay import Direction
-
     loss = LossConfig(model="bursty", probability=0.15, mean_burst=3.0)
     link_cfg = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.015, reorder=reorder,
                           loss=loss)
     seed, n = 17, 4000
     config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg, seed=seed))
-    clock = _FakeClock()
-    direction = Direction("m2s", config, decode_master_state, n + 10)
-    direction.clock = clock
-    direction.pub = _FakePub(clock)
+    direction, clock = _fake_direction(config, n + 10)
     link: Link = Link(make_delay_model(link_cfg, PERIOD_S, seed, "m2s"), n + 10)
     from_link: list[tuple[int, int]] = []
     for k in range(n):
@@ -400,14 +406,9 @@ def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
 
 def test_relay_direction_reads_the_clock_per_sample() -> None:
     # Each release is decided and each publish time logged on a fresh clock reading.
-    from channel.relay import Direction
-
     link_cfg = LinkConfig(model="constant", delay_s=0.0)
     config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg))
-    clock = _FakeClock()
-    direction = Direction("m2s", config, decode_master_state, 100)
-    direction.clock = clock
-    direction.pub = _FakePub(clock)
+    direction, clock = _fake_direction(config, 100)
     for k in range(5):
         direction.on_sample(_Sample(_wire(k)))
     clock.step = 1_000
@@ -421,11 +422,7 @@ def test_a_flood_is_cut_in_the_callback_and_never_makes_a_pass_long() -> None:
     """100k valid-looking samples in 0.1 s: cut before a copy, bounded passes, all counted."""
     from channel import relay
 
-    config = ScenarioConfig(period_s=PERIOD_S)
-    clock = _FakeClock()
-    direction = relay.Direction("m2s", config, decode_master_state, 1000)
-    direction.clock = clock
-    direction.pub = _FakePub(clock)
+    direction, clock = _fake_direction(ScenarioConfig(period_s=PERIOD_S), 1000)
     passes = 0
     for k in range(100_000):
         clock.now = k * 1_000  # 1 us apart: a thousand times the loop rate
@@ -446,11 +443,7 @@ def test_a_flood_is_cut_in_the_callback_and_never_makes_a_pass_long() -> None:
 def test_a_full_queue_drops_the_oldest_admitted_and_counts_them() -> None:
     from channel import relay
 
-    config = ScenarioConfig(period_s=PERIOD_S)
-    clock = _FakeClock()
-    direction = relay.Direction("m2s", config, decode_master_state, 1000)
-    direction.clock = clock
-    direction.pub = _FakePub(clock)
+    direction, clock = _fake_direction(ScenarioConfig(period_s=PERIOD_S), 1000)
     n = relay.QUEUE_DEPTH + 40
     for k in range(n):  # at the loop rate (all admitted), while the relay loop is stalled
         clock.now = k * round(PERIOD_S * 1e9)
