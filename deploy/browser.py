@@ -73,6 +73,9 @@ class Browser:
             [exe, "--headless=new", "--no-sandbox", "--remote-debugging-pipe",
              "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run",
              "--no-default-browser-check", f"--user-data-dir={self.profile}",
+             # A person's tab in front: no throttled timers or frames for the page.
+             "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
+             "--disable-backgrounding-occluded-windows",
              f"--window-size={width},{height}", "about:blank"],
             stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             pass_fds=(3, 4), preexec_fn=lambda: _dup_to(to_child_r, from_child_w),
@@ -124,6 +127,9 @@ class Browser:
         att = self.call("Target.attachToTarget",
                         {"targetId": target["targetId"], "flatten": True}, session=False)  # fmt: skip
         self.session = att["sessionId"]
+        self.call("Page.enable")
+        self.call("Page.bringToFront")
+        self.call("Emulation.setFocusEmulationEnabled", {"enabled": True})
         self.call("Emulation.setDeviceMetricsOverride", {"width": self.width,
                   "height": self.height, "deviceScaleFactor": 1, "mobile": False})  # fmt: skip
         self.call("Page.navigate", {"url": url})

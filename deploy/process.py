@@ -68,10 +68,10 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
       help="rerun recording id shared by the three processes (default: teleop-<id>)")
     a("--live-interval", type=float, default=0.25,
       help="seconds between live telemetry batches (default: %(default)s)")
-    a("--live-hz", type=_positive, default=100.0,
+    a("--live-hz", type=positive, default=100.0,
       help="rate of the live time series, as min/max pairs (default: %(default)s Hz; "
            "the Parquet logs and recording.rrd keep every cycle)")
-    a("--live-scene-hz", type=_positive, default=30.0,
+    a("--live-scene-hz", type=positive, default=30.0,
       help="frame rate of the live 3D scene (default: %(default)s Hz)")
     a("--debug", action="store_true", help="print the traceback of a crash, not one line")
     a("--keys", default=None,
@@ -200,7 +200,7 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
     return SharedBlock(arrays)
 
 
-def _positive(text: str) -> float:
+def positive(text: str) -> float:
     """An argparse type: a finite number > 0."""
     try:
         value = float(text)

@@ -34,6 +34,7 @@ from common.errors import TeleopError
 from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.delivery_audit import audit_delivery
+from deploy.process import positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
 from deploy.scenarios import resolve, with_overrides
@@ -368,6 +369,10 @@ def demo_parser() -> argparse.ArgumentParser:
       help="key directory (`teleop keys init`); default: made on first use in "
            "~/.local/share/teleop/keys")
     a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
+    a("--live-hz", type=positive, default=100.0,
+      help="rate of the live time series, as min/max pairs (default: %(default)s Hz)")
+    a("--live-scene-hz", type=positive, default=30.0,
+      help="frame rate of the live 3D scene (default: %(default)s Hz)")
     add_json_arg(parser)
     return parser
 
@@ -476,9 +481,11 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
     # ignored, and would otherwise run on.
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
+    live = ["--live-hz", f"{args.live_hz:g}", "--live-scene-hz", f"{args.live_scene_hz:g}"]
     procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
-                   rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir)  # fmt: skip
+                   rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir,
+                   extra={r: live for r in ROLES})  # fmt: skip
     try:
         interrupted = _supervise(procs, config.duration_s, args.peer_timeout + 10.0)
     finally:

@@ -109,3 +109,21 @@ def test_the_channel_feed_decimates_delays_and_sends_the_configured_delay(tmp_pa
     assert rows["/channel/m2s/delay_s"] == 2 * 50  # 499 kept samples, 50 buckets
     assert rows["/channel/m2s/lost"] == 1
     assert rows["/channel/m2s/configured_delay_s"] == 2
+
+
+def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypatch) -> None:
+    from deploy import realtime
+
+    seen: dict = {}
+
+    def launch(*_a, extra=None, **_kw):  # stands in for the three processes
+        seen.update(extra or {})
+        raise KeyboardInterrupt  # stop the demo here: nothing else is under test
+
+    monkeypatch.setattr(realtime, "launch", launch)
+    monkeypatch.setattr(realtime.signal, "signal", lambda *_a: None)  # pytest's handlers stay
+    with pytest.raises(KeyboardInterrupt):
+        realtime.main_demo(["--duration", "1", "--insecure", "--out", str(tmp_path / "run"),
+                            "--live-hz", "50", "--live-scene-hz", "10"])  # fmt: skip
+    want = ["--live-hz", "50", "--live-scene-hz", "10"]
+    assert seen == {"master": want, "slave": want, "channel": want}
