@@ -22,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common.recording import view_names  # noqa: E402
 from deploy.browser import lags_s, watch_demo  # noqa: E402
 
 
@@ -50,6 +51,11 @@ def main() -> int:
     p50, p99 = np.percentile(lags, [50, 99])
     print(f"viewer: started {got['viewer_start_s']:.1f} s after the page opened; lag over "
           f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s")
+    curated = [t for t, views, _ in got["samples"] if set(views) == set(view_names())]
+    shown = f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s" if curated else "never"
+    fps = np.array(got["fps"])
+    print(f"viewer: curated layout first seen {shown} after the page opened; frames a "
+          f"second p50 {np.percentile(fps, 50):.0f}, min {fps.min()}, max {fps.max()}")
     for role, info in with_viewer.items():
         live = info["live"]
         lag = live["lag_s"]

@@ -58,6 +58,14 @@ TO_BASE64 = """(method) => {
 }"""
 
 
+FRAMES_IN_A_SECOND = """new Promise(done => {
+  let n = 0;
+  const t0 = performance.now();
+  const frame = () => (++n, performance.now() - t0 < 1000 ? requestAnimationFrame(frame) : done(n));
+  requestAnimationFrame(frame);
+})"""
+
+
 class Browser:
     """One headless Chromium with one page, over a DevTools pipe. A context manager."""
 
@@ -260,7 +268,8 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 2.0,
     CLOCK_MONOTONIC, one host), through the run and then, for up to ``catch_up_s``, until
     the viewer holds the run's last sample. Returns ``samples`` ``[(t_ns, views, newest_s)]``, the
     seconds from opening the page to the viewer's start (``viewer_start_s``) and the
-    demo's exit code; the viewer's lag at each sample is computed by :func:`lags_s` from
+    demo's exit code, and the page's frames per second after each sample (``fps``); the
+    viewer's lag at each sample is computed by :func:`lags_s` from
     the stations' grid origin, once they wrote it.
     """
     import re
@@ -284,15 +293,17 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 2.0,
         raise BrowserError("the demo printed no viewer URL: " + "".join(lines[-5:]))
     threading.Thread(target=lambda: lines.extend(demo.stderr), daemon=True).start()  # type: ignore[arg-type]
     samples: list[tuple[int, list[str], float | None]] = []
+    fps: list[int] = []
     try:
         with Browser() as b:
-            t_open = time.perf_counter()
+            opened_ns = time.perf_counter_ns()
             b.open(url).viewer_handle()
-            started_s = time.perf_counter() - t_open
+            started_s = (time.perf_counter_ns() - opened_ns) * 1e-9
             # Through the run, then on while the viewer catches up (the demo lingers).
             end = time.monotonic() + duration_s + 3.0 + catch_up_s
             while time.monotonic() < end and demo.poll() is None:
                 samples.append(_sample(b))
+                fps.append(b.evaluate(FRAMES_IN_A_SECOND))
                 newest = samples[-1][2]
                 if newest is not None and newest >= duration_s - 0.05:
                     break  # the viewer holds the run's end
@@ -302,8 +313,8 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 2.0,
     finally:
         demo.send_signal(2)  # SIGINT: stop lingering (the run is written by then)
         code = demo.wait(60)
-    return {"samples": samples, "viewer_start_s": started_s, "exit": code,
-            "stderr": "".join(lines)}  # fmt: skip
+    return {"samples": samples, "opened_ns": opened_ns, "viewer_start_s": started_s,
+            "fps": fps, "exit": code, "stderr": "".join(lines)}  # fmt: skip
 
 
 def _sample(b: Browser) -> tuple[int, list[str], float | None]:
