@@ -129,7 +129,12 @@ import ctypes, json, os, zenoh
 from common.runner import acquire_realtime, release_realtime
 from common.transport import session_config
 libc = ctypes.CDLL(None)
-session = zenoh.open(session_config(None, [], []))  # Zenoh's runtime threads now run
+import time
+from common.runner import _io_thread_ids
+session = zenoh.open(session_config(None, [], []))  # Zenoh's runtime threads start
+deadline = time.monotonic() + 30.0  # they are spawned, then named, in their own time
+while not _io_thread_ids() and time.monotonic() < deadline:
+    time.sleep(0.01)
 got = acquire_realtime(17, 0)
 io = {t: [os.sched_getscheduler(t), os.sched_getparam(t).sched_priority]
       for t in got["io_threads"]}
