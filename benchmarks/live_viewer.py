@@ -1,21 +1,34 @@
-"""The live view with a browser on the same machine: viewer lag, sender cost, loop timing.
+"""The live view with a browser on the same machine: viewer lag, what it costs, loop timing.
 
-Runs ``teleop demo`` for ``--duration`` s twice on this machine: once with the web viewer
-open in headless Chromium (software rendering), then with no viewer. Prints the viewer's
-lag (the loops' time minus the newest sim time the viewer holds, read from the viewer
-every 2 s) p50/p99/max, each sender's CPU share of a core and its own lag p50/p99/max,
-and the loops' period p99 with and without the viewer. Measures; asserts nothing.
+Three measurements on this machine, one after the other:
 
-    .venv/bin/python benchmarks/live_viewer.py [--duration 60]
+1. **The viewer's own cost.** rerun's web viewer with no data, open in headless Chromium,
+   repainting while the mouse moves over it (``--repaint-s``): its frames a second and the
+   CPU of Chromium's processes, as ms of CPU per frame. rerun ingests what arrives inside
+   its frame (at most ~10 ms of messages per frame), so its frame rate bounds how live
+   it can be.
+2. **A demo, watched.** ``teleop demo --viewer web`` for ``--duration`` s with the page
+   open: the viewer's lag (the loops' time minus the newest sim time the viewer holds,
+   read from the viewer twice a second) p50/p99/max, when the curated layout first
+   showed, the page's frames a second, the CPU of Chromium's processes and of the three
+   loop processes, and each telemetry sender's CPU and lag.
+3. **The same demo, no viewer**: the loops' CPU and period p99, against run 2.
+
+Measures; asserts nothing.
+
+    .venv/bin/python benchmarks/live_viewer.py [--duration 60] [--repaint-s 5]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +36,33 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from common.recording import view_names  # noqa: E402
-from deploy.browser import lags_s, watch_demo  # noqa: E402
+from deploy.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
+from deploy.realtime import serve_web  # noqa: E402
+
+COUNT_FRAMES = ("window.__frames = 0; "
+                "(function f() { window.__frames++; requestAnimationFrame(f); })(); 0")
+
+
+def repaint_cost(seconds: float) -> dict[str, float]:
+    """An empty viewer made to repaint (mouse moves) for ``seconds``: frames/s and CPU."""
+    _, page, server = serve_web()
+    try:
+        with Browser() as b:
+            b.open(page).viewer_handle()
+            time.sleep(3.0)  # past the start-up work
+            b.evaluate(COUNT_FRAMES)
+            meter, t0, i = ChromiumCpu(b.proc.pid), time.monotonic(), 0
+            while time.monotonic() - t0 < seconds:
+                i += 1
+                b.call("Input.dispatchMouseEvent",
+                       {"type": "mouseMoved", "x": 200 + 7 * (i % 100), "y": 300})  # fmt: skip
+            frames = b.evaluate("window.__frames")
+            wall = time.monotonic() - t0
+            cpu = meter.shares()
+    finally:
+        os.killpg(server.pid, signal.SIGINT)
+        server.wait(10)
+    return {"fps": frames / wall, "cpu": cpu}
 
 
 def _processes(out: Path) -> dict[str, dict]:
@@ -31,42 +70,64 @@ def _processes(out: Path) -> dict[str, dict]:
             for r in ("master", "slave", "channel")}  # fmt: skip
 
 
+def _cpu_line(cpu: dict[str, float]) -> str:
+    top = sorted(cpu.items(), key=lambda kv: -kv[1])[:3]
+    return ", ".join(f"{kind} {share:.2f}" for kind, share in top)
+
+
 def main() -> int:
-    """Both runs, then the table."""
+    """The three measurements, then the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="demo length, s")
+    parser.add_argument("--repaint-s", type=float, default=5.0,
+                        help="how long the empty viewer is made to repaint, s")  # fmt: skip
     parser.add_argument("--screenshot", default=None, help="save the live view here (PNG)")
     args = parser.parse_args()
+    cost = repaint_cost(args.repaint_s)
     with tempfile.TemporaryDirectory() as tmp:
         viewed, plain = Path(tmp) / "viewed", Path(tmp) / "plain"
         shot = Path(args.screenshot) if args.screenshot else None
-        got = watch_demo(viewed, args.duration, every_s=2.0, screenshot=shot,
-                         extra=["--insecure"], catch_up_s=0.0)  # fmt: skip
+        got = watch_demo(viewed, args.duration, screenshot=shot, extra=["--insecure"],
+                         catch_up_s=0.0, fps=True)  # fmt: skip
         subprocess.run([sys.executable, "-m", "deploy.cli", "demo", "--duration",
                         f"{args.duration:g}", "--no-figures", "--insecure", "--out", str(plain)],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
         with_viewer, without = _processes(viewed), _processes(plain)
+
+    per_frame = sum(cost["cpu"].values()) / max(cost["fps"], 1e-9) * 1e3
+    print(f"empty viewer, repainting: {cost['fps']:.1f} frames/s, Chromium CPU "
+          f"{sum(cost['cpu'].values()):.2f} cores ({_cpu_line(cost['cpu'])}): "
+          f"{per_frame:.0f} ms of CPU a frame")
     origin = with_viewer["slave"]["timing"]["origin_ns"]
-    lags = np.array(lags_s(got["samples"], origin))
+    in_run = [s for s in got["samples"] if (s[0] - origin) * 1e-9 <= args.duration]
+    lags = np.array(lags_s(in_run, origin))
     p50, p99 = np.percentile(lags, [50, 99])
     print(f"viewer: started {got['viewer_start_s']:.1f} s after the page opened; lag over "
           f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s")
     curated = [t for t, views, _ in got["samples"] if set(views) == set(view_names())]
-    shown = f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s" if curated else "never"
+    if curated:
+        shown = (f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s after the page opened, "
+                 f"{(curated[0] - origin) * 1e-9:.1f} s after the loops started")  # fmt: skip
+    else:
+        shown = "never"
     fps = np.array(got["fps"])
-    print(f"viewer: curated layout first seen {shown} after the page opened; frames a "
-          f"second p50 {np.percentile(fps, 50):.0f}, min {fps.min()}, max {fps.max()}")
+    print(f"viewer: curated layout first seen {shown}; frames a second p50 "
+          f"{np.percentile(fps, 50):.0f}, min {fps.min()}, max {fps.max()}")
+    print(f"Chromium during the run: {sum(got['cpu'].values()):.2f} cores "
+          f"({_cpu_line(got['cpu'])})")
     for role, info in with_viewer.items():
-        live = info["live"]
-        lag = live["lag_s"]
+        live, lag = info["live"], info["live"]["lag_s"]
         print(f"{role:7} sender: CPU {100 * live['cpu_s'] / live['wall_s']:4.1f} % of a core, "
               f"lag p50 {lag['p50']:.3f} p99 {lag['p99']:.3f} max {lag['max']:.3f} s, "
               f"{live['batches']} batches, {live['dropped_rows']} rows dropped")
-    for role in ("master", "slave"):
-        a = with_viewer[role]["timing"]["period_ms"]
-        b = without[role]["timing"]["period_ms"]
-        print(f"{role:7} period p99 {a['p99']:.3f} ms with the viewer, {b['p99']:.3f} ms "
-              f"without (max {a['max']:.1f} / {b['max']:.1f} ms)")
+    for role in ("master", "slave", "channel"):
+        a, b = with_viewer[role]["timing"], without[role]["timing"]
+        line = (f"{role:7} process CPU {a['cpu']['core_share']:.2f} cores with the viewer, "
+                f"{b['cpu']['core_share']:.2f} without")
+        if "period_ms" in a:
+            line += (f"; period p99 {a['period_ms']['p99']:.3f} ms with, "
+                     f"{b['period_ms']['p99']:.3f} ms without")
+        print(line)
     return 0
 
 

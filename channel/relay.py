@@ -13,6 +13,7 @@ around it (keys, start announcement, output) is :mod:`deploy.channel_process`.
 
 from __future__ import annotations
 
+import resource
 import threading
 import time
 from collections import deque
@@ -25,6 +26,7 @@ from channel.link import DelayScheduler
 from channel.models import make_delay_model
 from common.config import ScenarioConfig
 from common.errors import DecodeError
+from common.runner import process_cpu
 
 LOG_COLUMNS = ("seq", "t_in_s", "t_out_s", "delay_s")
 """Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost."""
@@ -267,12 +269,13 @@ class RelayLoop:
         self._step = np.zeros(capacity, dtype=np.int64)
         self.cycles = 0
         self.wall_s = 0.0
+        self.cpu: dict[str, float] | None = None  # the process's CPU over the run
 
     def run(self, should_stop: Any) -> int:
         """Relay until ``should_stop()``; returns the number of service passes."""
         clock, wake, spin = time.perf_counter_ns, self.wake, self.spin_ns
         steps, cap, n = self._step, self._step.shape[0], 0
-        t_wall = time.perf_counter()
+        t_wall, cpu0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
         while not should_stop():
             wake.clear()  # before servicing: an arrival from now on wakes the next wait
             t0 = clock()
@@ -294,6 +297,7 @@ class RelayLoop:
                 pass
         self.cycles = n
         self.wall_s = time.perf_counter() - t_wall
+        self.cpu = process_cpu(cpu0, self.wall_s)
         return n
 
     def timing_summary(self) -> dict[str, Any]:
@@ -303,6 +307,7 @@ class RelayLoop:
         return {
             "cycles": self.cycles,
             "wall_s": self.wall_s,
+            "cpu": self.cpu,
             "mode": "event-driven",
             "step_us": {
                 "p50": _f(p[0]),

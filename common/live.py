@@ -46,12 +46,16 @@ MAX_LAGS = 100_000
 
 HEADER_SLOTS = 8
 """int64 slots at the start of a shared block: ``DONE``, one row count per log (slots 1
-to :data:`MAX_LOGS`), then ``WRITER_DONE``."""
+to :data:`MAX_LOGS`), then ``WRITER_DONE`` and ``LIVE_READY``."""
 DONE = 0
 MAX_LOGS = 5
 WRITER_DONE = 6
 """Set by the parent for the log writer: 1 = the loop ended, write the rest and close;
 2 = no run happened, write nothing."""
+LIVE_READY = 7
+"""Set to 1 by the live sender once its stream is open (rerun imported, sink connected)."""
+READY_TIMEOUT_S = 20.0
+"""How long a process waits, before its loop starts, for its live sender to be ready."""
 SUMMARY_PREFIX = "LIVE_SUMMARY "
 STOP_TIMEOUT_S = 5.0
 _ALIGN = 64
@@ -494,6 +498,19 @@ class LiveProcess:
         """Start the child (it opens the stream while the loop gets ready)."""
         self.proc = start_child("common.live_sender", self.cfg)
         return self
+
+    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
+        """Wait until the child's stream is open, it exited, or ``timeout_s``; whether
+        it is ready. Called before the loop starts: the child's start-up (about 1 s of
+        CPU: rerun, Pinocchio, the connection) then never competes with the loops, which
+        on a 2-core host left it less than a fifth of a core and its stream seconds late.
+        """
+        deadline = time.monotonic() + timeout_s
+        while not self.block.header[LIVE_READY]:
+            if self.proc is None or self.proc.poll() is not None or time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
 
     def stop(self) -> dict[str, Any]:
         """Tell the child to finish, wait (5 s, then kill), unlink; returns its summary."""

@@ -19,6 +19,7 @@ from typing import Any
 from common.arm import ArmParameters
 from common.live import (
     DONE,
+    LIVE_READY,
     SUMMARY_PREFIX,
     ChannelFeed,
     DirectionLog,
@@ -69,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     interval_s = float(cfg["interval_s"])
     sender = LiveTelemetry(cfg["role"], cfg["url"], cfg["recording_id"], feed,
                            interval_s=interval_s, refresh=refresh).open()  # fmt: skip
+    block.header[LIVE_READY] = 1  # the parent may start its loop
     while not block.header[DONE] and os.getppid() == parent_pid:
         time.sleep(interval_s)
         sender.once()

@@ -15,6 +15,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import resource
 import threading
 import time
 from collections.abc import Callable
@@ -187,6 +188,7 @@ class RealtimeRunner:
         self.last_index = -1
         self.obtained: dict[str, Any] = {}
         self.wall_s = 0.0
+        self.cpu: dict[str, float] | None = None  # the process's CPU over the run
         self.origin_ns: int | None = None
 
     def setup_os(self) -> dict[str, Any]:
@@ -231,7 +233,7 @@ class RealtimeRunner:
         deadline = origin + k * period
         prev_start = 0
         n = 0
-        t_wall = clock()
+        t_wall, cpu0 = clock(), resource.getrusage(resource.RUSAGE_SELF)
         while k < limit and not should_stop():
             remaining = deadline - clock()
             if remaining > spin:
@@ -257,6 +259,7 @@ class RealtimeRunner:
                 k += behind
                 deadline += behind * period
         self.wall_s = (clock() - t_wall) * 1e-9
+        self.cpu = process_cpu(cpu0, self.wall_s)
         self.cycles = n
         return n
 
@@ -286,6 +289,7 @@ class RealtimeRunner:
             "first_index": int(self.first_index),
             "wall_s": self.wall_s,
             "origin_ns": self.origin_ns,  # grid point 0 on perf_counter_ns (CLOCK_MONOTONIC)
+            "cpu": self.cpu,
             "os": self.obtained,
         }
 
@@ -312,6 +316,16 @@ def host_clock_id() -> str:
         return Path("/proc/sys/kernel/random/boot_id").read_text().strip()[:64]
     except OSError:
         return ""
+
+
+def process_cpu(since: resource.struct_rusage, wall_s: float) -> dict[str, float]:
+    """The whole process's CPU (every thread: the loop's, Zenoh's) since ``since``
+    (``resource.getrusage(RUSAGE_SELF)``): user and system seconds, and their sum as a
+    share of one core over ``wall_s``."""
+    now = resource.getrusage(resource.RUSAGE_SELF)
+    user, system = now.ru_utime - since.ru_utime, now.ru_stime - since.ru_stime
+    return {"user_s": user, "system_s": system,
+            "core_share": (user + system) / wall_s if wall_s > 0 else 0.0}  # fmt: skip
 
 
 def start_origin_ns(announcement: StartAnnouncement, received_ns: int) -> int:

@@ -8,17 +8,21 @@ JSON), so nothing listens on a port and no WebSocket client is needed.
 :class:`Browser` opens one page; :meth:`Browser.evaluate` runs JavaScript in it and
 :meth:`Browser.screenshot` saves a PNG. :meth:`Browser.viewer_handle` captures the rerun
 web viewer's ``WebHandle`` (the page keeps it in a closure; its panic check calls
-``has_panicked`` on it every second), so that :meth:`save_blueprint` and
-:meth:`save_recording` read the viewer's own state: the layout it shows and the data it
-holds, as .rrd bytes.
+``has_panicked`` on it every second), so that :meth:`viewer_bytes` reads the viewer's own
+state: :func:`viewer_state` decodes the layout it shows and how far its data reaches from
+``viewer_state`` (a small message, cheap to ask for twice a second: ``save_recording``
+would serialise every row the page holds, on the page's one thread).
+
+:class:`ChromiumCpu` reads what Chromium's processes spend (``/proc``): the viewer's own
+cost, for the benchmark.
 """
 
 from __future__ import annotations
 
 import base64
-import contextlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -175,7 +179,8 @@ class Browser:
         raise BrowserError(f"the rerun viewer did not start within {timeout_s:g} s")
 
     def viewer_bytes(self, method: str) -> bytes:
-        """``save_blueprint`` or ``save_recording`` of the viewer: .rrd bytes."""
+        """A bytes-returning method of the viewer's handle (``viewer_state``: a protobuf;
+        ``save_blueprint``, ``save_recording``: .rrd bytes)."""
         b64 = self.evaluate(f"({TO_BASE64})({json.dumps(method)})", timeout_s=120.0)
         return base64.b64decode(b64)
 
@@ -214,65 +219,92 @@ def _dup_to(read_fd: int, write_fd: int) -> None:
 # ---------------------------------------------------------------------- what it holds
 
 
-def blueprint_views(rbl: bytes) -> list[str]:
-    """The view titles of a blueprint (``save_blueprint`` bytes)."""
-    names: list[str] = []
-    with _rrd(rbl) as reader:
-        for store in reader.blueprints()[:1]:
-            for chunk in reader.stream(store=store):
-                batch = chunk.to_record_batch()
-                if "ViewBlueprint:display_name" in batch.schema.names:
-                    for cell in batch.column("ViewBlueprint:display_name").to_pylist():
-                        names.extend(cell or [])
-    return names
+def _proto_fields(buf: bytes) -> Iterator[tuple[int, int | bytes]]:
+    """The varint and length-delimited fields of one protobuf message, raw: ``(number,
+    int or bytes)`` (fixed-width ones are skipped). Enough to read the viewer's state,
+    no schema needed."""
+    i = 0
+    while i < len(buf):
+        key, i = _varint(buf, i)
+        number, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _varint(buf, i)
+            yield number, value
+        elif wire == 2:
+            n, i = _varint(buf, i)
+            yield number, buf[i : i + n]
+            i += n
+        elif wire in (1, 5):
+            i += 8 if wire == 1 else 4
+        else:
+            raise ValueError(f"protobuf wire type {wire} not expected in the viewer state")
+        if i > len(buf):
+            raise ValueError("a truncated protobuf message")
 
 
-def newest_time_s(rrd: bytes, timeline: str = "sim_time") -> float | None:
-    """The latest ``timeline`` time (s) in a recording (``save_recording`` bytes)."""
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if i >= len(buf):
+            raise ValueError("a truncated protobuf message")
+        byte = buf[i]
+        i += 1
+        value |= (byte & 0x7F) << shift
+        shift += 7
+        if byte < 0x80:
+            return value, i
+
+
+def _messages(buf: bytes, number: int) -> Iterator[bytes]:
+    """The length-delimited fields ``number`` of a message."""
+    return (v for n, v in _proto_fields(buf) if n == number and isinstance(v, bytes))
+
+
+def viewer_state(state: bytes, timeline: str = "sim_time") -> tuple[list[str], float | None]:
+    """From the viewer's ``viewer_state`` (a small protobuf: no data, so cheap to ask for
+    twice a second): the titles of the views it shows, and the end of ``timeline``'s range
+    in the recording it shows (s), None before it holds any.
+
+    Read by field number (rerun 0.41's ``ViewerState``): 5 the views (3 the title); 3 the
+    active recording, whose 2 are its timelines (1 the name's message, 3 the range:
+    2 its end, ns). Raises ValueError on a message it cannot parse.
+    """
+    views = [title.decode() for view in _messages(state, 5) for title in _messages(view, 3)]
     newest = None
-    with _rrd(rrd) as reader:
-        for chunk in filter(lambda c: not c.is_static, reader.stream()):
-            batch = chunk.to_record_batch()
-            if timeline not in batch.schema.names or not batch.num_rows:
+    for recording in _messages(state, 3):
+        for tl in _messages(recording, 2):
+            names = [n for name in _messages(tl, 1) for n in _messages(name, 1)]
+            if names != [timeline.encode()]:
                 continue
-            t = batch.column(timeline).cast("int64").to_numpy(zero_copy_only=False).max() * 1e-9
-            newest = t if newest is None else max(newest, t)
-    return newest
-
-
-@contextlib.contextmanager
-def _rrd(data: bytes) -> Iterator[Any]:
-    """rerun's reader over ``data``, in a temporary file removed afterwards."""
-    import warnings
-
-    from rerun.chunk import RrdReader
-
-    with tempfile.TemporaryDirectory(prefix="teleop-rrd-") as tmp:
-        path = Path(tmp) / "data.rrd"
-        path.write_bytes(data)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            yield RrdReader(str(path))
+            for rng in _messages(tl, 3):
+                for n, end in _proto_fields(rng):
+                    if n == 2 and isinstance(end, int):
+                        end -= (1 << 64) if end >= 1 << 63 else 0  # int64 on the wire
+                        newest = end * 1e-9
+    return views, newest
 
 
 # ---------------------------------------------------------------------- a demo, watched
 
 
-def watch_demo(out: Path, duration_s: float, every_s: float = 2.0,
+def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
                screenshot: Path | None = None, extra: list[str] | None = None,
-               catch_up_s: float = 25.0) -> dict[str, Any]:  # fmt: skip
+               catch_up_s: float = 25.0, fps: bool = False) -> dict[str, Any]:  # fmt: skip
     """Run ``teleop demo --viewer web`` into ``out``, watch it in headless Chromium.
 
-    Every ``every_s`` it reads, from the viewer itself, the layout it shows (view titles)
-    and the newest sim time it holds, stamped on ``perf_counter_ns`` (the grid's clock:
-    CLOCK_MONOTONIC, one host), through the run and then, for up to ``catch_up_s``, until
-    the viewer holds the run's last sample. Returns ``samples`` ``[(t_ns, views, newest_s)]``, the
-    seconds from opening the page to the viewer's start (``viewer_start_s``) and the
-    demo's exit code, and the page's frames per second after each sample (``fps``); the
-    viewer's lag at each sample is computed by :func:`lags_s` from
-    the stations' grid origin, once they wrote it.
+    Every ``every_s`` it reads, from the viewer itself (:func:`viewer_state`), the layout it
+    shows (view titles) and how far its data reaches in sim time, stamped on
+    ``perf_counter_ns`` (the grid's clock: CLOCK_MONOTONIC, one host), through the run and
+    then, for up to ``catch_up_s``, until the viewer holds the run's last sample.
+
+    Returns ``samples`` ``[(t_ns, views, newest_s)]``, ``opened_ns`` (when the page was
+    opened), ``viewer_start_s`` (from then to the viewer's start), the demo's ``exit``
+    code and ``stderr``, ``cpu`` (the share of a core each kind of Chromium process used
+    from the page's opening to the run's end: :class:`ChromiumCpu`) and, with ``fps``,
+    the page's frames in the second after each sample (``fps``: that costs a second per
+    sample). The viewer's lag at each sample is :func:`lags_s`, from the stations' grid
+    origin once they wrote it.
     """
-    import re
     import sys
     import threading
 
@@ -293,41 +325,96 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 2.0,
         raise BrowserError("the demo printed no viewer URL: " + "".join(lines[-5:]))
     threading.Thread(target=lambda: lines.extend(demo.stderr), daemon=True).start()  # type: ignore[arg-type]
     samples: list[tuple[int, list[str], float | None]] = []
-    fps: list[int] = []
+    frames: list[int] = []
+    cpu: dict[str, float] = {}
     try:
         with Browser() as b:
             opened_ns = time.perf_counter_ns()
+            meter = ChromiumCpu(b.proc.pid)
             b.open(url).viewer_handle()
             started_s = (time.perf_counter_ns() - opened_ns) * 1e-9
             # Through the run, then on while the viewer catches up (the demo lingers).
             end = time.monotonic() + duration_s + 3.0 + catch_up_s
+            run_end = time.monotonic() + duration_s
             while time.monotonic() < end and demo.poll() is None:
                 samples.append(_sample(b))
-                fps.append(b.evaluate(FRAMES_IN_A_SECOND))
+                if fps:
+                    frames.append(b.evaluate(FRAMES_IN_A_SECOND))
+                if not cpu and time.monotonic() >= run_end:
+                    cpu = meter.shares()
                 newest = samples[-1][2]
                 if newest is not None and newest >= duration_s - 0.05:
                     break  # the viewer holds the run's end
                 time.sleep(every_s)
+            cpu = cpu or meter.shares()
             if screenshot is not None:
                 b.screenshot(screenshot)
     finally:
         demo.send_signal(2)  # SIGINT: stop lingering (the run is written by then)
         code = demo.wait(60)
     return {"samples": samples, "opened_ns": opened_ns, "viewer_start_s": started_s,
-            "fps": fps, "exit": code, "stderr": "".join(lines)}  # fmt: skip
+            "cpu": cpu, "fps": frames, "exit": code, "stderr": "".join(lines)}  # fmt: skip
 
 
 def _sample(b: Browser) -> tuple[int, list[str], float | None]:
     t_ns = time.perf_counter_ns()
     try:
-        views = blueprint_views(b.viewer_bytes("save_blueprint"))
+        views, newest = viewer_state(b.viewer_bytes("viewer_state"))
     except BrowserError:
-        views = []  # no blueprint yet
-    try:
-        newest = newest_time_s(b.viewer_bytes("save_recording"))
-    except (BrowserError, ValueError):
-        newest = None  # no recording yet
+        views, newest = [], None  # busy painting a frame, or not running yet
     return t_ns, views, newest
+
+
+_TYPE = re.compile(rb"--type=([\w-]+)")
+
+
+class ChromiumCpu:
+    """CPU of a Chromium's processes (``/proc``, Linux), by kind: ``browser``, ``gpu-process``,
+    ``renderer``, ``utility``... The counters start at construction."""
+
+    def __init__(self, root_pid: int) -> None:
+        self.root = root_pid
+        self.t0 = time.monotonic()
+        self.start = self._ticks()
+
+    def _ticks(self) -> dict[int, tuple[str, int]]:
+        """pid -> (kind, utime + stime in clock ticks), for the root and its descendants."""
+        parent: dict[int, int] = {}
+        for entry in Path("/proc").iterdir():
+            if entry.name.isdigit():
+                try:
+                    stat = (entry / "stat").read_text()
+                except OSError:
+                    continue
+                parent[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+        tree, frontier = {self.root}, [self.root]
+        while frontier:
+            pid = frontier.pop()
+            kids = [c for c, p in parent.items() if p == pid and c not in tree]
+            tree.update(kids)
+            frontier.extend(kids)
+        out: dict[int, tuple[str, int]] = {}
+        for pid in tree:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+                cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue  # exited
+            # Chromium rewrites its children's argv into one string: search, not split.
+            kind = m.group(1).decode() if (m := _TYPE.search(cmdline)) else "browser"
+            out[pid] = (kind, int(fields[11]) + int(fields[12]))
+        return out
+
+    def shares(self) -> dict[str, float]:
+        """Share of one core each kind used since construction (processes that exited
+        before this call are not counted)."""
+        hz = os.sysconf("SC_CLK_TCK")
+        wall = max(time.monotonic() - self.t0, 1e-9)
+        out: dict[str, float] = {}
+        for pid, (kind, ticks) in self._ticks().items():
+            before = self.start.get(pid, (kind, 0))[1]
+            out[kind] = out.get(kind, 0.0) + (ticks - before) / hz / wall
+        return out
 
 
 def lags_s(samples: list[tuple[int, list[str], float | None]], origin_ns: int) -> list[float]:

@@ -102,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
             d.pub = control_publisher(session, sink)
         start_pub = session.declare_publisher(topo.start_key(args.id))
         requests = LatestSubscriber(session, topo.start_request_key(args.id), depth=8)
+        children.wait_ready("channel", args.quiet)  # the stations' senders start meanwhile
         code = _wait_for_stations(args, dirs, stop)
         if code is not None:
             children.discard()

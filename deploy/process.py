@@ -66,7 +66,7 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
       help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)")
     a("--recording-id", default=None,
       help="rerun recording id shared by the three processes (default: teleop-<id>)")
-    a("--live-interval", type=float, default=0.25,
+    a("--live-interval", type=positive, default=0.25,
       help="seconds between live telemetry batches (default: %(default)s)")
     a("--live-hz", type=positive, default=100.0,
       help="rate of the live time series, as min/max pairs (default: %(default)s Hz; "
@@ -267,6 +267,12 @@ class Children:
         if self.live is not None:
             self.live.stop()
         self._release()
+
+    def wait_ready(self, role: str, quiet: bool) -> None:
+        """Before the loop: wait for the live sender's stream to be open (bounded; a
+        sender that is not ready by then streams late, and a line says so)."""
+        if self.live is not None and not self.live.wait_ready():
+            log(quiet, role, "live telemetry not ready; the loop starts without waiting")
 
     def finish(self) -> dict[str, Any] | None:
         """The loop ended: the writer starts on the rest (not waited for here), the live

@@ -200,8 +200,9 @@ def _rerun_binary() -> str:
     return exe_path
 
 
-def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
-    """rerun's gRPC proxy and web viewer, bound to ``bind``, in their own process group."""
+def serve_web(bind: str = "127.0.0.1") -> tuple[str, str, subprocess.Popen]:
+    """rerun's gRPC proxy and web viewer, bound to ``bind``, in their own process group:
+    ``(grpc_url, page_url, process)``; the page opens the proxy's stream."""
     exe_path = _rerun_binary()
     grpc_port, web_port = _free_port(), _free_port()
     proc = subprocess.Popen([exe_path, "--serve-web", "--bind", bind, "--port", str(grpc_port),
@@ -217,8 +218,12 @@ def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
     from urllib.parse import quote
 
     url = f"rerun+http://{host}:{grpc_port}/proxy"
-    print(f"teleop demo: web viewer at http://{host}:{web_port}/?url={quote(url, safe='')}"
-          f"  (gRPC {url})", file=sys.stderr, flush=True)  # fmt: skip
+    return url, f"http://{host}:{web_port}/?url={quote(url, safe='')}", proc
+
+
+def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
+    url, page, proc = serve_web(bind)
+    print(f"teleop demo: web viewer at {page}  (gRPC {url})", file=sys.stderr, flush=True)
     return url, proc
 
 
@@ -373,6 +378,8 @@ def demo_parser() -> argparse.ArgumentParser:
       help="rate of the live time series, as min/max pairs (default: %(default)s Hz)")
     a("--live-scene-hz", type=positive, default=30.0,
       help="frame rate of the live 3D scene (default: %(default)s Hz)")
+    a("--live-interval", type=positive, default=0.25,
+      help="seconds between live telemetry batches (default: %(default)s)")
     add_json_arg(parser)
     return parser
 
@@ -481,7 +488,8 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
     # ignored, and would otherwise run on.
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
-    live = ["--live-hz", f"{args.live_hz:g}", "--live-scene-hz", f"{args.live_scene_hz:g}"]
+    live = ["--live-hz", f"{args.live_hz:g}", "--live-scene-hz", f"{args.live_scene_hz:g}",
+            "--live-interval", f"{args.live_interval:g}"]
     procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
                    teleop_id=args.id, peer_timeout_s=args.peer_timeout,
                    rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir,

@@ -109,11 +109,12 @@ def main(role: str, argv: list[str] | None = None) -> int:
     except TeleopError as exc:
         print(f"[{role}] error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    # The children start now, so that they are up while we wait for the channel, not
-    # inside the short lead before grid point 0.
+    # The children start now, before the channel can see us: their start-up must not
+    # compete with the loops (the log writer's is short; the live sender is waited for).
     writer_feed = {"kind": "station", "columns": list(kind.columns)}
     children = Children(start_writer(args, role, writer_feed, block),
                         start_live(args, role, _live_feed(config, kind), block), block)  # fmt: skip
+    children.wait_ready(role, args.quiet)
     import zenoh
 
     with zenoh.open(zcfg) as session:

@@ -1,9 +1,9 @@
 """The live view in a real browser: headless Chromium on the demo's web viewer.
 
 What a person opening the printed URL gets, read from the viewer's own state (its
-``WebHandle``: the active blueprint and the recording it holds, as .rrd bytes): the
-curated layout from the first moment it shows anything, never rerun's heuristic grid,
-and every second of the run reaching it. How far behind the loops it is (its lag) is
+``WebHandle``'s ``viewer_state``: the views it shows and how far its recording reaches):
+the curated layout from the first moment it shows anything, never rerun's heuristic
+grid, and every second of the run reaching it. How far behind the loops it is (its lag) is
 printed here and measured over 60 s by ``benchmarks/live_viewer.py``; it is not asserted
 (it depends on the host's CPU, and Chromium renders in software here).
 
@@ -31,7 +31,7 @@ DURATION_S = 6.0
 
 def test_the_web_viewer_shows_the_curated_layout_and_the_whole_run(tmp_path: Path) -> None:
     out, shot = tmp_path / "run", tmp_path / "live.png"
-    got = watch_demo(out, DURATION_S, every_s=1.0, screenshot=shot, extra=["--insecure"])
+    got = watch_demo(out, DURATION_S, screenshot=shot, extra=["--insecure"])
     assert got["exit"] == 0, got["stderr"][-2000:]
     samples = got["samples"]
     shown = [set(views) for _, views, _ in samples if views]

@@ -6,13 +6,22 @@ rerun recording (a file), read back with rerun's own reader.
 
 from __future__ import annotations
 
+import time
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from common.live import ChannelFeed, DirectionLog, LiveRates, LiveTelemetry, StationFeed
+from common.live import (
+    LIVE_READY,
+    ChannelFeed,
+    DirectionLog,
+    LiveProcess,
+    LiveRates,
+    LiveTelemetry,
+    StationFeed,
+)
 from common.recording import decimate
 from common.telemetry import CycleLog
 
@@ -124,6 +133,36 @@ def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypa
     monkeypatch.setattr(realtime.signal, "signal", lambda *_a: None)  # pytest's handlers stay
     with pytest.raises(KeyboardInterrupt):
         realtime.main_demo(["--duration", "1", "--insecure", "--out", str(tmp_path / "run"),
-                            "--live-hz", "50", "--live-scene-hz", "10"])  # fmt: skip
-    want = ["--live-hz", "50", "--live-scene-hz", "10"]
+                            "--live-hz", "50", "--live-scene-hz", "10",
+                            "--live-interval", "0.5"])  # fmt: skip
+    want = ["--live-hz", "50", "--live-scene-hz", "10", "--live-interval", "0.5"]
     assert seen == {"master": want, "slave": want, "channel": want}
+
+
+def _channel_sender(tmp_path: Path, url: str) -> LiveProcess:
+    spec = {"shape": [100, 4], "dtype": "float64", "fill": float("nan")}
+    feed = {"kind": "channel", "directions": ["m2s"], "period_s": 1e-3}
+    return LiveProcess("channel", url, "rid", feed, {"log_m2s": spec}, interval_s=0.05)
+
+
+def test_a_sender_says_when_its_stream_is_open_so_the_loop_can_start_after(tmp_path) -> None:
+    live = _channel_sender(tmp_path, str(tmp_path / "ch.rrd")).start()
+    try:
+        assert live.wait_ready(timeout_s=60.0)  # a real child: rerun imported, file open
+        assert live.block.header[LIVE_READY] == 1
+    finally:
+        summary = live.stop()
+    assert summary["errors"] == [] and (tmp_path / "ch.rrd").exists()
+
+
+def test_a_sender_that_cannot_start_is_not_waited_for(tmp_path) -> None:
+    live = _channel_sender(tmp_path, "x")
+    live.cfg["feed"] = {"kind": "no such feed"}  # the child fails before it is ready
+    live.start()
+    t0 = time.monotonic()
+    try:
+        assert not live.wait_ready(timeout_s=60.0)
+        assert time.monotonic() - t0 < 55.0  # it saw the child exit: no wait to the timeout
+        assert live.block.header[LIVE_READY] == 0
+    finally:
+        live.stop()

@@ -7,6 +7,8 @@ each ``clock`` read by 1 us (the spin), and a tick may take as long as a test sa
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -90,6 +92,24 @@ def test_stop_condition_and_periods_are_recorded():
     assert summary["period_ms"]["max"] == pytest.approx(2.0, abs=0.01)
     assert summary["period_ms"]["p50"] == pytest.approx(1.0, abs=0.01)
     assert runner.wall_s == pytest.approx(0.021, abs=0.001)
+
+
+def test_the_process_cpu_of_the_run_is_reported():
+    burned = [0.0]
+
+    def tick(_t_ns: int) -> None:  # 5 ms of this thread's CPU a tick
+        t0 = time.thread_time()
+        while time.thread_time() - t0 < 5e-3:
+            pass
+        burned[0] += time.thread_time() - t0
+
+    fake = FakeTime()
+    runner = RealtimeRunner(PERIOD_NS * 1e-9, tick, clock=fake.clock, sleep=fake.sleep)
+    runner.run(max_cycles=20)
+    cpu = runner.timing_summary()["cpu"]
+    # the whole process's CPU: at least what the loop's thread burned
+    assert cpu["user_s"] + cpu["system_s"] >= burned[0] >= 0.1
+    assert cpu["core_share"] == pytest.approx((cpu["user_s"] + cpu["system_s"]) / runner.wall_s)
 
 
 def test_bad_period_is_refused():
