@@ -103,7 +103,8 @@ def main() -> int:
     lags = np.array(lags_s(in_run, origin))
     p50, p99 = np.percentile(lags, [50, 99])
     print(f"viewer: started {got['viewer_start_s']:.1f} s after the page opened; lag over "
-          f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s")
+          f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s "
+          f"({got['busy']} reads unanswered for 2 s: painting)")
     curated = [t for t, views, _ in got["samples"] if set(views) == set(view_names())]
     if curated:
         shown = (f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s after the page opened, "

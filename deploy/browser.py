@@ -287,6 +287,11 @@ def viewer_state(state: bytes, timeline: str = "sim_time") -> tuple[list[str], f
 # ---------------------------------------------------------------------- a demo, watched
 
 
+START_ALLOWANCE_S = 60.0
+"""How long :func:`watch_demo` allows a demo beyond its duration before the run is over
+(the processes' start-up and handshake, the run's writing)."""
+
+
 def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
                screenshot: Path | None = None, extra: list[str] | None = None,
                catch_up_s: float = 25.0, fps: bool = False) -> dict[str, Any]:  # fmt: skip
@@ -295,7 +300,9 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
     Every ``every_s`` it reads, from the viewer itself (:func:`viewer_state`), the layout it
     shows (view titles) and how far its data reaches in sim time, stamped on
     ``perf_counter_ns`` (the grid's clock: CLOCK_MONOTONIC, one host), through the run and
-    then, for up to ``catch_up_s``, until the viewer holds the run's last sample.
+    then, for up to ``catch_up_s``, until the viewer holds the run's last sample. The
+    viewer answers only between its frames: a read it leaves unanswered for 2 s is
+    counted in ``busy``, not sampled.
 
     Returns ``samples`` ``[(t_ns, views, newest_s)]``, ``opened_ns`` (when the page was
     opened), ``viewer_start_s`` (from then to the viewer's start), the demo's ``exit``
@@ -323,26 +330,45 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
     if url is None:
         demo.wait(30)
         raise BrowserError("the demo printed no viewer URL: " + "".join(lines[-5:]))
-    threading.Thread(target=lambda: lines.extend(demo.stderr), daemon=True).start()  # type: ignore[arg-type]
+    written = threading.Event()  # the demo wrote its run and lingers: the run is over
+
+    def pump() -> None:
+        for line in demo.stderr:  # type: ignore[union-attr]
+            lines.append(line)
+            if "still serving the web viewer" in line:
+                written.set()
+
+    threading.Thread(target=pump, daemon=True).start()
     samples: list[tuple[int, list[str], float | None]] = []
     frames: list[int] = []
     cpu: dict[str, float] = {}
+    busy = 0  # reads the viewer did not answer, painting, for 2 s
     try:
         with Browser() as b:
             opened_ns = time.perf_counter_ns()
             meter = ChromiumCpu(b.proc.pid)
             b.open(url).viewer_handle()
             started_s = (time.perf_counter_ns() - opened_ns) * 1e-9
-            # Through the run, then on while the viewer catches up (the demo lingers).
-            end = time.monotonic() + duration_s + 3.0 + catch_up_s
-            run_end = time.monotonic() + duration_s
-            while time.monotonic() < end and demo.poll() is None:
-                samples.append(_sample(b))
+            # Through the run (its start waits for the processes' handshake: allow a
+            # minute for that), then on while the viewer catches up (the demo lingers).
+            give_up = time.monotonic() + duration_s + START_ALLOWANCE_S
+            catch_up_until = None
+            while demo.poll() is None:
+                if written.is_set():
+                    if catch_up_until is None:
+                        cpu = meter.shares()  # from the page's opening to the run's end
+                        catch_up_until = time.monotonic() + catch_up_s
+                    if time.monotonic() >= catch_up_until:
+                        break
+                elif time.monotonic() > give_up:
+                    break
+                if (got := _sample(b)) is not None:
+                    samples.append(got)
+                else:
+                    busy += 1
                 if fps:
                     frames.append(b.evaluate(FRAMES_IN_A_SECOND))
-                if not cpu and time.monotonic() >= run_end:
-                    cpu = meter.shares()
-                newest = samples[-1][2]
+                newest = samples[-1][2] if samples else None
                 if newest is not None and newest >= duration_s - 0.05:
                     break  # the viewer holds the run's end
                 time.sleep(every_s)
@@ -353,16 +379,25 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
         demo.send_signal(2)  # SIGINT: stop lingering (the run is written by then)
         code = demo.wait(60)
     return {"samples": samples, "opened_ns": opened_ns, "viewer_start_s": started_s,
-            "cpu": cpu, "fps": frames, "exit": code, "stderr": "".join(lines)}  # fmt: skip
+            "cpu": cpu, "fps": frames, "busy": busy, "exit": code,
+            "stderr": "".join(lines)}  # fmt: skip
 
 
-def _sample(b: Browser) -> tuple[int, list[str], float | None]:
-    t_ns = time.perf_counter_ns()
-    try:
-        views, newest = viewer_state(b.viewer_bytes("viewer_state"))
-    except BrowserError:
-        views, newest = [], None  # busy painting a frame, or not running yet
-    return t_ns, views, newest
+def _sample(b: Browser, patience_s: float = 2.0) -> tuple[int, list[str], float | None] | None:
+    """The viewer's views and newest sim time, stamped when they were read; None if the
+    viewer stayed busy painting (it answers only between frames) for ``patience_s``."""
+    deadline = time.monotonic() + patience_s
+    while True:
+        try:
+            state = b.viewer_bytes("viewer_state")
+        except BrowserError:
+            if time.monotonic() > deadline:
+                return None
+            time.sleep(0.02)
+            continue
+        t_ns = time.perf_counter_ns()
+        views, newest = viewer_state(state)
+        return t_ns, views, newest
 
 
 _TYPE = re.compile(rb"--type=([\w-]+)")
