@@ -31,6 +31,7 @@ import numpy as np
 
 from common.config import ScenarioConfig
 from common.errors import TeleopError
+from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.delivery_audit import audit_delivery
@@ -495,7 +496,9 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
                    rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir,
                    extra={r: live for r in ROLES})  # fmt: skip
     try:
-        interrupted = _supervise(procs, config.duration_s, args.peer_timeout + 10.0)
+        # Start-up slack: the handshake, and each live sender's start (waited for, bounded).
+        slack_s = args.peer_timeout + (READY_TIMEOUT_S if rerun_url else 0.0) + 10.0
+        interrupted = _supervise(procs, config.duration_s, slack_s)
     finally:
         codes = terminate(procs)
     bad = {r: c for r, c in codes.items() if c != 0}
