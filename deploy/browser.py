@@ -414,30 +414,28 @@ class ChromiumCpu:
 
     def _ticks(self) -> dict[int, tuple[str, int]]:
         """pid -> (kind, utime + stime in clock ticks), for the root and its descendants."""
-        parent: dict[int, int] = {}
+        stats: dict[int, list[str]] = {}  # pid -> the fields after "(comm)"
         for entry in Path("/proc").iterdir():
             if entry.name.isdigit():
                 try:
-                    stat = (entry / "stat").read_text()
+                    stats[int(entry.name)] = (entry / "stat").read_text().rsplit(")", 1)[1].split()
                 except OSError:
-                    continue
-                parent[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+                    continue  # exited
         tree, frontier = {self.root}, [self.root]
         while frontier:
             pid = frontier.pop()
-            kids = [c for c, p in parent.items() if p == pid and c not in tree]
+            kids = [c for c, f in stats.items() if int(f[1]) == pid and c not in tree]
             tree.update(kids)
             frontier.extend(kids)
         out: dict[int, tuple[str, int]] = {}
-        for pid in tree:
+        for pid in tree & stats.keys():
             try:
-                fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
                 cmdline = Path(f"/proc/{pid}/cmdline").read_bytes()
             except OSError:
                 continue  # exited
             # Chromium rewrites its children's argv into one string: search, not split.
             kind = m.group(1).decode() if (m := _TYPE.search(cmdline)) else "browser"
-            out[pid] = (kind, int(fields[11]) + int(fields[12]))
+            out[pid] = (kind, int(stats[pid][11]) + int(stats[pid][12]))
         return out
 
     def shares(self) -> dict[str, float]:
