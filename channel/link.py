@@ -96,22 +96,27 @@ class DelayScheduler(Generic[T]):
                 self._max_seq = seq
         return out
 
-    def drain(self, clock: Callable[[], int]) -> Iterator[T]:
-        """Yield the held items one by one while the earliest is due at ``clock()``.
+    def drain(self, clock: Callable[[], int]) -> Iterator[tuple[int, int, T]]:
+        """Yield ``(release_ns, now_ns, item)`` one by one while the earliest is due at
+        ``now_ns = clock()``.
 
         The clock is read again before each item, after the caller has handled the one
         before, so an item that falls due meanwhile leaves in the same pass; it is not
         read at all while nothing is held. Counts as :meth:`pop_due`, of which this is
-        the live-clock form.
+        the live-clock form; the release time and the reading tell the caller how late
+        the item is.
         """
         heap = self._heap
-        while heap and heap[0][0] <= clock():
-            _, _, seq, item = heappop(heap)
+        while heap:
+            now_ns = clock()
+            if heap[0][0] > now_ns:
+                return
+            release_ns, _, seq, item = heappop(heap)
             if seq < self._max_seq:
                 self.reordered += 1
             else:
                 self._max_seq = seq
-            yield item
+            yield release_ns, now_ns, item
 
 
 class Link(Generic[T]):

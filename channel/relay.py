@@ -1,20 +1,29 @@
 """The real-time relay: holds every sample for its model delay, then publishes it.
 
-A Zenoh callback (:meth:`Direction.on_sample`) only admits and stamps the arrival
-(``perf_counter_ns``), appends it to a deque and wakes the channel's own timer
-(:class:`RelayLoop`: event-driven, spinning only just before a due release). The loop
-validates each arrival (bad ones are counted, never forwarded) and hands it to the same
-:class:`~channel.link.DelayScheduler` as lockstep, on the wall clock: it draws the delay
-from the :class:`~channel.models.DelayModel` and holds the sample until ``t_in + delay``
-(order kept unless the link reorders); the loop then publishes it unchanged to the other
-station's incoming key. Every sample's ``(seq, t_in, t_out)`` is logged. The process
-around it (keys, start announcement, output) is :mod:`deploy.channel_process`.
+No Python runs on Zenoh's threads: each direction's subscriber is a Zenoh ring
+(``RingChannel``, :data:`RING_DEPTH` samples, the oldest dropped when full) that Zenoh
+fills in Rust without the GIL, so the sockets are read at the network's pace however
+busy the interpreter is. The channel's own timer (:class:`RelayLoop`) drains both rings
+every pass, at least every ``poll_us``: each sample is admitted (a token bucket, before
+its payload is copied), stamped (``perf_counter_ns``), validated (bad ones are counted,
+never forwarded) and handed to the same :class:`~channel.link.DelayScheduler` as
+lockstep, on the wall clock: it draws the delay from the
+:class:`~channel.models.DelayModel` and holds the sample until ``t_in + delay`` (order
+kept unless the link reorders); the loop then publishes it unchanged to the other
+station's incoming key, spinning the last ``spin_us`` before a due release.
+
+A late sample is a lost sample. Each sample's lag from its sender's stamp to the
+channel (``t_in - t_send``, on the shared grid) is measured against the smallest seen,
+which absorbs the network's own delay and the grids' offset between hosts; a sample
+whose extra lag on arrival, plus its lateness at release, exceeds ``late_ns`` (the
+scenario's ``[safety] max_lateness_s``) is dropped and counted (``late``), never relayed
+late. Every sample's ``(seq, t_in, t_out)`` is logged (NaN ``t_out``: not relayed). The
+process around it (keys, start announcement, output) is :mod:`deploy.channel_process`.
 """
 
 from __future__ import annotations
 
 import resource
-import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -32,8 +41,12 @@ LOG_COLUMNS = ("seq", "t_in_s", "t_out_s", "delay_s")
 """Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost."""
 
 
+RING_DEPTH = 128
+"""Samples Zenoh's ring holds for one direction between two drains (the oldest go
+first): 128 ms of one station's stream, so a stalled channel loses none until it is
+past its time anyway."""
 QUEUE_DEPTH = 256
-"""Arrivals one direction holds between two service passes; the oldest go first."""
+"""Admitted arrivals one direction holds between two service passes; the oldest go first."""
 PER_PASS = 64
 """Arrivals one direction admits per service pass: a flood never makes a pass long."""
 RATE_PER_PERIOD = 2.0
@@ -102,10 +115,12 @@ class Direction:
     stamps the arrivals too); what comes in, its :class:`Admission`'s. Counters
     (``counts``): ``received`` (arrivals), ``overflowed`` (dropped from a full queue),
     ``rate_limited`` (over the admission rate), ``rejected`` (failed validation),
-    ``suspicious`` (a seq jump not confirmed), ``lost`` (dropped by the model),
-    ``relayed`` (published), ``reordered`` (published with a lower seq than one before)
-    and ``log_dropped`` (samples past the log capacity, not logged). Only relayed
-    samples are published.
+    ``suspicious`` (a seq jump not confirmed), ``future`` (stamped after it arrived by
+    more than ``late_ns``), ``late`` (past its time: see the module docstring), ``lost``
+    (dropped by the model), ``relayed`` (published), ``reordered`` (published with a
+    lower seq than one before) and ``log_dropped`` (samples past the log capacity, not
+    logged). Only relayed samples are published. ``source``: the Zenoh subscriber (a
+    ring) that :meth:`drain` empties, once the process has declared it.
     """
 
     def __init__(self, name: str, config: ScenarioConfig, decode: Any, capacity: int) -> None:
@@ -113,15 +128,19 @@ class Direction:
         self.name = name
         self.period_s = config.period_s
         self.model = make_delay_model(link, config.period_s, config.channel.seed, name)
-        # Items held: (seq, t_in, buf).
-        self.scheduler: DelayScheduler[tuple[int, int, bytes]] = DelayScheduler(self.model)
+        # Items held: (seq, t_in, buf, lag beyond the smallest on arrival).
+        self.scheduler: DelayScheduler[tuple[int, int, bytes, int]] = DelayScheduler(self.model)
         self.decode = decode
         self.clock: Callable[[], int] = time.perf_counter_ns
         self.arrivals: deque[tuple[int, bytes]] = deque(maxlen=QUEUE_DEPTH)
         self.admission = Admission(RATE_PER_PERIOD / config.period_s, BURST)
+        self.late_ns = round(config.safety.max_lateness_s * 1e9)
+        self.lag_floor_ns: int | None = None  # smallest t_in - t_send seen (grid ns)
         self.overflowed = 0
         self.rate_limited = 0
         self.suspicious = 0
+        self.future = 0
+        self.late = 0
         self.log = np.full((capacity, 4), np.nan)
         self.n_log = 0
         self.n_log_cell: np.ndarray | None = None  # shared copy of n_log (live telemetry)
@@ -130,7 +149,7 @@ class Direction:
         self.relayed = 0
         self.log_dropped = 0
         self.pub: Any = None
-        self.wake: threading.Event | None = None
+        self.source: Any = None
 
     @property
     def counts(self) -> dict[str, int]:
@@ -138,14 +157,33 @@ class Direction:
         sched = self.scheduler
         return {"received": self.received, "overflowed": self.overflowed,
                 "rate_limited": self.rate_limited, "rejected": self.rejected,
-                "suspicious": self.suspicious, "lost": sched.lost, "relayed": self.relayed,
-                "reordered": sched.reordered, "log_dropped": self.log_dropped}  # fmt: skip
+                "suspicious": self.suspicious, "future": self.future, "late": self.late,
+                "lost": sched.lost, "relayed": self.relayed, "reordered": sched.reordered,
+                "log_dropped": self.log_dropped}  # fmt: skip
+
+    def drain(self) -> int:
+        """Take every sample waiting in the subscriber's ring (:meth:`on_sample` each).
+
+        At most twice the ring's depth a pass: a flood refilling the ring as fast as it is
+        read never keeps the loop here. Returns the number taken.
+        """
+        source, n = self.source, 0
+        if source is None:
+            return 0
+        take = source.try_recv
+        while n < 2 * RING_DEPTH:
+            sample = take()
+            if sample is None:
+                break
+            self.on_sample(sample)
+            n += 1
+        return n
 
     def on_sample(self, sample: Any) -> None:
-        """Zenoh callback: admit, stamp, queue and wake the relay loop; never blocks.
+        """A sample taken from the ring: admit, stamp and queue it; never blocks.
 
         The rate limit is applied here, before the payload is even copied: a flood costs
-        the channel a clock read and a counter per sample, and never wakes the loop.
+        the channel a clock read and a counter per sample.
         """
         self.received += 1
         t_in = self.clock()
@@ -156,9 +194,6 @@ class Direction:
         if len(arrivals) == QUEUE_DEPTH:
             self.overflowed += 1  # the append below pushes the oldest out
         arrivals.append((t_in, sample.payload.to_bytes()))
-        wake = self.wake
-        if wake is not None and not wake.is_set():
-            wake.set()
 
     def share_log(self, log: np.ndarray, n_log_cell: np.ndarray) -> None:
         """Log into ``log`` (same shape, NaN-filled, e.g. shared) and mirror ``n_log``."""
@@ -192,28 +227,46 @@ class Direction:
         Returns whether arrivals are still waiting (the loop then comes back at once).
         """
         arrivals, sched, decode = self.arrivals, self.scheduler, self.decode
-        admission = self.admission
+        admission, late_ns = self.admission, self.late_ns
         for _ in range(min(len(arrivals), PER_PASS)):
             t_in, buf = arrivals.popleft()
             try:
-                seq = decode(buf).seq
+                msg = decode(buf)
             except DecodeError:
                 self.rejected += 1
                 continue
+            seq = msg.seq
             if not admission.in_sequence(seq):
                 self.suspicious += 1
                 continue
-            if sched.schedule(t_in, seq, (seq, t_in, buf)) is None:
+            lag = t_in - origin - msg.t_send_ns
+            if lag < -late_ns:  # stamped after it came: a lying clock must not set the floor
+                self.future += 1
+                continue
+            floor = self.lag_floor_ns
+            if floor is None or lag < floor:
+                self.lag_floor_ns = floor = lag
+            extra = lag - floor  # queued on its way here: a socket, a starved channel
+            if extra > late_ns:
+                self.late += 1
+                self._log(seq, t_in, None, origin)
+                continue
+            if sched.schedule(t_in, seq, (seq, t_in, buf, extra)) is None:
                 self._log(seq, t_in, None, origin)
         if len(sched):
             self._publish_due(origin)
         return bool(arrivals)
 
     def _publish_due(self, origin: int) -> None:
-        """Publish every held sample whose release time has come, logging each."""
-        clock, pub, sched = self.clock, self.pub, self.scheduler
+        """Publish every held sample whose release time has come, logging each; drop
+        (``late``) one whose lag on arrival plus its lateness now exceeds ``late_ns``."""
+        clock, pub, sched, late_ns = self.clock, self.pub, self.scheduler, self.late_ns
         # The clock is read per sample: before each release (in drain) and after its put.
-        for seq, t_in, buf in sched.drain(clock):
+        for release_ns, now, (seq, t_in, buf, extra) in sched.drain(clock):
+            if extra + now - release_ns > late_ns:
+                self.late += 1
+                self._log(seq, t_in, None, origin)
+                continue
             pub.put(buf)
             t_out = clock()
             self.relayed += 1
@@ -241,13 +294,14 @@ class Direction:
 
 
 class RelayLoop:
-    """The channel's own timer: wakes when a sample arrives or when a held one is due.
+    """The channel's own timer: drains the rings, releases what is due, sleeps between.
 
-    No fixed tick: between events it sleeps on an event the Zenoh callbacks set, and the
-    last ``spin_us`` before a due release it spins, so that a sample leaves within a few
-    tens of microseconds of its release time without a 4 kHz polling loop competing with
-    the stations for the CPU. It also wakes at least once a millisecond for
-    ``housekeeping`` (the start announcements) and the stop condition.
+    Every pass drains both directions' rings and services them; it then sleeps until
+    the next due release or ``poll_us``, whichever comes first, and spins the last
+    ``spin_us`` before a due release, so that a sample leaves within a few tens of
+    microseconds of its release time. A sample waits at most ``poll_us`` in its ring
+    (plus what the host's scheduler adds). ``housekeeping`` (the start announcements,
+    the overload notice) runs every pass.
     """
 
     def __init__(
@@ -256,16 +310,17 @@ class RelayLoop:
         origin_ns: int,
         *,
         spin_us: float = 60.0,
+        poll_us: float = 250.0,
         housekeeping: Any = None,
         capacity: int = 4_000_000,
     ) -> None:
+        if not poll_us > 0:
+            raise ValueError(f"poll_us must be > 0, got {poll_us!r}")
         self.directions = directions
         self.origin_ns = origin_ns
         self.spin_ns = round(spin_us * 1e3)
+        self.poll_ns = round(poll_us * 1e3)
         self.housekeeping = housekeeping
-        self.wake = threading.Event()
-        for d in directions:
-            d.wake = self.wake
         self._step = np.zeros(capacity, dtype=np.int64)
         self.cycles = 0
         self.wall_s = 0.0
@@ -273,47 +328,54 @@ class RelayLoop:
 
     def run(self, should_stop: Any) -> int:
         """Relay until ``should_stop()``; returns the number of service passes."""
-        clock, wake, spin = time.perf_counter_ns, self.wake, self.spin_ns
+        clock, sleep, spin, poll = time.perf_counter_ns, time.sleep, self.spin_ns, self.poll_ns
         steps, cap, n = self._step, self._step.shape[0], 0
+        dirs, origin = self.directions, self.origin_ns
         t_wall, cpu0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF)
         while not should_stop():
-            wake.clear()  # before servicing: an arrival from now on wakes the next wait
             t0 = clock()
             if self.housekeeping is not None:
                 self.housekeeping()
             pending = False
-            for d in self.directions:
-                pending = d.service(self.origin_ns) or pending
+            for d in dirs:
+                d.drain()
+                pending = d.service(origin) or pending
             steps[n % cap] = clock() - t0
             n += 1
             if pending:  # a burst is being admitted a slice at a time: no wait in between
                 continue
-            due = [t for t in (d.next_release_ns() for d in self.directions) if t is not None]
+            due = [t for t in (d.next_release_ns() for d in dirs) if t is not None]
             now = clock()
-            target = min([now + 1_000_000, *due])
+            target = min([now + poll, *due])
             if target - now > spin:
-                wake.wait((target - now - spin) * 1e-9)
-            while due and clock() < target and not wake.is_set():
-                pass
+                sleep((target - now - spin) * 1e-9)
+            if due and target == min(due):
+                while clock() < target:
+                    pass
         self.cycles = n
         self.wall_s = time.perf_counter() - t_wall
         self.cpu = process_cpu(cpu0, self.wall_s)
         return n
 
     def timing_summary(self) -> dict[str, Any]:
-        """Service passes and their duration (us); the channel has no fixed period."""
+        """Service passes and their duration (us), and whether the channel kept up: a
+        sample it dropped as late means it (or the host) could not."""
         steps = self._step[: min(self.cycles, self._step.shape[0])] * 1e-3
         p = np.percentile(steps, [50, 99]) if steps.size else [None, None]
+        late = sum(d.late for d in self.directions)
+        said = f"overloaded: {late} samples dropped as late" if late else None
         return {
             "cycles": self.cycles,
             "wall_s": self.wall_s,
             "cpu": self.cpu,
-            "mode": "event-driven",
+            "mode": "polled",
+            "poll_us": self.poll_ns * 1e-3,
             "step_us": {
                 "p50": _f(p[0]),
                 "p99": _f(p[1]),
                 "max": _f(steps.max()) if steps.size else None,
             },  # fmt: skip
+            "overload": {"overloaded": bool(late), "late": late, "said": said},
         }
 
 

@@ -197,9 +197,14 @@ class SafetyConfig:
     acceleration beyond the bounds below, or whose force exceeds ``max_force_n``, is
     counted and dropped. Every torque command is finite, within ``*_torque_limit_nm``
     (the actuators' peak torques) and steps by at most ``*_torque_step_nm`` a tick.
+    A sample older than the playout hold plus ``max_lateness_s`` (by default the
+    watchdog's 20 periods at 1 ms) is not used: to the watchdog, a backlog upstream is a
+    silent peer (:mod:`common.playout`); the channel drops what it cannot relay within
+    ``max_lateness_s`` of its due time (:mod:`channel.relay`).
     """
 
     peer_timeout_periods: int = positive(20)
+    max_lateness_s: float = positive(0.02)
     rejoin_samples: int = positive(10)
     bad_burst: int = positive(5)
     fade_s: float = positive(0.05)

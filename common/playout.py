@@ -19,7 +19,11 @@ the "virtual time delay" of Kosuge et al. (1996):
   a seq that goes back while the send time goes on, or a jump back by more than
   ``RESTART_SEQS``, means the peer restarted, and the buffer starts afresh;
 - a sample stamped after it arrived (a clock or a sender that lies) is rejected and
-  counted (``future``): it never lowers the hold.
+  counted (``future``): it never lowers the hold;
+- a sample older than the hold plus ``max_late_ns`` when it falls due is not used
+  (counted ``late``): a backlog somewhere upstream (a socket, a starved channel) makes
+  a station miss samples, exactly as a lost peer does, so that its watchdog sees
+  it, instead of acting on commands seconds old while the stream looks steady.
 
 While the jitter stays within ``max_extra_ns``, exactly one sample is due per tick, from
 the first on. (A hold that instead grew to the largest delay seen would change once a
@@ -58,18 +62,26 @@ class PlayoutBuffer(Generic[M]):
         "stale",
         "superseded",
         "overflowed",
+        "late",
+        "max_late_ns",
         "_last_seq",
         "_last_t_send_ns",
         "_min",
         "_q",
     )
 
-    def __init__(self, max_extra_ns: int, capacity: int = 256) -> None:
+    def __init__(
+        self, max_extra_ns: int, capacity: int = 256, max_late_ns: int | None = None
+    ) -> None:
         if max_extra_ns < 0:
             raise ValueError(f"max_extra_ns must be >= 0, got {max_extra_ns!r}")
         if capacity < 1:
             raise ValueError(f"capacity must be >= 1, got {capacity!r}")
+        if max_late_ns is not None and max_late_ns < 0:
+            raise ValueError(f"max_late_ns must be >= 0 or None, got {max_late_ns!r}")
         self.max_extra_ns = max_extra_ns
+        # None: no freshness bound (a test oracle); the stations always set one.
+        self.max_late_ns = max_late_ns
         self._q: deque[M] = deque(maxlen=capacity)
         self.reset()
 
@@ -81,6 +93,7 @@ class PlayoutBuffer(Generic[M]):
         self.stale = 0
         self.superseded = 0
         self.overflowed = 0
+        self.late = 0
 
     def push(self, t_ns: int, msg: M) -> bool:
         """A sample arrived at tick ``t_ns``; False if it was dropped (stale or future)."""
@@ -111,7 +124,12 @@ class PlayoutBuffer(Generic[M]):
         return True
 
     def pop(self, t_ns: int) -> M | None:
-        """Newest sample due at ``t_ns`` and not yet taken, or ``None``."""
+        """Newest sample due at ``t_ns`` and not yet taken, or ``None``.
+
+        ``None`` too when the newest due sample is older than the hold plus
+        ``max_late_ns`` (counted in ``late``): it is past its time, and a newer one is
+        not due yet.
+        """
         q = self._q
         due_before = t_ns - self.hold_ns
         newest = None
@@ -119,6 +137,10 @@ class PlayoutBuffer(Generic[M]):
             if newest is not None:
                 self.superseded += 1
             newest = q.popleft()
+        if newest is not None and self.max_late_ns is not None:
+            if due_before - newest.t_send_ns > self.max_late_ns:
+                self.late += 1
+                return None
         return newest
 
     @property
@@ -135,6 +157,12 @@ class PlayoutBuffer(Generic[M]):
 
     def __len__(self) -> int:
         return len(self._q)
+
+
+def station_playout(max_extra_s: float, max_lateness_s: float) -> PlayoutBuffer:
+    """The playout buffer every station uses: ``[playout] max_extra_s`` of jitter
+    absorbed, samples older than the hold plus ``[safety] max_lateness_s`` not used."""
+    return PlayoutBuffer(round(max_extra_s * 1e9), max_late_ns=round(max_lateness_s * 1e9))
 
 
 class PassThrough(Generic[M]):

@@ -30,6 +30,16 @@ PR_SET_TIMERSLACK = 29
 DEFAULT_CAPACITY = 600_000  # 10 min at 1 kHz of timing samples; older ones are overwritten
 LATE_PERIODS = 2
 """A period longer than this many nominal periods is counted as late (``late``)."""
+DEFAULT_SPIN_US = 50.0
+"""Spin before a deadline, after sleeping: a sleep under SCHED_FIFO with 1 ns timer slack
+wakes about 20 us late (p50; 50 us p99 on the 2-core VM), so 50 us of spin puts the tick
+within a microsecond of its deadline for about 5 % of a core. Every microsecond spun is
+taken from the other processes of a small host; the simulated plants integrate on the
+nominal period, so a later start of the tick changes nothing of the control."""
+OVERLOAD_STEP_SHARE = 0.8
+"""A tick longer than this share of the period is slow (:class:`OverloadMonitor`)."""
+OVERLOAD_FRACTION = 0.01
+"""A window with more than this fraction of its ticks slow, or late, is overloaded."""
 
 StopCondition = threading.Event | Callable[[], bool] | None
 
@@ -139,14 +149,67 @@ def release_realtime(obtained: dict[str, Any]) -> None:
         pass
 
 
+class OverloadMonitor:
+    """Whether a loop keeps its period, judged over windows of ``window`` ticks.
+
+    A window is overloaded when more than :data:`OVERLOAD_FRACTION` of its ticks were
+    slow (a step over :data:`OVERLOAD_STEP_SHARE` of the period: the step p99 is then
+    above it) or late (grid points skipped, or a period over :data:`LATE_PERIODS`
+    periods). :meth:`observe` is a few comparisons per tick; at the end of an overloaded
+    window it returns that window's figures (``on_overload`` of the runner says them).
+    Pure: it is given the durations, it reads no clock.
+    """
+
+    __slots__ = ("period_ns", "slow_ns", "window", "limit", "n", "slow", "late", "windows",
+                 "overloaded_windows", "first_s", "worst")  # fmt: skip
+
+    def __init__(self, period_ns: int, window: int) -> None:
+        self.period_ns = period_ns
+        self.slow_ns = OVERLOAD_STEP_SHARE * period_ns
+        self.window = max(1, window)
+        self.limit = OVERLOAD_FRACTION * self.window
+        self.n = self.slow = self.late = 0
+        self.windows = 0
+        self.overloaded_windows = 0
+        self.first_s: float | None = None  # grid time (s) of the first overloaded window's end
+        self.worst: dict[str, Any] | None = None  # the window with the most slow + late ticks
+
+    def observe(self, step_ns: int, period_ns: int, skipped: int, t_ns: int
+                ) -> dict[str, Any] | None:  # fmt: skip
+        """One tick: its step and period, the grid points skipped after it, its grid time."""
+        self.n += 1
+        if step_ns > self.slow_ns:
+            self.slow += 1
+        if period_ns > LATE_PERIODS * self.period_ns:
+            self.late += 1
+        self.late += skipped
+        if self.n < self.window:
+            return None
+        slow, late = self.slow, self.late
+        self.n = self.slow = self.late = 0
+        self.windows += 1
+        if slow <= self.limit and late <= self.limit:
+            return None
+        self.overloaded_windows += 1
+        figures = {"t_s": t_ns * 1e-9, "ticks": self.window, "slow": slow, "late": late}
+        if self.first_s is None:
+            self.first_s = figures["t_s"]
+        if self.worst is None or slow + late > self.worst["slow"] + self.worst["late"]:
+            self.worst = figures
+        return figures
+
+
 class RealtimeRunner:
     """Calls ``tick(t_ns)`` on an absolute grid of ``period_s`` deadlines.
 
     ``t_ns`` is the scheduled time relative to the grid origin (0, 1e6, 2e6, ... at
-    1 kHz, as in lockstep). ``fifo_priority`` and ``cpu`` are requested at :meth:`run`
-    and quietly skipped where the OS refuses; :attr:`obtained` says what was granted.
-    ``clock`` (ns) and ``sleep`` (s) are the only sources of time: injected, a fake pair
-    drives the loop deterministically (tests/test_runner.py).
+    1 kHz, as in lockstep). ``fifo_priority`` and ``cpu`` are requested at
+    :meth:`setup_os` and quietly skipped where the OS refuses; :attr:`obtained` says
+    what was granted. ``clock`` (ns) and ``sleep`` (s) are the only sources of time:
+    injected, a fake pair drives the loop deterministically (tests/test_runner.py).
+    Whether the loop keeps its period is judged every second (:class:`OverloadMonitor`);
+    ``on_overload(figures)``, when given, is called at the end of each overloaded second,
+    from the loop (a caller that prints keeps it rare and short).
     """
 
     def __init__(
@@ -154,7 +217,7 @@ class RealtimeRunner:
         period_s: float,
         tick: Callable[[int], None],
         *,
-        spin_us: float = 200.0,
+        spin_us: float = DEFAULT_SPIN_US,
         fifo_priority: int | None = None,
         cpu: int | None = None,
         capacity: int = DEFAULT_CAPACITY,
@@ -162,6 +225,7 @@ class RealtimeRunner:
         period_ns_buffer: np.ndarray | None = None,
         clock: Callable[[], int] = time.perf_counter_ns,
         sleep: Callable[[float], None] = time.sleep,
+        on_overload: Callable[[dict[str, Any]], None] | None = None,
     ) -> None:
         if not period_s > 0:
             raise ValueError(f"period_s must be > 0, got {period_s!r}")
@@ -170,9 +234,12 @@ class RealtimeRunner:
         self.clock = clock
         self.sleep = sleep
         self.spin_ns = round(spin_us * 1e3)
+        # What to ask the OS for (settings), kept apart from what was measured.
         self.fifo_priority = fifo_priority
-        self.cpu = cpu
+        self.cpu_affinity = cpu
         self.name = name
+        self.on_overload = on_overload
+        self.overload = OverloadMonitor(self.period_ns, round(1e9 / self.period_ns))
         # ``period_ns_buffer``: optional int64 ring to record periods into (e.g. shared).
         # Filled now: every page is faulted in before the loop, not during it.
         self._period = (
@@ -188,12 +255,12 @@ class RealtimeRunner:
         self.last_index = -1
         self.obtained: dict[str, Any] = {}
         self.wall_s = 0.0
-        self.cpu: dict[str, float] | None = None  # the process's CPU over the run
+        self.cpu_used: dict[str, float] | None = None  # the process's CPU over the run
         self.origin_ns: int | None = None
 
     def setup_os(self) -> dict[str, Any]:
         """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity; return what was granted."""
-        self.obtained = acquire_realtime(self.fifo_priority, self.cpu)
+        self.obtained = acquire_realtime(self.fifo_priority, self.cpu_affinity)
         return self.obtained
 
     def release_os(self) -> None:
@@ -222,6 +289,7 @@ class RealtimeRunner:
         limit = max_cycles if max_cycles is not None else 2**62
         period, spin = self.period_ns, self.spin_ns
         clock, sleep, tick = self.clock, self.sleep, self.tick
+        observe, on_overload = self.overload.observe, self.on_overload
         per_buf, step_buf = self._period, self._step
         cap = per_buf.shape[0]
 
@@ -244,13 +312,15 @@ class RealtimeRunner:
             tick(deadline - origin)
             t1 = clock()
             i = n % cap
-            per_buf[i] = t0 - prev_start if n else period
+            this_period = t0 - prev_start if n else period
+            per_buf[i] = this_period
             step_buf[i] = t1 - t0
             prev_start = t0
             n += 1
             self.last_index = k
             k += 1
             deadline += period
+            behind = 0
             if t1 > deadline:
                 # Missed the next deadline: join the grid again after now, no burst.
                 behind = (t1 - deadline) // period + 1
@@ -258,8 +328,11 @@ class RealtimeRunner:
                 self.skipped += behind
                 k += behind
                 deadline += behind * period
+            figures = observe(t1 - t0, this_period, behind, deadline - origin)
+            if figures is not None and on_overload is not None:
+                on_overload(figures)
         self.wall_s = (clock() - t_wall) * 1e-9
-        self.cpu = process_cpu(cpu0, self.wall_s)
+        self.cpu_used = process_cpu(cpu0, self.wall_s)
         self.cycles = n
         return n
 
@@ -273,6 +346,7 @@ class RealtimeRunner:
         per = self._period[1:n] if n > 1 else self._period[:0]
         step = self._step[:n]
         late = int(np.count_nonzero(per > LATE_PERIODS * self.period_ns))
+        step_p99_us = float(np.percentile(step, 99) / 1e3) if n else None
         return {
             "cycles": int(self.cycles),
             "period_ms": _percentiles(per, 1e-6),
@@ -281,7 +355,7 @@ class RealtimeRunner:
             "late_fraction": late / per.size if per.size else 0.0,
             "step_us": {
                 "p50": float(np.percentile(step, 50) / 1e3) if n else None,
-                "p99": float(np.percentile(step, 99) / 1e3) if n else None,
+                "p99": step_p99_us,
                 "max": float(step.max() / 1e3) if n else None,
             },
             "overruns": int(self.overruns),
@@ -289,9 +363,25 @@ class RealtimeRunner:
             "first_index": int(self.first_index),
             "wall_s": self.wall_s,
             "origin_ns": self.origin_ns,  # grid point 0 on perf_counter_ns (CLOCK_MONOTONIC)
-            "cpu": self.cpu,
+            "cpu": self.cpu_used,
             "os": self.obtained,
+            "overload": self.overload_summary(step_p99_us, late),
         }
+
+    def overload_summary(self, step_p99_us: float | None, late: int) -> dict[str, Any]:
+        """Whether the loop kept its period: overloaded seconds and the run's figures."""
+        mon = self.overload
+        ticks_late = late + int(self.skipped)
+        period_ms = self.period_ns * 1e-6
+        overloaded = mon.overloaded_windows > 0
+        said = None
+        if overloaded:
+            p99 = "?" if step_p99_us is None else f"{step_p99_us / 1e3:.2f}"
+            said = (f"overloaded: step p99 {p99} ms of {period_ms:g} ms, {ticks_late} ticks "
+                    f"late, {mon.overloaded_windows} of {mon.windows} s over budget")
+        return {"overloaded": overloaded, "seconds": mon.overloaded_windows,
+                "of_seconds": mon.windows, "first_at_s": mon.first_s, "worst": mon.worst,
+                "ticks_late": ticks_late, "said": said}  # fmt: skip
 
     def period_column_ms(self, n_rows: int) -> np.ndarray:
         """Per-row loop period (ms) for a table of ``n_rows`` rows (row j = cycle j).

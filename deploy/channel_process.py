@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from channel.relay import LOG_COLUMNS, Direction, RelayLoop
+from channel.relay import LOG_COLUMNS, RING_DEPTH, Direction, RelayLoop
 from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, encode_start
@@ -46,6 +46,7 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
+from deploy.overload import LateNotice
 from deploy.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 
@@ -69,6 +70,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "(default: the scenario's)")  # fmt: skip
     parser.add_argument("--spin-us", type=float, default=60.0,
                         help="spin this long before a due release instead of sleeping, us "
+                             "(default: %(default)s)")
+    parser.add_argument("--poll-us", type=float, default=500.0,
+                        help="drain the stations' samples at least this often, us "
                              "(default: %(default)s)")  # fmt: skip
     add_json_arg(parser)
     parser.set_defaults(fifo=CHANNEL_FIFO_PRIORITY)
@@ -98,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
         subs = []
         for d, spec in zip(dirs, topo.directions, strict=True):
             source, sink = topo.relay_keys(args.id, spec)
-            subs.append(session.declare_subscriber(source, d.on_sample))
+            # A ring Zenoh fills without the GIL; the relay loop drains it (channel.relay).
+            d.source = session.declare_subscriber(source, zenoh.handlers.RingChannel(RING_DEPTH))
+            subs.append(d.source)
             d.pub = control_publisher(session, sink)
         start_pub = session.declare_publisher(topo.start_key(args.id))
         requests = LatestSubscriber(session, topo.start_request_key(args.id), depth=8)
@@ -159,9 +165,9 @@ class Announcer:
         self.origin_ns, self.period_ns = origin_ns, period_ns
         self.until_ns = origin_ns + round(ANNOUNCE_FOR_S * 1e9)
 
-    def __call__(self) -> None:
+    def __call__(self, now: int | None = None) -> None:
         """Housekeeping of the relay loop: announce when due or asked."""
-        now = time.perf_counter_ns()
+        now = time.perf_counter_ns() if now is None else now
         asked = False
         while self.requests.try_take() is not None:  # drained: one answer per pass
             asked = True
@@ -205,7 +211,15 @@ def _relay(
     announcer.set_grid(origin, period_ns)
     longest_s = max(d.model.max_delay_s for d in dirs)
     end_ns = origin + round((config.duration_s + longest_s + 1.0) * 1e9)
-    loop = RelayLoop(dirs, origin, spin_us=args.spin_us, housekeeping=announcer)
+    notice = LateNotice(args.quiet)
+
+    def housekeeping() -> None:
+        now = time.perf_counter_ns()
+        announcer(now)
+        notice.check(now, origin, sum(d.late for d in dirs))
+
+    loop = RelayLoop(dirs, origin, spin_us=args.spin_us, poll_us=args.poll_us,
+                     housekeeping=housekeeping)  # fmt: skip
     got = acquire_realtime(args.fifo or None, args.cpu)
     delays = ", ".join(f"{d.name} {d.model.nominal_delay_s * 1e3:g} ms" for d in dirs)
     log(args.quiet, "channel", f"stations present; {delays}, os={got}")
@@ -237,6 +251,8 @@ def _report(
             f"{n} p99 {b['measured_delay_ms']['p99']} ms" for n, b in link.items()))  # fmt: skip
     else:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
+    if summary["timing"]["overload"]["said"]:
+        log(args.quiet, "channel", summary["timing"]["overload"]["said"])
     summary["log"] = writer = children.close()
     if not args.out:
         return summary

@@ -22,7 +22,7 @@ from common.playout import PlayoutBuffer
 from common.safety import Mode
 from common.side import Side
 from common.telemetry import joint_columns, stack_columns, vector_columns
-from deploy.lockstep import _links
+from deploy.lockstep import _links, _playout
 from deploy.scenarios import resolve, with_overrides
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -51,6 +51,32 @@ class Faulty:
         return out
 
 
+class Backlogged:
+    """An inbound end around a lockstep link whose far end stops keeping up at ``t0_ns``.
+
+    From then on the samples queue, as in a socket a starved channel no longer reads,
+    and come out one every ``every`` ticks, in order: their age grows by ``1 - 1/every``
+    of a period each tick, while the stream looks steady to a station that counts
+    arrivals (the backlog of an overloaded host).
+    """
+
+    def __init__(self, link: Any, t0_ns: int, every: int = 2) -> None:
+        self.link, self.t0_ns, self.every = link, t0_ns, every
+        self.queue: list[Any] = []
+        self.ticks = 0
+
+    def arrivals(self, t_ns: int) -> list:
+        """What the link releases, until ``t0_ns``; then one queued sample per ``every``."""
+        got = list(self.link.arrivals(t_ns))
+        if t_ns < self.t0_ns:
+            return got
+        self.queue.extend(m for _, m in got)
+        self.ticks += 1
+        if self.ticks % self.every or not self.queue:
+            return []
+        return [(t_ns, self.queue.pop(0))]
+
+
 @dataclasses.dataclass
 class FaultRun:
     """The tables and playout buffers of one run with faults."""
@@ -68,16 +94,19 @@ def ns(t_s: float) -> int:
 
 def run(config: ScenarioConfig, end_s: float, *, m2s_drop: Sequence[Window] = (),
         s2m_drop: Sequence[Window] = (), m2s_rewrite: Rewrite | None = None,
-        s2m_rewrite: Rewrite | None = None, restart_master_s: float | None = None) -> FaultRun:  # fmt: skip
-    """Both sides for ``end_s`` with the faults injected; a restart swaps the master node."""
+        s2m_rewrite: Rewrite | None = None, restart_master_s: float | None = None,
+        m2s_backlog_s: float | None = None) -> FaultRun:  # fmt: skip
+    """Both sides for ``end_s`` with the faults injected; a restart swaps the master node;
+    ``m2s_backlog_s``: the master's samples queue from then on (:class:`Backlogged`)."""
     period_ns = round(config.period_s * 1e9)
     n = round(end_s / config.period_s)
     m2s, s2m = _links(config, n)
-    extra = round(config.playout.max_extra_s * 1e9)
     master = Side(MasterNode(config), MASTER_COLUMNS, n, Faulty(s2m, s2m_drop, s2m_rewrite),
-                  m2s, PlayoutBuffer(extra))  # fmt: skip
-    slave = Side(SlaveNode(config), SLAVE_COLUMNS, n, Faulty(m2s, m2s_drop, m2s_rewrite),
-                 s2m, PlayoutBuffer(extra))  # fmt: skip
+                  m2s, _playout(config))  # fmt: skip
+    slave_in: Any = Faulty(m2s, m2s_drop, m2s_rewrite)
+    if m2s_backlog_s is not None:
+        slave_in = Backlogged(slave_in, ns(m2s_backlog_s))
+    slave = Side(SlaveNode(config), SLAVE_COLUMNS, n, slave_in, s2m, _playout(config))
     restart = None if restart_master_s is None else ns(restart_master_s)
     for k in range(n):
         t = k * period_ns

@@ -35,7 +35,7 @@ from channel.link import Link
 from channel.models import make_delay_model
 from common.config import ScenarioConfig
 from common.messages import KIND_MASTER_STATE, KIND_SLAVE_FORCE, ROW_LENGTH, from_row, to_row
-from common.playout import PlayoutBuffer
+from common.playout import PlayoutBuffer, station_playout
 from common.side import Side, drive
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -115,7 +115,7 @@ def _links(config: ScenarioConfig, n_cycles: int) -> tuple[Link, Link]:
 
 
 def _playout(config: ScenarioConfig) -> PlayoutBuffer:
-    return PlayoutBuffer(round(config.playout.max_extra_s * 1e9))
+    return station_playout(config.playout.max_extra_s, config.safety.max_lateness_s)
 
 
 def _on_ticks(progress: ProgressFn | None, config: ScenarioConfig) -> Callable | None:

@@ -366,13 +366,28 @@ def compute_metrics(
 
 
 def _safety_metrics(table: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Cycles per mode (common.safety.Mode), losses of the peer, invalid samples."""
+    """Cycles per mode (common.safety.Mode), losses of the peer, invalid samples, and the
+    age of the peer sample in force on ENGAGED ticks (``rx_delay_s``: send to use)."""
     mode = np.asarray(table["mode"])
     return {
         "cycles": {name: int(np.count_nonzero(mode == m)) for name, m in _MODES},
         "peer_losses": int(np.count_nonzero((mode[1:] == 1) & (mode[:-1] == 0))),
         "invalid_samples": int(table["rx_invalid"][-1]) if mode.size else 0,
+        "sample_age_engaged_ms": engaged_sample_age_ms(table),
     }
+
+
+def engaged_sample_age_ms(table: dict[str, np.ndarray]) -> dict[str, float | None]:
+    """p50 / p99 / max (ms) of the age of the peer sample in force on ENGAGED ticks
+    (None each for a table without ``rx_delay_s`` or without such a tick)."""
+    if "rx_delay_s" not in table:
+        return {"p50": None, "p99": None, "max": None}
+    age = np.asarray(table["rx_delay_s"], dtype=np.float64)[np.asarray(table["mode"]) == 0]
+    age = age[np.isfinite(age)] * 1e3
+    if not age.size:
+        return {"p50": None, "p99": None, "max": None}
+    p = np.percentile(age, [50, 99])
+    return {"p50": float(p[0]), "p99": float(p[1]), "max": float(age.max())}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

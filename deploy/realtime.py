@@ -35,6 +35,7 @@ from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.delivery_audit import audit_delivery
+from deploy.overload import HINT, overloaded_processes
 from deploy.process import positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
@@ -76,14 +77,17 @@ def _libc() -> Any:
 _LIBC = _libc()
 
 
-def spawn(role: str, args: list[str], log_dir: Path) -> subprocess.Popen:
+def spawn(role: str, args: list[str], log_dir: Path, prefix: list[str] | None = None
+          ) -> subprocess.Popen:  # fmt: skip
     """Start one process; its stdout+stderr go to ``log_dir/<role>.log``; it gets SIGTERM
-    when the launcher's thread that started it dies (``PR_SET_PDEATHSIG``)."""
+    when the launcher's thread that started it dies (``PR_SET_PDEATHSIG``). ``prefix``:
+    a command it runs under (``["taskset", "-c", "0"]``: the whole process on CPU 0)."""
     log_dir.mkdir(parents=True, exist_ok=True)
     log = open(log_dir / f"{role}.log", "wb")  # noqa: SIM115 - closed with the process
     root = Path(__file__).resolve().parent.parent
     return subprocess.Popen(
-        process_command(role, *args), stdout=log, stderr=subprocess.STDOUT, cwd=root,
+        [*(prefix or []), *process_command(role, *args)], stdout=log, stderr=subprocess.STDOUT,
+        cwd=root,
         preexec_fn=functools.partial(_die_with_parent, os.getpid()),
     )  # fmt: skip
 
@@ -102,9 +106,12 @@ def launch(
     rerun_url: str | None = None,
     recording_id: str | None = None,
     keys_dir: Path | None = None,
+    prefix: dict[str, list[str]] | None = None,
 ) -> dict[str, subprocess.Popen]:
     """Start the three processes (in ``order``) writing into ``work_dir``.
 
+    ``extra``: more arguments per role; ``prefix``: a command per role to run it under
+    (:func:`spawn`).
     With ``rerun_url`` every process streams live telemetry there, all under one
     ``recording_id`` (generated when not given). With ``keys_dir`` (``teleop keys init``)
     every link is mutual TLS under the access rules, on a ``tls/localhost`` endpoint
@@ -131,7 +138,7 @@ def launch(
     try:
         for role in order:
             procs[role] = spawn(role, common + per_role[role] + (extra or {}).get(role, []),
-                                work_dir / "logs")  # fmt: skip
+                                work_dir / "logs", (prefix or {}).get(role))  # fmt: skip
     except BaseException:
         terminate(procs)
         raise
@@ -275,6 +282,8 @@ def gather(work_dir: Path) -> dict[str, Any]:
         block["rejected_by_station"] = info[receiver]["link"]["rejected"]
         block["rejected"] = block["rejected_by_channel"] + block["rejected_by_station"]
         block["stale_at_station"] = info[receiver]["link"]["stale"]
+        # Past its time at the station (older than the hold plus max_lateness): not used.
+        block["late_at_station"] = info[receiver]["link"].get("late", 0)
         # The receiving station's playout buffer: the hold it settled on (smallest delay
         # seen plus the extra) and the samples it passed over when two fell due at once.
         block["playout_hold_ms"] = info[receiver]["link"]["playout_hold_ms"]
@@ -292,13 +301,17 @@ def gather(work_dir: Path) -> dict[str, Any]:
         keep = np.isfinite(t["delay_s"])
         channel_table[f"{d}_t"] = t["t_in_s"][keep]
         channel_table[f"{d}_delay_s"] = t["delay_s"][keep]
+    timing = {r: info[r]["timing"] for r in ROLES}
+    overloaded = overloaded_processes(timing)
     return {
         "master": master,
         "slave": slave,
         "channel": channel_table,
         "metrics": {
             "mode": "realtime",
-            "timing": {r: info[r]["timing"] for r in ROLES},
+            "timing": timing,
+            "overloaded": overloaded,
+            "overload_hint": HINT if overloaded else None,
             "link": link,
             "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ROLES},
             "live": {r: info[r]["live"] for r in ROLES},

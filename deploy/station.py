@@ -26,8 +26,8 @@ from common.arm import ArmParameters
 from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, decode_start
-from common.playout import PlayoutBuffer
-from common.runner import DEFAULT_CAPACITY, RealtimeRunner, start_origin_ns
+from common.playout import station_playout
+from common.runner import DEFAULT_CAPACITY, DEFAULT_SPIN_US, RealtimeRunner, start_origin_ns
 from common.side import Side
 from common.transport import (
     INBOX_DEPTH,
@@ -56,6 +56,7 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
+from deploy.overload import OverloadNotice
 from deploy.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
@@ -88,6 +89,9 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     """The arguments of ``teleop <role>``: those of every process, and ``--json``."""
     parser = argparse.ArgumentParser(prog=f"teleop {role}", description=__doc__.splitlines()[0])
     add_process_args(parser)
+    parser.add_argument("--spin-us", type=float, default=DEFAULT_SPIN_US,
+                        help="spin this long before each deadline instead of sleeping, us "
+                             "(default: %(default)s)")  # fmt: skip
     add_json_arg(parser)
     return parser
 
@@ -148,7 +152,7 @@ def _side(node: Any, kind: StationKind, config: ScenarioConfig, n_cycles: int,
     """The station's side, logging into the shared block where there is one."""
     return Side(
         node, kind.columns, n_cycles, inbound, outbound,
-        PlayoutBuffer(round(config.playout.max_extra_s * 1e9)),
+        station_playout(config.playout.max_extra_s, config.safety.max_lateness_s),
         log_buffer=block.arrays["rows"] if block else None,
         committed_cell=block.count_cell(0) if block else None, audit=True,
         audit_buffer=block.arrays["audit"] if block else None,
@@ -222,8 +226,9 @@ def _run(
     returns the runner and, if the loop raised, the ``crashed`` record (safe torque set).
     """
     runner = RealtimeRunner(
-        config.period_s, side.step, fifo_priority=args.fifo or None, cpu=args.cpu, name=role,
-        period_ns_buffer=block.arrays["period_ns"] if block else None,
+        config.period_s, side.step, spin_us=args.spin_us, fifo_priority=args.fifo or None,
+        cpu=args.cpu, name=role, period_ns_buffer=block.arrays["period_ns"] if block else None,
+        on_overload=OverloadNotice(role, config.period_s, args.quiet),
     )  # fmt: skip
     got = runner.setup_os()
     now = time.perf_counter_ns()
@@ -278,7 +283,9 @@ def _report(
     if crashed is None:
         log(args.quiet, role, f"stopped after {runner.cycles} cycles: period p99 "
             f"{timing['period_ms']['p99']} ms, overruns {runner.overruns}, "
-            f"rejected {inbound.rejected}")  # fmt: skip
+            f"rejected {inbound.rejected}, late {side.playout.late}")  # fmt: skip
+    if timing["overload"]["said"]:
+        log(args.quiet, role, timing["overload"]["said"])
     writer_summary = children.close()
     if args.out and (writer_summary is None or not writer_summary["ok"]):  # the child failed
         period_ms = runner.period_column_ms(side.log.size)
@@ -288,6 +295,7 @@ def _report(
     link = {"received": inbound.received, "accepted": side.playout.accepted,
             "rejected": inbound.rejected, "published": outbound.published,
             "stale": playout.stale, "superseded": playout.superseded,
+            "late": playout.late,
             "playout_hold_ms": playout.hold_ns / 1e6,
             "reject_reasons": inbound.reasons}  # fmt: skip
     dropped = side.log.dropped + (live_summary["dropped_rows"] if live_summary else 0)

@@ -153,10 +153,25 @@ def demo_lines(metrics: Any, out: str | Path | None = None) -> list[str]:
         ("overruns", per(timing, STATIONS, "overruns", fmt="d")),
         ("link delay p99", f"{per(link, names, 'measured_delay_ms.p99', 'ms')} "
                            f"(configured {configured} ms)"),
-        ("end-to-end p99", per(link, names, "end_to_end_delay_ms.p99", "ms")),
+        ("sample age p99", per(get(metrics, "safety"), ("slave", "master"),
+                               "sample_age_engaged_ms.p99", "ms") + " (ENGAGED ticks)"),
+        ("dropped as late", pairs(link, names, "late", "late_at_station", " / ")
+                            + " (channel / station)"),
         ("lost / rejected", loss),
+        *overload_rows(metrics),
         ("run directory", text(out)),
     ])  # fmt: skip
+
+
+def overload_rows(metrics: Any) -> Rows:
+    """Which processes could not keep up, and what to do about it (a demo's metrics)."""
+    overloaded = get(metrics, "overloaded")
+    if not isinstance(overloaded, Mapping):
+        return []
+    if not overloaded:
+        return [("overloaded", "no process")]
+    return [("overloaded", "; ".join(f"{role}: {said}" for role, said in overloaded.items())),
+            ("hint", text(get(metrics, "overload_hint")))]
 
 
 def station_lines(summary: Any, out: str | Path | None = None, role: str | None = None

@@ -295,7 +295,7 @@ def test_scheduler_pop_due_and_drain_agree() -> None:
         t = k * PERIOD_NS
         assert a.schedule(t, k, k) == b.schedule(t, k, k)
         assert a.next_release_ns() == b.next_release_ns()
-        assert list(a.pop_due(t)) == list(b.drain(lambda t=t: t))
+        assert list(a.pop_due(t)) == [item for _, _, item in b.drain(lambda t=t: t)]
     assert (a.sent, a.lost, a.reordered, len(a)) == (b.sent, b.lost, b.reordered, len(b))
     assert a.reordered > 0 and a.lost > 0
 
@@ -352,9 +352,9 @@ class _Sample:
         return self._buf
 
 
-def _wire(seq: int) -> bytes:
+def _wire(seq: int, t_send_ns: int = 0) -> bytes:
     z = (0.0, 0.0, 0.0)
-    return encode(MasterState(seq, 0, z, z, z))
+    return encode(MasterState(seq, t_send_ns, z, z, z))
 
 
 @pytest.mark.parametrize("reorder", [False, True])
@@ -370,7 +370,7 @@ def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
     for k in range(n):
         t_send = k * PERIOD_NS + (k % 7) * 37_000  # off the grid: ties and near-ties
         clock.now = t_send
-        direction.on_sample(_Sample(_wire(k)))
+        direction.on_sample(_Sample(_wire(k, t_send)))
         if k % 50 == 0:  # rejected: counted, never scheduled, no model draw
             direction.on_sample(_Sample(b"\xc1 not msgpack"))
         link.send(t_send, Msg(k))
@@ -379,16 +379,16 @@ def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
             clock.now = t
             direction.service(0)
             from_link += [(m.seq, t) for m in link.release(t)]
-    t = 10**12
-    clock.now = t
-    direction.service(0)
-    from_link += [(m.seq, t) for m in link.release(t)]
+    for t in range(t_send + PERIOD_NS, t_send + 100 * PERIOD_NS, PERIOD_NS):  # the tail
+        clock.now = t
+        direction.service(0)
+        from_link += [(m.seq, t) for m in link.release(t)]
 
     assert direction.pub.out == from_link  # same samples, same order, same release ticks
     c = direction.counts
     assert list(c) == ["received", "overflowed", "rate_limited", "rejected", "suspicious",
-                       "lost", "relayed", "reordered", "log_dropped"]  # fmt: skip
-    assert c["overflowed"] == c["rate_limited"] == c["suspicious"] == 0
+                       "future", "late", "lost", "relayed", "reordered", "log_dropped"]  # fmt: skip
+    assert c["overflowed"] == c["rate_limited"] == c["suspicious"] == c["late"] == 0
     assert c["received"] - c["rejected"] == link.sent == n
     assert c["rejected"] == n // 50
     assert (c["lost"], c["relayed"], c["reordered"]) == (link.lost, link.delivered, link.reordered)
@@ -426,7 +426,7 @@ def test_a_flood_is_cut_in_the_callback_and_never_makes_a_pass_long() -> None:
     passes = 0
     for k in range(100_000):
         clock.now = k * 1_000  # 1 us apart: a thousand times the loop rate
-        direction.on_sample(_Sample(_wire(k)))
+        direction.on_sample(_Sample(_wire(k, clock.now)))
         if k % 100 == 99:  # the relay loop wakes now and then, as under load
             while direction.service(0):
                 passes += 1
@@ -447,12 +447,16 @@ def test_a_full_queue_drops_the_oldest_admitted_and_counts_them() -> None:
     n = relay.QUEUE_DEPTH + 40
     for k in range(n):  # at the loop rate (all admitted), while the relay loop is stalled
         clock.now = k * round(PERIOD_S * 1e9)
-        direction.on_sample(_Sample(_wire(k)))
+        direction.on_sample(_Sample(_wire(k, clock.now)))
     while direction.service(0):
         pass
     c = direction.counts
     assert c["received"] == n and c["rate_limited"] == 0 and c["overflowed"] == 40
-    assert [s for s, _ in direction.pub.out] == list(range(40, n))  # the newest kept, in order
+    # Of the newest kept, what is past its time when the loop comes back is dropped as
+    # late, never relayed late; the rest goes out in order.
+    fresh = round(ScenarioConfig().safety.max_lateness_s / PERIOD_S) + 1
+    assert [s for s, _ in direction.pub.out] == list(range(n - fresh, n))
+    assert c["late"] == n - 40 - fresh and c["relayed"] == fresh
 
 
 def test_a_seq_jump_ahead_is_held_until_confirmed_and_cannot_lock_out_the_real_stream() -> None:
@@ -470,3 +474,34 @@ def test_a_seq_jump_ahead_is_held_until_confirmed_and_cannot_lock_out_the_real_s
     got = [adm.in_sequence(s) for s in back]
     assert got == [False] * (ADOPT_AFTER - 1) + [True]
     assert adm.in_sequence(back[-1] + 1)
+
+
+def test_samples_that_queued_before_the_channel_are_dropped_as_late_never_relayed() -> None:
+    """A socket backlog: the master's samples reach the channel ever later after their
+    send stamps (half a period more each). The lag is measured from the smallest seen
+    (here 3 ms: the network and the grids' offset), and a sample more than
+    max_lateness beyond it is dropped and counted, never relayed."""
+    direction, clock = _fake_direction(ScenarioConfig(period_s=PERIOD_S), 1000)
+    late_ns = direction.late_ns
+    for k in range(200):
+        t_send = k * PERIOD_NS
+        clock.now = t_send + 3 * PERIOD_NS + (k // 2) * PERIOD_NS
+        direction.on_sample(_Sample(_wire(k, t_send)))
+        direction.service(0)
+    out = [s for s, _ in direction.pub.out]
+    assert direction.lag_floor_ns == 3 * PERIOD_NS
+    extra = [(k // 2) * PERIOD_NS for k in range(200)]
+    assert out == [k for k in range(200) if extra[k] <= late_ns]
+    assert direction.late == 200 - len(out) > 0
+    rows = direction.log[: direction.n_log]
+    assert np.isnan(rows[rows[:, 0] >= len(out), 2]).all()  # logged, not relayed
+
+
+def test_a_sample_stamped_in_the_future_is_refused_and_cannot_lower_the_floor() -> None:
+    direction, clock = _fake_direction(ScenarioConfig(period_s=PERIOD_S), 100)
+    clock.now = 10 * PERIOD_NS
+    direction.on_sample(_Sample(_wire(0, 10 * PERIOD_NS - 100_000)))
+    direction.on_sample(_Sample(_wire(1, 10 * PERIOD_NS + 10**9)))  # a second ahead
+    direction.service(0)
+    assert direction.future == 1 and direction.lag_floor_ns == 100_000
+    assert [s for s, _ in direction.pub.out] == [0]

@@ -103,6 +103,43 @@ def test_peer_lost_in_contact_the_slave_holds_where_it_is(lost):
     assert_commands_safe(master, slave)
 
 
+def engaged_on_stale(slave: dict, hold_ns: int, max_late_s: float) -> int:
+    """ENGAGED ticks whose master sample was older than the hold plus ``max_late_s``."""
+    engaged = slave["mode"] == Mode.ENGAGED
+    return int(np.count_nonzero(engaged & (slave["rx_delay_s"] > hold_ns * 1e-9 + max_late_s)))
+
+
+def test_a_growing_backlog_holds_the_slave_as_a_lost_peer():
+    """From 7 s the master's samples queue (one out every two ticks): seconds-old samples
+    at a steady rate, the case of an overloaded host. The slave must treat them as a
+    silent peer: HOLD where it is, never act on one past its time."""
+    master, slave, _, playout = run(10.0, m2s_backlog_s=FAULT_S)
+    assert playout.late > 0
+    assert engaged_on_stale(slave, playout.hold_ns, SAFETY.max_lateness_s) == 0
+    k0 = round(FAULT_S * 1e3)
+    hold = first_after(slave["mode"] == Mode.HOLD, k0)
+    # The age grows half a period a tick: past max_lateness after 40 ticks, then the
+    # watchdog's timeout.
+    late_ticks = round(2 * SAFETY.max_lateness_s * 1e3)
+    assert hold - k0 <= late_ticks + SAFETY.peer_timeout_periods + 2
+    assert (slave["mode"][hold:] == Mode.HOLD).all()
+    f, x = np.abs(slave["f_e_z"][hold:]), vec(slave, "x_s")
+    assert f[0] > 2.0 and f.max() - f[0] <= 0.2
+    assert np.linalg.norm(x[hold:] - x[hold], axis=1).max() <= 2e-3
+    assert_commands_safe(master, slave)
+
+
+def test_without_the_freshness_bound_the_backlog_would_drive_the_arm():
+    """The check above can fail: with max_lateness out of reach the slave stays ENGAGED
+    on samples seconds old, as it did before the bound."""
+    config = replace_path(CONFIG, "safety.max_lateness_s", 1e3)
+    r = fault_run(config, 10.0, m2s_backlog_s=FAULT_S)
+    assert r.slave_playout.late == 0
+    assert (r.slave["mode"][round(FAULT_S * 1e3):] == Mode.ENGAGED).all()
+    assert engaged_on_stale(r.slave, r.slave_playout.hold_ns, SAFETY.max_lateness_s) > 1000
+    assert r.slave["rx_delay_s"][-1] > 1.0
+
+
 @pytest.mark.parametrize("lost", ["slave", "channel"])
 def test_peer_lost_the_master_fades_the_rendered_force_to_zero(lost):
     window = [(_ns(FAULT_S), _ns(99.0))]

@@ -53,10 +53,15 @@ def test_safety_counts_modes_losses_and_invalid_samples():
     master, slave = zero_tables(10)
     slave["mode"] = np.array([1, 0, 0, 1, 1, 0, 0, 1, 2, 2], dtype=float)
     slave["rx_invalid"] = np.array([0, 0, 0, 1, 2, 2, 2, 3, 3, 3], dtype=float)
+    # The age of the sample in force counts on ENGAGED ticks only (the 9 s one is HOLD).
+    slave["rx_delay_s"] = np.array([9, 1, 2, 9, 9, 3, 4, 9, 9, 9], dtype=float) * 1e-3
     got = metrics(master, slave)["safety"]
+    age = got["slave"].pop("sample_age_engaged_ms")
     assert got["slave"] == {"cycles": {"engaged": 4, "hold": 4, "fault": 2}, "peer_losses": 2,
                             "invalid_samples": 3}  # fmt: skip
+    assert age["max"] == pytest.approx(4.0) and age["p50"] == pytest.approx(2.5)
     assert got["master"]["cycles"] == {"engaged": 10, "hold": 0, "fault": 0}
+    assert got["master"]["sample_age_engaged_ms"] == {"p50": None, "p99": None, "max": None}
 
 
 def test_blocks_are_exactly_the_contract():

@@ -98,3 +98,34 @@ def test_newest_due_supersedes_older_and_capacity_is_bounded() -> None:
 def test_bad_arguments_are_refused(kwargs: dict) -> None:
     with pytest.raises(ValueError):
         PlayoutBuffer(**kwargs)
+
+
+def test_a_sample_past_the_hold_plus_max_late_is_not_used_and_counted() -> None:
+    """Samples that queued upstream come at a steady rate but ever older: once one is
+    older than the hold plus ``max_late_ns`` when due, the tick gets nothing."""
+    late_ns, n = 5 * PERIOD_NS, 40
+    sent = [k * PERIOD_NS - (2 + k // 2) * PERIOD_NS for k in range(n)]  # ages grow
+    hold = 2 * PERIOD_NS + PERIOD_NS  # the smallest delay seen, plus the extra
+
+    def deliver(buf: PlayoutBuffer) -> list[int]:
+        ages = []  # age of the sample handed out at each tick (-1: none)
+        for k in range(n):
+            buf.push(k * PERIOD_NS, Msg(k, sent[k]))
+            out = buf.pop(k * PERIOD_NS)
+            ages.append(-1 if out is None else k * PERIOD_NS - out.t_send_ns)
+        return ages
+
+    bounded: PlayoutBuffer = PlayoutBuffer(PERIOD_NS, max_late_ns=late_ns)
+    ages = deliver(bounded)
+    used = [a for a in ages if a >= 0]
+    assert used and max(used) <= hold + late_ns
+    assert bounded.late > 0 and ages[-10:] == [-1] * 10
+    # Without the bound the same stream is used to the end, ever older.
+    plain: PlayoutBuffer = PlayoutBuffer(PERIOD_NS)
+    ages = deliver(plain)
+    assert plain.late == 0 and ages[-1] > hold + late_ns
+
+
+def test_max_late_must_be_nonnegative() -> None:
+    with pytest.raises(ValueError, match="max_late_ns"):
+        PlayoutBuffer(0, max_late_ns=-1)

@@ -215,3 +215,54 @@ def test_a_refused_scheduler_is_reported_and_never_undone(monkeypatch):
     assert got["sched_fifo"] == "refused: PermissionError" == got["cpu"]
     R.release_realtime(got)
     assert calls == ["set", "set"]  # nothing to undo: release did not call it again
+
+
+def test_an_overloaded_second_is_said_at_its_end_and_in_the_summary():
+    # Second 0: 5 slow ticks (0.5 %: within the budget). Second 1: 20 ticks of 0.9 ms
+    # (2 % over 0.8 ms: the step p99 is above it). Second 2: one stall of 30 periods.
+    slow = {k: 900_000 for k in range(1000, 1020)} | {k: 900_000 for k in range(5)}
+    slow[2100] = 30 * PERIOD_NS
+    said = []
+    runner, _, _ = make(slow, on_overload=said.append)
+    runner.run(max_cycles=3100)  # the stall skips 30 grid points: three whole seconds
+    assert [round(f["t_s"]) for f in said] == [2, 3]
+    assert said[0]["slow"] == 20 and said[0]["late"] == 0 and said[0]["ticks"] == 1000
+    assert said[1]["late"] >= 30  # the grid points the stall skipped
+    o = runner.timing_summary()["overload"]
+    assert o["overloaded"] and o["seconds"] == 2 and o["first_at_s"] == said[0]["t_s"]
+    assert o["said"].startswith("overloaded: step p99 ") and "of 1 ms" in o["said"]
+
+
+def test_a_loop_within_its_budget_says_nothing():
+    said = []
+    runner, _, _ = make({k: 900_000 for k in range(0, 3000, 200)}, on_overload=said.append)
+    runner.run(max_cycles=3000)  # 5 slow ticks a second: 0.5 %
+    assert said == [] and runner.timing_summary()["overload"]["said"] is None
+
+
+_RUNNER_CPU_CHILD = """
+import json, os
+from common.runner import RealtimeRunner
+runner = RealtimeRunner(1e-3, lambda t: None, cpu=0)
+got = runner.setup_os()
+pinned = sorted(os.sched_getaffinity(0))
+runner.run(max_cycles=20)
+print(json.dumps({"got": got, "pinned": pinned, "used": runner.timing_summary()["cpu"]}))
+"""
+
+
+def test_the_cpu_asked_of_the_runner_is_the_cpu_it_runs_on():
+    """``cpu=`` through the runner itself (it was once overwritten by the CPU accounting)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", _RUNNER_CPU_CHILD], capture_output=True,
+                         text=True, cwd=Path(__file__).resolve().parents[1], check=True)  # fmt: skip
+    r = json.loads(out.stdout)
+    if r["got"]["cpu"] == 0:
+        assert r["pinned"] == [0]
+    else:  # refused (a container without CPU 0): said so
+        assert str(r["got"]["cpu"]).startswith("refused")
+    assert set(r["used"]) == {"user_s", "system_s", "core_share"}

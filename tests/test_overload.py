@@ -1,0 +1,166 @@
+"""Overloaded on purpose: the three real-time processes on one core, under CPU hogs, and a
+channel starved of its CPU in bursts. Whatever the host does, checked on the run's logs:
+
+- no ENGAGED tick used a peer sample older than the playout hold plus max_lateness;
+- no FAULT;
+- in HOLD the slave stays where it was (the bounds of tests/test_faults.py);
+- every cycle is logged;
+- a process whose summary says it was overloaded said so on stderr as it ran.
+
+The starved channel makes the backlog certain (a SCHED_FIFO hog above it, root only): the
+samples that queued while it could not run must be dropped as late, and the slave HOLD.
+How much the overloaded runs hold, and their sample ages, are measured by
+``benchmarks/overload.py``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import check_station_run
+
+from common.config import SafetyConfig
+from common.safety import Mode
+from deploy.realtime import launch, terminate
+from deploy.tables import read_table
+
+pytestmark = pytest.mark.slow
+
+DURATION_S = 5.0
+PEER_TIMEOUT_S = 30.0
+MAX_LATE_S = SafetyConfig().peer_timeout_periods * 1e-3
+"""The documented default of ``[safety] max_lateness_s``: the watchdog's 20 periods."""
+ROOT = Path(__file__).resolve().parents[1]
+HOLD_MOTION_M = 2e-3  # tests/test_faults.py: the arm in HOLD moves at most 2 mm
+TWO_CPUS = len(os.sched_getaffinity(0)) >= 2 and {0, 1} <= os.sched_getaffinity(0)
+
+_HOG = """
+import os, sys, time
+burst_s, every_s, fifo = float(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3])
+if fifo:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo))
+end = time.monotonic() + 120.0  # never outlives a test that forgot it
+while time.monotonic() < end:
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < burst_s:
+        pass
+    if every_s > burst_s:
+        time.sleep(every_s - burst_s)
+"""
+
+
+@contextmanager
+def hogs(cpus: list[int], burst_s: float = 1.0, every_s: float = 1.0, fifo: int = 0
+         ) -> Iterator[None]:  # fmt: skip
+    """Busy loops pinned to ``cpus``: ``burst_s`` of spinning every ``every_s`` (the same:
+    always busy), SCHED_FIFO at ``fifo`` when not 0."""
+    procs = [subprocess.Popen(["taskset", "-c", str(c), sys.executable, "-c", _HOG,
+                               str(burst_s), str(every_s), str(fifo)]) for c in cpus]  # fmt: skip
+    try:
+        yield
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+
+
+def run(work: Path, prefix: dict[str, list[str]] | None = None) -> dict[str, int]:
+    """The three processes for :data:`DURATION_S`; their exit codes."""
+    procs = launch("paper-td0", work, duration_s=DURATION_S, teleop_id=f"ovl{os.getpid()}",
+                   peer_timeout_s=PEER_TIMEOUT_S, prefix=prefix)  # fmt: skip
+    deadline = time.monotonic() + DURATION_S + 2 * PEER_TIMEOUT_S + 30.0
+    try:
+        while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        codes = terminate(procs)
+    return codes
+
+
+def stale_engaged_ticks(table: dict) -> int:
+    """ENGAGED ticks whose peer sample was older than the hold of that tick (the playout
+    buffer's, logged per tick: it settles from the first delays seen) plus max_lateness."""
+    engaged = np.asarray(table["mode"]) == Mode.ENGAGED
+    age, hold_s = np.asarray(table["rx_delay_s"]), np.asarray(table["playout_hold_ms"]) * 1e-3
+    return int(np.count_nonzero(engaged & (age > hold_s + MAX_LATE_S + 1e-9)))
+
+
+def hold_motion_m(slave: dict) -> float:
+    """The slave's largest excursion within a HOLD stretch, from where it started."""
+    mode = np.asarray(slave["mode"])
+    x = np.stack([slave[f"x_s_{a}"] for a in "xyz"], axis=1)
+    held = np.concatenate(([0], (mode == Mode.HOLD).astype(np.int8), [0]))
+    edges = np.flatnonzero(np.diff(held))
+    worst = 0.0
+    for start, end in zip(edges[::2], edges[1::2], strict=True):
+        if start == 0:  # before the first engagement: the start pose, never driven
+            continue
+        worst = max(worst, float(np.linalg.norm(x[start:end] - x[start], axis=1).max()))
+    return worst
+
+
+def check_safe_and_complete(work: Path) -> dict[str, dict]:
+    """The checks of the module docstring, on one run's files; the stations' summaries."""
+    infos = {}
+    for role in ("master", "slave"):
+        info = check_station_run(work, role, DURATION_S)
+        assert info["telemetry_dropped"] == 0
+        table = read_table(work / f"{role}.parquet")
+        mode = np.asarray(table["mode"])
+        assert not np.any(mode == Mode.FAULT), f"{role} in FAULT"
+        assert np.any(mode == Mode.ENGAGED), f"{role} never engaged"
+        assert stale_engaged_ticks(table) == 0, f"{role} acted on a stale sample"
+        said = info["timing"]["overload"]["said"]
+        log = (work / "logs" / f"{role}.log").read_text(errors="replace")
+        assert (f"[{role}] overloaded at t = " in log) == bool(said), (role, said)
+        infos[role] = info
+    assert hold_motion_m(read_table(work / "slave.parquet")) <= HOLD_MOTION_M
+    chan = json.loads((work / "channel.json").read_text())
+    for d in ("m2s", "s2m"):
+        assert len(read_table(work / f"channel_{d}.parquet")["seq"]) > 0
+        assert chan["link"][d]["relayed"] > 0
+    infos["channel"] = chan
+    return infos
+
+
+def test_all_three_processes_on_one_core_stay_safe(tmp_path: Path) -> None:
+    pin = ["taskset", "-c", "0"]
+    codes = run(tmp_path, {r: pin for r in ("master", "slave", "channel")})
+    assert codes == {"channel": 0, "master": 0, "slave": 0}
+    check_safe_and_complete(tmp_path)
+
+
+def test_two_busy_loops_beside_the_processes_keep_them_safe(tmp_path: Path) -> None:
+    with hogs(sorted(os.sched_getaffinity(0))[:2]):
+        codes = run(tmp_path)
+    assert codes == {"channel": 0, "master": 0, "slave": 0}
+    check_safe_and_complete(tmp_path)
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not TWO_CPUS, reason="needs root (SCHED_FIFO hog) "
+                    "and CPUs 0 and 1")  # fmt: skip
+def test_a_starved_channel_backlog_is_dropped_as_late_and_holds_the_slave(tmp_path: Path
+                                                                          ) -> None:  # fmt: skip
+    """The channel alone on CPU 1, where a SCHED_FIFO hog above it takes 60 ms in every
+    250: the stations on CPU 0 go on sending, their samples queue for 60 ms at a time."""
+    pins = {"master": ["taskset", "-c", "0"], "slave": ["taskset", "-c", "0"],
+            "channel": ["taskset", "-c", "1"]}  # fmt: skip
+    with hogs([1], burst_s=0.06, every_s=0.25, fifo=90):
+        codes = run(tmp_path, pins)
+    assert codes == {"channel": 0, "master": 0, "slave": 0}
+    infos = check_safe_and_complete(tmp_path)
+    chan = infos["channel"]
+    assert sum(chan["link"][d]["late"] for d in ("m2s", "s2m")) > 0
+    assert chan["timing"]["overload"]["overloaded"]
+    assert "[channel] overloaded at t = " in (tmp_path / "logs" / "channel.log").read_text()
+    slave = read_table(tmp_path / "slave.parquet")
+    assert np.count_nonzero(np.asarray(slave["mode"]) == Mode.HOLD) > 0
