@@ -1,16 +1,17 @@
-"""Live telemetry: a low-priority child process per process that streams new rows to rerun.
+"""Live telemetry: what a process's live sender streams to rerun, and the block it reads.
 
 The loop's logs live in one shared-memory block per process (:class:`SharedBlock`): an
 int64 header (``done`` flag, then each log's row count, one aligned store by the loop
 after each append) and the arrays themselves (a station's :class:`~common.telemetry.CycleLog`
-rows and the runner's loop periods; the channel's two delay logs). A child
-(``python -m common.live_sender``, its own interpreter and GIL) attaches by
-name, and every ``interval_s`` (100 ms) sends the rows appended since its last pass (rows
-below a count are complete: the loop writes a row before it bumps the count) with
-``send_columns`` -- one call per entity per batch, never ``rr.log`` per cycle, nothing on
-the loop's interpreter. All three processes open a stream with application id ``teleop``
-and the same ``recording_id`` (given by the demo), so the viewer sees one recording with
-``/master``, ``/slave``, ``/channel`` and ``/world`` entities.
+rows and the runner's loop periods; the channel's two delay logs). The sender child
+(started by :mod:`deploy.child`; its work is :mod:`common.live_sender`, its own
+interpreter and GIL) maps the block, and every ``interval_s`` (100 ms) sends the rows
+appended since its last pass (rows below a count are complete: the loop writes a row
+before it bumps the count) with ``send_columns`` -- one call per entity per batch, never
+``rr.log`` per cycle, nothing on the loop's interpreter. All three processes open a
+stream with application id ``teleop`` and the same ``recording_id`` (given by the demo),
+so the viewer sees one recording with ``/master``, ``/slave``, ``/channel`` and
+``/world`` entities.
 
 The sink is a rerun gRPC URL (``rerun+http://host:port/proxy``, a viewer or a server)
 or, for tests and offline use, a file (``file:///path.rrd`` or a path ending ``.rrd``;
@@ -19,22 +20,19 @@ Rows count as sent only once a flush confirms they left: rerun never raises on a
 only on a flush (``gRPC connection severed`` once the sink is gone). A batch that fails,
 or that a severed sink lost, is counted in :attr:`LiveTelemetry.dropped` (rows), and so
 is every row after the sink is lost; the loop is never told and never waits. At exit the
-parent sets ``done``; the child sends the rest, flushes, prints its summary and exits
-(:meth:`LiveProcess.stop`). The same block feeds the disk log writer
-(:mod:`deploy.log_writer`), which has its own ``done`` slot.
+parent sets ``done``; the sender sends the rest, flushes and reports
+(:meth:`LiveTelemetry.finish`). The same block feeds the disk log writer
+(:mod:`deploy.log_writer`), which has its own ``done`` and ready slots.
 """
 
 from __future__ import annotations
 
-import json
+import _posixshmem  # what multiprocessing.shared_memory uses: shm_open / shm_unlink
+import mmap
 import os
-import subprocess
-import sys
+import secrets
 import time
 from dataclasses import dataclass
-from multiprocessing import resource_tracker
-from multiprocessing.shared_memory import SharedMemory
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -44,20 +42,24 @@ PATH_EVERY_S = 1.0
 MAX_LAGS = 100_000
 """Lag samples a sender keeps (one per pass: 10 a second, hours of run)."""
 
-HEADER_SLOTS = 8
+HEADER_SLOTS = 16
 """int64 slots at the start of a shared block: ``DONE``, one row count per log (slots 1
-to :data:`MAX_LOGS`), then ``WRITER_DONE`` and ``LIVE_READY``."""
+to :data:`MAX_LOGS`), then ``WRITER_DONE``, ``LIVE_READY`` and ``WRITER_READY``; the rest
+spare."""
 DONE = 0
+"""Set by the parent for the live sender: 1 = the loop ended, send the rest and exit."""
 MAX_LOGS = 5
 WRITER_DONE = 6
 """Set by the parent for the log writer: 1 = the loop ended, write the rest and close;
 2 = no run happened, write nothing."""
 LIVE_READY = 7
 """Set to 1 by the live sender once its stream is open (rerun imported, sink connected)."""
+WRITER_READY = 8
+"""Set to 1 by the log writer once it has mapped the block (it can finish the log)."""
 READY_TIMEOUT_S = 20.0
-"""How long a process waits, before its loop starts, for its live sender to be ready."""
-SUMMARY_PREFIX = "LIVE_SUMMARY "
-STOP_TIMEOUT_S = 5.0
+"""How long a process waits, before its loop starts, for its children to be ready."""
+SHM_PREFIX = "teleop_"
+"""Name prefix of every block in ``/dev/shm``."""
 _ALIGN = 64
 
 ArraySpec = dict[str, Any]
@@ -395,43 +397,37 @@ def lag_percentiles(lags_s: list[float]) -> dict[str, float | None]:
     return {"p50": float(p50), "p99": float(p99), "max": float(a.max()), "passes": int(a.size)}
 
 
-class _Shm(SharedMemory):
-    """SharedMemory that is never unmapped by hand (it lives until process exit).
-
-    numpy views of it do not pin the map (numpy keeps no buffer export), so closing it
-    under them would crash; the name goes at :meth:`SharedBlock.release`.
-    """
-
-    def __del__(self) -> None:
-        pass
-
-
 class SharedBlock:
-    """One shared-memory block: an int64 header, then named arrays laid out from ``spec``.
+    """One POSIX shared-memory block: an int64 header, then named arrays laid out from ``spec``.
 
-    ``name=None`` creates it (zeroed, then ``fill`` applied); a name attaches to an existing
-    block without registering it with the resource tracker (the creator unlinks it).
+    ``SharedBlock(spec)`` creates it under a fresh name (zeroed, then ``fill`` applied) and
+    keeps its descriptor (:attr:`fd`) for the children; ``fd=`` maps such a descriptor
+    inherited from the creator (``name``: what :meth:`release` unlinks). A child maps the
+    descriptor, never the name, so nothing that unlinks the name can fail its start. The
+    block is not registered with multiprocessing's resource tracker: the tracker of a
+    process killed with -9 unlinked the block while its slow children were starting, and
+    its start is one more interpreter. Whoever ends last unlinks it (:meth:`release`,
+    idempotent). The mapping is never unmapped by hand: numpy views do not pin it, so
+    closing it under them would crash; it lives until the process exits.
     """
 
-    def __init__(self, spec: dict[str, ArraySpec], name: str | None = None) -> None:
+    def __init__(self, spec: dict[str, ArraySpec], fd: int | None = None,
+                 name: str | None = None) -> None:  # fmt: skip
         self.spec = spec
         layout, size_bytes = self.layout(spec)
-        if name is None:
-            self.shm = _Shm(create=True, size=size_bytes)
-        else:
-            self.shm = _Shm(name=name)
-            try:  # Python < 3.13 registers attachments too; only the creator owns it.
-                resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
-            except Exception:
-                pass
-        buf = self.shm.buf
-        self.header = np.ndarray((HEADER_SLOTS,), dtype=np.int64, buffer=buf, offset=0)
+        create = fd is None
+        if fd is None:
+            name, fd = _create(size_bytes)
+        self.name = name
+        self.fd = fd
+        self._map = mmap.mmap(fd, size_bytes)
+        self.header = np.ndarray((HEADER_SLOTS,), dtype=np.int64, buffer=self._map, offset=0)
         self.arrays: dict[str, np.ndarray] = {}
         for key, off in layout:
             a = spec[key]
-            arr = np.ndarray(tuple(a["shape"]), dtype=a["dtype"], buffer=buf, offset=off,
+            arr = np.ndarray(tuple(a["shape"]), dtype=a["dtype"], buffer=self._map, offset=off,
                              order=a.get("order", "C"))  # fmt: skip
-            if name is None:  # the creator faults every page in now, not in the loop
+            if create:  # the creator faults every page in now, not in the loop
                 arr[...] = a["fill"] if a.get("fill") is not None else 0
             self.arrays[key] = arr
 
@@ -446,11 +442,6 @@ class SharedBlock:
             off_bytes += int(np.prod(a["shape"])) * np.dtype(a["dtype"]).itemsize
         return layout, max(off_bytes, 1)
 
-    @property
-    def name(self) -> str:
-        """The block's system name (what a child attaches to)."""
-        return self.shm.name
-
     def count_cell(self, i: int) -> np.ndarray:
         """A one-slot view of header slot ``1 + i``: the row count of log ``i``."""
         if not 0 <= i < MAX_LOGS:
@@ -458,112 +449,28 @@ class SharedBlock:
         return self.header[1 + i : 2 + i]
 
     def release(self) -> None:
-        """Unlink the name (creator, after the child is gone); the mapping stays valid."""
+        """Unlink the name, if it is still there; every mapping and descriptor stays valid."""
+        if self.name is None:
+            return
         try:
-            self.shm.unlink()
+            _posixshmem.shm_unlink("/" + self.name)
         except FileNotFoundError:
             pass
 
 
-class LiveProcess:
-    """Parent side: owns the shared block and the sender child; never blocks the loop.
-
-    ``feed`` describes the child's feed (``{"kind": "station", "columns": [...], "kp": ..,
-    "plane_z_m": ..}`` or ``{"kind": "channel", "directions": ["m2s", "s2m"]}``); ``arrays``
-    the shared arrays (station: ``rows``, ``period_ns``; channel: ``log_<direction>``) to
-    create and own, or an existing :class:`SharedBlock` holding them (shared with the log
-    writer; its creator unlinks it).
-    """
-
-    def __init__(self, role: str, url: str, recording_id: str, feed: dict[str, Any],
-                 arrays: dict[str, ArraySpec] | SharedBlock,
-                 interval_s: float = 0.1) -> None:  # fmt: skip
-        self.role = role
-        self.url = url
-        self.recording_id = recording_id
-        self.interval_s = interval_s
-        self.owns_block = not isinstance(arrays, SharedBlock)
-        self.block = arrays if isinstance(arrays, SharedBlock) else SharedBlock(arrays)
-        self.cfg = {"role": role, "url": url, "recording_id": recording_id,
-                    "interval_s": interval_s, "shm": self.block.name,
-                    "arrays": self.block.spec, "feed": feed}  # fmt: skip
-        self.proc: subprocess.Popen[str] | None = None
-        self.result: dict[str, Any] | None = None
-
-    def array(self, key: str) -> np.ndarray:
-        """A shared array (the loop writes into it)."""
-        return self.block.arrays[key]
-
-    def start(self) -> LiveProcess:
-        """Start the child (it opens the stream while the loop gets ready)."""
-        self.proc = start_child("common.live_sender", self.cfg)
-        return self
-
-    def wait_ready(self, timeout_s: float = READY_TIMEOUT_S) -> bool:
-        """Wait until the child's stream is open, it exited, or ``timeout_s``; whether
-        it is ready. Called before the loop starts: the child's start-up (about 1 s of
-        CPU: rerun, Pinocchio, the connection) then never competes with the loops, which
-        on a 2-core host left it less than a fifth of a core and its stream seconds late.
-        """
-        deadline = time.monotonic() + timeout_s
-        while not self.block.header[LIVE_READY]:
-            if self.proc is None or self.proc.poll() is not None or time.monotonic() > deadline:
-                return False
-            time.sleep(0.01)
-        return True
-
-    def stop(self) -> dict[str, Any]:
-        """Tell the child to finish, wait (5 s, then kill), unlink; returns its summary."""
-        if self.result is not None:
-            return self.result
-        self.block.header[DONE] = 1
-        got, errors = wait_summary(self.proc, "sender", STOP_TIMEOUT_S)
-        if got is None:
-            got = {"url": self.url, "recording_id": self.recording_id, "sent_rows": 0,
-                   "dropped_rows": self._unsent(), "batches": 0, "busy_s": 0.0,
-                   "errors": []}  # fmt: skip
-        got["errors"] = list(got.get("errors", [])) + errors
-        if self.owns_block:
-            self.block.release()
-        self.result = got
-        return got
-
-    def _unsent(self) -> int:
-        return int(self.block.header[1 : 1 + MAX_LOGS].sum())
-
-
-def start_child(module: str, cfg: dict[str, Any]) -> subprocess.Popen[str]:
-    """Start ``python -m module CONFIG_JSON`` from the repository root; stdout piped."""
-    root = str(Path(__file__).resolve().parents[1])
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (root, env.get("PYTHONPATH")) if p)
-    return subprocess.Popen(
-        [sys.executable, "-m", module, json.dumps(cfg)],
-        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=root,
-    )  # fmt: skip
-
-
-def wait_summary(proc: subprocess.Popen[str] | None, what: str, timeout_s: float
-                 ) -> tuple[dict[str, Any] | None, list[str]]:  # fmt: skip
-    """Wait for a child (killed after ``timeout_s``); its summary, and what went wrong."""
-    out, errors = "", []
-    if proc is not None:
+def _create(size_bytes: int) -> tuple[str, int]:
+    """A new shared-memory object of ``size_bytes`` (zeroed): its name and descriptor
+    (close-on-exec: a child gets it only where it is passed)."""
+    while True:
+        name = f"{SHM_PREFIX}{secrets.token_hex(6)}"
         try:
-            out, _ = proc.communicate(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out, _ = proc.communicate()
-            errors.append(f"{what} killed after {timeout_s:g} s")
-    got = read_summary(out)
-    if got is None:
-        rc = None if proc is None else proc.returncode
-        errors.append(f"no summary from the {what} (exit {rc})")
-    return got, errors
-
-
-def read_summary(out: str | None) -> dict[str, Any] | None:
-    """The last ``SUMMARY_PREFIX {json}`` line a child printed, or None."""
-    for line in reversed((out or "").splitlines()):
-        if line.startswith(SUMMARY_PREFIX):
-            return json.loads(line[len(SUMMARY_PREFIX) :])
-    return None
+            fd = _posixshmem.shm_open("/" + name, os.O_CREAT | os.O_EXCL | os.O_RDWR, mode=0o600)
+        except FileExistsError:
+            continue
+        try:
+            os.ftruncate(fd, size_bytes)
+        except OSError:
+            os.close(fd)
+            _posixshmem.shm_unlink("/" + name)
+            raise
+        return name, fd

@@ -1,47 +1,41 @@
 """The disk log writer: a low-priority child that streams a process's logs to Parquet.
 
-``python -m deploy.log_writer CONFIG_JSON``, started by :class:`LogWriter`. A real-time
-process logs into a shared-memory block (:class:`common.live.SharedBlock`: the station's
-cycle rows, its delivery audit and the runner's loop periods; the channel's two delay
-logs) and bumps a row count after each row; this child, in its own interpreter (no GIL
-shared with the loop, no file I/O on the 1 ms path), appends the rows committed since
-its last pass as one Parquet row group every ``interval_s`` (1 s) to a hidden
+Job ``log_writer`` of :mod:`deploy.child` (the protocol: start, ready, stop, summary),
+started by :class:`LogWriter`. A real-time process logs into a shared-memory block
+(:class:`common.live.SharedBlock`: the station's cycle rows, its delivery audit and the
+runner's loop periods; the channel's two delay logs) and bumps a row count after each
+row; this child, in its own interpreter (no GIL shared with the loop, no file I/O on
+the 1 ms path), maps the block (then says ``WRITER_READY``: the parent's loop starts
+only after that, or after a bound) and appends the rows committed since its last pass
+as one Parquet row group every ``interval_s`` (1 s) to a hidden
 ``.<name>.<pid>.partial`` file under ``--out``. When the parent sets ``WRITER_DONE``
-(the loop ended, cleanly or by an exception) or dies (``os.getppid()`` changes: kill -9,
-a crash in C), it writes every row still committed, closes the file (footer) and renames
-it to ``<name>`` -- the same file, columns and types :func:`deploy.tables.write_table`
-writes -- so a crash loses at most the rows staged in the log (64 cycles), never more
-than a second. After a parent's death it also leaves ``<role>.json`` with a ``crashed``
-record (the parent writes its own summary only once the log is closed).
+(the loop ended, cleanly or by an exception) or dies (its pid and start time, given at
+the start, no longer name a live process: kill -9, a crash in C -- seen however late
+the writer got going), it writes every row still committed, closes the file (footer)
+and renames it to ``<name>`` -- the same file, columns and types
+:func:`deploy.tables.write_table` writes -- so a crash loses at most the rows staged in
+the log (64 cycles), never more than a second. After a parent's death it also leaves
+``<role>.json`` with a ``crashed`` record (the parent writes its own summary only once
+the log is closed).
 """
 
 from __future__ import annotations
 
-import json
 import os
-import subprocess
-import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from common.live import (
-    SUMMARY_PREFIX,
-    WRITER_DONE,
-    SharedBlock,
-    wait_summary,
-    start_child,
-)
+from common.live import WRITER_DONE, WRITER_READY, SharedBlock
+from deploy.child import Child
 
 FINISH = 1
 """``WRITER_DONE`` value: the loop ended; write the rest and close the files."""
 DISCARD = 2
 """``WRITER_DONE`` value: no run happened (no channel, stopped before the start)."""
 INTERVAL_S = 1.0
-POLL_S = 0.05
 STOP_TIMEOUT_S = 20.0
 
 
@@ -243,61 +237,49 @@ def _crash_stub(out: Path, role: str, writer: Writer) -> None:
     write_json(out / f"{role}.json", stub)
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Attach, append every ``interval_s`` until done or orphaned, close; print a summary."""
-    cfg = json.loads((sys.argv[1:] if argv is None else argv)[0])
-    try:  # below the loops and their Zenoh threads, but not SCHED_IDLE: it must get a turn
-        os.nice(10)
-    except OSError:
-        pass
-    parent = os.getppid()
-    block = SharedBlock(cfg["arrays"], name=cfg["shm"])
-    out = Path(cfg["out"])
-    writer = Writer(out, build_sources(cfg, block))
-    interval_s = float(cfg.get("interval_s", INTERVAL_S))
-    next_pass = time.monotonic() + interval_s
-    while not block.header[WRITER_DONE] and os.getppid() == parent:
-        time.sleep(POLL_S)  # polled often: the parent's final wait stays short
-        if time.monotonic() >= next_pass:
-            writer.write()
-            next_pass = time.monotonic() + interval_s
-    mode = int(block.header[WRITER_DONE])
-    if mode != DISCARD:
-        writer.close(clean=mode == FINISH)
-        if mode != FINISH:
-            _crash_stub(out, cfg["role"], writer)
-    try:
-        print(SUMMARY_PREFIX + json.dumps(writer.summary()), flush=True)
-    except BrokenPipeError:  # the parent is gone: nobody reads it
-        pass
-    return 0
+class WriterJob:
+    """The writer in its child: sources to sinks every pass; the end by the parent's code."""
+
+    def __init__(self, cfg: dict[str, Any], block: SharedBlock) -> None:
+        self.out = Path(cfg["out"])
+        self.role = cfg["role"]
+        self.writer = Writer(self.out, build_sources(cfg, block))
+        self.interval_s = float(cfg.get("interval_s", INTERVAL_S))
+
+    def step(self) -> None:
+        """Append the rows committed since the last pass."""
+        self.writer.write()
+
+    def finish(self, code: int) -> dict[str, Any]:
+        """``FINISH``: the rest, close; ``DISCARD``: nothing; else (the parent died) the
+        rest, close, and the crash record. The summary."""
+        if code != DISCARD:
+            self.writer.close(clean=code == FINISH)
+            if code != FINISH:
+                _crash_stub(self.out, self.role, self.writer)
+        return self.writer.summary()
 
 
-class LogWriter:
+class LogWriter(Child):
     """Parent side: starts the writer child over ``block``; never blocks the loop.
 
     ``feed``: ``{"kind": "station", "columns": [...]}`` (block arrays ``rows``, ``audit``,
     ``period_ns``, row count in log slot 0) or ``{"kind": "channel", "directions":
     [...], "columns": [...]}`` (arrays ``log_<direction>``, counts in slots 0, 1, ...).
+    Nice 10 once it is ready: below the loops and their Zenoh threads, but not SCHED_IDLE:
+    it must get a turn.
     """
 
     def __init__(self, role: str, out: str | Path, block: SharedBlock, feed: dict[str, Any],
                  interval_s: float = INTERVAL_S) -> None:  # fmt: skip
-        self.block = block
-        self.cfg = {"role": role, "out": str(out), "shm": block.name, "arrays": block.spec,
-                    "feed": feed, "interval_s": interval_s}  # fmt: skip
-        self.proc: subprocess.Popen[str] | None = None
+        super().__init__("log_writer", "writer", block, (WRITER_READY, WRITER_DONE),
+                         {"role": role, "out": str(out), "feed": feed,
+                          "interval_s": interval_s}, STOP_TIMEOUT_S, nice=10)  # fmt: skip
         self.result: dict[str, Any] | None = None
-
-    def start(self) -> LogWriter:
-        """Start the child (before the loop: its start-up is not on the grid)."""
-        self.proc = start_child("deploy.log_writer", self.cfg)
-        return self
 
     def finish(self, mode: int = FINISH) -> None:
         """Tell the child to write the rest and close (or, ``DISCARD``, to write nothing)."""
-        if not self.block.header[WRITER_DONE]:
-            self.block.header[WRITER_DONE] = mode
+        self.signal(mode)
 
     def stop(self, mode: int = FINISH) -> dict[str, Any]:
         """:meth:`finish`, wait for the child (then kill it); its summary.
@@ -307,14 +289,10 @@ class LogWriter:
         if self.result is not None:
             return self.result
         self.finish(mode)
-        got, errors = wait_summary(self.proc, "writer", STOP_TIMEOUT_S)
+        got, errors = self.wait()
         if got is None:
             got = {"files": {}, "failed": [], "errors": []}
         got["errors"] = list(got["errors"]) + errors
         got["ok"] = not got["failed"] and not errors
         self.result = got
         return got
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -212,17 +212,17 @@ def positive(text: str) -> float:
 
 
 def start_live(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
-    """The live telemetry sender child of one process, or None without ``--rerun-url``."""
+    """The live telemetry sender child of one process (:class:`deploy.child.LiveSender`),
+    or None without ``--rerun-url``."""
     if not args.rerun_url:
         return None
-    from common.live import LiveProcess
-
     from common.live import LiveRates
+    from deploy.child import LiveSender
 
     rid = args.recording_id or f"teleop-{args.id}"
     rates = LiveRates.from_hz(feed["period_s"], args.live_hz, args.live_scene_hz)
     feed = {**feed, "rates": dataclasses.asdict(rates)}
-    return LiveProcess(role, args.rerun_url, rid, feed, block, args.live_interval).start()
+    return LiveSender(role, args.rerun_url, rid, feed, block, args.live_interval).start()
 
 
 def start_writer(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
@@ -251,12 +251,19 @@ def say_crashed(role: str, exc: BaseException, debug: bool) -> None:
 
 
 class Children:
-    """A process's log writer and live sender (either may be None) over one shared block."""
+    """A process's log writer and live sender (either may be None) over one shared block.
+
+    Both are started before this is built; from then on they hold the block by the
+    descriptor they inherited, so its name is unlinked at once: nothing is left in
+    ``/dev/shm`` whatever later kills the process (the children unlink it too, should the
+    process die before it gets here).
+    """
 
     def __init__(self, writer: Any, live: Any, block: Any) -> None:
         self.writer = writer
         self.live = live
         self.block = block
+        self._release()
 
     def discard(self) -> None:
         """No run happened: stop both, write no file, unlink the block."""
@@ -269,10 +276,18 @@ class Children:
         self._release()
 
     def wait_ready(self, role: str, quiet: bool) -> None:
-        """Before the loop: wait for the live sender's stream to be open (bounded; a
-        sender that is not ready by then streams late, and a line says so)."""
-        if self.live is not None and not self.live.wait_ready():
-            log(quiet, role, "live telemetry not ready; the loop starts without waiting")
+        """Before the loop: wait, bounded, for the writer to have mapped the block and the
+        live sender's stream to be open. A child not ready by then is said on stderr and
+        the loop starts without it (the writer still maps the block when it gets there;
+        a sender streams late)."""
+        from common.live import READY_TIMEOUT_S
+        from deploy.child import wait_ready
+
+        names = {"writer": "log writer", "sender": "live telemetry"}
+        for c in wait_ready([c for c in (self.writer, self.live) if c is not None],
+                            READY_TIMEOUT_S):  # fmt: skip
+            why = "exited" if c.exited() else f"not ready after {READY_TIMEOUT_S:g} s"
+            log(quiet, role, f"{names[c.what]} {why}; the loop starts without waiting")
 
     def finish(self) -> dict[str, Any] | None:
         """The loop ended: the writer starts on the rest (not waited for here), the live

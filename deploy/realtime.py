@@ -509,8 +509,9 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
                    rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir,
                    extra={r: live for r in ROLES})  # fmt: skip
     try:
-        # Start-up slack: the handshake, and each live sender's start (waited for, bounded).
-        slack_s = args.peer_timeout + (READY_TIMEOUT_S if rerun_url else 0.0) + 10.0
+        # Start-up slack: the handshake, and each child's start (the log writer's always,
+        # the live sender's with a sink: waited for, bounded, against one deadline).
+        slack_s = args.peer_timeout + READY_TIMEOUT_S + 10.0
         interrupted = _supervise(procs, config.duration_s, slack_s)
     finally:
         codes = terminate(procs)

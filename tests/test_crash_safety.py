@@ -1,5 +1,6 @@
-"""Crash safety of the real-time processes: kill -9, restart, an exception in the loop,
-a killed demo, a lost rerun sink.
+"""Crash safety of the real-time processes: kill -9 (with the log writers started late on
+purpose, as on a slow host), restart, an exception in the loop, a killed demo, a lost
+rerun sink.
 
 Real processes, real Zenoh on a fresh loopback port per test; every wait has a timeout
 and whatever is left is killed in ``finally``. Times are read on the run's own grid: the
@@ -22,12 +23,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.live import SharedBlock
-from common.runner import start_origin_ns
+from common.live import WRITER_READY, SharedBlock
 from common.messages import decode_start
+from common.runner import start_origin_ns
 from common.transport import LatestSubscriber, free_tcp_endpoint, session_config
 from deploy import topology
-from deploy.log_writer import FINISH, LogWriter
+from deploy.child import START_DELAY_ENV
+from deploy.log_writer import DISCARD, FINISH, LogWriter
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
@@ -40,6 +42,11 @@ PERIOD_S = 1e-3
 EXTRA = ["period_ms", "rx_newest_seq", "rx_accepted", "playout_hold_ms"]
 COLUMNS = {"master": list(MASTER_COLUMNS) + EXTRA, "slave": list(SLAVE_COLUMNS) + EXTRA}
 CHANNEL_COLUMNS = ["seq", "t_in_s", "t_out_s", "delay_s"]
+WRITER_DELAY_S = 10.0
+"""How late every child of a process starts in the kill tests (``START_DELAY_ENV``):
+longer than a process takes from starting its writer to its kill at 3 s of the run, so
+code that did not wait for its writer had it start after its parent's death."""
+SHM = Path("/dev/shm")
 
 
 def _wait_all(procs: dict, timeout_s: float = 40.0) -> dict[str, int]:
@@ -94,22 +101,81 @@ def _check_killed_log(t: np.ndarray, t_kill: float) -> None:
     assert t_kill - 1.0 <= t[-1] <= t_kill + 0.1, (t[-1], t_kill)
 
 
+def _stat(pid: int) -> tuple[int, str, int] | None:
+    """Parent pid, state and start time (clock ticks since boot) of ``pid``, or None."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2 :].split()
+    return int(fields[1]), fields[0], int(fields[19])
+
+
+def _running(pid: int, start: int) -> bool:
+    """Whether the process ``pid`` that started at ``start`` still runs (not a zombie)."""
+    got = _stat(pid)
+    return got is not None and got[1] != "Z" and got[2] == start
+
+
+def _writer_of(proc: subprocess.Popen, timeout_s: float = 60.0) -> dict:
+    """The log writer child of ``proc`` once it runs: pid, start time, block name."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for pid in _descendants(proc.pid):
+            try:
+                argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[:-1]
+            except OSError:
+                continue
+            got = _stat(pid)
+            if got is not None and any(a in (b"log_writer", b"deploy.log_writer") for a in argv):
+                return {"pid": pid, "start": got[2], "shm": json.loads(argv[-1])["shm"]}
+        time.sleep(0.02)
+    raise AssertionError(f"no log writer under pid {proc.pid} within {timeout_s} s")
+
+
+def _maps_block(pid: int, shm: str) -> bool:
+    """Whether process ``pid`` has the block ``shm`` mapped."""
+    try:
+        return f"/{shm}" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+def _check_writers_end(writers: list[dict], timeout_s: float) -> None:
+    """Every writer has ended within ``timeout_s`` (none is left waiting for a dead
+    parent) and no block is left in /dev/shm."""
+    deadline = time.monotonic() + timeout_s
+    while any(_running(w["pid"], w["start"]) for w in writers) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    running = [w for w in writers if _running(w["pid"], w["start"])]
+    for w in running:
+        os.kill(w["pid"], signal.SIGKILL)
+    assert not running, f"leaked log writers: {running}"
+    assert not [w["shm"] for w in writers if (SHM / w["shm"]).exists()]
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["master", "slave", "channel"])
-def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str) -> None:
+def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monkeypatch) -> None:
+    """A kill -9 at 3 s of the run, every writer having started ``WRITER_DELAY_S`` late."""
+    monkeypatch.setenv(START_DELAY_ENV, str(WRITER_DELAY_S))
     endpoint, tid = free_tcp_endpoint(), f"k9{victim}"
     procs = launch("paper-td0", tmp_path, duration_s=6.0, teleop_id=tid, endpoint=endpoint,
                    peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    writers: list[dict] = []
     try:
-        t_kill = _kill_at(procs[victim], _grid_origin(endpoint, tid), 3.0)
+        writers = [_writer_of(p) for p in procs.values()]
+        t_kill = _kill_at(procs[victim], _grid_origin(endpoint, tid, 60.0), 3.0)
         codes = _wait_all({r: p for r, p in procs.items() if r != victim})
     finally:
         terminate(procs)
+        _check_writers_end(writers, 30.0)
     assert procs[victim].returncode == -signal.SIGKILL
     assert set(codes.values()) == {0}, codes
     for role in ("master", "slave"):  # the survivors ran to their end, every cycle logged
         if role != victim:
             assert check_station_run(tmp_path, role, 6.0)["telemetry_dropped"] == 0
+    assert not list(tmp_path.glob(".*partial"))
     if victim != "channel":
         table = read_table(tmp_path / f"{victim}.parquet")
         assert list(table) == COLUMNS[victim]
@@ -126,6 +192,121 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str) -> N
             assert np.all(np.diff(table["seq"]) > 0)
             assert t_kill - 1.0 <= table["t_in_s"][-1] <= t_kill + 0.1
         assert "crashed" in _json(tmp_path / "channel.json")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["master", "slave", "channel"])
+def test_kill_9_while_its_log_writer_starts_leaves_the_record_and_no_process(
+    tmp_path: Path, victim: str, monkeypatch
+) -> None:
+    """A kill -9 while the process's writer is still starting: the writer, started after
+    its parent's death, still leaves the crash record, ends, and unlinks the block."""
+    monkeypatch.setenv(START_DELAY_ENV, str(WRITER_DELAY_S))
+    endpoint = free_tcp_endpoint()
+    procs = launch("paper-td0", tmp_path, duration_s=6.0, teleop_id=f"ks{victim}",
+                   endpoint=endpoint, order=(victim,), peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    writer: dict | None = None
+    try:
+        writer = _writer_of(procs[victim])
+        procs[victim].send_signal(signal.SIGKILL)
+        procs[victim].wait(10)
+        # Still in its start-up delay: it mapped the block only after its parent died.
+        assert not _maps_block(writer["pid"], writer["shm"])
+    finally:
+        terminate(procs)
+        if writer is not None:
+            _check_writers_end([writer], WRITER_DELAY_S + 30.0)
+    assert procs[victim].returncode == -signal.SIGKILL
+    crashed = _json(tmp_path / f"{victim}.json")["crashed"]
+    assert crashed["cycle"] == 0 and crashed["t_s"] is None  # killed before its loop
+    assert not list(tmp_path.glob(".*partial")) and not list(tmp_path.glob("*.parquet"))
+
+
+PARENT = """import json, os, signal, sys
+from common.live import SharedBlock
+from deploy.log_writer import LogWriter
+from master_station.node import COLUMNS
+
+n, cols = int(sys.argv[2]), list(COLUMNS)
+block = SharedBlock({"rows": {"shape": [n, len(cols)], "dtype": "float64", "order": "F"},
+                     "audit": {"shape": [n, 3], "dtype": "int64", "fill": -1},
+                     "period_ns": {"shape": [1000], "dtype": "int64"}})
+block.arrays["rows"][:, cols.index("t")] = [k * 1e-3 for k in range(n)]
+block.arrays["period_ns"][:] = 1_000_000
+block.count_cell(0)[0] = n  # the loop committed n rows
+writer = LogWriter("master", sys.argv[1], block, {"kind": "station", "columns": cols}).start()
+print(json.dumps({"pid": writer.proc.pid, "shm": block.name}), flush=True)
+os.kill(os.getpid(), signal.SIGKILL)  # before the writer has read anything
+"""
+
+
+def test_a_writer_that_starts_after_its_parent_died_writes_every_row(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """The slow host's case without the stack: the writer starts 2 s late, its parent is
+    killed at once; the writer still finds the block and every committed row."""
+    monkeypatch.setenv(START_DELAY_ENV, "2.0")
+    n = 1500
+    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(tmp_path), str(n)], cwd=ROOT,
+                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    out, _ = parent.communicate(timeout=60)
+    assert parent.returncode == -signal.SIGKILL
+    got = json.loads(out)
+    stat = _stat(got["pid"])
+    writer = {**got, "start": stat[2] if stat else 0}
+    _check_writers_end([writer], 60.0)
+    table = read_table(tmp_path / "master.parquet")
+    assert np.array_equal(table["t"], np.arange(n) * 1e-3)
+    assert _json(tmp_path / "master.json")["crashed"]["cycle"] == n
+    assert not list(tmp_path.glob(".*partial"))
+
+
+def test_a_dead_or_recycled_parent_is_seen_as_gone() -> None:
+    from deploy.child import Parent
+
+    me = Parent.me()
+    assert me.alive() and not Parent(me.pid, (me.start or 0) + 1).alive()  # a recycled pid
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    stat = _stat(child.pid)
+    assert stat is not None
+    deadline = time.monotonic() + 30.0
+    while _stat(child.pid)[1] != "Z" and time.monotonic() < deadline:  # exited, not reaped
+        time.sleep(0.01)
+    try:
+        assert not Parent(child.pid, stat[2]).alive()  # a zombie has ended
+    finally:
+        child.wait()
+    assert not Parent(child.pid, stat[2]).alive()
+
+
+def test_the_parent_waits_for_its_writer_to_attach_but_not_forever(
+    tmp_path: Path, monkeypatch, capsys
+) -> None:
+    from deploy.child import wait_ready
+    from deploy.process import Children
+
+    spec = {"log_m2s": {"shape": [10, 4], "dtype": "float64"}}
+    feed = {"kind": "channel", "directions": ["m2s"], "columns": ["a", "b", "c", "d"]}
+    block = SharedBlock(spec)
+    block.release()  # its name is gone before the writer starts: it maps what it inherited
+    monkeypatch.setenv(START_DELAY_ENV, "3.0")
+    writer = LogWriter("channel", tmp_path, block, feed).start()
+    try:
+        assert wait_ready([writer], 0.5) == [writer]  # not ready yet: the bound holds
+        assert not writer.exited()
+        assert wait_ready([writer], 60.0) == [] and block.header[WRITER_READY] == 1
+    finally:
+        assert writer.stop(DISCARD)["ok"]
+    assert not list(tmp_path.iterdir())  # DISCARD: nothing written
+    monkeypatch.delenv(START_DELAY_ENV)
+    block = SharedBlock(spec)
+    assert (SHM / block.name).exists()
+    Children(None, None, block)  # built once the children are started: they need no name
+    assert not (SHM / block.name).exists()
+    broken = LogWriter("channel", tmp_path, block, {"kind": "channel"}).start()  # fails
+    Children(broken, None, block).wait_ready("channel", quiet=False)
+    assert "[channel] log writer exited; the loop starts without waiting" in capsys.readouterr().err
+    assert not broken.stop()["ok"]
 
 
 @pytest.mark.slow
@@ -266,6 +447,7 @@ def test_the_log_writer_streams_the_table_the_process_wrote(tmp_path: Path) -> N
     assert np.array_equal(got["rx_newest_seq"], audit[:, 0])
     assert np.array_equal(got["playout_hold_ms"], audit[:, 2] * 1e-6)
     assert not list(tmp_path.glob(".*partial"))
+    assert not (SHM / block.name).exists()
 
 
 def _processes() -> dict[int, tuple[int, str]]:

@@ -17,13 +17,13 @@ from common.live import (
     LIVE_READY,
     ChannelFeed,
     DirectionLog,
-    LiveProcess,
     LiveRates,
     LiveTelemetry,
     StationFeed,
 )
 from common.recording import decimate
 from common.telemetry import CycleLog
+from deploy.child import LiveSender
 
 
 def test_decimation_keeps_every_bucket_s_extremes_in_the_order_they_came() -> None:
@@ -139,10 +139,10 @@ def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypa
     assert seen == {"master": want, "slave": want, "channel": want}
 
 
-def _channel_sender(tmp_path: Path, url: str) -> LiveProcess:
+def _channel_sender(tmp_path: Path, url: str) -> LiveSender:
     spec = {"shape": [100, 4], "dtype": "float64", "fill": float("nan")}
     feed = {"kind": "channel", "directions": ["m2s"], "period_s": 1e-3}
-    return LiveProcess("channel", url, "rid", feed, {"log_m2s": spec}, interval_s=0.05)
+    return LiveSender("channel", url, "rid", feed, {"log_m2s": spec}, interval_s=0.05)
 
 
 def test_a_sender_says_when_its_stream_is_open_so_the_loop_can_start_after(tmp_path) -> None:
@@ -153,6 +153,7 @@ def test_a_sender_says_when_its_stream_is_open_so_the_loop_can_start_after(tmp_p
     finally:
         summary = live.stop()
     assert summary["errors"] == [] and (tmp_path / "ch.rrd").exists()
+    assert not (Path("/dev/shm") / live.block.name).exists()  # its own block: unlinked
 
 
 def test_a_sender_that_cannot_start_is_not_waited_for(tmp_path) -> None:
