@@ -28,9 +28,5 @@ class DecodeError(TeleopError):
         super().__init__(reason)
 
 
-class PeerTimeout(TeleopError):
-    """A station waited longer than its timeout for a peer to appear."""
-
-
 class SingularityError(TeleopError):
     """A Jacobian became (near) singular: the arm left its well-conditioned workspace."""

@@ -2,20 +2,37 @@
 
 A VM stall changes *which* sample a station uses on a tick, never the rule by which it
 chose: the playout buffer hands over the newest sample that has arrived and whose send
-stamp is at least ``hold`` old. The station logs, every tick, the seq in force
+stamp is at least ``hold`` old (none, where that one is older than the hold plus the
+station's ``max_lateness``). The station logs, every tick, the seq in force
 (``rx_seq``), the newest seq it had accepted (``rx_newest_seq``) and the hold in force
 (``playout_hold_ms``); the sender logs the stamp of every seq it sent (row n is seq n, at
-its ``t``). From these the expected seq of every tick follows, and a tick that got no
-sample is explained by the logs themselves (the due sample had not arrived yet, or the
-station's own tick came late), instead of by a share of ticks that a stall can break.
+its ``t``); the channel logs every sample it took in (``seq``, ``t_in_s``, ``t_out_s``:
+NaN when its model lost it). From these the expected seq of every tick follows. A tick
+that got no sample is explained by the logs (the due sample had not arrived yet, or the
+station's own tick came late); that a sample never arrived is the channel's word (never
+relayed, or lost by its model), never the station's own, so a station that loses
+samples the channel relayed to it is caught.
 """
 
 from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
 from deploy.replay import arrival_rows
 
+
+def relayed_seqs(channel_log: Any) -> np.ndarray:
+    """The seqs the channel published, in log order, from its relay log of one direction
+    (a table with ``seq`` and ``t_out_s``; a row with NaN ``t_out_s`` was not relayed:
+    lost by the model or dropped late; a sample the sender's Zenoh dropped never reached
+    the log at all). A bare array is taken as the seqs relayed."""
+    if isinstance(channel_log, Mapping):
+        seq = np.asarray(channel_log["seq"])
+        return seq[np.isfinite(np.asarray(channel_log["t_out_s"]))].astype(np.int64)
+    return np.asarray(channel_log).astype(np.int64)
 
 
 def _ns(t_s: np.ndarray, period_ns: int) -> np.ndarray:
@@ -23,14 +40,15 @@ def _ns(t_s: np.ndarray, period_ns: int) -> np.ndarray:
     return np.round(np.asarray(t_s) * 1e9 / period_ns).astype(np.int64) * period_ns
 
 
-def due_seq(sender: dict, receiver: dict, relayed: np.ndarray, period_ns: int) -> np.ndarray:
+def due_seq(sender: dict, receiver: dict, relayed: Any, period_ns: int) -> np.ndarray:
     """Newest relayed seq sent at least ``hold`` before each receiver tick (-1: none).
 
-    ``relayed``: the seqs the channel passed on (its own log), in order. A sample the
-    sender's Zenoh dropped under congestion (the control publishers drop, by design)
-    never reached the channel and is not due anywhere.
+    ``relayed``: the channel's relay log of this direction (:func:`relayed_seqs`). A
+    sample the sender's Zenoh dropped under congestion (the control publishers drop, by
+    design) never reached the channel, one its model lost never left it: neither is due
+    anywhere.
     """
-    relayed = np.asarray(relayed).astype(np.int64)
+    relayed = relayed_seqs(relayed)
     t_send = _ns(np.asarray(sender["t"])[relayed], period_ns)
     t_rx = _ns(receiver["t"], period_ns)
     hold = np.round(np.asarray(receiver["playout_hold_ms"]) * 1e6).astype(np.int64)
@@ -43,48 +61,46 @@ def due_seq(sender: dict, receiver: dict, relayed: np.ndarray, period_ns: int) -
 
 
 def expected_rx_seq(
-    sender: dict, receiver: dict, relayed: np.ndarray, period_ns: int
+    sender: dict, receiver: dict, relayed: Any, period_ns: int, max_late_s: float | None = None
 ) -> np.ndarray:
-    """Seq the playout rule puts in force at each of the receiver's ticks (-1: none yet)."""
+    """Seq the playout rule puts in force at each of the receiver's ticks (-1: none yet).
+
+    ``max_late_s``: the station's ``[safety] max_lateness_s`` (None: no bound); the newest
+    due sample, when older than the hold plus that, is not used.
+    """
     newest = np.asarray(receiver["rx_newest_seq"]).astype(np.int64)
     due = due_seq(sender, receiver, relayed, period_ns)
-    return np.maximum.accumulate(np.minimum(newest, due))
-
-
-def holes(receiver: dict, relayed: np.ndarray) -> np.ndarray:
-    """Mask over seqs that were relayed to the receiver but may never have reached it.
-
-    A relayed sample can still be lost after the channel: its Zenoh publisher drops
-    under congestion, and the station's subscriber ring keeps ``INBOX_DEPTH`` samples
-    between two ticks (``common.runner.INBOX_DEPTH``). The station logs the newest seq and the count it accepted by each
-    tick; where the count falls short of the relayed seqs up to the newest, the missing
-    sample is one of those that arrived since the previous tick.
-    """
-    relayed = np.asarray(relayed).astype(np.int64)
-    newest = np.asarray(receiver["rx_newest_seq"]).astype(np.int64)
-    missing = np.searchsorted(relayed, newest, side="right") - np.asarray(
-        receiver["rx_accepted"]
-    ).astype(np.int64)
-    mask = np.zeros(int(max(newest.max(), relayed.max(initial=0))) + 2, dtype=bool)
-    prev_newest = np.concatenate([[-1], newest[:-1]])
-    prev_missing = np.concatenate([[0], missing[:-1]])
-    for lo, hi in zip(prev_newest[missing > prev_missing], newest[missing > prev_missing]):
-        mask[lo + 1 : hi + 1] = True
-    return mask
+    take = np.minimum(newest, due)
+    if max_late_s is not None:
+        t_send = _ns(np.asarray(sender["t"])[np.maximum(take, 0)], period_ns)
+        hold = np.round(np.asarray(receiver["playout_hold_ms"]) * 1e6).astype(np.int64)
+        age = _ns(receiver["t"], period_ns) - hold - t_send
+        take = np.where(age > round(max_late_s * 1e9), -1, take)
+    return np.maximum.accumulate(take)
 
 
 def audit_delivery(
-    sender: dict, receiver: dict, relayed: np.ndarray, period_ns: int, td_s: float
+    sender: dict,
+    receiver: dict,
+    channel_log: Any,
+    period_ns: int,
+    td_s: float,
+    max_late_s: float | None = None,
 ) -> dict:
     """The playout rule on every tick of ``receiver``: what broke it, and what the run showed.
+
+    ``channel_log``: the channel's relay log of the direction into ``receiver``
+    (``channel_<direction>.parquet``: ``seq``, ``t_in_s``, ``t_out_s``): what it never
+    relayed is not due. ``max_late_s``: the receiver's ``[safety] max_lateness_s``.
 
     ``violations`` lists each broken guarantee (empty for a correct station):
 
     - never early: every sample is first used at least ``hold`` after it was sent, and
       never sooner than the configured delay ``td_s``; the hold only ever decreases;
     - never ahead of arrivals, never backwards;
-    - exactly the sample the rule names, unless the logs show that sample missing
-      (relayed by the channel, never accepted by the station): then an older one.
+    - exactly the sample the rule names, among those the channel relayed (a sample it
+      never got or its model lost is not due): one it relayed and the station never
+      used in its turn is a lapse of the station, whatever the station's own counts say.
 
     The rest are figures of the run (they depend on the scheduler: benchmarks print them).
     """
@@ -107,15 +123,15 @@ def audit_delivery(
     settled = hold_ms[newest >= 0]
     check(bool(settled.size) and bool(np.all(np.diff(settled) <= 0)),
           "the hold rose: it is the smallest delay seen plus the extra")  # fmt: skip
-    expected = expected_rx_seq(sender, receiver, relayed, period_ns)
+    log = channel_log if isinstance(channel_log, Mapping) else {"seq": channel_log}
+    relayed = relayed_seqs(channel_log)
+    expected = expected_rx_seq(sender, receiver, relayed, period_ns, max_late_s)
     due = due_seq(sender, receiver, relayed, period_ns)
     check(bool(np.all(rx <= expected)), "a sample in force before the rule allows")
-    missing = holes(receiver, relayed)
     wrong = np.flatnonzero(rx != expected)
-    unexplained = [int(k) for k in wrong if not missing[expected[k]]]
-    if unexplained:
-        k = unexplained[0]
-        violations.append(f"{len(unexplained)} ticks broke the playout rule, first at row {k}: "
+    if wrong.size:
+        k = int(wrong[0])
+        violations.append(f"{wrong.size} ticks broke the playout rule, first at row {k}: "
                           f"rx_seq {rx[k]}, rule says {expected[k]}")  # fmt: skip
     advance = np.diff(rx[rx >= 0])
     return {
@@ -124,8 +140,8 @@ def audit_delivery(
         "one_sample_share": float(np.mean(advance == 1)) if advance.size else 0.0,
         "no_sample_ticks": int(np.count_nonzero(advance == 0)),
         "late_arrival_ticks": int(np.count_nonzero(newest < due)),
-        "missing_sample_ticks": len(wrong),
         "not_relayed": int(len(sender["t"]) - len(relayed)),
+        "lost_by_channel": int(len(log["seq"]) - len(relayed)),
         "delay_at_first_use_ms": {
             "min": float(delay_at_first_use.min() * 1e3) if first_use.size else None,
             "p50": float(np.median(delay_at_first_use) * 1e3) if first_use.size else None,

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from common.config import ScenarioConfig
+from common.config import SafetyConfig, ScenarioConfig
 from common.errors import TeleopError
 from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
@@ -266,8 +266,9 @@ def _e2e(table: dict[str, np.ndarray]) -> dict[str, float | None]:
     return {"p50": float(p[0]), "p99": float(p[1]), "max": float(d.max())}
 
 
-def gather(work_dir: Path) -> dict[str, Any]:
-    """Read every process's output: tables and the real-time metrics block."""
+def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) -> dict[str, Any]:
+    """Read every process's output: tables and the real-time metrics block (the delivery
+    audit with the stations' ``[safety] max_lateness_s``)."""
     info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
     master = read_table(work_dir / "master.parquet")
     slave = read_table(work_dir / "slave.parquet")
@@ -293,8 +294,8 @@ def gather(work_dir: Path) -> dict[str, Any]:
         # The playout rule, audited tick by tick.
         period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
         floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
-        block["delivery"] = audit_delivery(tables[sender], table, chan[d]["seq"], period_ns,
-                                           floor_s)  # fmt: skip
+        block["delivery"] = audit_delivery(tables[sender], table, chan[d], period_ns,
+                                           floor_s, max_late_s)  # fmt: skip
         link[d] = block
     channel_table = {}
     for d, t in chan.items():
@@ -322,7 +323,7 @@ def gather(work_dir: Path) -> dict[str, Any]:
 
 def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -> Path:
     """Gather ``work_dir`` into the run directory ``out`` (processes' raw files kept)."""
-    got = gather(work_dir)
+    got = gather(work_dir, config.safety.max_lateness_s)
     run_metrics = {
         "scenario": config.name,
         "td_s": {"m2s": config.channel.m2s.delay_s, "s2m": config.channel.s2m.delay_s},

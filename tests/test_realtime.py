@@ -26,6 +26,7 @@ from common.transport import (
     session_config,
     wait_for_matching,
 )
+from common.config import SafetyConfig
 from deploy import topology
 from deploy.delivery_audit import audit_delivery
 from deploy.realtime import launch, terminate
@@ -130,8 +131,9 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
     extra_s = 1e-3  # [playout] max_extra_s of the scenario
     for sender, receiver, role, d in ((master, slave, "slave", "m2s"),
                                       (slave, master, "master", "s2m")):  # fmt: skip
-        relayed = read_table(tmp_path / f"channel_{d}.parquet")["seq"]
-        audit = audit_delivery(sender, receiver, relayed, PERIOD_NS, td_s)
+        relayed = read_table(tmp_path / f"channel_{d}.parquet")
+        audit = audit_delivery(sender, receiver, relayed, PERIOD_NS, td_s,
+                               SafetyConfig().max_lateness_s)  # fmt: skip
         assert audit["violations"] == [], (role, audit)
         hold_ms = _info(tmp_path, role)["link"]["playout_hold_ms"]
         assert abs(hold_ms - receiver["playout_hold_ms"][-1]) < 1e-6

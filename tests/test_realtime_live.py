@@ -71,10 +71,22 @@ SCENE = ["/world/plane", "/world/slave/arm", "/world/slave/tool",
          "/world/master/tool_scaled", "/world/slave/contact_force"]  # fmt: skip
 
 
-def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 1) -> None:
+LIVE_FLOOR = 0.9
+"""Share of each signal's rows the live stream must deliver. A live sender starved of
+CPU may drop rows (the loop never waits on it), but a sender only drops what its sink
+could not confirm within the final 3 s flush, or after the sink was lost: on this
+2-core VM loaded with four busy processes besides the run it still delivered every row.
+A sender that drops everything, or most, fails."""
+
+
+def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 1,
+                    floor: float = 1.0) -> None:  # fmt: skip
     """Every row each process produced is in the recording: one per station cycle (a
     period from the second cycle on), one per sample the channel relayed; in the live
     stream, a min/max pair per ``bucket`` of them (and not more: it is decimated).
+
+    ``floor``: the share of those rows that must be there (the live stream's senders
+    may drop some, counted; every row not there must be counted as dropped).
     """
     for name in EXPECTED:
         role = name.split("/")[1]
@@ -82,12 +94,11 @@ def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 
             want = infos["channel"]["link"][name.split("/")[2]]["relayed"]
         else:
             want = infos[role]["cycles"] - (1 if name.endswith("period_ms") else 0)
-        # A live sender starved of CPU drops and counts (the loop never waits on it):
-        # every row is in the recording or counted as dropped, none lost uncounted.
         live = infos[role].get("live") or {}
         dropped = live.get("dropped_rows", 0)
         got = rows.get(name, 0) * bucket / 2 if bucket > 1 else rows.get(name, 0)
-        assert got + dropped >= want, (name, rows.get(name), dropped, want)
+        assert want > 0 and got >= floor * want, (name, rows.get(name), dropped, want)
+        assert got + dropped >= want, (name, rows.get(name), dropped, want)  # none uncounted
         if bucket > 1:  # at most one partial bucket per batch
             assert rows.get(name, 0) <= 2 * (want / bucket + live["batches"] + 1), name
     for name in SCENE:
@@ -155,14 +166,18 @@ def test_live_stream_reaches_one_grpc_recording(tmp_path: Path) -> None:
             server.wait()
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     infos = {r: json.loads((tmp_path / f"{r}.json").read_text()) for r in procs}
-    for info in infos.values():
-        assert info["live"]["url"]  # each streamed; what it dropped is counted below
-        assert info.get("telemetry_dropped", 0) - info["live"]["dropped_rows"] == 0
+    for role, info in infos.items():
+        live = info["live"]
+        assert live["url"]  # each streamed; what it dropped is counted
+        assert info.get("telemetry_dropped", 0) - live["dropped_rows"] == 0
+        # Each sender confirmed most of its rows as sent (what it dropped is counted).
+        total = live["sent_rows"] + live["dropped_rows"]
+        assert total > 0 and live["sent_rows"] >= LIVE_FLOOR * total, (role, live)
     rows, recordings = _rows_per_entity(saved)
     ids = {(r.application_id, r.recording_id) for r in recordings if r.kind == "recording"}
-    # One recording for all three, unless a starved sender got nothing through (counted).
-    assert ids == {("teleop", "rid-live-test")} or not any(rows.values())
-    _check_entities(rows, infos, bucket=LiveRates().bucket)
+    assert ids == {("teleop", "rid-live-test")}, ids  # one recording for all three
+    # Most of every signal's rows are in it: a min/max pair per bucket of cycles.
+    _check_entities(rows, infos, bucket=LiveRates().bucket, floor=LIVE_FLOOR)
     for info in infos.values():  # each sender measured how far behind the loop it was
         lag = info["live"]["lag_s"]
         assert lag["passes"] > 0 and 0 <= lag["p50"] <= lag["p99"] <= lag["max"]
@@ -220,8 +235,9 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     # benchmarks/realtime_agreement.py.
     first = arrival_rows(slave["rx_seq"])
     assert np.min(slave["rx_delay_s"][first]) >= drawn_s - 1e-9
-    relayed = read_table(tmp_path / "channel_m2s.parquet")["seq"]
-    audit = audit_delivery(master, slave, relayed, round(config.period_s * 1e9), drawn_s)
+    relay_log = read_table(tmp_path / "channel_m2s.parquet")  # what never arrived: its word
+    audit = audit_delivery(master, slave, relay_log, round(config.period_s * 1e9), drawn_s,
+                           max_late_s=config.safety.max_lateness_s)  # fmt: skip
     assert audit["violations"] == [], audit
     kp = config.slave.position_scale
     check_follows_master(slave, master, kp)
