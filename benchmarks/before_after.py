@@ -26,24 +26,15 @@ import sys
 import tempfile
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _teleop(tree: Path, *args: str) -> None:
-    """``teleop ARGS`` from the checkout ``tree`` (its own modules, this interpreter)."""
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=tree,
-                          capture_output=True, text=True)  # fmt: skip
-    if proc.returncode != 0:
-        raise SystemExit(f"{tree}: teleop {' '.join(args)} failed:\n{proc.stderr[-2000:]}")
+from _bench import ROOT, teleop_run
 
 
 def measure(tree: Path, out: Path, scenario: str, demo_s: float) -> dict[str, float]:
     """One lockstep run and one real-time demo from ``tree``: the figures compared."""
-    _teleop(tree, "sim", "--scenario", scenario, "--out", str(out / "sim"), "--no-figures")
-    sim = json.loads((out / "sim" / "metrics.json").read_text())
-    _teleop(tree, "demo", "--scenario", scenario, "--duration", str(demo_s),
-            "--out", str(out / "demo"), "--no-figures")  # fmt: skip
-    demo = json.loads((out / "demo" / "metrics.json").read_text())
+    sim, _, _ = teleop_run("sim", "--scenario", scenario, "--no-figures", out=out / "sim",
+                           tree=tree)  # fmt: skip
+    demo, _, _ = teleop_run("demo", "--scenario", scenario, "--duration", str(demo_s),
+                            "--no-figures", out=out / "demo", tree=tree)  # fmt: skip
     got = {"lockstep RT factor": sim["realtime_factor"]}
     for role in ("master", "slave"):
         timing = demo["timing"][role]

@@ -9,7 +9,7 @@ circle, x~ against the impedance model (16) per axis, I_q RMS per axis after 1 s
 slave's velocity and acceleration estimate RMS errors, the torque high-frequency RMS per
 joint, the cost of one differentiator call (3 axes), and the sensitivity: the relative
 change of the tracking RMS when 1 % of the deliveries (both ways) come one tick late
-(``deploy/replay.py``, seeded). Measures; asserts nothing.
+(``deploy/analysis/replay.py``, seeded). Measures; asserts nothing.
 
     .venv/bin/python benchmarks/discretisation.py [--scenarios paper-td0,...] [--json F]
 """
@@ -24,13 +24,13 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import _bench  # noqa: F401, E402 - the project on sys.path
 
 from common.config import DifferentiatorConfig, replace_path  # noqa: E402
 from common.differentiator import LevantDifferentiator  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
-from deploy.metrics import compute_metrics, slave_impedance, stack, vec  # noqa: E402
-from deploy.replay import replay  # noqa: E402
+from deploy.analysis.metrics import compute_metrics, slave_impedance, stack, vec  # noqa: E402
+from deploy.analysis.replay import replay  # noqa: E402
 from deploy.rundir import with_joint_reference  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
 from master_station.operator import Phase  # noqa: E402

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _bench  # noqa: F401, E402 - the project on sys.path
 
 from common.messages import SlaveForce, encode  # noqa: E402
 from common.transport import control_publisher, key, session_config  # noqa: E402

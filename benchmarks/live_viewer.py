@@ -33,10 +33,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import _bench  # noqa: F401, E402 - the project on sys.path
 
 from common.recording import view_names  # noqa: E402
-from deploy.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
+from tests.tools.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
 from deploy.realtime import serve_web  # noqa: E402
 
 COUNT_FRAMES = ("window.__frames = 0; "

@@ -20,8 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from _bench import ROOT  # noqa: E402 - also puts the project on sys.path
 
 from common.transport import control_publisher, free_tcp_endpoint, session_config  # noqa: E402
 from deploy import keys  # noqa: E402

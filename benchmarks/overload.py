@@ -12,7 +12,6 @@ station) and whether the run said it was overloaded. Measures; asserts nothing.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
@@ -21,36 +20,31 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parent.parent
-TELEOP = [str(ROOT / "deploy" / "teleop")]
+from _bench import teleop_run
 CASES = ("unloaded", "pinned", "one-hog", "two-hogs")
 HOG = "import time\nend = time.monotonic() + 3600\nwhile time.monotonic() < end: pass\n"
 
 
 def run_demo(out: Path, duration_s: float, case: str) -> dict:
     """One ``teleop demo`` of ``case``; its metrics.json (figures skipped)."""
-    cmd = [*TELEOP, "demo", "--duration", f"{duration_s:g}", "--no-figures", "--out", str(out)]
-    if case == "pinned":
-        cmd = ["taskset", "-c", "0", *cmd]
+    prefix = ("taskset", "-c", "0") if case == "pinned" else ()
     n_hogs = {"one-hog": 1, "two-hogs": 2}.get(case, 0)
     cpus = sorted(os.sched_getaffinity(0))
     hogs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), sys.executable, "-c",
                               HOG]) for i in range(n_hogs)]  # fmt: skip
     try:
-        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        metrics, _, _ = teleop_run("demo", "--duration", f"{duration_s:g}", "--no-figures",
+                                   out=out, prefix=prefix)  # fmt: skip
     finally:
         for h in hogs:
             h.kill()
             h.wait()
-    return json.loads((out / "metrics.json").read_text())
+    return metrics
 
 
 def lockstep(out: Path, duration_s: float) -> dict:
     """``teleop sim`` of the same plan and length: the reference contact force."""
-    subprocess.run([*TELEOP, "sim", "--duration", f"{duration_s:g}", "--no-figures", "--out",
-                    str(out)], check=True, stdout=subprocess.DEVNULL,
-                   stderr=subprocess.DEVNULL)  # fmt: skip
-    return json.loads((out / "metrics.json").read_text())
+    return teleop_run("sim", "--duration", f"{duration_s:g}", "--no-figures", out=out)[0]
 
 
 def peak_force_n(run_dir: Path) -> float:

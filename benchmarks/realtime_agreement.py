@@ -26,11 +26,11 @@ import time
 from pathlib import Path
 
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import _bench  # noqa: F401, E402 - the project on sys.path
 
-from deploy.delivery_audit import position_lag_s  # noqa: E402
+from deploy.analysis.delivery_audit import position_lag_s  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
-from deploy.metrics import compute_metrics  # noqa: E402
+from deploy.analysis.metrics import compute_metrics  # noqa: E402
 from deploy.realtime import gather, launch, terminate  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
 

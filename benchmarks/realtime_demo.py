@@ -15,7 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import _bench  # noqa: F401, E402 - the project on sys.path
 
 from deploy.realtime import launch, terminate  # noqa: E402
 

@@ -25,20 +25,14 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from _bench import ROOT, teleop_run
 COLUMNS = ("total", "loop", "startup", "ratio", "setup", "write", "tables", "metrics",
            "recording", "figures", "other")  # fmt: skip
 
 
 def run_once(root: Path, scenario: str, out: Path, extra: list[str]) -> dict[str, float]:
     """One `teleop sim` in a child process: its times in seconds, by stage."""
-    cmd = [sys.executable, "-m", "deploy.cli", "sim", "--scenario", scenario, "--out", str(out)]
-    t0 = time.perf_counter()
-    proc = subprocess.run([*cmd, *extra], cwd=root, capture_output=True, text=True)
-    total = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise SystemExit(f"teleop sim failed ({proc.returncode}):\n{proc.stderr[-2000:]}")
-    metrics = json.loads((out / "metrics.json").read_text())
+    metrics, proc, total = teleop_run("sim", "--scenario", scenario, *extra, out=out, tree=root)
     row = {"total": total, "loop": metrics["wall_s"], "startup": metrics.get("startup_s")}
     row["ratio"] = total / row["loop"]
     for line in proc.stderr.splitlines():

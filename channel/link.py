@@ -12,7 +12,7 @@ sample released since the last call, as a station draining its subscriber each c
 gets them (``arrivals``: the same, as a station side's inbound end); ``receive`` only the
 newest, as a newest-only subscriber (``RingChannel(1)``)
 would. With the constant model of N periods, sending and then receiving at every tick
-``k * period`` reproduces :class:`~common.delay_line.DelayLine` of N samples exactly.
+``k * period`` reproduces :class:`~tests.tools.delay_line.DelayLine` of N samples exactly.
 """
 
 from __future__ import annotations

@@ -47,7 +47,7 @@ from deploy.process import (
     zenoh_security,
 )
 from deploy.overload import LateNotice
-from deploy.summary import add_json_arg, emit
+from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 
 DECODERS = {"m2s": decode_master_state, "s2m": decode_slave_force}

@@ -10,7 +10,7 @@ Subcommands:
 - ``teleop keys init DIR``: the keys of a pair (mutual TLS and access rules).
 
 A run (sim, demo, master, slave, channel, replay) ends with a short table on stdout
-(:mod:`deploy.summary`); with ``--json`` it prints its full metrics as JSON instead.
+(:mod:`deploy.analysis.summary`); with ``--json`` it prints its full metrics as JSON instead.
 Progress and status lines go to stderr.
 
 Exit status: 0 success, 1 a run failed, 2 bad input (config, scenario, arguments), with
@@ -29,7 +29,7 @@ from pathlib import Path
 from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
 from deploy.progress import Progress
-from deploy.summary import add_json_arg, emit
+from deploy.analysis.summary import add_json_arg, emit
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -137,7 +137,7 @@ def _channel_table(result) -> dict:
 
 def cmd_report(args: argparse.Namespace) -> int:
     """Redraw the figures of a run directory."""
-    from deploy.report import make_figures
+    from deploy.analysis.report import make_figures
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "slave.parquet").is_file():
@@ -170,7 +170,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
     from deploy.tables import read_table
-    from deploy.replay import compare, replay
+    from deploy.analysis.replay import compare, replay
 
     run_dir = Path(args.run_dir)
     paths = [run_dir / n for n in ("config.toml", "master.parquet", "slave.parquet")]

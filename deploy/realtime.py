@@ -34,13 +34,13 @@ from common.errors import TeleopError
 from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
 from deploy import topology
-from deploy.delivery_audit import audit_delivery
+from deploy.analysis.delivery_audit import audit_delivery
 from deploy.overload import HINT, overloaded_processes
 from deploy.process import positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
 from deploy.scenarios import resolve, with_overrides
-from deploy.summary import add_json_arg, emit
+from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import read_table
 
 ROLES = topology.ROLES

@@ -20,8 +20,8 @@ import numpy as np
 
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
-from deploy.metrics import compute_metrics, slave_impedance
-from deploy.report import FigureJob, start_figures
+from deploy.analysis.metrics import compute_metrics, slave_impedance
+from deploy.analysis.report import FigureJob, start_figures
 from deploy.tables import write_table
 from slave_station.catalyst import CATALYST_5
 

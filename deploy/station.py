@@ -57,7 +57,7 @@ from deploy.process import (
     zenoh_security,
 )
 from deploy.overload import OverloadNotice
-from deploy.summary import add_json_arg, emit
+from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode

@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 
 from common.recording import view_names
-from deploy.browser import find_chromium, lags_s, watch_demo
+from tests.tools.browser import find_chromium, lags_s, watch_demo
 
 pytestmark = [
     pytest.mark.slow,

@@ -11,7 +11,7 @@ import pytest
 from channel.link import DelayScheduler, Link
 from channel.models import make_delay_model
 from common.config import ChannelConfig, LinkConfig, LossConfig, ScenarioConfig
-from common.delay_line import DelayLine
+from tests.tools.delay_line import DelayLine
 from common.errors import ConfigError
 from common.messages import MasterState, decode_master_state, encode
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.delay_line import DelayLine
+from tests.tools.delay_line import DelayLine
 
 
 def _expected(xs: list[float], n: int, initial: float) -> list[float]:

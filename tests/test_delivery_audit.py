@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from common.playout import PlayoutBuffer
-from deploy.delivery_audit import audit_delivery
+from deploy.analysis.delivery_audit import audit_delivery
 
 PERIOD_NS = 1_000_000
 

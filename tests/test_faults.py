@@ -1,4 +1,4 @@
-"""The fault matrix in lockstep (deploy/faults.py): lost peers, outages, absurd samples,
+"""The fault matrix in lockstep (tests/tools/faults.py): lost peers, outages, absurd samples,
 restarts, and a fuzz of the decoders and station cycles.
 
 paper-td0, faults about 7 s in, while the slave presses on the plane along the circle
@@ -20,8 +20,8 @@ from common.messages import MasterState, SlaveForce, decode_master_state, decode
 from common.playout import PlayoutBuffer
 from common.safety import Mode
 from common.side import Discard, Side
-from deploy.faults import first_after, joints, ns, rewrite_first, vec
-from deploy.faults import run as fault_run
+from tests.tools.faults import first_after, joints, ns, rewrite_first, vec
+from tests.tools.faults import run as fault_run
 from deploy.scenarios import resolve
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
@@ -37,7 +37,7 @@ _ns = ns
 
 
 def run(end_s: float, **faults):
-    """Both sides of paper-td0 for ``end_s`` with the faults (deploy.faults.run)."""
+    """Both sides of paper-td0 for ``end_s`` with the faults (tests.tools.faults.run)."""
     r = fault_run(CONFIG, end_s, **faults)
     return r.master, r.slave, r.master_playout, r.slave_playout
 

@@ -1,4 +1,4 @@
-"""deploy.metrics on synthetic tables whose answers are known in closed form."""
+"""deploy.analysis.metrics on synthetic tables whose answers are known in closed form."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pytest
 
 from common.errors import TeleopError
 from deploy.tables import RunTableError
-from deploy.metrics import (
+from deploy.analysis.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
     compute_metrics,
@@ -301,7 +301,7 @@ def _impedance_run(n: int = 6000, ms=10.0, bs=500.0, ks=300.0):
 
 
 def test_impedance_metric_is_zero_on_the_model_and_sees_a_deviation():
-    from deploy.metrics import impedance_prediction
+    from deploy.analysis.metrics import impedance_prediction
 
     gains = ((10.0,) * 3, (500.0,) * 3, (300.0,) * 3)
     master, slave = _impedance_run()

@@ -11,7 +11,7 @@ import pyarrow.parquet as pq
 import pytest
 from rerun.chunk import RrdReader
 
-from deploy.report import FIGURE_NAMES
+from deploy.analysis.report import FIGURE_NAMES
 from master_station.operator import Phase
 from tests.conftest import read_metrics
 
@@ -112,7 +112,7 @@ def test_figures_of_the_run_are_a_redraw_of_its_tables(paper_runs, tmp_path):
     those one process draws from the Parquet files it wrote."""
     from PIL import Image
 
-    from deploy.report import make_figures
+    from deploy.analysis.report import make_figures
 
     run = paper_runs["paper-td0"]
     copy = tmp_path / "redraw"

@@ -28,10 +28,10 @@ from common.transport import (
 )
 from common.config import SafetyConfig
 from deploy import topology
-from deploy.delivery_audit import audit_delivery
+from deploy.analysis.delivery_audit import audit_delivery
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
-from deploy.replay import arrival_rows
+from deploy.analysis.replay import arrival_rows
 from tests.conftest import check_station_run
 
 pytestmark = pytest.mark.slow
@@ -104,7 +104,7 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
     """What the code guarantees, checked on the run's own logs whatever the VM did.
 
     The channel never undercuts the configured delay and keeps order; each station uses
-    exactly the sample its playout rule names on every tick (``deploy.delivery_audit``), so a
+    exactly the sample its playout rule names on every tick (``deploy.analysis.delivery_audit``), so a
     tick that got no sample is one whose due sample had not arrived, never a lapse of the
     buffer. How often that happens (one sample per tick in 96-100 % of ticks here) and the
     delay percentiles are measured by ``benchmarks/realtime_demo.py``.

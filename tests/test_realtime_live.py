@@ -22,10 +22,10 @@ import pytest
 
 from common.live import LiveRates
 
-from deploy.delivery_audit import audit_delivery
+from deploy.analysis.delivery_audit import audit_delivery
 from deploy.realtime import gather, launch, main_demo, terminate
 from deploy.tables import read_table
-from deploy.replay import arrival_rows
+from deploy.analysis.replay import arrival_rows
 from deploy.scenarios import resolve
 from tests.conftest import check_follows_master, check_station_run, station_json
 
@@ -247,7 +247,7 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
 def rt_and_ls(tmp_path_factory) -> dict:
     """One 8 s real-time run and the lockstep run of the same scenario (Td = 20 ms)."""
     from deploy.lockstep import run_lockstep
-    from deploy.metrics import compute_metrics
+    from deploy.analysis.metrics import compute_metrics
 
     tmp_path = tmp_path_factory.mktemp("rtls")
     config = resolve("rt-vs-lockstep")
@@ -301,7 +301,7 @@ def test_replay_reproduces_the_realtime_run_bit_for_bit(rt_and_ls: dict) -> None
     every column of both tables exactly: the distributed stations are the lockstep ones,
     and whatever differs between the two kinds of run is delivery.
     """
-    from deploy.replay import max_deviation, replay
+    from deploy.analysis.replay import max_deviation, replay
 
     master, slave = rt_and_ls["rt"][0], rt_and_ls["rt"][1]
     again_m, again_s = replay(rt_and_ls["config"], master, slave)

@@ -7,7 +7,7 @@ import pytest
 
 from common.config import replace_path
 from deploy.lockstep import run_lockstep
-from deploy.replay import deliveries, max_deviation, replay
+from deploy.analysis.replay import deliveries, max_deviation, replay
 from deploy.scenarios import resolve
 
 

@@ -1,4 +1,4 @@
-"""deploy.report: every figure is drawn from a synthetic run, and a bad run fails clearly."""
+"""deploy.analysis.report: every figure is drawn from a synthetic run, and a bad run fails clearly."""
 
 from __future__ import annotations
 
@@ -11,8 +11,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from common.errors import TeleopError
-from deploy import report
-from deploy.report import (
+from deploy.analysis import report
+from deploy.analysis.report import (
     COLUMN_FACTOR,
     FIGURE_NAMES,
     MAX_POINTS,

@@ -19,7 +19,7 @@ import pytest
 from common.arm import ArmSimulator, ArmWorkspace
 from common.config import DifferentiatorConfig, EnvironmentConfig, SlaveConfig
 from common.differentiator import LevantDifferentiator
-from deploy.metrics import torque_chatter
+from deploy.analysis.metrics import torque_chatter
 from slave_station.catalyst import CATALYST_5
 from slave_station.controller import SosmImpedanceController
 from slave_station.environment import VirtualPlane

@@ -1,4 +1,4 @@
-"""The end-of-run summary (deploy/summary.py): a table of at most 15 lines for every
+"""The end-of-run summary (deploy/analysis/summary.py): a table of at most 15 lines for every
 command, from the metrics the real code computes; ``--json`` the full metrics; missing
 values as "-"; help text on every option of every subcommand.
 """
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy import summary
+from deploy.analysis import summary
 from tests.conftest import run_cli
 
 COMMANDS = ("sim", "demo", "master", "slave", "channel", "replay")

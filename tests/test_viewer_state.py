@@ -1,4 +1,4 @@
-"""Reading the web viewer's state (deploy.browser.viewer_state), without a browser.
+"""Reading the web viewer's state (tests.tools.browser.viewer_state), without a browser.
 
 The browser test reads the real thing from Chromium; here the decoder is checked on
 messages built field by field, in the shape rerun 0.41's ``ViewerState`` has: what the
@@ -12,7 +12,7 @@ import struct
 
 import pytest
 
-from deploy.browser import viewer_state
+from tests.tools.browser import viewer_state
 
 
 def _varint(n: int) -> bytes:

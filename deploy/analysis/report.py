@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from deploy.tables import RunTableError
-from deploy.metrics import (
+from deploy.analysis.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
     impedance_prediction,
@@ -992,7 +992,7 @@ def make_figures(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m deploy.report RUN_DIR [--title T]``: (re)draw a run's figures."""
+    """``python -m deploy.analysis.report RUN_DIR [--title T]``: (re)draw a run's figures."""
     import argparse
 
     from common.errors import TeleopError

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.replay import arrival_rows
+from deploy.analysis.replay import arrival_rows
 
 
 def relayed_seqs(channel_log: Any) -> np.ndarray:

@@ -218,7 +218,7 @@ def channel_lines(summary: Any, out: str | Path | None = None) -> list[str]:
 
 
 def replay_lines(result: Any, out: str | Path | None = None) -> list[str]:
-    """The table of ``teleop replay``, from :func:`deploy.replay.compare`'s dict."""
+    """The table of ``teleop replay``, from :func:`deploy.analysis.replay.compare`'s dict."""
     rows = []
     for role in STATIONS:
         worst = get(result, f"{role}.largest")

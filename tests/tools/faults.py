@@ -2,7 +2,7 @@
 
 Deterministic: the real stations, nodes, playout buffers and lockstep links, stepped
 through the same :class:`common.side.Side` as every driver, with the faults injected
-into the inbound link ends (:class:`Faulty`). ``python -m deploy.faults [--scenario S]
+into the inbound link ends (:class:`Faulty`). ``python -m tests.tools.faults [--scenario S]
 [--at 7]`` prints what each fault does (the figures of README, Safety); the tests assert
 them (tests/test_faults.py).
 """
@@ -188,7 +188,7 @@ def outage_figures(config: ScenarioConfig, at_s: float, outage_s: float = 3.0) -
 
 def main(argv: list[str] | None = None) -> int:
     """Print the fault matrix of a scenario."""
-    parser = argparse.ArgumentParser(prog="python -m deploy.faults", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m tests.tools.faults", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="paper-td0",
                         help="scenario name or TOML path (default: %(default)s)")
     parser.add_argument("--at", type=float, default=7.0,

@@ -1,0 +1,46 @@
+"""What every benchmark shares: the project on ``sys.path``, and running ``teleop``.
+
+A benchmark is a script (``.venv/bin/python benchmarks/NAME.py``): its own directory is
+on ``sys.path``, so ``import _bench`` finds this module, which puts the project root
+before it so that ``common``, ``deploy``, ... import from this checkout.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def teleop(*args: str, tree: Path = ROOT, prefix: tuple[str, ...] = ()
+           ) -> subprocess.CompletedProcess:  # fmt: skip
+    """``teleop ARGS`` from the checkout ``tree`` (its own modules, this interpreter),
+    under ``prefix`` (e.g. ``taskset -c 0``); exits with its stderr's tail if it fails."""
+    proc = subprocess.run([*prefix, sys.executable, "-m", "deploy.cli", *args], cwd=tree,
+                          capture_output=True, text=True)  # fmt: skip
+    if proc.returncode != 0:
+        raise SystemExit(f"{tree}: teleop {' '.join(args)} failed ({proc.returncode}):\n"
+                         f"{proc.stderr[-2000:]}")  # fmt: skip
+    return proc
+
+
+def teleop_run(*args: str, out: Path, tree: Path = ROOT, prefix: tuple[str, ...] = ()
+               ) -> tuple[dict[str, Any], subprocess.CompletedProcess, float]:  # fmt: skip
+    """``teleop ARGS --out OUT`` (sim or demo): its ``metrics.json``, the finished
+    process (stdout, stderr) and its wall time (s)."""
+    t0 = time.perf_counter()
+    proc = teleop(*args, "--out", str(out), tree=tree, prefix=prefix)
+    wall_s = time.perf_counter() - t0
+    return read_json(out / "metrics.json"), proc, wall_s
+
+
+def read_json(path: Path) -> dict[str, Any]:
+    """A JSON file a run wrote."""
+    return json.loads(Path(path).read_text())
