@@ -19,20 +19,27 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 
-def teleop(*args: str, tree: Path = ROOT, prefix: tuple[str, ...] = ()
-           ) -> subprocess.CompletedProcess:  # fmt: skip
+def teleop(
+    *args: str, tree: Path = ROOT, prefix: tuple[str, ...] = ()
+) -> subprocess.CompletedProcess:
     """``teleop ARGS`` from the checkout ``tree`` (its own modules, this interpreter),
     under ``prefix`` (e.g. ``taskset -c 0``); exits with its stderr's tail if it fails."""
-    proc = subprocess.run([*prefix, sys.executable, "-m", "deploy.cli", *args], cwd=tree,
-                          capture_output=True, text=True)  # fmt: skip
+    proc = subprocess.run(
+        [*prefix, sys.executable, "-m", "deploy.cli", *args],
+        cwd=tree,
+        capture_output=True,
+        text=True,
+    )
     if proc.returncode != 0:
-        raise SystemExit(f"{tree}: teleop {' '.join(args)} failed ({proc.returncode}):\n"
-                         f"{proc.stderr[-2000:]}")  # fmt: skip
+        raise SystemExit(
+            f"{tree}: teleop {' '.join(args)} failed ({proc.returncode}):\n{proc.stderr[-2000:]}"
+        )
     return proc
 
 
-def teleop_run(*args: str, out: Path, tree: Path = ROOT, prefix: tuple[str, ...] = ()
-               ) -> tuple[dict[str, Any], subprocess.CompletedProcess, float]:  # fmt: skip
+def teleop_run(
+    *args: str, out: Path, tree: Path = ROOT, prefix: tuple[str, ...] = ()
+) -> tuple[dict[str, Any], subprocess.CompletedProcess, float]:
     """``teleop ARGS --out OUT`` (sim or demo): its ``metrics.json``, the finished
     process (stdout, stderr) and its wall time (s)."""
     t0 = time.perf_counter()

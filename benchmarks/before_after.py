@@ -1,4 +1,4 @@
-"""This checkout against an earlier commit, on the same machine in one run, interleaved.
+"""The checkout against an earlier commit, on the same machine in one run, interleaved.
 
 For each of ``--repeat`` rounds, in alternating order: a lockstep ``teleop sim`` (the
 real-time factor of its loop) and a real-time ``teleop demo`` without live telemetry
@@ -17,7 +17,6 @@ repeats within 0.2 % whatever else the machine does.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import statistics
@@ -31,10 +30,19 @@ from _bench import ROOT, teleop_run
 
 def measure(tree: Path, out: Path, scenario: str, demo_s: float) -> dict[str, float]:
     """One lockstep run and one real-time demo from ``tree``: the figures compared."""
-    sim, _, _ = teleop_run("sim", "--scenario", scenario, "--no-figures", out=out / "sim",
-                           tree=tree)  # fmt: skip
-    demo, _, _ = teleop_run("demo", "--scenario", scenario, "--duration", str(demo_s),
-                            "--no-figures", out=out / "demo", tree=tree)  # fmt: skip
+    sim, _, _ = teleop_run(
+        "sim", "--scenario", scenario, "--no-figures", out=out / "sim", tree=tree
+    )
+    demo, _, _ = teleop_run(
+        "demo",
+        "--scenario",
+        scenario,
+        "--duration",
+        str(demo_s),
+        "--no-figures",
+        out=out / "demo",
+        tree=tree,
+    )
     got = {"lockstep RT factor": sim["realtime_factor"]}
     for role in ("master", "slave"):
         timing = demo["timing"][role]
@@ -58,11 +66,22 @@ def instructions_per_tick(tree: Path, scenario: str) -> float:
     def count(duration_s: float) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             proc = subprocess.run(
-                ["valgrind", "--tool=callgrind", f"--callgrind-out-file={tmp}/cg.out",
-                 sys.executable, "-c", _TICKS, scenario, str(duration_s)],
-                cwd=tree, capture_output=True, text=True, check=True,
+                [
+                    "valgrind",
+                    "--tool=callgrind",
+                    f"--callgrind-out-file={tmp}/cg.out",
+                    sys.executable,
+                    "-c",
+                    _TICKS,
+                    scenario,
+                    str(duration_s),
+                ],
+                cwd=tree,
+                capture_output=True,
+                text=True,
+                check=True,
                 env={**os.environ, "PYTHONHASHSEED": "0"},
-            )  # fmt: skip
+            )
         return int(re.search(r"Collected : (\d+)", proc.stderr).group(1))
 
     return (count(1.0) - count(0.002)) / 998
@@ -75,13 +94,20 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--scenario", default="paper-td0")
     parser.add_argument("--demo-s", type=float, default=20.0, help="real-time demo length, s")
-    parser.add_argument("--instructions", action="store_true",
-                        help="also count the instructions of a lockstep tick (valgrind)")  # fmt: skip
+    parser.add_argument(
+        "--instructions",
+        action="store_true",
+        help="also count the instructions of a lockstep tick (valgrind)",
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="teleop-before-after-") as tmp:
         before = Path(tmp) / "before"
-        subprocess.run(["git", "worktree", "add", "--detach", str(before), args.rev],
-                       cwd=ROOT, check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(before), args.rev],
+            cwd=ROOT,
+            check=True,
+            capture_output=True,
+        )
         try:
             runs: dict[str, list[dict[str, float]]] = {"before": [], "after": []}
             for i in range(args.repeat):
@@ -90,15 +116,19 @@ def main() -> int:
                     out = Path(tmp) / f"{name}-{i}"
                     got = measure(tree, out, args.scenario, args.demo_s)
                     if args.instructions:
-                        got["lockstep instructions/tick"] = instructions_per_tick(tree,
-                                                                                  args.scenario)
+                        got["lockstep instructions/tick"] = instructions_per_tick(
+                            tree, args.scenario
+                        )
                     runs[name].append(got)
                     print(f"round {i + 1}/{args.repeat} {name}: {runs[name][-1]}", flush=True)
         finally:
-            subprocess.run(["git", "worktree", "remove", "--force", str(before)], cwd=ROOT,
-                           capture_output=True)  # fmt: skip
-    print(f"\n{args.scenario}, {args.repeat} rounds interleaved, medians "
-          f"(before = {args.rev}, after = this checkout)")  # fmt: skip
+            subprocess.run(
+                ["git", "worktree", "remove", "--force", str(before)], cwd=ROOT, capture_output=True
+            )
+    print(
+        f"\n{args.scenario}, {args.repeat} rounds interleaved, medians "
+        f"(before = {args.rev}, after = this checkout)"
+    )
     print(f"{'':26} {'before':>10} {'after':>10} {'after/before':>13}")
     for key in runs["before"][0]:
         b = statistics.median(r[key] for r in runs["before"])

@@ -14,8 +14,8 @@ import argparse
 import dataclasses
 
 from common.config import DifferentiatorConfig, ScenarioConfig, replace_path
-from deploy.lockstep import run_lockstep
 from deploy.analysis.metrics import compute_metrics
+from deploy.lockstep import run_lockstep
 from deploy.scenarios import resolve
 
 PAPER = (45.0, 35.0, 120.0)

@@ -4,12 +4,13 @@ Rows: the differentiator of eq. (11) by explicit Euler (the paper's), Livne & Le
 Taylor step, explicit Euler in 10 sub-steps (the control: finer integration of the same
 explicit law), and the implicit (set-valued) step; each with the paper's gains (45, 35,
 120) on both stations, in lockstep, for paper-td0, paper-td1 and an unknown delay drawn
-in [50, 150] ms (``unknown-delay``). Columns: free-motion tracking RMS, the largest joint error during the
-circle, x~ against the impedance model (16) per axis, I_q RMS per axis after 1 s, the
-slave's velocity and acceleration estimate RMS errors, the torque high-frequency RMS per
-joint, the cost of one differentiator call (3 axes), and the sensitivity: the relative
-change of the tracking RMS when 1 % of the deliveries (both ways) come one tick late
-(``deploy/analysis/replay.py``, seeded). Measures; asserts nothing.
+in [50, 150] ms (``unknown-delay``). Columns: free-motion tracking RMS, the largest joint
+error during the circle, x~ against the impedance model (16) per axis, I_q RMS per axis
+after 1 s, the slave's velocity and acceleration estimate RMS errors, the torque
+high-frequency RMS per joint, the cost of one differentiator call (3 axes), and the
+sensitivity: the relative change of the tracking RMS when 1 % of the deliveries (both
+ways) come one tick late (``deploy/analysis/replay.py``, seeded). Measures; asserts
+nothing.
 
     .venv/bin/python benchmarks/discretisation.py [--scenarios paper-td0,...] [--json F]
 """
@@ -25,18 +26,21 @@ from pathlib import Path
 import numpy as np
 
 import _bench  # noqa: F401, E402 - the project on sys.path
-
 from common.config import DifferentiatorConfig, replace_path  # noqa: E402
 from common.differentiator import LevantDifferentiator  # noqa: E402
-from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.analysis.metrics import compute_metrics, slave_impedance, stack, vec  # noqa: E402
 from deploy.analysis.replay import replay  # noqa: E402
+from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.rundir import with_joint_reference  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
 from master_station.operator import Phase  # noqa: E402
 
-METHODS = {"euler": ("euler", 1), "taylor": ("taylor", 1), "euler x10": ("euler", 10),
-           "implicit": ("implicit", 1)}  # fmt: skip
+METHODS = {
+    "euler": ("euler", 1),
+    "taylor": ("taylor", 1),
+    "euler x10": ("euler", 10),
+    "implicit": ("implicit", 1),
+}
 
 
 def with_method(config, method: str, substeps: int):
@@ -60,8 +64,13 @@ def move_deliveries(table: dict, share: float, rng: np.random.Generator) -> dict
 
 def tracking(config, master: dict, slave: dict) -> float:
     """Free-motion tracking RMS of a pair of tables (m)."""
-    m = compute_metrics(master, slave, force_scale=config.master.force_scale,
-                        plane_z_m=config.environment.plane_z_m, period_s=config.period_s)
+    m = compute_metrics(
+        master,
+        slave,
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+    )
     return m["tracking"]["rmse_free_m"]
 
 
@@ -79,9 +88,14 @@ def cost_us(method: str, substeps: int, n: int = 20000) -> float:
 def row(config) -> dict:
     """Every column for one scenario and method."""
     r = run_lockstep(config, split=False)
-    m = compute_metrics(r.master, r.slave, force_scale=config.master.force_scale,
-                        plane_z_m=config.environment.plane_z_m, period_s=config.period_s,
-                        impedance=slave_impedance(config))  # fmt: skip
+    m = compute_metrics(
+        r.master,
+        r.slave,
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+        impedance=slave_impedance(config),
+    )
     slave = with_joint_reference(r.slave)
     circle = np.asarray(r.master["phase"])[: len(slave["t"])] == Phase.CIRCLE
     q = np.stack([slave[f"q_s_{i}"] for i in (1, 2, 3)], axis=1)
@@ -98,7 +112,9 @@ def row(config) -> dict:
     again_m, again_s = replay(config, moved_m, moved_s)
     return {
         "free_tracking_rms_mm": base * 1e3,
-        "joint_err_max_circle_rad": float(np.abs(q - q_ref)[circle].max()) if circle.any() else None,
+        "joint_err_max_circle_rad": float(np.abs(q - q_ref)[circle].max())
+        if circle.any()
+        else None,
         "x_tilde_vs_16_mm": [v * 1e3 for v in m["impedance"]["x_tilde_minus_model_rms_m"]],
         "iq_rms_after_1s_n": m["sliding"]["iq_rms_settled"],
         "vel_err_rms_mm_s": float(np.sqrt(np.mean(np.sum(vel_err[after] ** 2, axis=1)))) * 1e3,
@@ -126,10 +142,20 @@ def main() -> int:
     args = parser.parse_args()
     costs = {label: cost_us(*spec) for label, spec in METHODS.items()}
     result: dict = {"cost_us": costs, "rows": {}}
-    cols = ["free_tracking_rms_mm", "joint_err_max_circle_rad", "x_tilde_vs_16_mm",
-            "iq_rms_after_1s_n", "vel_err_rms_mm_s", "acc_err_rms_m_s2", "torque_hf_rms_nm",
-            "sensitivity", "contact_fraction", "mean_force_n", "transparency_n",
-            "realtime_factor"]  # fmt: skip
+    cols = [
+        "free_tracking_rms_mm",
+        "joint_err_max_circle_rad",
+        "x_tilde_vs_16_mm",
+        "iq_rms_after_1s_n",
+        "vel_err_rms_mm_s",
+        "acc_err_rms_m_s2",
+        "torque_hf_rms_nm",
+        "sensitivity",
+        "contact_fraction",
+        "mean_force_n",
+        "transparency_n",
+        "realtime_factor",
+    ]
     for name in args.scenarios.split(","):
         base = resolve(name)
         print(f"\n{name} ({base.duration_s:g} s, paper's gains), cost per call in us")
@@ -138,8 +164,10 @@ def main() -> int:
             t0 = time.perf_counter()
             got = row(with_method(base, method, substeps))
             result["rows"][f"{name}/{label}"] = got
-            print(" | ".join([label, *(_fmt(got[c]) for c in cols), f"{costs[label]:.2f}"]),
-                  flush=True)  # fmt: skip
+            print(
+                " | ".join([label, *(_fmt(got[c]) for c in cols), f"{costs[label]:.2f}"]),
+                flush=True,
+            )
             print(f"  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))

@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 
 import _bench  # noqa: F401, E402 - the project on sys.path
-
 from common.messages import SlaveForce, encode  # noqa: E402
 from common.transport import control_publisher, key, session_config  # noqa: E402
 from deploy import keys, topology  # noqa: E402
@@ -33,8 +32,9 @@ FLOOD_SEQ0 = 1 << 40
 channel's log (a seq jump the channel first counts as suspicious, then adopts)."""
 
 
-def flood(endpoint: str, key_dir: Path, teleop_id: str, seconds: float, fifo: int
-          ) -> tuple[float, float, int]:  # fmt: skip
+def flood(
+    endpoint: str, key_dir: Path, teleop_id: str, seconds: float, fifo: int
+) -> tuple[float, float, int]:
     """Put slave samples as fast as possible; (start, end) on the monotonic clock, count.
 
     A flooder with ``fifo`` > 0 asks for SCHED_FIFO (below the pair's I/O threads at the
@@ -62,14 +62,25 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=8.0)
     parser.add_argument("--flood-s", type=float, default=3.0)
-    parser.add_argument("--flooder-fifo", type=int, default=0,
-                        help="SCHED_FIFO priority of the flooder (0: a normal process)")
+    parser.add_argument(
+        "--flooder-fifo",
+        type=int,
+        default=0,
+        help="SCHED_FIFO priority of the flooder (0: a normal process)",
+    )
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work, key_dir = Path(tmp) / "run", keys.init(Path(tmp) / "keys")
         endpoint = "tls/localhost:" + session_port()
-        procs = launch("paper-td0", work, duration_s=args.duration, teleop_id="flood",
-                       peer_timeout_s=30.0, endpoint=endpoint, keys_dir=key_dir)  # fmt: skip
+        procs = launch(
+            "paper-td0",
+            work,
+            duration_s=args.duration,
+            teleop_id="flood",
+            peer_timeout_s=30.0,
+            endpoint=endpoint,
+            keys_dir=key_dir,
+        )
         try:
             while b"start in" not in (work / "logs" / "slave.log").read_bytes():
                 time.sleep(0.1)
@@ -89,13 +100,19 @@ def main() -> int:
             for name, m in (("during the flood", inside), ("outside it", ok & ~inside)):
                 ms = log["delay_s"][m] * 1e3
                 if ms.size:
-                    print(f"{d} {name:17} added delay p50 {np.percentile(ms, 50):6.3f} p99 "
-                          f"{np.percentile(ms, 99):6.3f} max {ms.max():7.3f} ms ({ms.size})")
+                    print(
+                        f"{d} {name:17} added delay p50 {np.percentile(ms, 50):6.3f} p99 "
+                        f"{np.percentile(ms, 99):6.3f} max {ms.max():7.3f} ms ({ms.size})"
+                    )
             c = link[d]
-            print(f"{d} real samples relayed during the flood: {int(inside.sum())} of "
-                  f"{round((window[1] - window[0]) * 1e3)} ticks")
-            print(f"{d} received {c['received']} rate-limited {c['rate_limited']} overflowed "
-                  f"{c['overflowed']} relayed {c['relayed']}")
+            print(
+                f"{d} real samples relayed during the flood: {int(inside.sum())} of "
+                f"{round((window[1] - window[0]) * 1e3)} ticks"
+            )
+            print(
+                f"{d} received {c['received']} rate-limited {c['rate_limited']} overflowed "
+                f"{c['overflowed']} relayed {c['relayed']}"
+            )
     return 0
 
 

@@ -34,13 +34,13 @@ from pathlib import Path
 import numpy as np
 
 import _bench  # noqa: F401, E402 - the project on sys.path
-
 from common.recording import view_names  # noqa: E402
-from tests.tools.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
 from deploy.realtime import serve_web  # noqa: E402
+from tests.tools.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
 
-COUNT_FRAMES = ("window.__frames = 0; "
-                "(function f() { window.__frames++; requestAnimationFrame(f); })(); 0")
+COUNT_FRAMES = (
+    "window.__frames = 0; (function f() { window.__frames++; requestAnimationFrame(f); })(); 0"
+)
 
 
 def repaint_cost(seconds: float) -> dict[str, float]:
@@ -54,8 +54,10 @@ def repaint_cost(seconds: float) -> dict[str, float]:
             meter, t0, i = ChromiumCpu(b.proc.pid), time.monotonic(), 0
             while time.monotonic() - t0 < seconds:
                 i += 1
-                b.call("Input.dispatchMouseEvent",
-                       {"type": "mouseMoved", "x": 200 + 7 * (i % 100), "y": 300})  # fmt: skip
+                b.call(
+                    "Input.dispatchMouseEvent",
+                    {"type": "mouseMoved", "x": 200 + 7 * (i % 100), "y": 300},
+                )
             frames = b.evaluate("window.__frames")
             wall = time.monotonic() - t0
             cpu = meter.shares()
@@ -66,8 +68,10 @@ def repaint_cost(seconds: float) -> dict[str, float]:
 
 
 def _processes(out: Path) -> dict[str, dict]:
-    return {r: json.loads((out / "processes" / f"{r}.json").read_text())
-            for r in ("master", "slave", "channel")}  # fmt: skip
+    return {
+        r: json.loads((out / "processes" / f"{r}.json").read_text())
+        for r in ("master", "slave", "channel")
+    }
 
 
 def _cpu_line(cpu: dict[str, float]) -> str:
@@ -79,55 +83,89 @@ def main() -> int:
     """The three measurements, then the table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0, help="demo length, s")
-    parser.add_argument("--repaint-s", type=float, default=5.0,
-                        help="how long the empty viewer is made to repaint, s")  # fmt: skip
+    parser.add_argument(
+        "--repaint-s",
+        type=float,
+        default=5.0,
+        help="how long the empty viewer is made to repaint, s",
+    )
     parser.add_argument("--screenshot", default=None, help="save the live view here (PNG)")
     args = parser.parse_args()
     cost = repaint_cost(args.repaint_s)
     with tempfile.TemporaryDirectory() as tmp:
         viewed, plain = Path(tmp) / "viewed", Path(tmp) / "plain"
         shot = Path(args.screenshot) if args.screenshot else None
-        got = watch_demo(viewed, args.duration, screenshot=shot, extra=["--insecure"],
-                         catch_up_s=0.0, fps=True)  # fmt: skip
-        subprocess.run([sys.executable, "-m", "deploy.cli", "demo", "--duration",
-                        f"{args.duration:g}", "--no-figures", "--insecure", "--out", str(plain)],
-                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        got = watch_demo(
+            viewed, args.duration, screenshot=shot, extra=["--insecure"], catch_up_s=0.0, fps=True
+        )
+        subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "deploy.cli",
+                "demo",
+                "--duration",
+                f"{args.duration:g}",
+                "--no-figures",
+                "--insecure",
+                "--out",
+                str(plain),
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         with_viewer, without = _processes(viewed), _processes(plain)
 
     per_frame = sum(cost["cpu"].values()) / max(cost["fps"], 1e-9) * 1e3
-    print(f"empty viewer, repainting: {cost['fps']:.1f} frames/s, Chromium CPU "
-          f"{sum(cost['cpu'].values()):.2f} cores ({_cpu_line(cost['cpu'])}): "
-          f"{per_frame:.0f} ms of CPU a frame")
+    print(
+        f"empty viewer, repainting: {cost['fps']:.1f} frames/s, Chromium CPU "
+        f"{sum(cost['cpu'].values()):.2f} cores ({_cpu_line(cost['cpu'])}): "
+        f"{per_frame:.0f} ms of CPU a frame"
+    )
     origin = with_viewer["slave"]["timing"]["origin_ns"]
     in_run = [s for s in got["samples"] if (s[0] - origin) * 1e-9 <= args.duration]
     lags = np.array(lags_s(in_run, origin))
     p50, p99 = np.percentile(lags, [50, 99])
-    print(f"viewer: started {got['viewer_start_s']:.1f} s after the page opened; lag over "
-          f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s "
-          f"({got['busy']} reads unanswered for 2 s: painting)")
+    print(
+        f"viewer: started {got['viewer_start_s']:.1f} s after the page opened; lag over "
+        f"{lags.size} samples p50 {p50:.2f} s, p99 {p99:.2f} s, max {lags.max():.2f} s "
+        f"({got['busy']} reads unanswered for 2 s: painting)"
+    )
     curated = [t for t, views, _ in got["samples"] if set(views) == set(view_names())]
     if curated:
-        shown = (f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s after the page opened, "
-                 f"{(curated[0] - origin) * 1e-9:.1f} s after the loops started")  # fmt: skip
+        shown = (
+            f"{(curated[0] - got['opened_ns']) * 1e-9:.1f} s after the page opened, "
+            f"{(curated[0] - origin) * 1e-9:.1f} s after the loops started"
+        )
     else:
         shown = "never"
     fps = np.array(got["fps"])
-    print(f"viewer: curated layout first seen {shown}; frames a second p50 "
-          f"{np.percentile(fps, 50):.0f}, min {fps.min()}, max {fps.max()}")
-    print(f"Chromium during the run: {sum(got['cpu'].values()):.2f} cores "
-          f"({_cpu_line(got['cpu'])})")
+    print(
+        f"viewer: curated layout first seen {shown}; frames a second p50 "
+        f"{np.percentile(fps, 50):.0f}, min {fps.min()}, max {fps.max()}"
+    )
+    print(
+        f"Chromium during the run: {sum(got['cpu'].values()):.2f} cores ({_cpu_line(got['cpu'])})"
+    )
     for role, info in with_viewer.items():
         live, lag = info["live"], info["live"]["lag_s"]
-        print(f"{role:7} sender: CPU {100 * live['cpu_s'] / live['wall_s']:4.1f} % of a core, "
-              f"lag p50 {lag['p50']:.3f} p99 {lag['p99']:.3f} max {lag['max']:.3f} s, "
-              f"{live['batches']} batches, {live['dropped_rows']} rows dropped")
+        print(
+            f"{role:7} sender: CPU {100 * live['cpu_s'] / live['wall_s']:4.1f} % of a core, "
+            f"lag p50 {lag['p50']:.3f} p99 {lag['p99']:.3f} max {lag['max']:.3f} s, "
+            f"{live['batches']} batches, {live['dropped_rows']} rows dropped"
+        )
     for role in ("master", "slave", "channel"):
         a, b = with_viewer[role]["timing"], without[role]["timing"]
-        line = (f"{role:7} process CPU {a['cpu']['core_share']:.2f} cores with the viewer, "
-                f"{b['cpu']['core_share']:.2f} without")
+        line = (
+            f"{role:7} process CPU {a['cpu']['core_share']:.2f} cores with the viewer, "
+            f"{b['cpu']['core_share']:.2f} without"
+        )
         if "period_ms" in a:
-            line += (f"; period p99 {a['period_ms']['p99']:.3f} ms with, "
-                     f"{b['period_ms']['p99']:.3f} ms without")
+            line += (
+                f"; period p99 {a['period_ms']['p99']:.3f} ms with, "
+                f"{b['period_ms']['p99']:.3f} ms without"
+            )
         print(line)
     return 0
 

@@ -20,8 +20,6 @@ from pathlib import Path
 
 import numpy as np
 
-from _bench import ROOT  # noqa: E402 - also puts the project on sys.path
-
 from common.transport import control_publisher, free_tcp_endpoint, session_config  # noqa: E402
 from deploy import keys  # noqa: E402
 
@@ -49,13 +47,18 @@ def measure(endpoint: str, key_dir: str | None, n: int) -> np.ndarray:
     """One-way latencies (us) of ``n`` pings, half their round trips."""
     import zenoh
 
-    child = subprocess.Popen([sys.executable, __file__, "--echo", endpoint, key_dir or ""],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)  # fmt: skip
+    child = subprocess.Popen(
+        [sys.executable, __file__, "--echo", endpoint, key_dir or ""],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert child.stdout.readline().strip() == "ready"
         rtt: list[int] = []
         sent: dict[bytes, int] = {}
         with zenoh.open(_config(endpoint, key_dir, "master", listen=False)) as session:
+
             def back(sample) -> None:
                 t0 = sent.pop(sample.payload.to_bytes(), None)
                 if t0 is not None:
@@ -96,8 +99,10 @@ def main() -> int:
     print(f"{'':10} {'p50':>8} {'p99':>8} {'samples':>8}")
     for name, d in (("tcp", plain), ("mTLS", secure)):
         print(f"{name:10} {np.percentile(d, 50):8.1f} {np.percentile(d, 99):8.1f} {d.size:8d}")
-    print(f"mTLS - tcp: p50 {np.percentile(secure, 50) - np.percentile(plain, 50):+.1f} us, "
-          f"p99 {np.percentile(secure, 99) - np.percentile(plain, 99):+.1f} us")  # fmt: skip
+    print(
+        f"mTLS - tcp: p50 {np.percentile(secure, 50) - np.percentile(plain, 50):+.1f} us, "
+        f"p99 {np.percentile(secure, 99) - np.percentile(plain, 99):+.1f} us"
+    )
     return 0
 
 

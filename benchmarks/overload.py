@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from _bench import teleop_run
+
 CASES = ("unloaded", "pinned", "one-hog", "two-hogs")
 HOG = "import time\nend = time.monotonic() + 3600\nwhile time.monotonic() < end: pass\n"
 
@@ -30,11 +31,14 @@ def run_demo(out: Path, duration_s: float, case: str) -> dict:
     prefix = ("taskset", "-c", "0") if case == "pinned" else ()
     n_hogs = {"one-hog": 1, "two-hogs": 2}.get(case, 0)
     cpus = sorted(os.sched_getaffinity(0))
-    hogs = [subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), sys.executable, "-c",
-                              HOG]) for i in range(n_hogs)]  # fmt: skip
+    hogs = [
+        subprocess.Popen(["taskset", "-c", str(cpus[i % len(cpus)]), sys.executable, "-c", HOG])
+        for i in range(n_hogs)
+    ]
     try:
-        metrics, _, _ = teleop_run("demo", "--duration", f"{duration_s:g}", "--no-figures",
-                                   out=out, prefix=prefix)  # fmt: skip
+        metrics, _, _ = teleop_run(
+            "demo", "--duration", f"{duration_s:g}", "--no-figures", out=out, prefix=prefix
+        )
     finally:
         for h in hogs:
             h.kill()
@@ -81,30 +85,42 @@ def report(case: str, m: dict, run_dir: Path, ref: dict, ref_peak: float) -> Non
     print(f"{case}:")
     for role in ("slave", "master"):
         a = safety[role]["sample_age_engaged_ms"]
-        print(f"  {role:7} sample age ms (ENGAGED) p50 {fmt(a['p50'])} p99 {fmt(a['p99'])} "
-              f"max {fmt(a['max'])}")  # fmt: skip
-    print(f"  slave   age p99 first quarter {first:.2f} ms, last quarter {last:.2f} ms; "
-          f"HOLD {100 * hold:.1f} % of ticks, FAULT {cycles['fault']}")
-    print(f"  contact mean {fmt(mean)} N (lockstep {fmt(ref_mean)}, ratio "
-          f"{fmt(mean / ref_mean if mean and ref_mean else None)}), peak "
-          f"{peak_force_n(run_dir):.2f} N (lockstep {ref_peak:.2f})")
+        print(
+            f"  {role:7} sample age ms (ENGAGED) p50 {fmt(a['p50'])} p99 {fmt(a['p99'])} "
+            f"max {fmt(a['max'])}"
+        )
+    print(
+        f"  slave   age p99 first quarter {first:.2f} ms, last quarter {last:.2f} ms; "
+        f"HOLD {100 * hold:.1f} % of ticks, FAULT {cycles['fault']}"
+    )
+    print(
+        f"  contact mean {fmt(mean)} N (lockstep {fmt(ref_mean)}, ratio "
+        f"{fmt(mean / ref_mean if mean and ref_mean else None)}), peak "
+        f"{peak_force_n(run_dir):.2f} N (lockstep {ref_peak:.2f})"
+    )
     for role in ("master", "slave", "channel"):
         t = timing[role]
         cpu = (t.get("cpu") or {}).get("core_share")
-        print(f"  {role:7} step p99 {fmt(t['step_us']['p99'], '.0f')} us, CPU {fmt(cpu)} core, "
-              f"{(t.get('overload') or {}).get('said') or 'kept up'}")  # fmt: skip
-    late = ", ".join(f"{d} {b.get('late', 0)} / {b.get('late_at_station', 0)}"
-                     for d, b in link.items())  # fmt: skip
-    print(f"  dropped as late (channel / station): {late}; overloaded: "
-          f"{', '.join(m.get('overloaded') or {}) or 'none'}")
+        print(
+            f"  {role:7} step p99 {fmt(t['step_us']['p99'], '.0f')} us, CPU {fmt(cpu)} core, "
+            f"{(t.get('overload') or {}).get('said') or 'kept up'}"
+        )
+    late = ", ".join(
+        f"{d} {b.get('late', 0)} / {b.get('late_at_station', 0)}" for d, b in link.items()
+    )
+    print(
+        f"  dropped as late (channel / station): {late}; overloaded: "
+        f"{', '.join(m.get('overloaded') or {}) or 'none'}"
+    )
 
 
 def main() -> int:
     """Run the cases and print their figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=20.0, help="seconds per run")
-    parser.add_argument("--cases", default=",".join(CASES),
-                        help=f"comma-separated, of {', '.join(CASES)}")  # fmt: skip
+    parser.add_argument(
+        "--cases", default=",".join(CASES), help=f"comma-separated, of {', '.join(CASES)}"
+    )
     args = parser.parse_args()
     cases = [c for c in args.cases.split(",") if c]
     unknown = sorted(set(cases) - set(CASES))
@@ -114,8 +130,10 @@ def main() -> int:
         ref_dir = Path(tmp) / "lockstep"
         ref = lockstep(ref_dir, args.duration)
         ref_peak = peak_force_n(ref_dir)
-        print(f"paper-td0, {args.duration:g} s per run, {os.cpu_count()} CPUs; lockstep mean "
-              f"contact {ref['contact']['mean_force_n']:.3f} N")
+        print(
+            f"paper-td0, {args.duration:g} s per run, {os.cpu_count()} CPUs; lockstep mean "
+            f"contact {ref['contact']['mean_force_n']:.3f} N"
+        )
         for case in cases:
             print(f"running {case} ...", file=sys.stderr, flush=True)
             out = Path(tmp) / case

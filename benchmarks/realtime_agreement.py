@@ -25,15 +25,12 @@ import tempfile
 import time
 from pathlib import Path
 
-
 import _bench  # noqa: F401, E402 - the project on sys.path
-
 from deploy.analysis.delivery_audit import position_lag_s  # noqa: E402
-from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.analysis.metrics import compute_metrics  # noqa: E402
+from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.realtime import gather, launch, terminate  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
-
 
 
 def _run(scenario: str, work: Path, **kw) -> dict:
@@ -68,11 +65,20 @@ def delivery(work: Path, td_s: float) -> dict:
 def agreement(work: Path, ls_metrics: dict, config) -> dict:
     """One real-time run of ``rt-vs-lockstep`` against the lockstep metrics."""
     got = _run("rt-vs-lockstep", work, teleop_id="ba")
-    rt = compute_metrics(got["master"], got["slave"], force_scale=config.master.force_scale,
-                         plane_z_m=config.environment.plane_z_m, period_s=config.period_s)
+    rt = compute_metrics(
+        got["master"],
+        got["slave"],
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+    )
     out = {}
-    for name in ("tracking.rmse_free_m", "contact.fraction", "contact.mean_force_n",
-                 "contact.max_penetration_m"):  # fmt: skip
+    for name in (
+        "tracking.rmse_free_m",
+        "contact.fraction",
+        "contact.mean_force_n",
+        "contact.max_penetration_m",
+    ):
         block, key = name.split(".")
         a, b = rt[block][key], ls_metrics[block][key]
         out[name] = {"rt": a, "lockstep": b, "rel": (a - b) / b}
@@ -84,8 +90,7 @@ def unknown_delay(work: Path) -> dict:
     config = resolve("unknown-delay")
     got = _run("unknown-delay", work, duration_s=4.0, teleop_id="bu")
     drawn = got["metrics"]["link"]["m2s"]["drawn_delay_ms"] * 1e-3
-    lag = position_lag_s(got["master"], got["slave"], config.slave.position_scale,
-                         config.period_s)  # fmt: skip
+    lag = position_lag_s(got["master"], got["slave"], config.slave.position_scale, config.period_s)
     return {"drawn_ms": drawn * 1e3, "recovered_minus_drawn_ms": (lag - drawn) * 1e3}
 
 
@@ -117,40 +122,55 @@ def main() -> int:
     base = Path(tempfile.mkdtemp(prefix="teleop-agree-"))
     config = resolve("rt-vs-lockstep")
     ls = run_lockstep(config)
-    ls_metrics = compute_metrics(ls.master, ls.slave, force_scale=config.master.force_scale,
-                                 plane_z_m=config.environment.plane_z_m,
-                                 period_s=config.period_s)  # fmt: skip
+    ls_metrics = compute_metrics(
+        ls.master,
+        ls.slave,
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+    )
     result: dict = {"delivery": {}, "agreement": [], "unknown": [], "sigint_exit_s": []}
     for i in range(args.repeat):
         for td in (0.0, 0.2):
-            result["delivery"].setdefault(str(td), []).append(
-                delivery(base / f"d{td}-{i}", td))
+            result["delivery"].setdefault(str(td), []).append(delivery(base / f"d{td}-{i}", td))
         result["agreement"].append(agreement(base / f"a{i}", ls_metrics, config))
         result["unknown"].append(unknown_delay(base / f"u{i}"))
         result["sigint_exit_s"].append(sigint_exit(base / f"s{i}"))
         print(f"run {i + 1}/{args.repeat} done", file=sys.stderr)
 
     print(f"\n{args.repeat} runs of each, on {base}")
-    print("\ndelivery (4 s runs)          " + "  ".join(f"run {i + 1:<3}" for i in range(args.repeat)))
+    print(
+        "\ndelivery (4 s runs)          " + "  ".join(f"run {i + 1:<3}" for i in range(args.repeat))
+    )
     for td, runs in result["delivery"].items():
         for d in ("m2s", "s2m"):
             rows = [r[d] for r in runs]
             print(f"Td {td} s {d} one sample/tick  {_pct([r['one_sample_share'] for r in rows])}")
-            print(f"Td {td} s {d} late ticks       "
-                  + " ".join(f"{r['late_ticks']:7d}" for r in rows))
-            print(f"Td {td} s {d} channel p99 ms   "
-                  + " ".join(f"{r['channel_p99_ms']:7.2f}" for r in rows))
-            print(f"Td {td} s {d} first use p50 ms "
-                  + " ".join(f"{r['first_use_p50_ms']:7.2f}" for r in rows))
-            print(f"Td {td} s {d} rule violations  "
-                  + " ".join(f"{r['violations']:7d}" for r in rows))
+            print(
+                f"Td {td} s {d} late ticks       " + " ".join(f"{r['late_ticks']:7d}" for r in rows)
+            )
+            print(
+                f"Td {td} s {d} channel p99 ms   "
+                + " ".join(f"{r['channel_p99_ms']:7.2f}" for r in rows)
+            )
+            print(
+                f"Td {td} s {d} first use p50 ms "
+                + " ".join(f"{r['first_use_p50_ms']:7.2f}" for r in rows)
+            )
+            print(
+                f"Td {td} s {d} rule violations  " + " ".join(f"{r['violations']:7d}" for r in rows)
+            )
     print("\nreal time / lockstep - 1 (rt-vs-lockstep, 8 s)")
     for name in result["agreement"][0]:
         print(f"  {name:28s} {_pct([r[name]['rel'] for r in result['agreement']])}")
-    print("\nunknown delay: recovered - drawn (ms)  "
-          + " ".join(f"{r['recovered_minus_drawn_ms']:6.1f}" for r in result["unknown"]))
-    print("SIGINT to all exited (s)               "
-          + " ".join(f"{v:6.2f}" for v in result["sigint_exit_s"]))
+    print(
+        "\nunknown delay: recovered - drawn (ms)  "
+        + " ".join(f"{r['recovered_minus_drawn_ms']:6.1f}" for r in result["unknown"])
+    )
+    print(
+        "SIGINT to all exited (s)               "
+        + " ".join(f"{v:6.2f}" for v in result["sigint_exit_s"])
+    )
     if args.json:
         args.json.write_text(json.dumps(result, indent=2))
     return 0

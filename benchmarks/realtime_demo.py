@@ -16,7 +16,6 @@ import tempfile
 from pathlib import Path
 
 import _bench  # noqa: F401, E402 - the project on sys.path
-
 from deploy.realtime import launch, terminate  # noqa: E402
 
 
@@ -26,14 +25,18 @@ def print_table(info: dict, duration_s: float, td_s: float, url: str | None) -> 
         f"{duration_s:g} s, Td {td_s * 1e3:g} ms, live telemetry "
         f"{'off' if url is None else 'on -> ' + url}"
     )
-    print(f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
-          f" {'late %':>7} {'step p99 us':>11} {'overruns':>8}")  # fmt: skip
+    print(
+        f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
+        f" {'late %':>7} {'step p99 us':>11} {'overruns':>8}"
+    )
     for r in ("master", "slave"):
         t = info[r]["timing"]
         p = t["period_ms"]
-        print(f"{r:8} {t['mean_rate_hz']:9.1f} {p['p50']:7.3f} {p['p99']:7.3f} {p['p999']:8.3f}"
-              f" {p['max']:7.2f} {100 * t['late_fraction']:7.3f} {t['step_us']['p99']:11.0f}"
-              f" {t['overruns']:8d}")  # fmt: skip
+        print(
+            f"{r:8} {t['mean_rate_hz']:9.1f} {p['p50']:7.3f} {p['p99']:7.3f} {p['p999']:8.3f}"
+            f" {p['max']:7.2f} {100 * t['late_fraction']:7.3f} {t['step_us']['p99']:11.0f}"
+            f" {t['overruns']:8d}"
+        )
     for d in ("m2s", "s2m"):
         link = info["channel"]["link"][d]
         m = link["measured_delay_ms"]
@@ -81,9 +84,16 @@ def main() -> int:
         server = rr.RecordingStream("teleop", recording_id=rid)
         url = server.serve_grpc(grpc_port=_free_port())
     fifo = ["--fifo", str(args.fifo)] if args.fifo is not None else []
-    procs = launch(args.scenario, work, td_s=args.td, duration_s=args.duration, teleop_id="bench",
-                   rerun_url=url, recording_id=rid if url else None,
-                   extra={r: fifo for r in ("master", "slave", "channel")})  # fmt: skip
+    procs = launch(
+        args.scenario,
+        work,
+        td_s=args.td,
+        duration_s=args.duration,
+        teleop_id="bench",
+        rerun_url=url,
+        recording_id=rid if url else None,
+        extra={r: fifo for r in ("master", "slave", "channel")},
+    )
     try:
         codes = {r: p.wait(args.duration + 30) for r, p in procs.items()}
     finally:

@@ -19,15 +19,24 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
-import sys
 import tempfile
-import time
 from pathlib import Path
 
 from _bench import ROOT, teleop_run
-COLUMNS = ("total", "loop", "startup", "ratio", "setup", "write", "tables", "metrics",
-           "recording", "figures", "other")  # fmt: skip
+
+COLUMNS = (
+    "total",
+    "loop",
+    "startup",
+    "ratio",
+    "setup",
+    "write",
+    "tables",
+    "metrics",
+    "recording",
+    "figures",
+    "other",
+)
 
 
 def run_once(root: Path, scenario: str, out: Path, extra: list[str]) -> dict[str, float]:
@@ -55,8 +64,9 @@ def _fmt(values: list[float]) -> str:
 
 def _table(rows: list[dict[str, float]], scenario: str, root: Path) -> None:
     """The median (min-max) of each stage over ``rows``, one line each."""
-    print(f"\nteleop sim --scenario {scenario}, {root}, {len(rows)} runs, "
-          "seconds, median (min-max):")  # fmt: skip
+    print(
+        f"\nteleop sim --scenario {scenario}, {root}, {len(rows)} runs, seconds, median (min-max):"
+    )
     for key in COLUMNS:
         values = [r[key] for r in rows if r.get(key) is not None]
         if values:
@@ -69,8 +79,9 @@ def main() -> None:
     parser.add_argument("--scenario", default="paper-td0")
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument("--root", type=Path, default=ROOT, help="checkout to run (default: this)")
-    parser.add_argument("--baseline", type=Path, default=None,
-                        help="a second checkout, run alternately with --root")  # fmt: skip
+    parser.add_argument(
+        "--baseline", type=Path, default=None, help="a second checkout, run alternately with --root"
+    )
     parser.add_argument("--no-figures", action="store_true")
     args = parser.parse_args()
     extra = ["--no-figures"] if args.no_figures else []
@@ -83,8 +94,10 @@ def main() -> None:
                 row = run_once(root, args.scenario, out, extra)
                 rows[root].append(row)
                 name = f" {root}" if len(roots) > 1 else ""
-                print(f"run {i + 1}{name}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items()
-                                                         if v is not None))  # fmt: skip
+                print(
+                    f"run {i + 1}{name}: "
+                    + ", ".join(f"{k} {v:.3f}" for k, v in row.items() if v is not None)
+                )
     for root in roots:
         _table(rows[root], args.scenario, root)
 

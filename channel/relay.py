@@ -155,11 +155,19 @@ class Direction:
     def counts(self) -> dict[str, int]:
         """The counters, in summary order (see the class docstring)."""
         sched = self.scheduler
-        return {"received": self.received, "overflowed": self.overflowed,
-                "rate_limited": self.rate_limited, "rejected": self.rejected,
-                "suspicious": self.suspicious, "future": self.future, "late": self.late,
-                "lost": sched.lost, "relayed": self.relayed, "reordered": sched.reordered,
-                "log_dropped": self.log_dropped}  # fmt: skip
+        return {
+            "received": self.received,
+            "overflowed": self.overflowed,
+            "rate_limited": self.rate_limited,
+            "rejected": self.rejected,
+            "suspicious": self.suspicious,
+            "future": self.future,
+            "late": self.late,
+            "lost": sched.lost,
+            "relayed": self.relayed,
+            "reordered": sched.reordered,
+            "log_dropped": self.log_dropped,
+        }
 
     def drain(self) -> int:
         """Take every sample waiting in the subscriber's ring (:meth:`on_sample` each).
@@ -279,8 +287,12 @@ class Direction:
         meas: dict[str, Any] = {"p50": None, "p99": None, "max": None, "min": None}
         if d.size:
             p = np.percentile(d, [50, 99])
-            meas = {"p50": float(p[0]), "p99": float(p[1]), "max": float(d.max()),
-                    "min": float(d.min())}  # fmt: skip
+            meas = {
+                "p50": float(p[0]),
+                "p99": float(p[1]),
+                "max": float(d.max()),
+                "min": float(d.min()),
+            }
         return {
             "model": self.model.kind,
             "configured_delay_ms": self.model.nominal_delay_s * 1e3,
@@ -374,7 +386,7 @@ class RelayLoop:
                 "p50": _f(p[0]),
                 "p99": _f(p[1]),
                 "max": _f(steps.max()) if steps.size else None,
-            },  # fmt: skip
+            },
             "overload": {"overloaded": bool(late), "late": late, "said": said},
         }
 

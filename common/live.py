@@ -98,8 +98,9 @@ class LiveRates:
         """Rates in Hz, for a loop of ``period_s``, as row counts (at least 1)."""
         if series_hz <= 0 or scene_hz <= 0:
             raise ValueError(f"live rates must be > 0 Hz, got {series_hz:g} and {scene_hz:g}")
-        return cls(max(1, round(1.0 / (series_hz * period_s))),
-                   max(1, round(1.0 / (scene_hz * period_s))))  # fmt: skip
+        return cls(
+            max(1, round(1.0 / (series_hz * period_s))), max(1, round(1.0 / (scene_hz * period_s)))
+        )
 
 
 class StationFeed:
@@ -110,9 +111,16 @@ class StationFeed:
     tool point.
     """
 
-    def __init__(self, role: str, cycle_log: Any, kp: float, plane_z_m: float,
-                 periods_ns: np.ndarray | None = None, arm: Any = None,
-                 rates: Any = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        role: str,
+        cycle_log: Any,
+        kp: float,
+        plane_z_m: float,
+        periods_ns: np.ndarray | None = None,
+        arm: Any = None,
+        rates: Any = None,
+    ) -> None:
         self.role = role
         self.rates = rates if rates is not None else LiveRates()
         self.arm = arm
@@ -163,11 +171,13 @@ class StationFeed:
             table = {c: rows[:, i] for i, c in enumerate(self.log.columns)}
             self.cursor = n
             if self.arm is None:
-                R.send_master_rows(rec, table, self.kp, first_row=a, path=self.path,
-                                   rates=self.rates)  # fmt: skip
+                R.send_master_rows(
+                    rec, table, self.kp, first_row=a, path=self.path, rates=self.rates
+                )
             else:
-                R.send_slave_rows(rec, table, self.arm, first_row=a, path=self.path,
-                                  rates=self.rates)  # fmt: skip
+                R.send_slave_rows(
+                    rec, table, self.arm, first_row=a, path=self.path, rates=self.rates
+                )
             t_last = float(table["t"][-1])
             if t_last >= self.next_path_t and self.path:
                 self.next_path_t = t_last + PATH_EVERY_S
@@ -207,8 +217,9 @@ class ChannelFeed:
     """New per-sample log rows of the channel's two directions: the delay each got
     (min/max per ``bucket`` samples), each lost sample, and the configured delay."""
 
-    def __init__(self, directions: list[Any], configured_s: dict[str, float] | None = None,
-                 bucket: int = 10) -> None:  # fmt: skip
+    def __init__(
+        self, directions: list[Any], configured_s: dict[str, float] | None = None, bucket: int = 10
+    ) -> None:
         self.dirs = directions
         self.cursors = [0 for _ in directions]
         self.configured_s = configured_s or {}
@@ -217,8 +228,11 @@ class ChannelFeed:
 
     def lag_s(self) -> float | None:
         """The newest arrival's time minus the newest sent one's, over both directions."""
-        lags = [float(d.log[d.n_log - 1, 1] - d.log[c - 1, 1])
-                for d, c in zip(self.dirs, self.cursors, strict=True) if c > 0]  # fmt: skip
+        lags = [
+            float(d.log[d.n_log - 1, 1] - d.log[c - 1, 1])
+            for d, c in zip(self.dirs, self.cursors, strict=True)
+            if c > 0
+        ]
         return max(lags) if lags else None
 
     def pending(self) -> int:
@@ -248,12 +262,17 @@ class ChannelFeed:
                 got = R.decimate({"t": rows[keep, 1], "d": rows[keep, 3]}, self.bucket)
                 R.send_scalar(rec, f"/channel/{d.name}/delay_s", got["t"], got["d"])
             if d.name in self.configured_s:
-                R.send_scalar(rec, f"/channel/{d.name}/configured_delay_s", rows[[0, -1], 1],
-                              np.full(2, self.configured_s[d.name]))  # fmt: skip
+                R.send_scalar(
+                    rec,
+                    f"/channel/{d.name}/configured_delay_s",
+                    rows[[0, -1], 1],
+                    np.full(2, self.configured_s[d.name]),
+                )
             lost = ~keep
             if lost.any():
-                R.send_scalar(rec, f"/channel/{d.name}/lost", rows[lost, 1],
-                              np.ones(int(lost.sum())))  # fmt: skip
+                R.send_scalar(
+                    rec, f"/channel/{d.name}/lost", rows[lost, 1], np.ones(int(lost.sum()))
+                )
             sent += n - a
         return sent
 
@@ -266,9 +285,16 @@ class LiveTelemetry:
     minus the newest row it sent, reported as p50/p99/max in :meth:`summary`.
     """
 
-    def __init__(self, role: str, url: str, recording_id: str, feed: Any,
-                 interval_s: float = 0.1, flush_timeout_s: float = 3.0,
-                 refresh: Any = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        role: str,
+        url: str,
+        recording_id: str,
+        feed: Any,
+        interval_s: float = 0.1,
+        flush_timeout_s: float = 3.0,
+        refresh: Any = None,
+    ) -> None:
         self.role = role
         self.refresh = refresh  # loads the loop's row counts into the feed (each pass)
         self.url = url
@@ -411,8 +437,9 @@ class SharedBlock:
     closing it under them would crash; it lives until the process exits.
     """
 
-    def __init__(self, spec: dict[str, ArraySpec], fd: int | None = None,
-                 name: str | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, spec: dict[str, ArraySpec], fd: int | None = None, name: str | None = None
+    ) -> None:
         self.spec = spec
         layout, size_bytes = self.layout(spec)
         create = fd is None
@@ -425,8 +452,13 @@ class SharedBlock:
         self.arrays: dict[str, np.ndarray] = {}
         for key, off in layout:
             a = spec[key]
-            arr = np.ndarray(tuple(a["shape"]), dtype=a["dtype"], buffer=self._map, offset=off,
-                             order=a.get("order", "C"))  # fmt: skip
+            arr = np.ndarray(
+                tuple(a["shape"]),
+                dtype=a["dtype"],
+                buffer=self._map,
+                offset=off,
+                order=a.get("order", "C"),
+            )
             if create:  # the creator faults every page in now, not in the loop
                 arr[...] = a["fill"] if a.get("fill") is not None else 0
             self.arrays[key] = arr

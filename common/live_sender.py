@@ -33,9 +33,15 @@ def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[
         rows = block.arrays["rows"]
         log = CycleLog(f["columns"], rows.shape[0], buffer=rows)
         arm = ArmParameters.from_dict(f["arm"]) if f.get("arm") else None
-        feed = StationFeed(cfg["role"], log, f["kp"], f["plane_z_m"],
-                           periods_ns=block.arrays.get("period_ns"), arm=arm,
-                           rates=rates)  # fmt: skip
+        feed = StationFeed(
+            cfg["role"],
+            log,
+            f["kp"],
+            f["plane_z_m"],
+            periods_ns=block.arrays.get("period_ns"),
+            arm=arm,
+            rates=rates,
+        )
 
         def refresh() -> None:
             log.size = int(hdr[1])
@@ -56,8 +62,14 @@ class SenderJob:
     def __init__(self, cfg: dict[str, Any], block: SharedBlock) -> None:
         feed, refresh = build_feed(cfg, block)
         self.interval_s = float(cfg["interval_s"])
-        self.sender = LiveTelemetry(cfg["role"], cfg["url"], cfg["recording_id"], feed,
-                                    interval_s=self.interval_s, refresh=refresh).open()  # fmt: skip
+        self.sender = LiveTelemetry(
+            cfg["role"],
+            cfg["url"],
+            cfg["recording_id"],
+            feed,
+            interval_s=self.interval_s,
+            refresh=refresh,
+        ).open()
 
     def step(self) -> None:
         """One pass: the rows appended since the last."""

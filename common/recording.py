@@ -63,8 +63,10 @@ def blueprint():
         rrb.Horizontal(
             rrb.Spatial3DView(name=SCENE_VIEW, origin="/world"),
             rrb.Grid(
-                *(rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
-                  for name, paths in SERIES_VIEWS),  # fmt: skip
+                *(
+                    rrb.TimeSeriesView(name=name, origin="/", contents=list(paths))
+                    for name, paths in SERIES_VIEWS
+                ),
                 grid_columns=2,
             ),
             column_shares=[2, 3],
@@ -258,8 +260,9 @@ def _send_channel(
 # ----------------------------------------------------------- live (chunks of rows)
 
 
-def _send_optional(rec: rr.RecordingStream, prefix: str, table: Mapping[str, np.ndarray],
-                   names: Sequence[str]) -> None:  # fmt: skip
+def _send_optional(
+    rec: rr.RecordingStream, prefix: str, table: Mapping[str, np.ndarray], names: Sequence[str]
+) -> None:
     """Scalar columns sent only when the table has them (e.g. ``period_ms`` in real time)."""
     for name in names:
         values = table.get(name)
@@ -275,28 +278,42 @@ def _stride_rows(first_row: int, n: int, stride: int = SCENE_STRIDE) -> np.ndarr
     return np.arange(start, n, stride)
 
 
-def send_master_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
-                     position_scale: float, first_row: int = 0, path: list | None = None,
-                     rates: LiveRates = LiveRates()) -> None:  # fmt: skip
+def send_master_rows(
+    rec: rr.RecordingStream,
+    table: Mapping[str, np.ndarray],
+    position_scale: float,
+    first_row: int = 0,
+    path: list | None = None,
+    rates: LiveRates | None = None,
+) -> None:
     """A chunk of master rows: the shown /master series (decimated), the tool in /world."""
+    rates = rates or LiveRates()
     series = decimate(table, rates.bucket)
     send_series(rec, "/master", series, LIVE_MASTER_SERIES)
     _send_optional(rec, "/master", series, ("mode",))
     s = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
     if s.size:
         x_m = _vectors(table, "x_m")[s] * position_scale
-        rec.send_columns("/world/master/tool_scaled",
-                         indexes=[rr.TimeColumn(TIMELINE, duration=table["t"][s])],
-                         columns=rr.Points3D.columns(positions=x_m))  # fmt: skip
+        rec.send_columns(
+            "/world/master/tool_scaled",
+            indexes=[rr.TimeColumn(TIMELINE, duration=table["t"][s])],
+            columns=rr.Points3D.columns(positions=x_m),
+        )
         if path is not None:
             path.append(x_m)
 
 
-def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
-                    slave_params: ArmParameters, first_row: int = 0, path: list | None = None,
-                    rates: LiveRates = LiveRates()) -> None:  # fmt: skip
+def send_slave_rows(
+    rec: rr.RecordingStream,
+    table: Mapping[str, np.ndarray],
+    slave_params: ArmParameters,
+    first_row: int = 0,
+    path: list | None = None,
+    rates: LiveRates | None = None,
+) -> None:
     """A chunk of slave rows: the shown /slave series (decimated); arm, tool, force in
     /world."""
+    rates = rates or LiveRates()
     series = decimate(table, rates.bucket)
     send_series(rec, "/slave", series, LIVE_SLAVE_SERIES)
     send_joint_series(rec, "/slave/tau", series, "tau")
@@ -321,10 +338,14 @@ def send_slave_rows(rec: rr.RecordingStream, table: Mapping[str, np.ndarray],
             path.append(x_s)
 
 
-def send_path(rec: rr.RecordingStream, role: str, t: float, points: np.ndarray,
-              position_scale: float = 1.0) -> None:  # fmt: skip
+def send_path(
+    rec: rr.RecordingStream, role: str, t: float, points: np.ndarray, position_scale: float = 1.0
+) -> None:
     """The tool path so far as one strip at time ``t`` (live overview of the paths)."""
-    name, color = (("/world/master/path_scaled", [40, 120, 230]) if role == "master"
-                   else ("/world/slave/path", [230, 120, 40]))  # fmt: skip
+    name, color = (
+        ("/world/master/path_scaled", [40, 120, 230])
+        if role == "master"
+        else ("/world/slave/path", [230, 120, 40])
+    )
     rec.set_time(TIMELINE, duration=t)
     rec.log(name, rr.LineStrips3D([points], colors=[color]))

@@ -70,8 +70,7 @@ def acquire_realtime(fifo_priority: int | None, cpu: int | None) -> dict[str, An
     quietly where the OS refuses; the returned dict says what was granted (an int, or
     the I/O threads raised) or refused (a string), for the start-up report.
     """
-    got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None,
-                           "io_threads": []}  # fmt: skip
+    got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None, "io_threads": []}
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0:
@@ -160,8 +159,19 @@ class OverloadMonitor:
     Pure: it is given the durations, it reads no clock.
     """
 
-    __slots__ = ("period_ns", "slow_ns", "window", "limit", "n", "slow", "late", "windows",
-                 "overloaded_windows", "first_s", "worst")  # fmt: skip
+    __slots__ = (
+        "period_ns",
+        "slow_ns",
+        "window",
+        "limit",
+        "n",
+        "slow",
+        "late",
+        "windows",
+        "overloaded_windows",
+        "first_s",
+        "worst",
+    )
 
     def __init__(self, period_ns: int, window: int) -> None:
         self.period_ns = period_ns
@@ -174,8 +184,9 @@ class OverloadMonitor:
         self.first_s: float | None = None  # grid time (s) of the first overloaded window's end
         self.worst: dict[str, Any] | None = None  # the window with the most slow + late ticks
 
-    def observe(self, step_ns: int, period_ns: int, skipped: int, t_ns: int
-                ) -> dict[str, Any] | None:  # fmt: skip
+    def observe(
+        self, step_ns: int, period_ns: int, skipped: int, t_ns: int
+    ) -> dict[str, Any] | None:
         """One tick: its step and period, the grid points skipped after it, its grid time."""
         self.n += 1
         if step_ns > self.slow_ns:
@@ -377,11 +388,19 @@ class RealtimeRunner:
         said = None
         if overloaded:
             p99 = "?" if step_p99_us is None else f"{step_p99_us / 1e3:.2f}"
-            said = (f"overloaded: step p99 {p99} ms of {period_ms:g} ms, {ticks_late} ticks "
-                    f"late, {mon.overloaded_windows} of {mon.windows} s over budget")
-        return {"overloaded": overloaded, "seconds": mon.overloaded_windows,
-                "of_seconds": mon.windows, "first_at_s": mon.first_s, "worst": mon.worst,
-                "ticks_late": ticks_late, "said": said}  # fmt: skip
+            said = (
+                f"overloaded: step p99 {p99} ms of {period_ms:g} ms, {ticks_late} ticks "
+                f"late, {mon.overloaded_windows} of {mon.windows} s over budget"
+            )
+        return {
+            "overloaded": overloaded,
+            "seconds": mon.overloaded_windows,
+            "of_seconds": mon.windows,
+            "first_at_s": mon.first_s,
+            "worst": mon.worst,
+            "ticks_late": ticks_late,
+            "said": said,
+        }
 
     def period_column_ms(self, n_rows: int) -> np.ndarray:
         """Per-row loop period (ms) for a table of ``n_rows`` rows (row j = cycle j).
@@ -414,8 +433,11 @@ def process_cpu(since: resource.struct_rusage, wall_s: float) -> dict[str, float
     share of one core over ``wall_s``."""
     now = resource.getrusage(resource.RUSAGE_SELF)
     user, system = now.ru_utime - since.ru_utime, now.ru_stime - since.ru_stime
-    return {"user_s": user, "system_s": system,
-            "core_share": (user + system) / wall_s if wall_s > 0 else 0.0}  # fmt: skip
+    return {
+        "user_s": user,
+        "system_s": system,
+        "core_share": (user + system) / wall_s if wall_s > 0 else 0.0,
+    }
 
 
 def start_origin_ns(announcement: StartAnnouncement, received_ns: int) -> int:

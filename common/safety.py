@@ -36,8 +36,17 @@ class PeerWatchdog:
     own loop (the ticks it skipped) is not the peer's silence.
     """
 
-    __slots__ = ("timeout", "rejoin", "burst", "alive", "silent", "good_run", "bad_run",
-                 "losses", "ever")  # fmt: skip
+    __slots__ = (
+        "timeout",
+        "rejoin",
+        "burst",
+        "alive",
+        "silent",
+        "good_run",
+        "bad_run",
+        "losses",
+        "ever",
+    )
 
     def __init__(self, timeout_ticks: int, rejoin_samples: int, bad_burst: int) -> None:
         self.timeout = timeout_ticks
@@ -51,7 +60,7 @@ class PeerWatchdog:
         self.losses = 0
 
     def observe(self, good: bool | None) -> bool:
-        """One tick: a good sample (True), an invalid one (False) or none; alive now?"""
+        """One tick: a good sample (True), an invalid one (False) or none; whether alive now."""
         if good:
             self.silent = 0
             self.good_run += 1

@@ -214,5 +214,3 @@ class ZenohOutbound:
         """Encode and put ``msg`` (a congested link drops it: ``CongestionControl.DROP``)."""
         self.publisher.put(encode(msg))
         self.published += 1
-
-

@@ -26,6 +26,8 @@ from common.messages import decode_master_state, decode_slave_force, encode_star
 from common.runner import acquire_realtime, host_clock_id, release_realtime
 from common.transport import LatestSubscriber, control_publisher, session_config
 from deploy import topology
+from deploy.analysis.summary import add_json_arg, emit
+from deploy.overload import LateNotice
 from deploy.process import (
     DEFAULT_FIFO_PRIORITY,
     EXIT_BAD_INPUT,
@@ -46,8 +48,6 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
-from deploy.overload import LateNotice
-from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 
 DECODERS = {"m2s": decode_master_state, "s2m": decode_slave_force}
@@ -65,15 +65,24 @@ def build_parser() -> argparse.ArgumentParser:
     """The arguments of ``teleop channel``: those of every process, its own, ``--json``."""
     parser = argparse.ArgumentParser(prog="teleop channel", description=__doc__.splitlines()[0])
     add_process_args(parser)
-    parser.add_argument("--td", type=float, default=None,
-                        help="constant one-way delay in both directions, s "
-                             "(default: the scenario's)")  # fmt: skip
-    parser.add_argument("--spin-us", type=float, default=60.0,
-                        help="spin this long before a due release instead of sleeping, us "
-                             "(default: %(default)s)")
-    parser.add_argument("--poll-us", type=float, default=500.0,
-                        help="drain the stations' samples at least this often, us "
-                             "(default: %(default)s)")  # fmt: skip
+    parser.add_argument(
+        "--td",
+        type=float,
+        default=None,
+        help="constant one-way delay in both directions, s (default: the scenario's)",
+    )
+    parser.add_argument(
+        "--spin-us",
+        type=float,
+        default=60.0,
+        help="spin this long before a due release instead of sleeping, us (default: %(default)s)",
+    )
+    parser.add_argument(
+        "--poll-us",
+        type=float,
+        default=500.0,
+        help="drain the stations' samples at least this often, us (default: %(default)s)",
+    )
     add_json_arg(parser)
     parser.set_defaults(fifo=CHANNEL_FIFO_PRIORITY)
     return parser
@@ -85,13 +94,13 @@ def main(argv: list[str] | None = None) -> int:
     stop = stop_event_on_signals()
     try:
         config = process_config(args, td_s=args.td)
-        zcfg = session_config(args.zenoh_config, args.listen, args.connect,
-                              overrides=zenoh_security(args, "channel"))
+        zcfg = session_config(
+            args.zenoh_config, args.listen, args.connect, overrides=zenoh_security(args, "channel")
+        )
         topo = topology.load()
         check_out_dir(args.out)
         capacity = round(config.duration_s / config.period_s) + 10_000
-        dirs = tuple(Direction(d.name, config, DECODERS[d.name], capacity)
-                     for d in topo.directions)  # fmt: skip
+        dirs = tuple(Direction(d.name, config, DECODERS[d.name], capacity) for d in topo.directions)
         children = _start_children(args, dirs, capacity)
     except TeleopError as exc:
         print(f"[channel] error: {exc}", file=sys.stderr)
@@ -126,8 +135,9 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def _start_children(args: argparse.Namespace, dirs: tuple[Direction, ...], capacity: int
-                    ) -> Children:  # fmt: skip
+def _start_children(
+    args: argparse.Namespace, dirs: tuple[Direction, ...], capacity: int
+) -> Children:
     """The log writer and live sender, reading each direction's delay log from shared memory."""
     spec = {"shape": [capacity, len(LOG_COLUMNS)], "dtype": "float64", "fill": float("nan")}
     block = open_block(args, {f"log_{d.name}": spec for d in dirs})
@@ -137,10 +147,17 @@ def _start_children(args: argparse.Namespace, dirs: tuple[Direction, ...], capac
         d.share_log(block.arrays[f"log_{d.name}"], block.count_cell(i))
     names = [d.name for d in dirs]
     writer_feed = {"kind": "channel", "directions": names, "columns": list(LOG_COLUMNS)}
-    live_feed = {"kind": "channel", "directions": names, "period_s": dirs[0].period_s,
-                 "configured_delay_s": {d.name: d.model.nominal_delay_s for d in dirs}}
-    return Children(start_writer(args, "channel", writer_feed, block),
-                    start_live(args, "channel", live_feed, block), block)  # fmt: skip
+    live_feed = {
+        "kind": "channel",
+        "directions": names,
+        "period_s": dirs[0].period_s,
+        "configured_delay_s": {d.name: d.model.nominal_delay_s for d in dirs},
+    }
+    return Children(
+        start_writer(args, "channel", writer_feed, block),
+        start_live(args, "channel", live_feed, block),
+        block,
+    )
 
 
 class Announcer:
@@ -183,8 +200,12 @@ def _wait_for_stations(
 ) -> int | None:
     """None once both stations subscribe; else the exit status (stopped, timed out)."""
     log(args.quiet, "channel", f"waiting for both stations (id {args.id!r})")
-    outcome = wait_until(lambda: all(d.pub.matching_status.matching for d in dirs),
-                         args.peer_timeout, stop, poll_s=0.005)  # fmt: skip
+    outcome = wait_until(
+        lambda: all(d.pub.matching_status.matching for d in dirs),
+        args.peer_timeout,
+        stop,
+        poll_s=0.005,
+    )
     if outcome == "ready":
         return None
     if outcome == "stopped":
@@ -192,8 +213,10 @@ def _wait_for_stations(
     topo = topology.load()
     receivers = {d.name: topo.ends(d)[1] for d in topo.directions}
     missing = [receivers[d.name] for d in dirs if not d.pub.matching_status.matching]
-    print(f"[channel] error: no {' and no '.join(missing)} station within "
-          f"{args.peer_timeout:g} s", file=sys.stderr)  # fmt: skip
+    print(
+        f"[channel] error: no {' and no '.join(missing)} station within {args.peer_timeout:g} s",
+        file=sys.stderr,
+    )
     return EXIT_PEER_TIMEOUT
 
 
@@ -218,8 +241,9 @@ def _relay(
         announcer(now)
         notice.check(now, origin, sum(d.late for d in dirs))
 
-    loop = RelayLoop(dirs, origin, spin_us=args.spin_us, poll_us=args.poll_us,
-                     housekeeping=housekeeping)  # fmt: skip
+    loop = RelayLoop(
+        dirs, origin, spin_us=args.spin_us, poll_us=args.poll_us, housekeeping=housekeeping
+    )
     got = acquire_realtime(args.fifo or None, args.cpu)
     delays = ", ".join(f"{d.name} {d.model.nominal_delay_s * 1e3:g} ms" for d in dirs)
     log(args.quiet, "channel", f"stations present; {delays}, os={got}")
@@ -244,11 +268,20 @@ def _report(
     """The closing status line, and the per-direction logs + ``channel.json`` under --out
     (the logs by the log writer child; here only where it failed); returns that summary."""
     link = {d.name: d.summary() for d in dirs}
-    summary = {"role": "channel", "timing": loop.timing_summary(), "link": link, "live": live,
-               "telemetry_dropped": live["dropped_rows"] if live else 0}  # fmt: skip
+    summary = {
+        "role": "channel",
+        "timing": loop.timing_summary(),
+        "link": link,
+        "live": live,
+        "telemetry_dropped": live["dropped_rows"] if live else 0,
+    }
     if crashed is None:
-        log(args.quiet, "channel", "stopped: " + ", ".join(
-            f"{n} p99 {b['measured_delay_ms']['p99']} ms" for n, b in link.items()))  # fmt: skip
+        log(
+            args.quiet,
+            "channel",
+            "stopped: "
+            + ", ".join(f"{n} p99 {b['measured_delay_ms']['p99']} ms" for n, b in link.items()),
+        )
     else:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
     if summary["timing"]["overload"]["said"]:
@@ -260,7 +293,9 @@ def _report(
     if writer is None or not writer["ok"]:
         for d in dirs:
             rows = d.log[: d.n_log]
-            write_table(out / f"channel_{d.name}.parquet",
-                        {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)})  # fmt: skip
+            write_table(
+                out / f"channel_{d.name}.parquet",
+                {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)},
+            )
     write_json(out / "channel.json", summary)
     return summary

@@ -108,16 +108,30 @@ class Child:
     errors; ``nice``: how far below the loops it runs once ready.
     """
 
-    def __init__(self, job: str, what: str, block: SharedBlock, slots: tuple[int, int],
-                 cfg: dict[str, Any], stop_timeout_s: float, nice: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        job: str,
+        what: str,
+        block: SharedBlock,
+        slots: tuple[int, int],
+        cfg: dict[str, Any],
+        stop_timeout_s: float,
+        nice: int = 0,
+    ) -> None:
         self.job = job
         self.what = what
         self.block = block
         self.ready_slot, self.stop_slot = slots
         self.stop_timeout_s = stop_timeout_s
-        self.cfg = {**cfg, "shm": block.name, "fd": block.fd, "arrays": block.spec,
-                    "ready_slot": self.ready_slot, "stop_slot": self.stop_slot,
-                    "nice": nice}  # fmt: skip
+        self.cfg = {
+            **cfg,
+            "shm": block.name,
+            "fd": block.fd,
+            "arrays": block.spec,
+            "ready_slot": self.ready_slot,
+            "stop_slot": self.stop_slot,
+            "nice": nice,
+        }
         self.proc: subprocess.Popen[str] | None = None
 
     def start(self) -> Child:
@@ -128,9 +142,13 @@ class Child:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "deploy.child", self.job, json.dumps(cfg)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=ROOT,
             pass_fds=(self.block.fd,),
-        )  # fmt: skip
+        )
         return self
 
     def ready(self) -> bool:
@@ -199,19 +217,35 @@ class LiveSender(Child):
     lower-priority sender for the whole run; a decimated stream costs about 3 % of a core.
     """
 
-    def __init__(self, role: str, url: str, recording_id: str, feed: dict[str, Any],
-                 arrays: dict[str, ArraySpec] | SharedBlock,
-                 interval_s: float = 0.1) -> None:  # fmt: skip
+    def __init__(
+        self,
+        role: str,
+        url: str,
+        recording_id: str,
+        feed: dict[str, Any],
+        arrays: dict[str, ArraySpec] | SharedBlock,
+        interval_s: float = 0.1,
+    ) -> None:
         from common.live import DONE, LIVE_READY, SharedBlock
 
         self.url = url
         self.recording_id = recording_id
         self.owns_block = not isinstance(arrays, SharedBlock)
         block = arrays if isinstance(arrays, SharedBlock) else SharedBlock(arrays)
-        super().__init__("live_sender", "sender", block, (LIVE_READY, DONE),
-                         {"role": role, "url": url, "recording_id": recording_id,
-                          "interval_s": interval_s, "feed": feed},
-                         SENDER_STOP_TIMEOUT_S)  # fmt: skip
+        super().__init__(
+            "live_sender",
+            "sender",
+            block,
+            (LIVE_READY, DONE),
+            {
+                "role": role,
+                "url": url,
+                "recording_id": recording_id,
+                "interval_s": interval_s,
+                "feed": feed,
+            },
+            SENDER_STOP_TIMEOUT_S,
+        )
         self.result: dict[str, Any] | None = None
 
     def array(self, key: str) -> np.ndarray:
@@ -228,9 +262,15 @@ class LiveSender(Child):
         got, errors = self.wait()
         if got is None:
             unsent = int(self.block.header[1 : 1 + MAX_LOGS].sum())
-            got = {"url": self.url, "recording_id": self.recording_id, "sent_rows": 0,
-                   "dropped_rows": unsent, "batches": 0, "busy_s": 0.0,
-                   "errors": []}  # fmt: skip
+            got = {
+                "url": self.url,
+                "recording_id": self.recording_id,
+                "sent_rows": 0,
+                "dropped_rows": unsent,
+                "batches": 0,
+                "busy_s": 0.0,
+                "errors": [],
+            }
         got["errors"] = list(got.get("errors", [])) + errors
         if self.owns_block:
             self.block.release()
@@ -243,8 +283,9 @@ def _job(name: str, cfg: dict[str, Any], block: SharedBlock) -> Job:
     return getattr(importlib.import_module(module), cls)(cfg, block)  # type: ignore[no-any-return]
 
 
-def serve(job: Job, block: SharedBlock, parent: Parent, ready_slot: int, stop_slot: int
-          ) -> dict[str, Any]:  # fmt: skip
+def serve(
+    job: Job, block: SharedBlock, parent: Parent, ready_slot: int, stop_slot: int
+) -> dict[str, Any]:
     """Say ready, run the job's passes until the stop code or the parent's death; the
     job's summary after its end with that code (0: the parent died)."""
     header = block.header

@@ -28,8 +28,8 @@ from pathlib import Path
 
 from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
-from deploy.progress import Progress
 from deploy.analysis.summary import add_json_arg, emit
+from deploy.progress import Progress
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -169,8 +169,8 @@ def cmd_passivity(args: argparse.Namespace) -> int:
 def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
-    from deploy.tables import read_table
     from deploy.analysis.replay import compare, replay
+    from deploy.tables import read_table
 
     run_dir = Path(args.run_dir)
     paths = [run_dir / n for n in ("config.toml", "master.parquet", "slave.parquet")]
@@ -222,11 +222,17 @@ def run_realtime(command: str, argv: list[str]) -> int:
 
 def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> None:
     """``--scenario``, ``--td``, ``--duration``, ``--seed`` (see :func:`scenario_from_args`)."""
-    p.add_argument("--scenario", default=default,
-                   help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path "
-                        "(default: %(default)s)")  # fmt: skip
-    p.add_argument("--td", type=float,
-                   help="constant one-way delay in both directions, s (default: the scenario's)")
+    p.add_argument(
+        "--scenario",
+        default=default,
+        help="shipped scenario name (paper-td0, paper-td1, ...) or a TOML path "
+        "(default: %(default)s)",
+    )
+    p.add_argument(
+        "--td",
+        type=float,
+        help="constant one-way delay in both directions, s (default: the scenario's)",
+    )
     p.add_argument("--duration", type=float, help="simulated duration, s (default: the scenario's)")
     p.add_argument("--seed", type=int, help="seed of every random source (default: the scenario's)")
 
@@ -239,8 +245,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="lockstep run of a scenario, faster than real time")
     scenario_args(p)
     p.add_argument("--out", help="run directory (default: runs/<scenario>-<time>)")
-    p.add_argument("--no-figures", action="store_true",
-                   help="skip drawing the figures (the tables, metrics and recording are written)")
+    p.add_argument(
+        "--no-figures",
+        action="store_true",
+        help="skip drawing the figures (the tables, metrics and recording are written)",
+    )
     p.add_argument(
         "--one-process",
         action="store_true",
@@ -261,15 +270,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("replay", help="re-run a run directory on its recorded schedule")
     p.add_argument("run_dir", help="run directory of `teleop sim` or `teleop demo`")
-    p.add_argument("--tolerance", type=float, default=0.0,
-                   help="largest deviation accepted (default: %(default)s, bit for bit)")
+    p.add_argument(
+        "--tolerance",
+        type=float,
+        default=0.0,
+        help="largest deviation accepted (default: %(default)s, bit for bit)",
+    )
     add_json_arg(p)
     p.set_defaults(func=cmd_replay)
 
     for name, text in _REALTIME.items():
         p = sub.add_parser(name, help=text, add_help=False)
-        p.add_argument("rest", nargs=argparse.REMAINDER,
-                       help=f"arguments of the process (see `teleop {name} -h`)")
+        p.add_argument(
+            "rest",
+            nargs=argparse.REMAINDER,
+            help=f"arguments of the process (see `teleop {name} -h`)",
+        )
     return parser
 
 
@@ -283,8 +299,13 @@ def subcommand_parsers() -> dict[str, argparse.ArgumentParser]:
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
     parsers = dict(sub.choices)
-    parsers.update(master=station_parser("master"), slave=station_parser("slave"),
-                   channel=channel_parser(), demo=demo_parser(), keys=keys_parser())
+    parsers.update(
+        master=station_parser("master"),
+        slave=station_parser("slave"),
+        channel=channel_parser(),
+        demo=demo_parser(),
+        keys=keys_parser(),
+    )
     return parsers
 
 

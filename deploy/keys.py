@@ -70,22 +70,66 @@ def init(directory: Path, hosts: list[str] = (), days: int = 825) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     ca_key, ca = directory / "ca.key", directory / "ca.pem"
-    _openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-             "-keyout", str(ca_key), "-out", str(ca), "-days", "3650",
-             "-subj", f"/CN=teleop-ca-{os.urandom(4).hex()}",
-             "-addext", "basicConstraints=critical,CA:TRUE",
-             "-addext", "keyUsage=critical,keyCertSign,cRLSign")  # fmt: skip
+    _openssl(
+        "req",
+        "-x509",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        str(ca_key),
+        "-out",
+        str(ca),
+        "-days",
+        "3650",
+        "-subj",
+        f"/CN=teleop-ca-{os.urandom(4).hex()}",
+        "-addext",
+        "basicConstraints=critical,CA:TRUE",
+        "-addext",
+        "keyUsage=critical,keyCertSign,cRLSign",
+    )
     with tempfile.TemporaryDirectory() as tmp:
         ext = Path(tmp) / "leaf.cnf"
         ext.write_text(_LEAF.format(sans=_san(list(hosts))))
         for role in ROLES:
             key, csr = directory / f"{role}.key", Path(tmp) / f"{role}.csr"
-            _openssl("req", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:P-256", "-nodes",
-                     "-keyout", str(key), "-out", str(csr), "-subj", f"/CN={role}")  # fmt: skip
-            _openssl("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(ca_key),
-                     "-set_serial", str(int.from_bytes(os.urandom(8), "big")),
-                     "-out", str(directory / f"{role}.pem"), "-days", str(days),
-                     "-extfile", str(ext), "-extensions", "leaf")  # fmt: skip
+            _openssl(
+                "req",
+                "-newkey",
+                "ec",
+                "-pkeyopt",
+                "ec_paramgen_curve:P-256",
+                "-nodes",
+                "-keyout",
+                str(key),
+                "-out",
+                str(csr),
+                "-subj",
+                f"/CN={role}",
+            )
+            _openssl(
+                "x509",
+                "-req",
+                "-in",
+                str(csr),
+                "-CA",
+                str(ca),
+                "-CAkey",
+                str(ca_key),
+                "-set_serial",
+                str(int.from_bytes(os.urandom(8), "big")),
+                "-out",
+                str(directory / f"{role}.pem"),
+                "-days",
+                str(days),
+                "-extfile",
+                str(ext),
+                "-extensions",
+                "leaf",
+            )
     for key in directory.glob("*.key"):
         os.chmod(key, 0o600)
     return directory
@@ -96,16 +140,25 @@ def check(directory: Path, role: str) -> None:
     directory = Path(directory)
     for name in ("ca.pem", f"{role}.pem", f"{role}.key"):
         if not (directory / name).is_file():
-            raise ConfigError(str(directory), "--keys", f"no {name}: make keys with "
-                              "`teleop keys init DIR` (see the README, Security)")  # fmt: skip
+            raise ConfigError(
+                str(directory),
+                "--keys",
+                f"no {name}: make keys with `teleop keys init DIR` (see the README, Security)",
+            )
     if (directory / f"{role}.key").stat().st_mode & 0o077:
-        raise ConfigError(str(directory / f"{role}.key"), "--keys",
-                          "private key readable by others: chmod 600 it")  # fmt: skip
+        raise ConfigError(
+            str(directory / f"{role}.key"), "--keys", "private key readable by others: chmod 600 it"
+        )
 
 
 def _rule(rid: str, flow: str, message: str, keys: list[str]) -> dict[str, Any]:
-    return {"id": rid, "permission": "allow", "flows": [flow], "messages": [message],
-            "key_exprs": sorted(set(keys))}  # fmt: skip
+    return {
+        "id": rid,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": [message],
+        "key_exprs": sorted(set(keys)),
+    }
 
 
 def _peer_keys(role: str, peer: str) -> tuple[list[str], list[str]]:
@@ -145,18 +198,28 @@ def access_rules(role: str) -> dict[str, Any]:
         rules += mine
         subjects.append({"id": peer, "cert_common_names": [peer]})
         policies.append({"rules": [r["id"] for r in mine], "subjects": [peer]})
-    return {"enabled": True, "default_permission": "deny", "rules": rules,
-            "subjects": subjects, "policies": policies}  # fmt: skip
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
 
 
 def zenoh_overrides(directory: Path, role: str) -> dict[str, Any]:
     """Zenoh config paths and values that secure ``role``'s session with these keys."""
     d = Path(directory).resolve()
     key, cert = str(d / f"{role}.key"), str(d / f"{role}.pem")
-    tls = {"root_ca_certificate": str(d / "ca.pem"), "listen_private_key": key,
-           "listen_certificate": cert, "connect_private_key": key,
-           "connect_certificate": cert, "enable_mtls": True,
-           "verify_name_on_connect": True}  # fmt: skip
+    tls = {
+        "root_ca_certificate": str(d / "ca.pem"),
+        "listen_private_key": key,
+        "listen_certificate": cert,
+        "connect_private_key": key,
+        "connect_certificate": cert,
+        "enable_mtls": True,
+        "verify_name_on_connect": True,
+    }
     return {
         "transport/link/tls": tls,
         "transport/link/rx/max_message_size": MAX_MESSAGE_BYTES,
@@ -176,9 +239,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="action", required=True, help="what to do")
     p = sub.add_parser("init", help="make a CA and the master, slave and channel key pairs")
     p.add_argument("dir", help="directory to make the keys in (must not hold keys yet)")
-    p.add_argument("--host", action="append", default=[],
-                   help="name or address the channel is reached at, put in its certificate "
-                        "(repeatable; localhost and 127.0.0.1 always are)")  # fmt: skip
+    p.add_argument(
+        "--host",
+        action="append",
+        default=[],
+        help="name or address the channel is reached at, put in its certificate "
+        "(repeatable; localhost and 127.0.0.1 always are)",
+    )
     return parser
 
 

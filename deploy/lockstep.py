@@ -181,10 +181,23 @@ class _RingIn:
     playout buffer never hands a sample out on its own tick (:func:`can_split`).
     """
 
-    def __init__(self, link: Link, ring: np.ndarray, done: np.ndarray, peer: int, kind: int,
-                 period_ns: int, peer_alive: Callable[[], bool], release_at_send: bool) -> None:  # fmt: skip
+    def __init__(
+        self,
+        link: Link,
+        ring: np.ndarray,
+        done: np.ndarray,
+        peer: int,
+        kind: int,
+        period_ns: int,
+        peer_alive: Callable[[], bool],
+        release_at_send: bool,
+    ) -> None:
         self.link, self.ring, self.done, self.peer, self.kind = link, ring, done, peer, kind
-        self.period_ns, self.peer_alive, self.release_at_send = period_ns, peer_alive, release_at_send
+        self.period_ns, self.peer_alive, self.release_at_send = (
+            period_ns,
+            peer_alive,
+            release_at_send,
+        )
 
     def _hand_over(self, j: int) -> list:
         """Send the peer's sample of tick ``j`` into the link at t_j (waiting for it)."""
@@ -223,10 +236,25 @@ def _master_side(
     try:
         period_ns, n_cycles = _grid(config)
         _, s2m = _links(config, n_cycles)
-        inbound = _RingIn(s2m, s2m_ring, done, _SLAVE, KIND_SLAVE_FORCE, period_ns,
-                          lambda: os.getppid() == parent, release_at_send=False)  # fmt: skip
-        side = Side(MasterNode(config), MASTER_COLUMNS, n_cycles, inbound,
-                    _RingOut(m2s_ring, done, _MASTER), _playout(config), log_buffer=rows)  # fmt: skip
+        inbound = _RingIn(
+            s2m,
+            s2m_ring,
+            done,
+            _SLAVE,
+            KIND_SLAVE_FORCE,
+            period_ns,
+            lambda: os.getppid() == parent,
+            release_at_send=False,
+        )
+        side = Side(
+            MasterNode(config),
+            MASTER_COLUMNS,
+            n_cycles,
+            inbound,
+            _RingOut(m2s_ring, done, _MASTER),
+            _playout(config),
+            log_buffer=rows,
+        )
         conn.send(("ready", None))
         drive((side,), n_cycles, period_ns)
         inbound.finish(n_cycles)
@@ -263,10 +291,24 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
     there.close()
     try:
         m2s, _ = _links(config, n_cycles)
-        inbound = _RingIn(m2s, rings[KIND_MASTER_STATE], done, _MASTER, KIND_MASTER_STATE,
-                          period_ns, child.is_alive, release_at_send=True)  # fmt: skip
-        slave = Side(SlaveNode(config), SLAVE_COLUMNS, n_cycles, inbound,
-                     _RingOut(rings[KIND_SLAVE_FORCE], done, _SLAVE), _playout(config))  # fmt: skip
+        inbound = _RingIn(
+            m2s,
+            rings[KIND_MASTER_STATE],
+            done,
+            _MASTER,
+            KIND_MASTER_STATE,
+            period_ns,
+            child.is_alive,
+            release_at_send=True,
+        )
+        slave = Side(
+            SlaveNode(config),
+            SLAVE_COLUMNS,
+            n_cycles,
+            inbound,
+            _RingOut(rings[KIND_SLAVE_FORCE], done, _SLAVE),
+            _playout(config),
+        )
         status, payload = here.recv()  # the child built its node: the loop starts now
         if status != "ready":
             raise payload

@@ -77,8 +77,9 @@ class Source:
 class StationSource(Source):
     """A station's cycle rows + ``period_ms`` + the delivery audit: ``<role>.parquet``."""
 
-    def __init__(self, name: str, count: np.ndarray, columns: Sequence[str],
-                 block: SharedBlock) -> None:  # fmt: skip
+    def __init__(
+        self, name: str, count: np.ndarray, columns: Sequence[str], block: SharedBlock
+    ) -> None:
         super().__init__(name, count)
         self.names = list(columns)
         self.rows = block.arrays["rows"]
@@ -115,8 +116,9 @@ class StationSource(Source):
 class DirectionSource(Source):
     """One channel direction's delay log: ``channel_<direction>.parquet``."""
 
-    def __init__(self, name: str, count: np.ndarray, columns: Sequence[str],
-                 log: np.ndarray) -> None:  # fmt: skip
+    def __init__(
+        self, name: str, count: np.ndarray, columns: Sequence[str], log: np.ndarray
+    ) -> None:
         super().__init__(name, count)
         self.names = list(columns)
         self.log = log
@@ -166,8 +168,12 @@ def _arrow_table(columns: dict[str, np.ndarray]) -> Any:
     import pyarrow as pa
 
     # As deploy.tables.write_table: ``phase`` is an integer column, the rest as they are.
-    return pa.table({name: (v.astype(np.int8) if name == "phase" else np.ascontiguousarray(v))
-                     for name, v in columns.items()})  # fmt: skip
+    return pa.table(
+        {
+            name: (v.astype(np.int8) if name == "phase" else np.ascontiguousarray(v))
+            for name, v in columns.items()
+        }
+    )
 
 
 def build_sources(cfg: dict[str, Any], block: SharedBlock) -> list[Source]:
@@ -176,9 +182,12 @@ def build_sources(cfg: dict[str, Any], block: SharedBlock) -> list[Source]:
     if f["kind"] == "station":
         name = f"{cfg['role']}.parquet"
         return [StationSource(name, block.count_cell(0), f["columns"], block)]
-    return [DirectionSource(f"channel_{d}.parquet", block.count_cell(i), f["columns"],
-                            block.arrays[f"log_{d}"])
-            for i, d in enumerate(f["directions"])]  # fmt: skip
+    return [
+        DirectionSource(
+            f"channel_{d}.parquet", block.count_cell(i), f["columns"], block.arrays[f"log_{d}"]
+        )
+        for i, d in enumerate(f["directions"])
+    ]
 
 
 class Writer:
@@ -218,9 +227,13 @@ class Writer:
 
     def summary(self) -> dict[str, Any]:
         """Rows and row groups per file, the files given up, the errors."""
-        return {"files": {n: {"rows": s.rows, "row_groups": s.row_groups}
-                          for n, s in self.sinks.items()},
-                "failed": sorted(self.failed), "errors": self.errors}  # fmt: skip
+        return {
+            "files": {
+                n: {"rows": s.rows, "row_groups": s.row_groups} for n, s in self.sinks.items()
+            },
+            "failed": sorted(self.failed),
+            "errors": self.errors,
+        }
 
 
 def _crash_stub(out: Path, role: str, writer: Writer) -> None:
@@ -228,10 +241,15 @@ def _crash_stub(out: Path, role: str, writer: Writer) -> None:
     the log is closed): what the log shows."""
     times = [t for t in (s.last_t_s() for s in writer.sources) if t is not None]
     # ``cycle``: the first row not in the log; ``t_s``: the last row's time (a lower bound).
-    stub = {"role": role, "crashed": {"reason": "the process died without closing its log",
-                                      "cycle": writer.sources[0].committed(),
-                                      "t_s": max(times) if times else None},
-            "log": writer.summary()}  # fmt: skip
+    stub = {
+        "role": role,
+        "crashed": {
+            "reason": "the process died without closing its log",
+            "cycle": writer.sources[0].committed(),
+            "t_s": max(times) if times else None,
+        },
+        "log": writer.summary(),
+    }
     from deploy.tables import write_json
 
     write_json(out / f"{role}.json", stub)
@@ -270,11 +288,23 @@ class LogWriter(Child):
     it must get a turn.
     """
 
-    def __init__(self, role: str, out: str | Path, block: SharedBlock, feed: dict[str, Any],
-                 interval_s: float = INTERVAL_S) -> None:  # fmt: skip
-        super().__init__("log_writer", "writer", block, (WRITER_READY, WRITER_DONE),
-                         {"role": role, "out": str(out), "feed": feed,
-                          "interval_s": interval_s}, STOP_TIMEOUT_S, nice=10)  # fmt: skip
+    def __init__(
+        self,
+        role: str,
+        out: str | Path,
+        block: SharedBlock,
+        feed: dict[str, Any],
+        interval_s: float = INTERVAL_S,
+    ) -> None:
+        super().__init__(
+            "log_writer",
+            "writer",
+            block,
+            (WRITER_READY, WRITER_DONE),
+            {"role": role, "out": str(out), "feed": feed, "interval_s": interval_s},
+            STOP_TIMEOUT_S,
+            nice=10,
+        )
         self.result: dict[str, Any] | None = None
 
     def finish(self, mode: int = FINISH) -> None:

@@ -15,9 +15,11 @@ from typing import Any
 REPEAT_EVERY_S = 10.0
 """After the first notice, at most one line per this many seconds of the run."""
 
-HINT = ("too little CPU for these loops on this host: run fewer processes here (close the "
-        "viewer, no other pair), put the stations on two hosts (deploy/two_hosts.sh), or "
-        "use a longer period if the scenario allows one")  # fmt: skip
+HINT = (
+    "too little CPU for these loops on this host: run fewer processes here (close the "
+    "viewer, no other pair), put the stations on two hosts (deploy/two_hosts.sh), or "
+    "use a longer period if the scenario allows one"
+)
 
 
 class OverloadNotice:
@@ -38,11 +40,15 @@ class OverloadNotice:
             return
         self.next_s = figures["t_s"] + REPEAT_EVERY_S
         self.said += 1
-        print(f"[{self.role}] overloaded at t = {figures['t_s']:.1f} s: "
-              f"{figures['slow']} of {figures['ticks']} ticks over "
-              f"{0.8 * self.period_ms:g} ms, {figures['late']} late "
-              f"({self.seconds} s so far); the loop stays safe, samples past their time "
-              "are dropped", file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"[{self.role}] overloaded at t = {figures['t_s']:.1f} s: "
+            f"{figures['slow']} of {figures['ticks']} ticks over "
+            f"{0.8 * self.period_ms:g} ms, {figures['late']} late "
+            f"({self.seconds} s so far); the loop stays safe, samples past their time "
+            "are dropped",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 class LateNotice:
@@ -67,9 +73,12 @@ class LateNotice:
         if self.quiet or now_ns < self.next_say_ns:
             return
         self.next_say_ns = now_ns + round(REPEAT_EVERY_S * 1e9)
-        print(f"[channel] overloaded at t = {(now_ns - origin_ns) * 1e-9:.1f} s: {new} samples "
-              f"dropped as late in the last second ({late} so far)",
-              file=sys.stderr, flush=True)  # fmt: skip
+        print(
+            f"[channel] overloaded at t = {(now_ns - origin_ns) * 1e-9:.1f} s: {new} samples "
+            f"dropped as late in the last second ({late} so far)",
+            file=sys.stderr,
+            flush=True,
+        )
 
 
 def overloaded_processes(timing: dict[str, Any]) -> dict[str, str]:

@@ -42,43 +42,95 @@ MIN_FREE_OUT_BYTES = 64 * 2**20
 def add_process_args(parser: argparse.ArgumentParser) -> None:
     """Arguments every real-time process takes."""
     a = parser.add_argument
-    a("--scenario", default="paper-td0",
-      help="shipped scenario name or a scenario TOML path (default: %(default)s)")
-    a("--id", default="default",
-      help="teleop id: the key prefix shared by one pair (default: %(default)s)")
-    a("--listen", action="append", default=[],
-      help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    a("--connect", action="append", default=[],
-      help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    a("--zenoh-config", default=None,
-      help="Zenoh JSON5 config file; the flags above and --keys apply over it")
+    a(
+        "--scenario",
+        default="paper-td0",
+        help="shipped scenario name or a scenario TOML path (default: %(default)s)",
+    )
+    a(
+        "--id",
+        default="default",
+        help="teleop id: the key prefix shared by one pair (default: %(default)s)",
+    )
+    a(
+        "--listen",
+        action="append",
+        default=[],
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    a(
+        "--connect",
+        action="append",
+        default=[],
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    a(
+        "--zenoh-config",
+        default=None,
+        help="Zenoh JSON5 config file; the flags above and --keys apply over it",
+    )
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
-    a("--out", default=None,
-      help="directory for this process's table and summary (default: nothing written)")
-    a("--peer-timeout", type=float, default=10.0,
-      help="give up waiting for peers after this many seconds (default: %(default)s)")
-    a("--fifo", type=int, default=DEFAULT_FIFO_PRIORITY,
-      help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off; "
-           "default: %(default)s)")
+    a(
+        "--out",
+        default=None,
+        help="directory for this process's table and summary (default: nothing written)",
+    )
+    a(
+        "--peer-timeout",
+        type=float,
+        default=10.0,
+        help="give up waiting for peers after this many seconds (default: %(default)s)",
+    )
+    a(
+        "--fifo",
+        type=int,
+        default=DEFAULT_FIFO_PRIORITY,
+        help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off; "
+        "default: %(default)s)",
+    )
     a("--cpu", type=int, default=None, help="pin the loop to this CPU (default: not pinned)")
     a("--quiet", action="store_true", help="no status lines on stderr")
-    a("--rerun-url", default=None,
-      help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)")
-    a("--recording-id", default=None,
-      help="rerun recording id shared by the three processes (default: teleop-<id>)")
-    a("--live-interval", type=positive, default=0.25,
-      help="seconds between live telemetry batches (default: %(default)s)")
-    a("--live-hz", type=positive, default=100.0,
-      help="rate of the live time series, as min/max pairs (default: %(default)s Hz; "
-           "the Parquet logs and recording.rrd keep every cycle)")
-    a("--live-scene-hz", type=positive, default=30.0,
-      help="frame rate of the live 3D scene (default: %(default)s Hz)")
+    a(
+        "--rerun-url",
+        default=None,
+        help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)",
+    )
+    a(
+        "--recording-id",
+        default=None,
+        help="rerun recording id shared by the three processes (default: teleop-<id>)",
+    )
+    a(
+        "--live-interval",
+        type=positive,
+        default=0.25,
+        help="seconds between live telemetry batches (default: %(default)s)",
+    )
+    a(
+        "--live-hz",
+        type=positive,
+        default=100.0,
+        help="rate of the live time series, as min/max pairs (default: %(default)s Hz; "
+        "the Parquet logs and recording.rrd keep every cycle)",
+    )
+    a(
+        "--live-scene-hz",
+        type=positive,
+        default=30.0,
+        help="frame rate of the live 3D scene (default: %(default)s Hz)",
+    )
     a("--debug", action="store_true", help="print the traceback of a crash, not one line")
-    a("--keys", default=None,
-      help="key directory of `teleop keys init`: mutual TLS and access rules on every link "
-           "(default: none: plain TCP, on loopback only unless --insecure)")
-    a("--insecure", action="store_true",
-      help="allow plain TCP to or from another host, without keys (not for a real robot)")
+    a(
+        "--keys",
+        default=None,
+        help="key directory of `teleop keys init`: mutual TLS and access rules on every link "
+        "(default: none: plain TCP, on loopback only unless --insecure)",
+    )
+    a(
+        "--insecure",
+        action="store_true",
+        help="allow plain TCP to or from another host, without keys (not for a real robot)",
+    )
 
 
 def _loopback(endpoint: str) -> bool:
@@ -106,10 +158,13 @@ def zenoh_security(args: argparse.Namespace, role: str) -> dict[str, Any] | None
         return keys.zenoh_overrides(Path(args.keys), role)
     remote = [e for e in endpoints if not _loopback(e)]
     if remote and not args.insecure:
-        raise ConfigError(remote[0], "--listen/--connect",
-                          "not loopback and no --keys: make keys with `teleop keys init DIR "
-                          "--host ADDRESS`, copy them to both hosts and pass --keys DIR "
-                          "(or --insecure, never for a real robot)")  # fmt: skip
+        raise ConfigError(
+            remote[0],
+            "--listen/--connect",
+            "not loopback and no --keys: make keys with `teleop keys init DIR "
+            "--host ADDRESS`, copy them to both hosts and pass --keys DIR "
+            "(or --insecure, never for a real robot)",
+        )
     return None
 
 
@@ -195,8 +250,12 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
     shm = Path("/dev/shm")
     if shm.is_dir() and shutil.disk_usage(shm).free < need:
         free = shutil.disk_usage(shm).free
-        raise ConfigError(str(shm), "shared memory", f"{free / 2**20:.0f} MiB free, the run's "
-                          f"logs need {need / 2**20:.0f} MiB (shorter --duration?)")  # fmt: skip
+        raise ConfigError(
+            str(shm),
+            "shared memory",
+            f"{free / 2**20:.0f} MiB free, the run's "
+            f"logs need {need / 2**20:.0f} MiB (shorter --duration?)",
+        )
     return SharedBlock(arrays)
 
 
@@ -284,8 +343,9 @@ class Children:
         from deploy.child import wait_ready
 
         names = {"writer": "log writer", "sender": "live telemetry"}
-        for c in wait_ready([c for c in (self.writer, self.live) if c is not None],
-                            READY_TIMEOUT_S):  # fmt: skip
+        for c in wait_ready(
+            [c for c in (self.writer, self.live) if c is not None], READY_TIMEOUT_S
+        ):
             why = "exited" if c.exited() else f"not ready after {READY_TIMEOUT_S:g} s"
             log(quiet, role, f"{names[c.what]} {why}; the loop starts without waiting")
 

@@ -35,12 +35,12 @@ from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
+from deploy.analysis.summary import add_json_arg, emit
 from deploy.overload import HINT, overloaded_processes
 from deploy.process import positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
 from deploy.scenarios import resolve, with_overrides
-from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import read_table
 
 ROLES = topology.ROLES
@@ -77,8 +77,9 @@ def _libc() -> Any:
 _LIBC = _libc()
 
 
-def spawn(role: str, args: list[str], log_dir: Path, prefix: list[str] | None = None
-          ) -> subprocess.Popen:  # fmt: skip
+def spawn(
+    role: str, args: list[str], log_dir: Path, prefix: list[str] | None = None
+) -> subprocess.Popen:
     """Start one process; its stdout+stderr go to ``log_dir/<role>.log``; it gets SIGTERM
     when the launcher's thread that started it dies (``PR_SET_PDEATHSIG``). ``prefix``:
     a command it runs under (``["taskset", "-c", "0"]``: the whole process on CPU 0)."""
@@ -86,10 +87,12 @@ def spawn(role: str, args: list[str], log_dir: Path, prefix: list[str] | None = 
     log = open(log_dir / f"{role}.log", "wb")  # noqa: SIM115 - closed with the process
     root = Path(__file__).resolve().parent.parent
     return subprocess.Popen(
-        [*(prefix or []), *process_command(role, *args)], stdout=log, stderr=subprocess.STDOUT,
+        [*(prefix or []), *process_command(role, *args)],
+        stdout=log,
+        stderr=subprocess.STDOUT,
         cwd=root,
         preexec_fn=functools.partial(_die_with_parent, os.getpid()),
-    )  # fmt: skip
+    )
 
 
 def launch(
@@ -121,13 +124,20 @@ def launch(
         endpoint = free_tcp_endpoint()
         if keys_dir is not None:
             endpoint = "tls/localhost:" + endpoint.rsplit(":", 1)[1]
-    common = ["--scenario", scenario, "--id", teleop_id, "--out", str(work_dir),
-              "--peer-timeout", str(peer_timeout_s)]  # fmt: skip
+    common = [
+        "--scenario",
+        scenario,
+        "--id",
+        teleop_id,
+        "--out",
+        str(work_dir),
+        "--peer-timeout",
+        str(peer_timeout_s),
+    ]
     if keys_dir is not None:
         common += ["--keys", str(keys_dir)]
     if rerun_url:
-        common += ["--rerun-url", rerun_url,
-                   "--recording-id", recording_id or new_recording_id()]  # fmt: skip
+        common += ["--rerun-url", rerun_url, "--recording-id", recording_id or new_recording_id()]
     if duration_s is not None:
         common += ["--duration", str(duration_s)]
     listener = topology.load().listener
@@ -137,8 +147,12 @@ def launch(
     procs: dict[str, subprocess.Popen] = {}
     try:
         for role in order:
-            procs[role] = spawn(role, common + per_role[role] + (extra or {}).get(role, []),
-                                work_dir / "logs", (prefix or {}).get(role))  # fmt: skip
+            procs[role] = spawn(
+                role,
+                common + per_role[role] + (extra or {}).get(role, []),
+                work_dir / "logs",
+                (prefix or {}).get(role),
+            )
     except BaseException:
         terminate(procs)
         raise
@@ -186,9 +200,12 @@ def start_viewer(kind: str, bind: str = "127.0.0.1") -> tuple[str | None, object
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     if _port_open("127.0.0.1", port):
         return url, None  # a viewer is already there
-    proc = subprocess.Popen([exe_path, "--bind", bind, "--port", str(port)],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [exe_path, "--bind", bind, "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + 8.0
     while time.monotonic() < deadline and proc.poll() is None:
         if _port_open("127.0.0.1", port):
@@ -213,9 +230,21 @@ def serve_web(bind: str = "127.0.0.1") -> tuple[str, str, subprocess.Popen]:
     ``(grpc_url, page_url, process)``; the page opens the proxy's stream."""
     exe_path = _rerun_binary()
     grpc_port, web_port = _free_port(), _free_port()
-    proc = subprocess.Popen([exe_path, "--serve-web", "--bind", bind, "--port", str(grpc_port),
-                             "--web-viewer-port", str(web_port)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [
+            exe_path,
+            "--serve-web",
+            "--bind",
+            bind,
+            "--port",
+            str(grpc_port),
+            "--web-viewer-port",
+            str(web_port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     host = "127.0.0.1" if bind in ("0.0.0.0", "::") else bind
     deadline = time.monotonic() + 15.0
     while not (_port_open(host, grpc_port) and _port_open(host, web_port)):
@@ -251,8 +280,7 @@ def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> di
     return codes
 
 
-def effective_config(scenario: str, td_s: float | None, duration_s: float | None
-                     ) -> ScenarioConfig:  # fmt: skip
+def effective_config(scenario: str, td_s: float | None, duration_s: float | None) -> ScenarioConfig:
     """The scenario with the demo's overrides, as the processes apply them."""
     return with_overrides(resolve(scenario), td_s=td_s, duration_s=duration_s)
 
@@ -294,8 +322,9 @@ def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) ->
         # The playout rule, audited tick by tick.
         period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
         floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
-        block["delivery"] = audit_delivery(tables[sender], table, chan[d], period_ns,
-                                           floor_s, max_late_s)  # fmt: skip
+        block["delivery"] = audit_delivery(
+            tables[sender], table, chan[d], period_ns, floor_s, max_late_s
+        )
         link[d] = block
     channel_table = {}
     for d, t in chan.items():
@@ -330,8 +359,15 @@ def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bo
         "duration_s": config.duration_s,
         **got["metrics"],
     }
-    write_run_dir(out, config, got["master"], got["slave"], run_metrics,
-                  channel=got["channel"], figures=figures)  # fmt: skip
+    write_run_dir(
+        out,
+        config,
+        got["master"],
+        got["slave"],
+        run_metrics,
+        channel=got["channel"],
+        figures=figures,
+    )
     copy_raw(out, work_dir)
     return out
 
@@ -364,37 +400,80 @@ def demo_parser() -> argparse.ArgumentParser:
     """The arguments of ``teleop demo``."""
     parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
     a = parser.add_argument
-    a("--scenario", default="paper-td0",
-      help="shipped scenario name or a scenario TOML path (default: %(default)s)")
-    a("--td", type=float, default=None,
-      help="constant one-way delay in both directions, s (default: the scenario's)")
+    a(
+        "--scenario",
+        default="paper-td0",
+        help="shipped scenario name or a scenario TOML path (default: %(default)s)",
+    )
+    a(
+        "--td",
+        type=float,
+        default=None,
+        help="constant one-way delay in both directions, s (default: the scenario's)",
+    )
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
     a("--out", default=None, help="run directory (default: runs/demo-<time>)")
     a("--id", default="demo", help="teleop id: the key prefix of this pair (default: %(default)s)")
-    a("--viewer", choices=("none", "web", "native"), default="none",
-      help="live view: none, the web viewer (prints its URL) or the desktop viewer "
-           "(default: %(default)s)")
-    a("--no-figures", action="store_true",
-      help="skip drawing the figures (the tables, metrics and recording are written)")
-    a("--peer-timeout", type=float, default=10.0,
-      help="give up waiting for peers after this many seconds (default: %(default)s)")
-    a("--rerun-url", default=None,
-      help="stream live telemetry to this rerun gRPC URL (overrides --viewer)")
-    a("--linger", type=float, default=0.0,
-      help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C; "
-           "default: %(default)s)")
-    a("--viewer-bind", default="127.0.0.1",
-      help="address the web viewer listens on (default: %(default)s, loopback only)")
-    a("--keys", default=None,
-      help="key directory (`teleop keys init`); default: made on first use in "
-           "~/.local/share/teleop/keys")
+    a(
+        "--viewer",
+        choices=("none", "web", "native"),
+        default="none",
+        help="live view: none, the web viewer (prints its URL) or the desktop viewer "
+        "(default: %(default)s)",
+    )
+    a(
+        "--no-figures",
+        action="store_true",
+        help="skip drawing the figures (the tables, metrics and recording are written)",
+    )
+    a(
+        "--peer-timeout",
+        type=float,
+        default=10.0,
+        help="give up waiting for peers after this many seconds (default: %(default)s)",
+    )
+    a(
+        "--rerun-url",
+        default=None,
+        help="stream live telemetry to this rerun gRPC URL (overrides --viewer)",
+    )
+    a(
+        "--linger",
+        type=float,
+        default=0.0,
+        help="with --viewer web: keep serving this many seconds after the run (-1: until Ctrl-C; "
+        "default: %(default)s)",
+    )
+    a(
+        "--viewer-bind",
+        default="127.0.0.1",
+        help="address the web viewer listens on (default: %(default)s, loopback only)",
+    )
+    a(
+        "--keys",
+        default=None,
+        help="key directory (`teleop keys init`); default: made on first use in "
+        "~/.local/share/teleop/keys",
+    )
     a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
-    a("--live-hz", type=positive, default=100.0,
-      help="rate of the live time series, as min/max pairs (default: %(default)s Hz)")
-    a("--live-scene-hz", type=positive, default=30.0,
-      help="frame rate of the live 3D scene (default: %(default)s Hz)")
-    a("--live-interval", type=positive, default=0.25,
-      help="seconds between live telemetry batches (default: %(default)s)")
+    a(
+        "--live-hz",
+        type=positive,
+        default=100.0,
+        help="rate of the live time series, as min/max pairs (default: %(default)s Hz)",
+    )
+    a(
+        "--live-scene-hz",
+        type=positive,
+        default=30.0,
+        help="frame rate of the live 3D scene (default: %(default)s Hz)",
+    )
+    a(
+        "--live-interval",
+        type=positive,
+        default=0.25,
+        help="seconds between live telemetry batches (default: %(default)s)",
+    )
     add_json_arg(parser)
     return parser
 
@@ -423,8 +502,9 @@ def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None,
     except ViewerError:
         raise
     except Exception as exc:  # web server failed: the demo still runs, no live view
-        print(f"teleop demo: warning: viewer not started ({exc}); running without it",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"teleop demo: warning: viewer not started ({exc}); running without it", file=sys.stderr
+        )
         return None, None
 
 
@@ -447,9 +527,11 @@ def _supervise(procs: dict[str, subprocess.Popen], duration_s: float, slack_s: f
 
 
 def _linger(seconds: float) -> None:
-    print("teleop demo: still serving the web viewer"
-          + (" (Ctrl-C to stop)" if seconds < 0 else f" for {seconds:g} s"),
-          file=sys.stderr)  # fmt: skip
+    print(
+        "teleop demo: still serving the web viewer"
+        + (" (Ctrl-C to stop)" if seconds < 0 else f" for {seconds:g} s"),
+        file=sys.stderr,
+    )
     try:
         end = time.monotonic() + (seconds if seconds > 0 else 1e12)
         while time.monotonic() < end:
@@ -472,9 +554,12 @@ def main_demo(argv: list[str] | None = None) -> int:
         return 2
     out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
     work = Path(tempfile.mkdtemp(prefix="teleop-demo-"))
-    print(f"teleop demo: {config.name}, {config.duration_s:g} s real time, Td m2s "
-          f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
-          f"out {out}", file=sys.stderr)  # fmt: skip
+    print(
+        f"teleop demo: {config.name}, {config.duration_s:g} s real time, Td m2s "
+        f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
+        f"out {out}",
+        file=sys.stderr,
+    )
     recording_id = new_recording_id()
     try:
         keys_dir = _demo_keys(args)
@@ -486,29 +571,49 @@ def main_demo(argv: list[str] | None = None) -> int:
         print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
         return 1
     try:
-        return _run_demo(args, config, out, work, recording_id, rerun_url, keys_dir,
-                         viewer_handle)  # fmt: skip
+        return _run_demo(args, config, out, work, recording_id, rerun_url, keys_dir, viewer_handle)
     finally:
         if isinstance(viewer_handle, subprocess.Popen):  # the web viewer's process group
             os.killpg(viewer_handle.pid, signal.SIGTERM)
             viewer_handle.wait(5)
 
 
-def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work: Path,
-              recording_id: str, rerun_url: str | None, keys_dir: Path | None,
-              viewer: object) -> int:  # fmt: skip
+def _run_demo(
+    args: argparse.Namespace,
+    config: ScenarioConfig,
+    out: Path,
+    work: Path,
+    recording_id: str,
+    rerun_url: str | None,
+    keys_dir: Path | None,
+    viewer: object,
+) -> int:
     """Launch, supervise, gather the run into ``out``, print the summary."""
     # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
     # SIGINT too, set here: a demo started in the background of a script inherits it
     # ignored, and would otherwise run on.
     signal.signal(signal.SIGTERM, _interrupt)
     signal.signal(signal.SIGINT, _interrupt)
-    live = ["--live-hz", f"{args.live_hz:g}", "--live-scene-hz", f"{args.live_scene_hz:g}",
-            "--live-interval", f"{args.live_interval:g}"]
-    procs = launch(args.scenario, work, td_s=args.td, duration_s=config.duration_s,
-                   teleop_id=args.id, peer_timeout_s=args.peer_timeout,
-                   rerun_url=rerun_url, recording_id=recording_id, keys_dir=keys_dir,
-                   extra={r: live for r in ROLES})  # fmt: skip
+    live = [
+        "--live-hz",
+        f"{args.live_hz:g}",
+        "--live-scene-hz",
+        f"{args.live_scene_hz:g}",
+        "--live-interval",
+        f"{args.live_interval:g}",
+    ]
+    procs = launch(
+        args.scenario,
+        work,
+        td_s=args.td,
+        duration_s=config.duration_s,
+        teleop_id=args.id,
+        peer_timeout_s=args.peer_timeout,
+        rerun_url=rerun_url,
+        recording_id=recording_id,
+        keys_dir=keys_dir,
+        extra={r: live for r in ROLES},
+    )
     try:
         # Start-up slack: the handshake, and each child's start (the log writer's always,
         # the live sender's with a sink: waited for, bounded, against one deadline).
@@ -519,9 +624,11 @@ def _run_demo(args: argparse.Namespace, config: ScenarioConfig, out: Path, work:
     bad = {r: c for r, c in codes.items() if c != 0}
     problem = save_run(out, config, work, figures=not args.no_figures)
     if bad or problem:
-        print(f"teleop demo: processes failed {bad}; logs in {work / 'logs'}; what they left "
-              f"is in {out}" + (f" (not gathered: {problem})" if problem else ""),
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"teleop demo: processes failed {bad}; logs in {work / 'logs'}; what they left "
+            f"is in {out}" + (f" (not gathered: {problem})" if problem else ""),
+            file=sys.stderr,
+        )
         return 1
     shutil.rmtree(work, ignore_errors=True)
     emit("demo", json.loads((out / "metrics.json").read_text()), out, as_json=args.json)

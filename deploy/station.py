@@ -38,6 +38,8 @@ from common.transport import (
     session_config,
 )
 from deploy import topology
+from deploy.analysis.summary import add_json_arg, emit
+from deploy.overload import OverloadNotice
 from deploy.process import (
     EXIT_BAD_INPUT,
     EXIT_CRASHED,
@@ -56,13 +58,11 @@ from deploy.process import (
     wait_until,
     zenoh_security,
 )
-from deploy.overload import OverloadNotice
-from deploy.analysis.summary import add_json_arg, emit
 from deploy.tables import write_json, write_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
-from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from slave_station.catalyst import CATALYST_5
+from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from slave_station.node import SlaveNode
 
 
@@ -89,9 +89,12 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     """The arguments of ``teleop <role>``: those of every process, and ``--json``."""
     parser = argparse.ArgumentParser(prog=f"teleop {role}", description=__doc__.splitlines()[0])
     add_process_args(parser)
-    parser.add_argument("--spin-us", type=float, default=DEFAULT_SPIN_US,
-                        help="spin this long before each deadline instead of sleeping, us "
-                             "(default: %(default)s)")  # fmt: skip
+    parser.add_argument(
+        "--spin-us",
+        type=float,
+        default=DEFAULT_SPIN_US,
+        help="spin this long before each deadline instead of sleeping, us (default: %(default)s)",
+    )
     add_json_arg(parser)
     return parser
 
@@ -103,8 +106,9 @@ def main(role: str, argv: list[str] | None = None) -> int:
     kind = STATIONS[role]
     try:
         config = process_config(args)
-        zcfg = session_config(args.zenoh_config, args.listen, args.connect,
-                              overrides=zenoh_security(args, role))
+        zcfg = session_config(
+            args.zenoh_config, args.listen, args.connect, overrides=zenoh_security(args, role)
+        )
         out_key, in_key = topology.load().station_keys(args.id, role)
         check_out_dir(args.out)
         node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
@@ -116,8 +120,11 @@ def main(role: str, argv: list[str] | None = None) -> int:
     # The children start now, before the channel can see us: their start-up must not
     # compete with the loops (the log writer's is short; the live sender is waited for).
     writer_feed = {"kind": "station", "columns": list(kind.columns)}
-    children = Children(start_writer(args, role, writer_feed, block),
-                        start_live(args, role, _live_feed(config, kind), block), block)  # fmt: skip
+    children = Children(
+        start_writer(args, role, writer_feed, block),
+        start_live(args, role, _live_feed(config, kind), block),
+        block,
+    )
     children.wait_ready(role, args.quiet)
     import zenoh
 
@@ -147,16 +154,28 @@ def main(role: str, argv: list[str] | None = None) -> int:
     return 0
 
 
-def _side(node: Any, kind: StationKind, config: ScenarioConfig, n_cycles: int,
-          inbound: ZenohInbound, outbound: ZenohOutbound, block: Any) -> Side:  # fmt: skip
+def _side(
+    node: Any,
+    kind: StationKind,
+    config: ScenarioConfig,
+    n_cycles: int,
+    inbound: ZenohInbound,
+    outbound: ZenohOutbound,
+    block: Any,
+) -> Side:
     """The station's side, logging into the shared block where there is one."""
     return Side(
-        node, kind.columns, n_cycles, inbound, outbound,
+        node,
+        kind.columns,
+        n_cycles,
+        inbound,
+        outbound,
         station_playout(config.playout.max_extra_s, config.safety.max_lateness_s),
         log_buffer=block.arrays["rows"] if block else None,
-        committed_cell=block.count_cell(0) if block else None, audit=True,
+        committed_cell=block.count_cell(0) if block else None,
+        audit=True,
         audit_buffer=block.arrays["audit"] if block else None,
-    )  # fmt: skip
+    )
 
 
 def _await_start(
@@ -201,14 +220,20 @@ def _no_channel(args: argparse.Namespace, role: str, out_key: str, pub: Any, hea
     matched = bool(pub.matching_status.matching)
     request_key = topology.load().start_request_key(args.id)
     if not heard and not matched:
-        what = (f"no start announcement and no subscriber on {out_key}; is `teleop channel` "
-                "running with matching --id and endpoints?")  # fmt: skip
+        what = (
+            f"no start announcement and no subscriber on {out_key}; is `teleop channel` "
+            "running with matching --id and endpoints?"
+        )
     elif not heard:
-        what = (f"{out_key} has a subscriber but no start announcement answered the requests "
-                f"on {request_key} (the channel's run is over?)")  # fmt: skip
+        what = (
+            f"{out_key} has a subscriber but no start announcement answered the requests "
+            f"on {request_key} (the channel's run is over?)"
+        )
     else:
-        what = (f"a start announcement came but nothing subscribes to {out_key} "
-                "(the channel's topology or --id differs?)")  # fmt: skip
+        what = (
+            f"a start announcement came but nothing subscribes to {out_key} "
+            "(the channel's topology or --id differs?)"
+        )
     print(f"[{role}] error: no channel within {args.peer_timeout:g} s: {what}", file=sys.stderr)
     return EXIT_PEER_TIMEOUT
 
@@ -226,10 +251,15 @@ def _run(
     returns the runner and, if the loop raised, the ``crashed`` record (safe torque set).
     """
     runner = RealtimeRunner(
-        config.period_s, side.step, spin_us=args.spin_us, fifo_priority=args.fifo or None,
-        cpu=args.cpu, name=role, period_ns_buffer=block.arrays["period_ns"] if block else None,
+        config.period_s,
+        side.step,
+        spin_us=args.spin_us,
+        fifo_priority=args.fifo or None,
+        cpu=args.cpu,
+        name=role,
+        period_ns_buffer=block.arrays["period_ns"] if block else None,
         on_overload=OverloadNotice(role, config.period_s, args.quiet),
-    )  # fmt: skip
+    )
     got = runner.setup_os()
     now = time.perf_counter_ns()
     wait_ms = (origin_ns - now) / 1e6
@@ -243,24 +273,33 @@ def _run(
         side.node.halt()  # the safe torque, before anything else
         runner.cycles = side.log.size  # run() raised before it stored its count
         k = (time.perf_counter_ns() - origin_ns) // runner.period_ns
-        crashed = {**crash_record(exc, side.log.size, k * runner.period_ns * 1e-9),
-                   "exception": exc}  # fmt: skip
+        crashed = {
+            **crash_record(exc, side.log.size, k * runner.period_ns * 1e-9),
+            "exception": exc,
+        }
     side.flush()  # the last rows were staged: the children write them too
     return runner, crashed
 
 
 def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
     arm = dataclasses.asdict(kind.drawn_arm) if kind.drawn_arm is not None else None
-    return {"kind": "station", "columns": list(kind.columns), "period_s": config.period_s,
-            "kp": float(config.slave.position_scale),
-            "plane_z_m": float(config.environment.plane_z_m), "arm": arm}  # fmt: skip
+    return {
+        "kind": "station",
+        "columns": list(kind.columns),
+        "period_s": config.period_s,
+        "kp": float(config.slave.position_scale),
+        "plane_z_m": float(config.environment.plane_z_m),
+        "arm": arm,
+    }
 
 
 def _shared_arrays(kind: StationKind, n_cycles: int) -> dict[str, Any]:
     """The loop's logs in the shared block: cycle rows, delivery audit, loop periods."""
-    return {"rows": {"shape": [n_cycles, len(kind.columns)], "dtype": "float64", "order": "F"},
-            "audit": {"shape": [n_cycles, 3], "dtype": "int64", "fill": -1},
-            "period_ns": {"shape": [DEFAULT_CAPACITY], "dtype": "int64"}}  # fmt: skip
+    return {
+        "rows": {"shape": [n_cycles, len(kind.columns)], "dtype": "float64", "order": "F"},
+        "audit": {"shape": [n_cycles, 3], "dtype": "int64", "fill": -1},
+        "period_ns": {"shape": [DEFAULT_CAPACITY], "dtype": "int64"},
+    }
 
 
 def _report(
@@ -281,26 +320,44 @@ def _report(
     """
     timing = runner.timing_summary()
     if crashed is None:
-        log(args.quiet, role, f"stopped after {runner.cycles} cycles: period p99 "
+        log(
+            args.quiet,
+            role,
+            f"stopped after {runner.cycles} cycles: period p99 "
             f"{timing['period_ms']['p99']} ms, overruns {runner.overruns}, "
-            f"rejected {inbound.rejected}, late {side.playout.late}")  # fmt: skip
+            f"rejected {inbound.rejected}, late {side.playout.late}",
+        )
     if timing["overload"]["said"]:
         log(args.quiet, role, timing["overload"]["said"])
     writer_summary = children.close()
     if args.out and (writer_summary is None or not writer_summary["ok"]):  # the child failed
         period_ms = runner.period_column_ms(side.log.size)
-        write_table(Path(args.out) / f"{role}.parquet",
-                    {**side.table(), "period_ms": period_ms, **side.delivery_table()})  # fmt: skip
+        write_table(
+            Path(args.out) / f"{role}.parquet",
+            {**side.table(), "period_ms": period_ms, **side.delivery_table()},
+        )
     playout = side.playout
-    link = {"received": inbound.received, "accepted": side.playout.accepted,
-            "rejected": inbound.rejected, "published": outbound.published,
-            "stale": playout.stale, "superseded": playout.superseded,
-            "late": playout.late,
-            "playout_hold_ms": playout.hold_ns / 1e6,
-            "reject_reasons": inbound.reasons}  # fmt: skip
+    link = {
+        "received": inbound.received,
+        "accepted": side.playout.accepted,
+        "rejected": inbound.rejected,
+        "published": outbound.published,
+        "stale": playout.stale,
+        "superseded": playout.superseded,
+        "late": playout.late,
+        "playout_hold_ms": playout.hold_ns / 1e6,
+        "reject_reasons": inbound.reasons,
+    }
     dropped = side.log.dropped + (live_summary["dropped_rows"] if live_summary else 0)
-    summary = {"role": role, "timing": timing, "link": link, "telemetry_dropped": dropped,
-               "live": live_summary, "cycles": runner.cycles, "log": writer_summary}  # fmt: skip
+    summary = {
+        "role": role,
+        "timing": timing,
+        "link": link,
+        "telemetry_dropped": dropped,
+        "live": live_summary,
+        "cycles": runner.cycles,
+        "log": writer_summary,
+    }
     if crashed is not None:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
     if args.out:

@@ -70,6 +70,8 @@ def read_table(path: str | Path, required: Iterable[str] = ()) -> Table:
 
 
 def json_clean(v: Any) -> Any:
+    """``v`` as JSON can hold it: keys as strings, tuples as lists, non-finite floats as
+    None, numpy scalars as Python numbers."""
     if isinstance(v, dict):
         return {str(k): json_clean(x) for k, x in v.items()}
     if isinstance(v, list | tuple):

@@ -61,7 +61,9 @@ class Topology:
 
     def relay_keys(self, teleop_id: str, direction: Direction) -> tuple[str, str]:
         """``(subscribe, publish)``: the full keys the channel relays between."""
-        return key(teleop_id, self.keys[direction.source]), key(teleop_id, self.keys[direction.sink])
+        return key(teleop_id, self.keys[direction.source]), key(
+            teleop_id, self.keys[direction.sink]
+        )
 
 
 @functools.cache

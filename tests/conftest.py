@@ -84,8 +84,9 @@ def check_follows_master(slave: dict, master: dict, kp: float) -> int:
     mode, rx = np.asarray(slave["mode"]), np.asarray(slave["rx_seq"]).astype(np.int64)
     on = (mode == 0) & (rx >= 0)
     equal = np.zeros(len(mode), dtype=bool)
-    equal[on] = np.all([slave[f"x_ref_{a}"][on] == kp * master[f"x_m_{a}"][rx[on]]
-                        for a in "xyz"], axis=0)  # fmt: skip
+    equal[on] = np.all(
+        [slave[f"x_ref_{a}"][on] == kp * master[f"x_m_{a}"][rx[on]] for a in "xyz"], axis=0
+    )
     edges = np.flatnonzero(np.diff(np.concatenate(([0], on.astype(np.int8), [0]))))
     checked = 0
     for n, (start, end) in enumerate(zip(edges[::2], edges[1::2], strict=True)):
@@ -93,7 +94,7 @@ def check_follows_master(slave: dict, master: dict, kp: float) -> int:
         if n == 0:  # the first engagement has no blend
             assert hits.size and hits[0] == 0, "the first engagement does not follow"
         if hits.size:
-            assert equal[start + hits[0]:end].all(), f"left the master's reference at {start}"
+            assert equal[start + hits[0] : end].all(), f"left the master's reference at {start}"
             checked += end - start - hits[0]
     assert checked > 0
     return checked

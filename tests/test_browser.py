@@ -22,8 +22,10 @@ from tests.tools.browser import find_chromium, lags_s, watch_demo
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(find_chromium() is None,
-                       reason="no chromium (apt-get install chromium; .ci/run does it as root)"),
+    pytest.mark.skipif(
+        find_chromium() is None,
+        reason="no chromium (apt-get install chromium; .ci/run does it as root)",
+    ),
 ]
 
 DURATION_S = 6.0
@@ -44,5 +46,7 @@ def test_the_web_viewer_shows_the_curated_layout_and_the_whole_run(tmp_path: Pat
     assert shot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and shot.stat().st_size > 10_000
     origin = json.loads((out / "processes" / "slave.json").read_text())["timing"]["origin_ns"]
     lags = lags_s(samples, origin)
-    print(f"viewer start {got['viewer_start_s']:.1f} s; lag at each sample (s): "
-          + " ".join(f"{x:.2f}" for x in lags))
+    print(
+        f"viewer start {got['viewer_start_s']:.1f} s; lag at each sample (s): "
+        + " ".join(f"{x:.2f}" for x in lags)
+    )

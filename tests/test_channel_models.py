@@ -11,9 +11,9 @@ import pytest
 from channel.link import DelayScheduler, Link
 from channel.models import make_delay_model
 from common.config import ChannelConfig, LinkConfig, LossConfig, ScenarioConfig
-from tests.tools.delay_line import DelayLine
 from common.errors import ConfigError
 from common.messages import MasterState, decode_master_state, encode
+from tests.tools.delay_line import DelayLine
 
 PERIOD_S = 0.001
 PERIOD_NS = 1_000_000
@@ -259,8 +259,12 @@ def test_link_newest_only_and_counters() -> None:
 
 
 def test_link_loss_log_and_conservation() -> None:
-    cfg = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.002,
-                     loss=LossConfig(model="random", probability=0.25))  # fmt: skip
+    cfg = LinkConfig(
+        model="varying",
+        delay_s=0.002,
+        jitter_s=0.002,
+        loss=LossConfig(model="random", probability=0.25),
+    )
     link = Link(make_delay_model(cfg, PERIOD_S, 13, "m2s"), log_capacity=10_000)
     _run_lockstep(link, 4000, Msg(-1))
     seq, t_send, delay = link.log_arrays()
@@ -287,8 +291,13 @@ def test_link_log_is_bounded() -> None:
 
 def test_scheduler_pop_due_and_drain_agree() -> None:
     # The lockstep and the live-clock forms of one release rule: same items, same count.
-    cfg = LinkConfig(model="varying", delay_s=0.001, jitter_s=0.01, reorder=True,
-                     loss=LossConfig(model="random", probability=0.1))  # fmt: skip
+    cfg = LinkConfig(
+        model="varying",
+        delay_s=0.001,
+        jitter_s=0.01,
+        reorder=True,
+        loss=LossConfig(model="random", probability=0.1),
+    )
     a = DelayScheduler(make_delay_model(cfg, PERIOD_S, 6, "m2s"))
     b = DelayScheduler(make_delay_model(cfg, PERIOD_S, 6, "m2s"))
     for k in range(3000):
@@ -360,8 +369,9 @@ def _wire(seq: int, t_send_ns: int = 0) -> bytes:
 @pytest.mark.parametrize("reorder", [False, True])
 def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
     loss = LossConfig(model="bursty", probability=0.15, mean_burst=3.0)
-    link_cfg = LinkConfig(model="varying", delay_s=0.002, jitter_s=0.015, reorder=reorder,
-                          loss=loss)
+    link_cfg = LinkConfig(
+        model="varying", delay_s=0.002, jitter_s=0.015, reorder=reorder, loss=loss
+    )
     seed, n = 17, 4000
     config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg, seed=seed))
     direction, clock = _fake_direction(config, n + 10)
@@ -386,8 +396,19 @@ def test_relay_direction_releases_as_lockstep_link(reorder: bool) -> None:
 
     assert direction.pub.out == from_link  # same samples, same order, same release ticks
     c = direction.counts
-    assert list(c) == ["received", "overflowed", "rate_limited", "rejected", "suspicious",
-                       "future", "late", "lost", "relayed", "reordered", "log_dropped"]  # fmt: skip
+    assert list(c) == [
+        "received",
+        "overflowed",
+        "rate_limited",
+        "rejected",
+        "suspicious",
+        "future",
+        "late",
+        "lost",
+        "relayed",
+        "reordered",
+        "log_dropped",
+    ]
     assert c["overflowed"] == c["rate_limited"] == c["suspicious"] == c["late"] == 0
     assert c["received"] - c["rejected"] == link.sent == n
     assert c["rejected"] == n // 50

@@ -54,8 +54,19 @@ def test_sim_short_run_writes_the_run_directory(tmp_path):
 
     assert metrics["processes"] == (2 if can_split(resolve("paper-td0")) else 1)
     one = tmp_path / "one"
-    proc = run_cli("sim", "--duration", "1.0", "--td", "0.05", "--seed", "3", "--one-process",
-                   "--no-figures", "--out", str(one))  # fmt: skip
+    proc = run_cli(
+        "sim",
+        "--duration",
+        "1.0",
+        "--td",
+        "0.05",
+        "--seed",
+        "3",
+        "--one-process",
+        "--no-figures",
+        "--out",
+        str(one),
+    )
     assert proc.returncode == 0, proc.stderr
     single = json.loads((one / "metrics.json").read_text())
     assert single["processes"] == 1 and single["master_side_peak_rss_mb"] is None
@@ -96,8 +107,9 @@ def test_replay_reproduces_a_run_and_catches_a_tampered_one(tmp_path):
     import pyarrow.parquet as pq
 
     out = tmp_path / "run"
-    proc = run_cli("sim", "--scenario", "retuned-td1", "--duration", "1.5", "--no-figures",
-                   "--out", str(out))  # fmt: skip
+    proc = run_cli(
+        "sim", "--scenario", "retuned-td1", "--duration", "1.5", "--no-figures", "--out", str(out)
+    )
     assert proc.returncode == 0, proc.stderr
     proc = run_cli("replay", str(out))
     assert proc.returncode == 0, proc.stderr

@@ -160,8 +160,14 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monk
     """A kill -9 at 3 s of the run, every writer having started ``WRITER_DELAY_S`` late."""
     monkeypatch.setenv(START_DELAY_ENV, str(WRITER_DELAY_S))
     endpoint, tid = free_tcp_endpoint(), f"k9{victim}"
-    procs = launch("paper-td0", tmp_path, duration_s=6.0, teleop_id=tid, endpoint=endpoint,
-                   peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=6.0,
+        teleop_id=tid,
+        endpoint=endpoint,
+        peer_timeout_s=PEER_TIMEOUT_S,
+    )
     writers: list[dict] = []
     try:
         writers = [_writer_of(p) for p in procs.values()]
@@ -203,8 +209,15 @@ def test_kill_9_while_its_log_writer_starts_leaves_the_record_and_no_process(
     its parent's death, still leaves the crash record, ends, and unlinks the block."""
     monkeypatch.setenv(START_DELAY_ENV, str(WRITER_DELAY_S))
     endpoint = free_tcp_endpoint()
-    procs = launch("paper-td0", tmp_path, duration_s=6.0, teleop_id=f"ks{victim}",
-                   endpoint=endpoint, order=(victim,), peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=6.0,
+        teleop_id=f"ks{victim}",
+        endpoint=endpoint,
+        order=(victim,),
+        peer_timeout_s=PEER_TIMEOUT_S,
+    )
     writer: dict | None = None
     try:
         writer = _writer_of(procs[victim])
@@ -247,8 +260,12 @@ def test_a_writer_that_starts_after_its_parent_died_writes_every_row(
     killed at once; the writer still finds the block and every committed row."""
     monkeypatch.setenv(START_DELAY_ENV, "2.0")
     n = 1500
-    parent = subprocess.Popen([sys.executable, "-c", PARENT, str(tmp_path), str(n)], cwd=ROOT,
-                              stdout=subprocess.PIPE, text=True)  # fmt: skip
+    parent = subprocess.Popen(
+        [sys.executable, "-c", PARENT, str(tmp_path), str(n)],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     out, _ = parent.communicate(timeout=60)
     assert parent.returncode == -signal.SIGKILL
     got = json.loads(out)
@@ -416,17 +433,22 @@ def test_a_crash_says_one_line_and_the_traceback_only_with_debug(capsys) -> None
 def test_the_log_writer_streams_the_table_the_process_wrote(tmp_path: Path) -> None:
     """Row groups while rows come, the rest at the end: the same table as written at once."""
     n, cols = 2500, list(MASTER_COLUMNS)
-    block = SharedBlock({"rows": {"shape": [n, len(cols)], "dtype": "float64", "order": "F"},
-                         "audit": {"shape": [n, 3], "dtype": "int64", "fill": -1},
-                         "period_ns": {"shape": [1000], "dtype": "int64"}})  # fmt: skip
+    block = SharedBlock(
+        {
+            "rows": {"shape": [n, len(cols)], "dtype": "float64", "order": "F"},
+            "audit": {"shape": [n, 3], "dtype": "int64", "fill": -1},
+            "period_ns": {"shape": [1000], "dtype": "int64"},
+        }
+    )
     rng = np.random.default_rng(1)
     rows, audit, periods = block.arrays["rows"], block.arrays["audit"], block.arrays["period_ns"]
     rows[:] = rng.normal(size=rows.shape)
     rows[:, cols.index("phase")] = rng.integers(0, 5, n)
     audit[:] = rng.integers(0, 10**6, audit.shape)
     periods[:] = rng.integers(900_000, 1_100_000, periods.shape)
-    writer = LogWriter("master", tmp_path, block, {"kind": "station", "columns": cols},
-                       interval_s=0.2).start()  # fmt: skip
+    writer = LogWriter(
+        "master", tmp_path, block, {"kind": "station", "columns": cols}, interval_s=0.2
+    ).start()
     try:
         block.count_cell(0)[0] = 1200
         time.sleep(3.0)  # a few passes (the child's start-up included)
@@ -481,11 +503,27 @@ def _alive(pids: set[int]) -> set[int]:
 
 def _start_demo(out: Path, tid: str) -> tuple[subprocess.Popen, Path]:
     """A 30 s ``teleop demo`` and its work directory, once both stations tick."""
-    demo = subprocess.Popen([sys.executable, "-m", "deploy.cli", "demo", "--duration", "30",
-                             "--out", str(out), "--no-figures", "--id", tid,
-                             "--peer-timeout", str(PEER_TIMEOUT_S)], cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            text=True)  # fmt: skip
+    demo = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "demo",
+            "--duration",
+            "30",
+            "--out",
+            str(out),
+            "--no-figures",
+            "--id",
+            tid,
+            "--peer-timeout",
+            str(PEER_TIMEOUT_S),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 40.0
     while time.monotonic() < deadline:
         for child in _descendants(demo.pid):
@@ -567,14 +605,22 @@ while True:
 @pytest.mark.slow
 def test_a_lost_rerun_sink_is_counted_as_dropped_rows(tmp_path: Path) -> None:
     port = int(free_tcp_endpoint().rsplit(":", 1)[1])
-    server = subprocess.Popen([sys.executable, "-c", SERVER, str(port)], stdout=subprocess.PIPE,
-                              text=True)  # fmt: skip
+    server = subprocess.Popen(
+        [sys.executable, "-c", SERVER, str(port)], stdout=subprocess.PIPE, text=True
+    )
     endpoint, procs = free_tcp_endpoint(), {}
     try:
         url = server.stdout.readline().strip()
         assert url.startswith("rerun+http"), url
-        procs = launch("paper-td0", tmp_path, duration_s=8.0, teleop_id="sink", endpoint=endpoint,
-                       rerun_url=url, peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+        procs = launch(
+            "paper-td0",
+            tmp_path,
+            duration_s=8.0,
+            teleop_id="sink",
+            endpoint=endpoint,
+            rerun_url=url,
+            peer_timeout_s=PEER_TIMEOUT_S,
+        )
         origin = _grid_origin(endpoint, "sink")
         # The senders run best-effort: on a host busy with other work they may take seconds
         # to connect (or get no CPU until the loop ends); the sink dies once they stream,
@@ -597,8 +643,9 @@ def test_a_lost_rerun_sink_is_counted_as_dropped_rows(tmp_path: Path) -> None:
         assert info["telemetry_dropped"] >= live["dropped_rows"]
         # Every row is accounted for: sent (confirmed by a flush) or dropped.
         if role == "channel":
-            want = sum(len(read_table(tmp_path / f"channel_{d}.parquet")["seq"])
-                       for d in ("m2s", "s2m"))  # fmt: skip
+            want = sum(
+                len(read_table(tmp_path / f"channel_{d}.parquet")["seq"]) for d in ("m2s", "s2m")
+            )
         else:
             want = info["cycles"]
         assert live["sent_rows"] + live["dropped_rows"] == want, (role, live, want)
@@ -619,10 +666,26 @@ def test_the_answer_to_a_late_joiner_decodes_however_old_the_grid() -> None:
 
 @pytest.mark.slow
 def test_a_station_without_a_channel_says_what_is_missing(tmp_path: Path) -> None:
-    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "master", "--id", "alone",
-                           "--connect", free_tcp_endpoint(), "--peer-timeout", "1",
-                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
-                          timeout=60)  # fmt: skip
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "master",
+            "--id",
+            "alone",
+            "--connect",
+            free_tcp_endpoint(),
+            "--peer-timeout",
+            "1",
+            "--out",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 3, proc.stderr
     assert "no start announcement and no subscriber on teleop/alone/master/state" in proc.stderr
     assert "Traceback" not in proc.stderr

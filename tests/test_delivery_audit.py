@@ -52,9 +52,14 @@ def _run(
         rx.append(in_force)
         delay.append(d)
     sender = {"t": np.arange(n) * 1e-3}
-    receiver = {"t": np.arange(n) * 1e-3, "rx_seq": np.array(rx, float),
-                "rx_newest_seq": np.array(newest), "rx_accepted": np.array(accepted),
-                "playout_hold_ms": np.array(hold), "rx_delay_s": np.array(delay)}  # fmt: skip
+    receiver = {
+        "t": np.arange(n) * 1e-3,
+        "rx_seq": np.array(rx, float),
+        "rx_newest_seq": np.array(newest),
+        "rx_accepted": np.array(accepted),
+        "playout_hold_ms": np.array(hold),
+        "rx_delay_s": np.array(delay),
+    }
     seqs = np.arange(n)
     t_in = seqs * 1e-3 + 1e-4
     t_out = np.where(np.isin(seqs, list(lost)), np.nan, t_in + 1e-3)
@@ -89,11 +94,14 @@ def test_a_station_that_loses_relayed_samples_is_caught() -> None:
     # Same ticks at the station as above, but the channel relayed 100-102: the station
     # lost them itself. Its own counts (rx_accepted) agree with what it used; the
     # channel's log does not, and that is what the audit believes.
-    audit = audit_delivery(*_run(500, lambda s: None if 100 <= s <= 102 else s + 2),
-                           PERIOD_NS, 0.002)  # fmt: skip
+    audit = audit_delivery(
+        *_run(500, lambda s: None if 100 <= s <= 102 else s + 2), PERIOD_NS, 0.002
+    )
     assert audit["lost_by_channel"] == 0
-    assert any("broke the playout rule, first at row 105: rx_seq 99, rule says 102" in v
-               for v in audit["violations"]), audit["violations"]  # fmt: skip
+    assert any(
+        "broke the playout rule, first at row 105: rx_seq 99, rule says 102" in v
+        for v in audit["violations"]
+    ), audit["violations"]
 
 
 def test_a_sample_past_the_stations_lateness_bound_is_not_due() -> None:
@@ -108,7 +116,11 @@ def test_a_sample_past_the_stations_lateness_bound_is_not_due() -> None:
 
 def test_every_lapse_is_named() -> None:
     sender, receiver, relayed = _run(500, lambda s: s + 2)
-    early = {**receiver, "rx_seq": receiver["rx_seq"].copy(), "rx_delay_s": receiver["rx_delay_s"].copy()}
+    early = {
+        **receiver,
+        "rx_seq": receiver["rx_seq"].copy(),
+        "rx_delay_s": receiver["rx_delay_s"].copy(),
+    }
     early["rx_seq"][300:] += 1  # one tick ahead of the rule from row 300
     early["rx_delay_s"][300:] -= 1e-3
     got = audit_delivery(sender, early, relayed, PERIOD_NS, 0.002)["violations"]

@@ -268,8 +268,12 @@ def test_implicit_is_exact_on_polynomials_up_to_degree_two(coeffs):
     exact = np.stack([c0 + c1 * t + 0.5 * c2 * t * t, c1 + c2 * t, c2 + 0 * t], axis=1)
     err = np.abs(w[after] - exact[after]).max(axis=0)
     assert np.all(err < [1e-12, 1e-8, 1e-5]), err
-    _, err_e, _ = run((lambda x: c0 + c1 * x + 0.5 * c2 * x * x, lambda x: c1 + c2 * x,
-                       lambda x: c2 + 0 * x), 4.0, gains=PAPER, method="euler")  # fmt: skip
+    _, err_e, _ = run(
+        (lambda x: c0 + c1 * x + 0.5 * c2 * x * x, lambda x: c1 + c2 * x, lambda x: c2 + 0 * x),
+        4.0,
+        gains=PAPER,
+        method="euler",
+    )
     if c1 or c2:  # (on a constant the explicit step settles too)
         assert err_e[3000:, 2].max() > 0.1  # the explicit acceleration chatters, ~lambda2 tau
 
@@ -312,16 +316,22 @@ def test_implicit_cubic_root_is_the_positive_root():
 def test_substeps_of_one_is_euler_and_implicit_refuses_them():
     sig = sine(1.0, 4.0)
     _, _, w1 = run(sig, 1.0)
-    d = LevantDifferentiator(DifferentiatorConfig((LEVANT[0],), (LEVANT[1],), (LEVANT[2],),
-                                                  substeps=1))  # fmt: skip
-    w2 = np.array([[x[0] for x in d.step((float(sig[0](tk)),), TAU)] for tk in np.arange(1000) * TAU])
+    d = LevantDifferentiator(
+        DifferentiatorConfig((LEVANT[0],), (LEVANT[1],), (LEVANT[2],), substeps=1)
+    )
+    w2 = np.array(
+        [[x[0] for x in d.step((float(sig[0](tk)),), TAU)] for tk in np.arange(1000) * TAU]
+    )
     assert np.array_equal(w1, w2)
     with pytest.raises(ValueError, match="substeps"):
         LevantDifferentiator(DifferentiatorConfig(method="implicit", substeps=4))
     # more sub-steps: the same signal, smaller explicit chatter of the acceleration
     d10 = LevantDifferentiator(DifferentiatorConfig((45.0,), (35.0,), (120.0,), substeps=10))
-    w10 = np.array([[x[0] for x in d10.step((float(sig[0](tk)),), TAU)]
-                    for tk in np.arange(3000) * TAU])  # fmt: skip
+    w10 = np.array(
+        [[x[0] for x in d10.step((float(sig[0](tk)),), TAU)] for tk in np.arange(3000) * TAU]
+    )
     d1 = make(PAPER)
-    w1p = np.array([[x[0] for x in d1.step((float(sig[0](tk)),), TAU)] for tk in np.arange(3000) * TAU])
+    w1p = np.array(
+        [[x[0] for x in d1.step((float(sig[0](tk)),), TAU)] for tk in np.arange(3000) * TAU]
+    )
     assert np.std(np.diff(w10[2000:, 2])) < 0.5 * np.std(np.diff(w1p[2000:, 2]))

@@ -20,13 +20,13 @@ from common.messages import MasterState, SlaveForce, decode_master_state, decode
 from common.playout import PlayoutBuffer
 from common.safety import Mode
 from common.side import Discard, Side
-from tests.tools.faults import first_after, joints, ns, rewrite_first, vec
-from tests.tools.faults import run as fault_run
 from deploy.scenarios import resolve
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from slave_station.node import SlaveNode
+from tests.tools.faults import first_after, joints, ns, rewrite_first, vec
+from tests.tools.faults import run as fault_run
 
 PERIOD_NS = 1_000_000
 FAULT_S = 7.0
@@ -135,7 +135,7 @@ def test_without_the_freshness_bound_the_backlog_would_drive_the_arm():
     config = replace_path(CONFIG, "safety.max_lateness_s", 1e3)
     r = fault_run(config, 10.0, m2s_backlog_s=FAULT_S)
     assert r.slave_playout.late == 0
-    assert (r.slave["mode"][round(FAULT_S * 1e3):] == Mode.ENGAGED).all()
+    assert (r.slave["mode"][round(FAULT_S * 1e3) :] == Mode.ENGAGED).all()
     assert engaged_on_stale(r.slave, r.slave_playout.hold_ns, SAFETY.max_lateness_s) > 1000
     assert r.slave["rx_delay_s"][-1] > 1.0
 
@@ -150,7 +150,7 @@ def test_peer_lost_the_master_fades_the_rendered_force_to_zero(lost):
     rendered = np.abs(vec(master, "f_e_delayed")).max(axis=1)
     assert rendered[hold - 1] > 2.0
     ramp = round(SAFETY.fade_s * 1e3)
-    assert (rendered[hold + ramp + 2:] == 0.0).all()
+    assert (rendered[hold + ramp + 2 :] == 0.0).all()
     assert (np.diff(rendered[hold:]) <= 1e-12).all()  # a fade, never a step up
     assert_commands_safe(master, slave)
 
@@ -164,7 +164,7 @@ def test_reengagement_after_a_three_second_outage_is_bumpless():
     # The reference is never stepped: from the held pose it moves at most at the rejoin
     # speed faster than the master's own (scaled) motion.
     x_ref = vec(slave, "x_ref")
-    steps = np.linalg.norm(np.diff(x_ref[back - 1:], axis=0), axis=1)
+    steps = np.linalg.norm(np.diff(x_ref[back - 1 :], axis=0), axis=1)
     assert steps.max() <= rejoin_step_bound(master)
     # It catches up with k_p x_m and tracks it again.
     assert np.allclose(x_ref[-1], CONFIG.slave.position_scale * vec(master, "x_m")[-2], atol=2e-3)
@@ -175,15 +175,27 @@ def test_reengagement_after_a_three_second_outage_is_bumpless():
 
 
 ABSURD = {
-    "x_m = 10 m": dict(m2s_rewrite=rewrite_first(
-        FAULT_S, 5, lambda a, m: dataclasses.replace(m, x_m=(10.0, 10.0, 10.0)))),
-    "NaN state": dict(m2s_rewrite=rewrite_first(
-        FAULT_S, 5, lambda a, m: dataclasses.replace(m, xd_m=(float("nan"),) * 3))),
-    "F_e = 1e4 N": dict(s2m_rewrite=rewrite_first(
-        FAULT_S, 5, lambda a, m: dataclasses.replace(m, f_e=(0.0, 0.0, 1e4)))),
-    "stamped in the future": dict(m2s_rewrite=rewrite_first(
-        FAULT_S, 5, lambda a, m: dataclasses.replace(m, t_send_ns=a + 10**9))),
-}  # fmt: skip
+    "x_m = 10 m": dict(
+        m2s_rewrite=rewrite_first(
+            FAULT_S, 5, lambda a, m: dataclasses.replace(m, x_m=(10.0, 10.0, 10.0))
+        )
+    ),
+    "NaN state": dict(
+        m2s_rewrite=rewrite_first(
+            FAULT_S, 5, lambda a, m: dataclasses.replace(m, xd_m=(float("nan"),) * 3)
+        )
+    ),
+    "F_e = 1e4 N": dict(
+        s2m_rewrite=rewrite_first(
+            FAULT_S, 5, lambda a, m: dataclasses.replace(m, f_e=(0.0, 0.0, 1e4))
+        )
+    ),
+    "stamped in the future": dict(
+        m2s_rewrite=rewrite_first(
+            FAULT_S, 5, lambda a, m: dataclasses.replace(m, t_send_ns=a + 10**9)
+        )
+    ),
+}
 
 
 @pytest.mark.parametrize("case", ABSURD)
@@ -209,7 +221,7 @@ def test_a_restarted_master_is_rejoined_without_a_jump():
     mode = slave["mode"]
     hold = first_after(mode == Mode.HOLD, round(FAULT_S * 1e3))
     back = first_after(mode == Mode.ENGAGED, hold)
-    steps = np.linalg.norm(np.diff(vec(slave, "x_ref")[back - 1:], axis=0), axis=1)
+    steps = np.linalg.norm(np.diff(vec(slave, "x_ref")[back - 1 :], axis=0), axis=1)
     assert steps.max() <= rejoin_step_bound(master)
     assert mode[-1] == Mode.ENGAGED and s_play.stale < 10
     assert_commands_safe(master, slave, master_restart=round(FAULT_S * 1e3))
@@ -234,7 +246,9 @@ def _adversarial(rng: random.Random, valid: list[bytes]) -> bytes:
     extremes = [0.0, -0.0, 1e-300, 9.99, -9.99, 10.0, -10.0, 99.9, 1e4, -1e4, 1e5, 3.0, 0.3]
     msg_kind = rng.choice([1, 2])
     n = 9 if msg_kind == 1 else 3
-    floats = [rng.choice(extremes) if rng.random() < 0.5 else rng.uniform(-10, 10) for _ in range(n)]
+    floats = [
+        rng.choice(extremes) if rng.random() < 0.5 else rng.uniform(-10, 10) for _ in range(n)
+    ]
     seq = rng.choice([0, 1, rng.randrange(2**63), 2**63 - 1, rng.randrange(1000)])
     t_send = rng.choice([0, rng.randrange(2**40), 2**63 - 1, rng.randrange(10**10)])
     if kind == 3:  # wrong length, wrong kind or wrong version now and then
@@ -246,8 +260,10 @@ def _adversarial(rng: random.Random, valid: list[bytes]) -> bytes:
 def test_fuzzed_messages_never_crash_a_station_or_reach_an_actuator_unchecked():
     """10^5 random and adversarial messages through the real decoders into both sides."""
     rng = random.Random(1234)
-    valid = [encode(MasterState(3, 4, (0.1, 0.0, 0.05), (0.0,) * 3, (0.0,) * 3)),
-             encode(SlaveForce(3, 4, (0.0, 0.0, -1.0)))]  # fmt: skip
+    valid = [
+        encode(MasterState(3, 4, (0.1, 0.0, 0.05), (0.0,) * 3, (0.0,) * 3)),
+        encode(SlaveForce(3, 4, (0.0, 0.0, -1.0))),
+    ]
     n_ticks = N_FUZZ // PER_TICK
 
     class Fuzzed:
@@ -265,9 +281,10 @@ def test_fuzzed_messages_never_crash_a_station_or_reach_an_actuator_unchecked():
             return out
 
     ins = Fuzzed(decode_master_state), Fuzzed(decode_slave_force)
-    sides = (Side(SlaveNode(CONFIG), SLAVE_COLUMNS, n_ticks, ins[0], Discard(), PlayoutBuffer(0)),
-             Side(MasterNode(CONFIG), MASTER_COLUMNS, n_ticks, ins[1], Discard(),
-                  PlayoutBuffer(0)))  # fmt: skip
+    sides = (
+        Side(SlaveNode(CONFIG), SLAVE_COLUMNS, n_ticks, ins[0], Discard(), PlayoutBuffer(0)),
+        Side(MasterNode(CONFIG), MASTER_COLUMNS, n_ticks, ins[1], Discard(), PlayoutBuffer(0)),
+    )
     for k in range(n_ticks):
         for side in sides:
             side.step(k * PERIOD_NS)

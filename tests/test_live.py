@@ -39,14 +39,18 @@ def test_decimation_keeps_every_bucket_s_extremes_in_the_order_they_came() -> No
     assert np.nanmin(d["x"]) == np.nanmin(x)
     pairs = d["x"].reshape(-1, 2)
     chunks = x.reshape(-1, bucket)
-    assert np.allclose(np.sort(pairs, axis=1), np.column_stack(
-        [np.nanmin(chunks, axis=1), np.nanmax(chunks, axis=1)]))  # fmt: skip
+    assert np.allclose(
+        np.sort(pairs, axis=1),
+        np.column_stack([np.nanmin(chunks, axis=1), np.nanmax(chunks, axis=1)]),
+    )
     # Stamped at each bucket's first and last time; a rising bucket gives min then max.
     assert np.array_equal(d["t"].reshape(-1, 2), t.reshape(-1, bucket)[:, [0, -1]])
     rising = chunks[:, -1] >= chunks[:, 0]
     assert np.all(pairs[rising, 0] <= pairs[rising, 1])
-    assert np.all(pairs[~rising & np.isfinite(chunks).all(axis=1), 0] >=
-                  pairs[~rising & np.isfinite(chunks).all(axis=1), 1])  # fmt: skip
+    assert np.all(
+        pairs[~rising & np.isfinite(chunks).all(axis=1), 0]
+        >= pairs[~rising & np.isfinite(chunks).all(axis=1), 1]
+    )
     # A partial last bucket is one more pair; bucket 1 is the table itself.
     assert len(decimate({"t": t[:15], "x": x[:15]}, bucket)["t"]) == 4
     assert decimate({"t": t, "x": x}, 1)["x"] is x
@@ -132,9 +136,21 @@ def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypa
     monkeypatch.setattr(realtime, "launch", launch)
     monkeypatch.setattr(realtime.signal, "signal", lambda *_a: None)  # pytest's handlers stay
     with pytest.raises(KeyboardInterrupt):
-        realtime.main_demo(["--duration", "1", "--insecure", "--out", str(tmp_path / "run"),
-                            "--live-hz", "50", "--live-scene-hz", "10",
-                            "--live-interval", "0.5"])  # fmt: skip
+        realtime.main_demo(
+            [
+                "--duration",
+                "1",
+                "--insecure",
+                "--out",
+                str(tmp_path / "run"),
+                "--live-hz",
+                "50",
+                "--live-scene-hz",
+                "10",
+                "--live-interval",
+                "0.5",
+            ]
+        )
     want = ["--live-hz", "50", "--live-scene-hz", "10", "--live-interval", "0.5"]
     assert seen == {"master": want, "slave": want, "channel": want}
 

@@ -37,7 +37,7 @@ CASES = {
         channel__s2m__model="unknown",
         channel__s2m__range_s=(0.002, 0.03),
         playout__max_extra_s=0.002,
-    ),  # fmt: skip
+    ),
 }
 
 

@@ -191,8 +191,11 @@ def test_stalls_never_make_the_simulated_plants_diverge():
             stalled.tick(t_ns, None)
         for k in range(1, t_ns // 1_000_000 + 1):
             on_time.tick(k * 1_000_000, None)
-        plant = (lambda n: n.device.true_tool()[0]) if node_cls is MasterNode else (
-            lambda n: n.robot.plant.tool_state()[0])  # fmt: skip
+        plant = (
+            (lambda n: n.device.true_tool()[0])
+            if node_cls is MasterNode
+            else (lambda n: n.robot.plant.tool_state()[0])
+        )
         assert np.all(np.isfinite(plant(stalled)))
         assert np.linalg.norm(plant(stalled) - plant(on_time)) < 5e-3, node_cls.__name__
 
@@ -206,7 +209,10 @@ def test_the_hand_follows_the_plan_without_velocity_steps():
     from master_station.operator import Operator
 
     dt, x_m, xd_m = 1e-3, (0.105, 0.025, 0.075), (0.0, 0.0, 0.0)
-    lagged, direct = Operator(OperatorConfig()), Operator(OperatorConfig(intent_bandwidth_rad_s=0.0))
+    lagged, direct = (
+        Operator(OperatorConfig()),
+        Operator(OperatorConfig(intent_bandwidth_rad_s=0.0)),
+    )
     speeds, plan_speeds = [], []
     for _ in range(600):
         for op in (lagged, direct):

@@ -91,8 +91,13 @@ def test_round_trip_slave_force_random() -> None:
 
 
 def test_round_trip_extremes_and_numpy_inputs() -> None:
-    big = MasterState(2**63 - 1, 2**63 - 1, (POS_M, -POS_M, 0.0), (VEL_M_S, 0.0, -VEL_M_S),
-                      (ACC_M_S2, -ACC_M_S2, 5e-324))  # fmt: skip
+    big = MasterState(
+        2**63 - 1,
+        2**63 - 1,
+        (POS_M, -POS_M, 0.0),
+        (VEL_M_S, 0.0, -VEL_M_S),
+        (ACC_M_S2, -ACC_M_S2, 5e-324),
+    )
     assert decode_master_state(encode(big)) == big
     # numpy scalars and ints in the vectors travel as float64
     msg = SlaveForce(0, 0, (np.float64(1.5), np.float32(-2.0), 3))  # type: ignore[arg-type]

@@ -11,7 +11,6 @@ import pyarrow.parquet as pq
 import pytest
 
 from common.errors import TeleopError
-from deploy.tables import RunTableError
 from deploy.analysis.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
@@ -19,6 +18,7 @@ from deploy.analysis.metrics import (
     load_tables,
     torque_chatter,
 )
+from deploy.tables import RunTableError
 
 PERIOD = 1e-3
 PLANE_Z = 0.1
@@ -57,8 +57,11 @@ def test_safety_counts_modes_losses_and_invalid_samples():
     slave["rx_delay_s"] = np.array([9, 1, 2, 9, 9, 3, 4, 9, 9, 9], dtype=float) * 1e-3
     got = metrics(master, slave)["safety"]
     age = got["slave"].pop("sample_age_engaged_ms")
-    assert got["slave"] == {"cycles": {"engaged": 4, "hold": 4, "fault": 2}, "peer_losses": 2,
-                            "invalid_samples": 3}  # fmt: skip
+    assert got["slave"] == {
+        "cycles": {"engaged": 4, "hold": 4, "fault": 2},
+        "peer_losses": 2,
+        "invalid_samples": 3,
+    }
     assert age["max"] == pytest.approx(4.0) and age["p50"] == pytest.approx(2.5)
     assert got["master"]["cycles"] == {"engaged": 10, "hold": 0, "fault": 0}
     assert got["master"]["sample_age_engaged_ms"] == {"p50": None, "p99": None, "max": None}
@@ -285,7 +288,9 @@ def _impedance_run(n: int = 6000, ms=10.0, bs=500.0, ks=300.0):
 
     def free(tt, x0):
         c1, c2 = x0 * r2 / (r2 - r1), -x0 * r1 / (r2 - r1)
-        return c1 * np.exp(r1 * tt) + c2 * np.exp(r2 * tt), c1 * r1 * np.exp(r1 * tt) + c2 * r2 * np.exp(r2 * tt)
+        return c1 * np.exp(r1 * tt) + c2 * np.exp(r2 * tt), c1 * r1 * np.exp(
+            r1 * tt
+        ) + c2 * r2 * np.exp(r2 * tt)
 
     for axis, x0 in (("x", 0.01), ("y", -0.004)):
         e, ed = free(t, x0)

@@ -59,12 +59,27 @@ while time.monotonic() < end:
 
 
 @contextmanager
-def hogs(cpus: list[int], burst_s: float = 1.0, every_s: float = 1.0, fifo: int = 0
-         ) -> Iterator[None]:  # fmt: skip
+def hogs(
+    cpus: list[int], burst_s: float = 1.0, every_s: float = 1.0, fifo: int = 0
+) -> Iterator[None]:
     """Busy loops pinned to ``cpus``: ``burst_s`` of spinning every ``every_s`` (the same:
     always busy), SCHED_FIFO at ``fifo`` when not 0."""
-    procs = [subprocess.Popen(["taskset", "-c", str(c), sys.executable, "-c", _HOG,
-                               str(burst_s), str(every_s), str(fifo)]) for c in cpus]  # fmt: skip
+    procs = [
+        subprocess.Popen(
+            [
+                "taskset",
+                "-c",
+                str(c),
+                sys.executable,
+                "-c",
+                _HOG,
+                str(burst_s),
+                str(every_s),
+                str(fifo),
+            ]
+        )
+        for c in cpus
+    ]
     try:
         yield
     finally:
@@ -75,8 +90,14 @@ def hogs(cpus: list[int], burst_s: float = 1.0, every_s: float = 1.0, fifo: int 
 
 def run(work: Path, prefix: dict[str, list[str]] | None = None) -> dict[str, int]:
     """The three processes for :data:`DURATION_S`; their exit codes."""
-    procs = launch("paper-td0", work, duration_s=DURATION_S, teleop_id=f"ovl{os.getpid()}",
-                   peer_timeout_s=PEER_TIMEOUT_S, prefix=prefix)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        work,
+        duration_s=DURATION_S,
+        teleop_id=f"ovl{os.getpid()}",
+        peer_timeout_s=PEER_TIMEOUT_S,
+        prefix=prefix,
+    )
     deadline = time.monotonic() + DURATION_S + 2 * PEER_TIMEOUT_S + 30.0
     try:
         while any(p.poll() is None for p in procs.values()) and time.monotonic() < deadline:
@@ -146,14 +167,17 @@ def test_two_busy_loops_beside_the_processes_keep_them_safe(tmp_path: Path) -> N
     check_safe_and_complete(tmp_path)
 
 
-@pytest.mark.skipif(os.geteuid() != 0 or not TWO_CPUS, reason="needs root (SCHED_FIFO hog) "
-                    "and CPUs 0 and 1")  # fmt: skip
-def test_a_starved_channel_backlog_is_dropped_as_late_and_holds_the_slave(tmp_path: Path
-                                                                          ) -> None:  # fmt: skip
+@pytest.mark.skipif(
+    os.geteuid() != 0 or not TWO_CPUS, reason="needs root (SCHED_FIFO hog) and CPUs 0 and 1"
+)
+def test_a_starved_channel_backlog_is_dropped_as_late_and_holds_the_slave(tmp_path: Path) -> None:
     """The channel alone on CPU 1, where a SCHED_FIFO hog above it takes 60 ms in every
     250: the stations on CPU 0 go on sending, their samples queue for 60 ms at a time."""
-    pins = {"master": ["taskset", "-c", "0"], "slave": ["taskset", "-c", "0"],
-            "channel": ["taskset", "-c", "1"]}  # fmt: skip
+    pins = {
+        "master": ["taskset", "-c", "0"],
+        "slave": ["taskset", "-c", "0"],
+        "channel": ["taskset", "-c", "1"],
+    }
     with hogs([1], burst_s=0.06, every_s=0.25, fifo=90):
         codes = run(tmp_path, pins)
     assert codes == {"channel": 0, "master": 0, "slave": 0}

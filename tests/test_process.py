@@ -36,10 +36,21 @@ def test_a_station_refuses_a_bad_out_before_it_starts(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
     proc = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "slave", "--out", str(blocker / "x"),
-         "--peer-timeout", "0.5"],
-        cwd=ROOT, capture_output=True, text=True, timeout=60,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "slave",
+            "--out",
+            str(blocker / "x"),
+            "--peer-timeout",
+            "0.5",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 2
     assert "--out" in proc.stderr and "Traceback" not in proc.stderr
 
@@ -64,8 +75,12 @@ def test_a_late_signal_never_turns_a_clean_exit_into_a_death_by_signal():
     """
     codes = []
     for _ in range(5):
-        child = subprocess.Popen([sys.executable, "-c", _EXITING_CHILD], cwd=ROOT,
-                                 stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+        child = subprocess.Popen(
+            [sys.executable, "-c", _EXITING_CHILD],
+            cwd=ROOT,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+        )
         assert child.stdout.readline().strip() == b"ready"
         deadline = time.monotonic() + 30.0
         while child.poll() is None and time.monotonic() < deadline:

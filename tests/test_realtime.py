@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from common.config import SafetyConfig
 from common.messages import MasterState, SlaveForce, encode
 from common.transport import (
     LatestSubscriber,
@@ -26,12 +27,11 @@ from common.transport import (
     session_config,
     wait_for_matching,
 )
-from common.config import SafetyConfig
 from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
+from deploy.analysis.replay import arrival_rows
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
-from deploy.analysis.replay import arrival_rows
 from tests.conftest import check_station_run
 
 pytestmark = pytest.mark.slow
@@ -109,8 +109,14 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
     buffer. How often that happens (one sample per tick in 96-100 % of ticks here) and the
     delay percentiles are measured by ``benchmarks/realtime_demo.py``.
     """
-    procs = launch("paper-td0", tmp_path, td_s=td_s, duration_s=4.0, teleop_id="t1",
-                   peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        td_s=td_s,
+        duration_s=4.0,
+        teleop_id="t1",
+        peer_timeout_s=PEER_TIMEOUT_S,
+    )
     try:
         codes = _wait_all(procs)
     finally:
@@ -129,11 +135,14 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
     master = read_table(tmp_path / "master.parquet")
     slave = read_table(tmp_path / "slave.parquet")
     extra_s = 1e-3  # [playout] max_extra_s of the scenario
-    for sender, receiver, role, d in ((master, slave, "slave", "m2s"),
-                                      (slave, master, "master", "s2m")):  # fmt: skip
+    for sender, receiver, role, d in (
+        (master, slave, "slave", "m2s"),
+        (slave, master, "master", "s2m"),
+    ):
         relayed = read_table(tmp_path / f"channel_{d}.parquet")
-        audit = audit_delivery(sender, receiver, relayed, PERIOD_NS, td_s,
-                               SafetyConfig().max_lateness_s)  # fmt: skip
+        audit = audit_delivery(
+            sender, receiver, relayed, PERIOD_NS, td_s, SafetyConfig().max_lateness_s
+        )
         assert audit["violations"] == [], (role, audit)
         hold_ms = _info(tmp_path, role)["link"]["playout_hold_ms"]
         assert abs(hold_ms - receiver["playout_hold_ms"][-1]) < 1e-6
@@ -150,9 +159,16 @@ def test_start_order_does_not_matter_and_sigint_ends_all(tmp_path: Path) -> None
     """
     endpoint = free_tcp_endpoint()
     extra, stations = _listening_stations()
-    procs = launch("paper-td0", tmp_path, duration_s=60.0, teleop_id="t2", endpoint=endpoint,
-                   order=("master", "slave", "channel"), peer_timeout_s=PEER_TIMEOUT_S,
-                   extra=extra)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=60.0,
+        teleop_id="t2",
+        endpoint=endpoint,
+        order=("master", "slave", "channel"),
+        peer_timeout_s=PEER_TIMEOUT_S,
+        extra=extra,
+    )
     try:
         _wait_ticking(stations, "t2", timeout_s=PEER_TIMEOUT_S + 10)
         assert all(p.poll() is None for p in procs.values())
@@ -171,8 +187,15 @@ def test_bad_messages_are_rejected_and_the_run_goes_on(tmp_path: Path) -> None:
 
     endpoint = free_tcp_endpoint()
     extra, stations = _listening_stations()
-    procs = launch("paper-td0", tmp_path, duration_s=3.0, teleop_id="t3", endpoint=endpoint,
-                   peer_timeout_s=PEER_TIMEOUT_S, extra=extra)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=3.0,
+        teleop_id="t3",
+        endpoint=endpoint,
+        peer_timeout_s=PEER_TIMEOUT_S,
+        extra=extra,
+    )
     nan_force = encode(SlaveForce(seq=10**9, t_send_ns=0, f_e=(math.nan, 0.0, 0.0)))
     nan_state = encode(MasterState(10**9, 0, (math.nan, 0, 0), (0, 0, 0), (0, 0, 0)))
     wrong_version = msgpack.packb([99, 2, 0, 0, 0.0, 0.0, 0.0])

@@ -21,12 +21,11 @@ import numpy as np
 import pytest
 
 from common.live import LiveRates
-
 from deploy.analysis.delivery_audit import audit_delivery
-from deploy.realtime import gather, launch, main_demo, terminate
-from deploy.tables import read_table
 from deploy.analysis.replay import arrival_rows
+from deploy.realtime import gather, launch, main_demo, terminate
 from deploy.scenarios import resolve
+from deploy.tables import read_table
 from tests.conftest import check_follows_master, check_station_run, station_json
 
 pytestmark = pytest.mark.slow
@@ -63,12 +62,28 @@ def _rows_per_entity(path: Path) -> tuple[dict[str, int], list]:
             return {}, []
 
 
-EXPECTED = ["/master/f_h", "/master/f_e_delayed", "/master/period_ms",
-            "/slave/x_s", "/slave/x_ref", "/slave/f_e", "/slave/iq", "/slave/omega",
-            "/slave/tau", "/slave/xd_hat_s", "/slave/period_ms",
-            "/channel/m2s/delay_s", "/channel/s2m/delay_s"]  # fmt: skip
-SCENE = ["/world/plane", "/world/slave/arm", "/world/slave/tool",
-         "/world/master/tool_scaled", "/world/slave/contact_force"]  # fmt: skip
+EXPECTED = [
+    "/master/f_h",
+    "/master/f_e_delayed",
+    "/master/period_ms",
+    "/slave/x_s",
+    "/slave/x_ref",
+    "/slave/f_e",
+    "/slave/iq",
+    "/slave/omega",
+    "/slave/tau",
+    "/slave/xd_hat_s",
+    "/slave/period_ms",
+    "/channel/m2s/delay_s",
+    "/channel/s2m/delay_s",
+]
+SCENE = [
+    "/world/plane",
+    "/world/slave/arm",
+    "/world/slave/tool",
+    "/world/master/tool_scaled",
+    "/world/slave/contact_force",
+]
 
 
 LIVE_FLOOR = 0.9
@@ -79,8 +94,9 @@ could not confirm within the final 3 s flush, or after the sink was lost: on thi
 A sender that drops everything, or most, fails."""
 
 
-def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 1,
-                    floor: float = 1.0) -> None:  # fmt: skip
+def _check_entities(
+    rows: dict[str, int], infos: dict[str, dict], bucket: int = 1, floor: float = 1.0
+) -> None:
     """Every row each process produced is in the recording: one per station cycle (a
     period from the second cycle on), one per sample the channel relayed; in the live
     stream, a min/max pair per ``bucket`` of them (and not more: it is decimated).
@@ -107,8 +123,19 @@ def _check_entities(rows: dict[str, int], infos: dict[str, dict], bucket: int = 
 
 def test_demo_recording_holds_every_signal(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    code = main_demo(["--duration", "2.5", "--out", str(out), "--no-figures", "--id", "lv1",
-                      "--peer-timeout", str(PEER_TIMEOUT_S)])  # fmt: skip
+    code = main_demo(
+        [
+            "--duration",
+            "2.5",
+            "--out",
+            str(out),
+            "--no-figures",
+            "--id",
+            "lv1",
+            "--peer-timeout",
+            str(PEER_TIMEOUT_S),
+        ]
+    )
     assert code == 0
     metrics = json.loads((out / "metrics.json").read_text())
     cycles = min(metrics["cycles"].values())
@@ -118,7 +145,9 @@ def test_demo_recording_holds_every_signal(tmp_path: Path) -> None:
     for d in ("m2s", "s2m"):
         assert metrics["link"][d]["delivery"]["violations"] == [], metrics["link"][d]
     rows, _ = _rows_per_entity(out / "recording.rrd")
-    infos = {r: json.loads(station_json(out, r).read_text()) for r in ("master", "slave", "channel")}
+    infos = {
+        r: json.loads(station_json(out, r).read_text()) for r in ("master", "slave", "channel")
+    }
     _check_entities(rows, infos)
     assert "period_ms" in read_table(out / "slave.parquet")
 
@@ -142,18 +171,27 @@ def test_live_stream_reaches_one_grpc_recording(tmp_path: Path) -> None:
     saved = tmp_path / "live.rrd"
     # Its own process group: the CLI wrapper runs the viewer binary as a child, and both
     # must go (a kill of the wrapper alone leaves the binary running, listening).
-    server = subprocess.Popen([str(RERUN), "--port", str(port), "--save", str(saved)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                              start_new_session=True)  # fmt: skip
+    server = subprocess.Popen(
+        [str(RERUN), "--port", str(port), "--save", str(saved)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     procs = {}
     try:
         deadline = time.monotonic() + 30
         while not _port_open(port):
             assert time.monotonic() < deadline, "rerun gRPC server did not start"
             time.sleep(0.1)
-        procs = launch("paper-td0", tmp_path, duration_s=2.5, teleop_id="lv2",
-                       rerun_url=f"rerun+http://127.0.0.1:{port}/proxy",
-                       recording_id="rid-live-test", peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+        procs = launch(
+            "paper-td0",
+            tmp_path,
+            duration_s=2.5,
+            teleop_id="lv2",
+            rerun_url=f"rerun+http://127.0.0.1:{port}/proxy",
+            recording_id="rid-live-test",
+            peer_timeout_s=PEER_TIMEOUT_S,
+        )
         codes = _wait_all(procs)
         time.sleep(0.5)
     finally:
@@ -183,8 +221,11 @@ def test_live_stream_reaches_one_grpc_recording(tmp_path: Path) -> None:
         assert lag["passes"] > 0 and 0 <= lag["p50"] <= lag["p99"] <= lag["max"]
 
 
-ORDERS = [("slave", "master", "channel"), ("master", "slave", "channel"),
-          ("channel", "slave", "master")]  # fmt: skip
+ORDERS = [
+    ("slave", "master", "channel"),
+    ("master", "slave", "channel"),
+    ("channel", "slave", "master"),
+]
 
 
 @pytest.mark.parametrize("order", ORDERS, ids=["-".join(o) for o in ORDERS])
@@ -193,9 +234,17 @@ def test_any_start_order_runs(tmp_path: Path, order: tuple[str, ...]) -> None:
     try:
         procs = {}
         for role in order:  # staggered, so the order really is the start order
-            procs.update(launch("paper-td0", tmp_path, duration_s=1.5, teleop_id="ord",
-                                order=(role,), endpoint=_endpoint(tmp_path),
-                                peer_timeout_s=PEER_TIMEOUT_S))  # fmt: skip
+            procs.update(
+                launch(
+                    "paper-td0",
+                    tmp_path,
+                    duration_s=1.5,
+                    teleop_id="ord",
+                    order=(role,),
+                    endpoint=_endpoint(tmp_path),
+                    peer_timeout_s=PEER_TIMEOUT_S,
+                )
+            )
             time.sleep(0.4)
         codes = _wait_all(procs)
     finally:
@@ -214,8 +263,9 @@ def _endpoint(tmp_path: Path) -> str:
 
 def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     config = resolve("unknown-delay")
-    procs = launch("unknown-delay", tmp_path, duration_s=4.0, teleop_id="unk",
-                   peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    procs = launch(
+        "unknown-delay", tmp_path, duration_s=4.0, teleop_id="unk", peer_timeout_s=PEER_TIMEOUT_S
+    )
     try:
         codes = _wait_all(procs)
     finally:
@@ -236,8 +286,14 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
     first = arrival_rows(slave["rx_seq"])
     assert np.min(slave["rx_delay_s"][first]) >= drawn_s - 1e-9
     relay_log = read_table(tmp_path / "channel_m2s.parquet")  # what never arrived: its word
-    audit = audit_delivery(master, slave, relay_log, round(config.period_s * 1e9), drawn_s,
-                           max_late_s=config.safety.max_lateness_s)  # fmt: skip
+    audit = audit_delivery(
+        master,
+        slave,
+        relay_log,
+        round(config.period_s * 1e9),
+        drawn_s,
+        max_late_s=config.safety.max_lateness_s,
+    )
     assert audit["violations"] == [], audit
     kp = config.slave.position_scale
     check_follows_master(slave, master, kp)
@@ -246,26 +302,31 @@ def test_unknown_delay_is_recovered_from_station_data(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def rt_and_ls(tmp_path_factory) -> dict:
     """One 8 s real-time run and the lockstep run of the same scenario (Td = 20 ms)."""
-    from deploy.lockstep import run_lockstep
     from deploy.analysis.metrics import compute_metrics
+    from deploy.lockstep import run_lockstep
 
     tmp_path = tmp_path_factory.mktemp("rtls")
     config = resolve("rt-vs-lockstep")
-    kw = dict(force_scale=config.master.force_scale, plane_z_m=config.environment.plane_z_m,
-              period_s=config.period_s)  # fmt: skip
+    kw = dict(
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+    )
     ls = run_lockstep(config)
     work = tmp_path / "rt"
-    procs = launch("rt-vs-lockstep", work, teleop_id="rtls",
-                   peer_timeout_s=PEER_TIMEOUT_S)  # fmt: skip
+    procs = launch("rt-vs-lockstep", work, teleop_id="rtls", peer_timeout_s=PEER_TIMEOUT_S)
     try:
         codes = _wait_all(procs, timeout_s=WAIT_S + 10.0)
     finally:
         terminate(procs)
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     rt = gather(work)
-    return {"ls": (ls.master, ls.slave, compute_metrics(ls.master, ls.slave, **kw)),
-            "rt": (rt["master"], rt["slave"], compute_metrics(rt["master"], rt["slave"], **kw)),
-            "dir": tmp_path, "config": config}  # fmt: skip
+    return {
+        "ls": (ls.master, ls.slave, compute_metrics(ls.master, ls.slave, **kw)),
+        "rt": (rt["master"], rt["slave"], compute_metrics(rt["master"], rt["slave"], **kw)),
+        "dir": tmp_path,
+        "config": config,
+    }
 
 
 def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:

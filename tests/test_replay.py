@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from common.config import replace_path
-from deploy.lockstep import run_lockstep
 from deploy.analysis.replay import deliveries, max_deviation, replay
+from deploy.lockstep import run_lockstep
 from deploy.scenarios import resolve
 
 

@@ -338,8 +338,7 @@ def test_a_failing_warm_up_fails_the_job():
     def warm():
         raise OSError("no fonts")
 
-    job = FigureJob({"sliding.png": lambda: None, "forces.png": lambda: None}, workers=2,
-                    warm=warm)
+    job = FigureJob({"sliding.png": lambda: None, "forces.png": lambda: None}, workers=2, warm=warm)
     with pytest.raises(RuntimeError, match="no fonts"):
         job.finish()
 

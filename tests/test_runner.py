@@ -141,7 +141,7 @@ def test_period_column_has_one_row_per_cycle_and_nan_where_unknown():
     col = runner.period_column_ms(runner.cycles + 2)
     assert np.isnan(col[0]) and np.isnan(col[-2:]).all()
     assert col[4] == pytest.approx(2.0, abs=0.01)  # the skip after tick 3
-    assert np.allclose(np.delete(col[1:runner.cycles], 3), 1.0, atol=0.01)
+    assert np.allclose(np.delete(col[1 : runner.cycles], 3), 1.0, atol=0.01)
 
 
 _REALTIME_CHILD = """
@@ -177,8 +177,13 @@ def test_realtime_setup_is_granted_or_reported_and_undone():
     import sys
     from pathlib import Path
 
-    out = subprocess.run([sys.executable, "-c", _REALTIME_CHILD], capture_output=True,
-                         text=True, cwd=Path(__file__).resolve().parents[1], check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", _REALTIME_CHILD],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    )
     r = json.loads(out.stdout)
     got, during, after = r["got"], r["during"], r["after"]
     if got["sched_fifo"] == 17:
@@ -258,8 +263,13 @@ def test_the_cpu_asked_of_the_runner_is_the_cpu_it_runs_on():
     import sys
     from pathlib import Path
 
-    out = subprocess.run([sys.executable, "-c", _RUNNER_CPU_CHILD], capture_output=True,
-                         text=True, cwd=Path(__file__).resolve().parents[1], check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", _RUNNER_CPU_CHILD],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[1],
+        check=True,
+    )
     r = json.loads(out.stdout)
     if r["got"]["cpu"] == 0:
         assert r["pinned"] == [0]

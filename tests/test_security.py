@@ -33,8 +33,13 @@ import zenoh
 
 from common.messages import MasterState, SlaveForce, decode_start, encode
 from common.runner import start_origin_ns
-from common.transport import (LatestSubscriber, control_publisher, free_tcp_endpoint, key,
-                              session_config)  # fmt: skip
+from common.transport import (
+    LatestSubscriber,
+    control_publisher,
+    free_tcp_endpoint,
+    key,
+    session_config,
+)
 from deploy import keys, topology
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
@@ -70,8 +75,7 @@ def _tls_endpoint() -> str:
 def _attacker(directory: Path, role: str) -> dict:
     """TLS with ``role``'s certificate, without that role's own access rules: an
     intruder does not restrict itself, so whatever refuses it is the channel's."""
-    return {k: v for k, v in keys.zenoh_overrides(directory, role).items()
-            if k != "access_control"}  # fmt: skip
+    return {k: v for k, v in keys.zenoh_overrides(directory, role).items() if k != "access_control"}
 
 
 def _intruder_config(kind: str, endpoint: str, key_dirs: tuple[Path, Path]):
@@ -113,8 +117,9 @@ def _grid(endpoint: str, key_dirs, teleop_id: str, secure: bool) -> tuple[int, i
     raise AssertionError("no start announcement within 30 s")
 
 
-def _intrude(kind: str, endpoint: str, key_dirs, teleop_id: str, grid: tuple[int, int],
-             seconds: float) -> dict:  # fmt: skip
+def _intrude(
+    kind: str, endpoint: str, key_dirs, teleop_id: str, grid: tuple[int, int], seconds: float
+) -> dict:
     """Forged master states on the channel's input and the slave's, at 500 Hz, each
     stamped on the grid point it is sent on and numbered :data:`AHEAD` beyond it.
 
@@ -122,8 +127,13 @@ def _intrude(kind: str, endpoint: str, key_dirs, teleop_id: str, grid: tuple[int
     whether each publisher ever matched a subscriber, what it sent (seqs ``lo..hi``).
     """
     origin_ns, period_ns = grid
-    seen = {"session": False, "matched": dict.fromkeys(FORGED_KEYS, False), "sent": 0,
-            "lo": None, "hi": None}  # fmt: skip
+    seen = {
+        "session": False,
+        "matched": dict.fromkeys(FORGED_KEYS, False),
+        "sent": 0,
+        "lo": None,
+        "hi": None,
+    }
     try:
         session = zenoh.open(_intruder_config(kind, endpoint, key_dirs))
     except zenoh.ZError:
@@ -154,9 +164,15 @@ def _run_with_intruders(work: Path, key_dirs, secure: bool, teleop_id: str) -> d
     slowly the VM opens sessions. Returns what the test needs to judge the run.
     """
     endpoint = _tls_endpoint() if secure else free_tcp_endpoint()
-    procs = launch("paper-td0", work, duration_s=60.0, teleop_id=teleop_id,
-                   peer_timeout_s=30.0, endpoint=endpoint,
-                   keys_dir=key_dirs[0] if secure else None)  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        work,
+        duration_s=60.0,
+        teleop_id=teleop_id,
+        peer_timeout_s=30.0,
+        endpoint=endpoint,
+        keys_dir=key_dirs[0] if secure else None,
+    )
     try:
         deadline = time.monotonic() + 40
         while b"start in" not in (work / "logs" / "slave.log").read_bytes():
@@ -267,8 +283,9 @@ def _listening(pid: int) -> list[tuple[str, int]]:
                 if width == 8:
                     addr = socket.inet_ntop(socket.AF_INET, raw[::-1])
                 else:
-                    addr = socket.inet_ntop(socket.AF_INET6, b"".join(
-                        raw[i:i + 4][::-1] for i in range(0, 16, 4)))  # fmt: skip
+                    addr = socket.inet_ntop(
+                        socket.AF_INET6, b"".join(raw[i : i + 4][::-1] for i in range(0, 16, 4))
+                    )
                 out.append((addr, int(port_hex, 16)))
     return out
 
@@ -276,8 +293,15 @@ def _listening(pid: int) -> list[tuple[str, int]]:
 def test_nothing_listens_but_the_channel_on_its_endpoint(tmp_path, key_dirs):
     endpoint = _tls_endpoint()
     port = int(endpoint.rsplit(":", 1)[1])
-    procs = launch("paper-td0", tmp_path, duration_s=4.0, teleop_id="ports",
-                   peer_timeout_s=30.0, endpoint=endpoint, keys_dir=key_dirs[0])  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=4.0,
+        teleop_id="ports",
+        peer_timeout_s=30.0,
+        endpoint=endpoint,
+        keys_dir=key_dirs[0],
+    )
     try:
         deadline = time.monotonic() + 40
         while b"start in" not in (tmp_path / "logs" / "master.log").read_bytes():
@@ -289,18 +313,29 @@ def test_nothing_listens_but_the_channel_on_its_endpoint(tmp_path, key_dirs):
         terminate(procs)
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     assert seen["master"] == [] and seen["slave"] == [], seen
-    assert seen["channel"] and all(a in ("127.0.0.1", "::1") and p == port
-                                   for a, p in seen["channel"]), seen  # fmt: skip
+    assert seen["channel"] and all(
+        a in ("127.0.0.1", "::1") and p == port for a, p in seen["channel"]
+    ), seen
 
 
 def test_a_non_loopback_endpoint_without_keys_is_refused_unless_insecure(tmp_path):
-    cmd = [sys.executable, "-m", "deploy.cli", "slave", "--connect", "tcp/10.77.0.9:7447",
-           "--peer-timeout", "0.3", "--quiet"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "slave",
+        "--connect",
+        "tcp/10.77.0.9:7447",
+        "--peer-timeout",
+        "0.3",
+        "--quiet",
+    ]
     refused = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert refused.returncode == 2
     assert "teleop keys init" in refused.stderr and "Traceback" not in refused.stderr
-    allowed = subprocess.run([*cmd, "--insecure"], cwd=ROOT, capture_output=True, text=True,
-                             timeout=60)  # fmt: skip
+    allowed = subprocess.run(
+        [*cmd, "--insecure"], cwd=ROOT, capture_output=True, text=True, timeout=60
+    )
     assert allowed.returncode == 3  # it ran, and found no channel there
 
 
@@ -309,29 +344,47 @@ def test_keys_are_private_and_name_their_role(tmp_path):
     assert (d.stat().st_mode & 0o777) == 0o700
     for role in keys.ROLES:
         assert (d / f"{role}.key").stat().st_mode & 0o777 == 0o600
-        text = subprocess.run(["openssl", "x509", "-in", str(d / f"{role}.pem"), "-noout",
-                               "-subject", "-ext", "subjectAltName"], capture_output=True,
-                              text=True, check=True).stdout  # fmt: skip
+        text = subprocess.run(
+            [
+                "openssl",
+                "x509",
+                "-in",
+                str(d / f"{role}.pem"),
+                "-noout",
+                "-subject",
+                "-ext",
+                "subjectAltName",
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
         assert f"CN = {role}" in text and "10.77.0.2" in text
     with pytest.raises(Exception, match="already holds keys"):
         keys.init(d)
 
 
-def test_a_flood_from_an_authorised_peer_is_cut_and_adopts_nothing_out_of_order(
-    tmp_path, key_dirs
-):
+def test_a_flood_from_an_authorised_peer_is_cut_and_adopts_nothing_out_of_order(tmp_path, key_dirs):
     """The slave's certificate floods its own key; the master's samples still flow."""
     endpoint, teleop_id = _tls_endpoint(), "flood"
-    procs = launch("paper-td0", tmp_path, duration_s=7.0, teleop_id=teleop_id,
-                   peer_timeout_s=30.0, endpoint=endpoint, keys_dir=key_dirs[0])  # fmt: skip
+    procs = launch(
+        "paper-td0",
+        tmp_path,
+        duration_s=7.0,
+        teleop_id=teleop_id,
+        peer_timeout_s=30.0,
+        endpoint=endpoint,
+        keys_dir=key_dirs[0],
+    )
     try:
         deadline = time.monotonic() + 40
         while b"start in" not in (tmp_path / "logs" / "slave.log").read_bytes():
             assert time.monotonic() < deadline
             time.sleep(0.1)
         time.sleep(1.0)
-        cfg = session_config(None, [], [endpoint],
-                             overrides=keys.zenoh_overrides(key_dirs[0], "slave"))  # fmt: skip
+        cfg = session_config(
+            None, [], [endpoint], overrides=keys.zenoh_overrides(key_dirs[0], "slave")
+        )
         with zenoh.open(cfg) as session:
             pub = control_publisher(session, key(teleop_id, KEYS["slave_force"]))
             end, n = time.monotonic() + 2.5, 0
@@ -361,8 +414,11 @@ def test_the_web_viewer_listens_on_loopback_only():
 
     url, proc = start_viewer("web")
     try:
-        group = [int(p.name) for p in Path("/proc").iterdir() if p.name.isdigit()
-                 and _pgrp(int(p.name)) == proc.pid]  # fmt: skip
+        group = [
+            int(p.name)
+            for p in Path("/proc").iterdir()
+            if p.name.isdigit() and _pgrp(int(p.name)) == proc.pid
+        ]
         seen = [s for pid in group for s in _listening(pid)]
     finally:
         os.killpg(proc.pid, signal.SIGTERM)
@@ -377,4 +433,3 @@ def _pgrp(pid: int) -> int | None:
         return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[2])
     except (OSError, IndexError, ValueError):
         return None
-

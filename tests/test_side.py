@@ -60,8 +60,16 @@ def test_a_tick_receives_chooses_ticks_sends_and_logs_in_that_order():
     arrivals[3].append((3 * PERIOD_NS, Msg(1, PERIOD_NS)))
     node, out = EchoNode(), Collect()
     cell = np.zeros(1, dtype=np.int64)
-    side = Side(node, ("t", "got"), 6, ListIn(arrivals), out, PlayoutBuffer(PERIOD_NS),
-                committed_cell=cell, audit=True)  # fmt: skip
+    side = Side(
+        node,
+        ("t", "got"),
+        6,
+        ListIn(arrivals),
+        out,
+        PlayoutBuffer(PERIOD_NS),
+        committed_cell=cell,
+        audit=True,
+    )
     drive((side,), 6, PERIOD_NS)
     assert [m.seq if m else None for m in node.inboxes] == [None, None, 0, 1, 2, None]
     assert [(t, m.seq) for t, m in out.sent] == [(k * PERIOD_NS, k) for k in range(6)]

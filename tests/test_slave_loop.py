@@ -99,8 +99,9 @@ def test_engagement_off_the_reference_is_bumpless_and_follows_the_impedance():
     np.testing.assert_array_equal(r["iq"][0], np.zeros(3))
     np.testing.assert_allclose(r["omega"][0], np.zeros(3), atol=1e-12)
     assert np.abs(r["iq"]).max() < 0.5  # N (measured: 0.03)
-    ms, bs, ks = (np.array(getattr(CFG, n)) for n in
-                  ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m"))  # fmt: skip
+    ms, bs, ks = (
+        np.array(getattr(CFG, n)) for n in ("mass_kg", "damping_n_s_per_m", "stiffness_n_per_m")
+    )
     err = r["x"] - r["x_ref"]
     e, ed, h = -off.copy(), np.zeros(3), 1e-4  # the model, RK4 at 0.1 ms
 

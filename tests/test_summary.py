@@ -23,8 +23,9 @@ def sim_run(tmp_path_factory) -> tuple[Path, str]:
     """A 1.5 s ``teleop sim`` of paper-td0 (tracking counts from 1 s): its run directory
     and its stdout (the table)."""
     out = tmp_path_factory.mktemp("summary") / "sim"
-    proc = run_cli("sim", "--scenario", "paper-td0", "--duration", "1.5", "--no-figures",
-                   "--out", str(out))  # fmt: skip
+    proc = run_cli(
+        "sim", "--scenario", "paper-td0", "--duration", "1.5", "--no-figures", "--out", str(out)
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc.stdout
 
@@ -40,8 +41,14 @@ def test_sim_prints_a_short_table_naming_the_run_directory(sim_run):
     lines = stdout.splitlines()
     _check_table(lines, "teleop sim: paper-td0")
     text = "\n".join(lines)
-    for label in ("tracking error", "contact force", "transparency", "I_q RMS settled",
-                  "lost samples", "run directory"):  # fmt: skip
+    for label in (
+        "tracking error",
+        "contact force",
+        "transparency",
+        "I_q RMS settled",
+        "lost samples",
+        "run directory",
+    ):
         assert label in text
     assert str(out) in lines[-1]
     # The tracking error shown is the one in metrics.json (mm, 3 digits).
@@ -76,8 +83,19 @@ def test_demo_and_its_processes_print_short_tables(tmp_path):
     """One short real demo with ``--json``: the full metrics on stdout; the tables of the
     demo and of each process (whose stdout is its log) from the same run."""
     out = tmp_path / "demo"
-    proc = run_cli("demo", "--duration", "1.5", "--no-figures", "--insecure", "--id",
-                   "summary", "--json", "--out", str(out), timeout=120)  # fmt: skip
+    proc = run_cli(
+        "demo",
+        "--duration",
+        "1.5",
+        "--no-figures",
+        "--insecure",
+        "--id",
+        "summary",
+        "--json",
+        "--out",
+        str(out),
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert json.loads(proc.stdout) == metrics
@@ -102,21 +120,35 @@ def test_demo_and_its_processes_print_short_tables(tmp_path):
 
 STATION = {
     "role": "master",
-    "timing": {"cycles": 1922, "wall_s": 2.29, "overruns": 16, "late": 15, "skipped": 78,
-               "period_ms": {"p50": 1.0, "p99": 1.063, "max": 8.03}},
+    "timing": {
+        "cycles": 1922,
+        "wall_s": 2.29,
+        "overruns": 16,
+        "late": 15,
+        "skipped": 78,
+        "period_ms": {"p50": 1.0, "p99": 1.063, "max": 8.03},
+    },
     "link": {"received": 1934, "rejected": 0, "stale": 0, "published": 1922},
-    "telemetry_dropped": 0, "cycles": 1922,
-}  # fmt: skip
+    "telemetry_dropped": 0,
+    "cycles": 1922,
+}
 
 
 def test_missing_values_print_as_a_dash():
     """Empty, None-filled and mistyped metrics: every table still prints, with "-"."""
     broken = {
-        "scenario": None, "duration_s": "two", "td_s": None, "link": {"m2s": None, "s2m": 3},
-        "timing": [], "tracking": {"rmse_free_m": float("nan"), "max_free_m": math.inf},
-        "sliding": {"iq_rms_settled": [None, "x", 0.1]}, "contact": 7, "crashed": "yes",
-        "master": {"largest": None}, "reproduced": None,
-    }  # fmt: skip
+        "scenario": None,
+        "duration_s": "two",
+        "td_s": None,
+        "link": {"m2s": None, "s2m": 3},
+        "timing": [],
+        "tracking": {"rmse_free_m": float("nan"), "max_free_m": math.inf},
+        "sliding": {"iq_rms_settled": [None, "x", 0.1]},
+        "contact": 7,
+        "crashed": "yes",
+        "master": {"largest": None},
+        "reproduced": None,
+    }
     for command in COMMANDS:
         for metrics in ({}, None, broken, {"link": None, "timing": None}):
             lines = summary.lines(command, metrics)
@@ -127,8 +159,9 @@ def test_missing_values_print_as_a_dash():
 
 
 def test_values_and_crash_record_of_a_station():
-    lines = summary.lines("master", {**STATION, "crashed": {"reason": "RuntimeError: bug",
-                                                            "cycle": 5, "t_s": 1.5}})  # fmt: skip
+    lines = summary.lines(
+        "master", {**STATION, "crashed": {"reason": "RuntimeError: bug", "cycle": 5, "t_s": 1.5}}
+    )
     text = "\n".join(lines)
     assert lines[0] == "teleop master: 1922 cycles, 2.29 s"
     assert "p99 1.06 ms" in text and "16 (late 15, skipped 78)" in text

@@ -46,8 +46,13 @@ def test_an_undeclared_key_is_refused(tmp_path):
 
 
 def test_the_two_host_script_reads_its_layout_from_the_topology():
-    out = subprocess.run([sys.executable, "-m", "deploy.topology", "--shell"], cwd=ROOT,
-                         capture_output=True, text=True, check=True).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "deploy.topology", "--shell"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     values = dict(line.split("=", 1) for line in out.splitlines())
     topo = topology.load()
     assert int(values["port"]) == topo.channel_port

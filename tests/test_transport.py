@@ -218,8 +218,9 @@ def test_start_announcement_shares_the_origin_exactly_on_one_host() -> None:
     from common.messages import StartAnnouncement, decode_start, encode_start
     from common.runner import host_clock_id, start_origin_ns
 
-    buf = encode_start(origin_ns=5_000_000, period_ns=1_000_000, now_ns=1_000_000,
-                       clock_id=host_clock_id())  # fmt: skip
+    buf = encode_start(
+        origin_ns=5_000_000, period_ns=1_000_000, now_ns=1_000_000, clock_id=host_clock_id()
+    )
     got = decode_start(buf)
     assert got == StartAnnouncement(4_000_000, 1_000_000, 5_000_000, host_clock_id())
     # Same clock: the absolute origin, whenever the announcement was read.

@@ -43,15 +43,23 @@ def _view(title: str, kind: str = "TimeSeries") -> bytes:
 
 def _state(timelines: list[bytes], views: list[bytes]) -> bytes:
     active = _field(1, b"Recording:teleop:x") + b"".join(_field(2, t) for t in timelines)
-    return (_field(1, b"about:recording?app_id=teleop") + _field(3, active)
-            + _field(4, b"rerun+http://127.0.0.1:0") + b"".join(views)
-            + _field(6, b"0.41.0") + b"\x4d" + struct.pack("<f", 1.0))  # fmt: skip
+    return (
+        _field(1, b"about:recording?app_id=teleop")
+        + _field(3, active)
+        + _field(4, b"rerun+http://127.0.0.1:0")
+        + b"".join(views)
+        + _field(6, b"0.41.0")
+        + b"\x4d"
+        + struct.pack("<f", 1.0)
+    )
 
 
 def test_the_views_and_the_end_of_the_sim_time_range_are_read() -> None:
     state = _state(
-        [_timeline("log_time", 1_797_318_736_360_106_826, 0),
-         _timeline("sim_time", 12_345_000_000, 3_000_000_000)],  # fmt: skip
+        [
+            _timeline("log_time", 1_797_318_736_360_106_826, 0),
+            _timeline("sim_time", 12_345_000_000, 3_000_000_000),
+        ],
         [_view("forces (N)"), _view("arm", "3D")],
     )
     views, newest = viewer_state(state)

@@ -117,12 +117,16 @@ def audit_delivery(
     check(bool(np.all(rx <= newest)), "a sample in force before it arrived")
     first_use = arrival_rows(rx)
     delay_at_first_use = np.asarray(receiver["rx_delay_s"])[first_use]
-    check(bool(np.all(delay_at_first_use >= hold_ms[first_use] * 1e-3 - 1e-9)),
-          "a sample used before its hold")  # fmt: skip
+    check(
+        bool(np.all(delay_at_first_use >= hold_ms[first_use] * 1e-3 - 1e-9)),
+        "a sample used before its hold",
+    )
     check(bool(np.all(delay_at_first_use >= td_s - 1e-9)), "a delay below the configured one")
     settled = hold_ms[newest >= 0]
-    check(bool(settled.size) and bool(np.all(np.diff(settled) <= 0)),
-          "the hold rose: it is the smallest delay seen plus the extra")  # fmt: skip
+    check(
+        bool(settled.size) and bool(np.all(np.diff(settled) <= 0)),
+        "the hold rose: it is the smallest delay seen plus the extra",
+    )
     log = channel_log if isinstance(channel_log, Mapping) else {"seq": channel_log}
     relayed = relayed_seqs(channel_log)
     expected = expected_rx_seq(sender, receiver, relayed, period_ns, max_late_s)
@@ -131,8 +135,10 @@ def audit_delivery(
     wrong = np.flatnonzero(rx != expected)
     if wrong.size:
         k = int(wrong[0])
-        violations.append(f"{wrong.size} ticks broke the playout rule, first at row {k}: "
-                          f"rx_seq {rx[k]}, rule says {expected[k]}")  # fmt: skip
+        violations.append(
+            f"{wrong.size} ticks broke the playout rule, first at row {k}: "
+            f"rx_seq {rx[k]}, rule says {expected[k]}"
+        )
     advance = np.diff(rx[rx >= 0])
     return {
         "violations": violations,
@@ -156,8 +162,14 @@ def _on_grid(table: dict, names: list[str], period_s: float) -> tuple[np.ndarray
     return k, np.stack([table[n] for n in names], axis=1)
 
 
-def position_lag_s(master: dict, slave: dict, kp: float, period_s: float,
-                   max_lag_s: float = 0.3, skip_s: float = 0.5) -> float:  # fmt: skip
+def position_lag_s(
+    master: dict,
+    slave: dict,
+    kp: float,
+    period_s: float,
+    max_lag_s: float = 0.3,
+    skip_s: float = 0.5,
+) -> float:
     """Lag (s) that best maps k_p x_m onto the slave's x_ref: least squares over lags.
 
     What an observer recovers of an unknown delay from the stations' positions alone.

@@ -391,7 +391,8 @@ def engaged_sample_age_ms(table: dict[str, np.ndarray]) -> dict[str, float | Non
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m deploy.analysis.metrics RUN_DIR [--force-scale K] [--plane-z Z]``: print metrics."""
+    """Print a run's metrics: ``python -m deploy.analysis.metrics RUN_DIR [--force-scale K]
+    [--plane-z Z]``."""
     import argparse
     import json
 

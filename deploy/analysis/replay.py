@@ -57,8 +57,12 @@ class Recorded:
     ``message(peer, row, t_send_ns)`` rebuilds the peer's sample of ``row`` from its table.
     """
 
-    def __init__(self, own: Table, peer: Table,
-                 message: Callable[[Table, int, int], MasterState | SlaveForce]) -> None:  # fmt: skip
+    def __init__(
+        self,
+        own: Table,
+        peer: Table,
+        message: Callable[[Table, int, int], MasterState | SlaveForce],
+    ) -> None:
         self.peer = peer
         self.peer_times = _tick_times_ns(peer)
         self.message = message
@@ -76,8 +80,9 @@ class Recorded:
         return ((t_ns, self.message(self.peer, j, int(self.peer_times[j]))),)
 
 
-def _replay_side(node: MasterNode | SlaveNode, columns: list[str], own: Table,
-                 inbound: Recorded) -> Table:  # fmt: skip
+def _replay_side(
+    node: MasterNode | SlaveNode, columns: list[str], own: Table, inbound: Recorded
+) -> Table:
     """Step ``node`` on ``own``'s tick times with the recorded deliveries; its table."""
     times = _tick_times_ns(own)
     side = Side(node, columns, len(times), inbound, Discard(), PassThrough())
@@ -116,11 +121,13 @@ def replay(config: ScenarioConfig, master: Table, slave: Table) -> tuple[Table, 
         if missing:
             raise ValueError(f"the {name} table lacks {sorted(missing)}: not a replayable run")
     return (
-        _replay_side(MasterNode(config), MASTER_COLUMNS, master,
-                     Recorded(master, slave, _slave_force)),
-        _replay_side(SlaveNode(config), SLAVE_COLUMNS, slave,
-                     Recorded(slave, master, _master_state)),
-    )  # fmt: skip
+        _replay_side(
+            MasterNode(config), MASTER_COLUMNS, master, Recorded(master, slave, _slave_force)
+        ),
+        _replay_side(
+            SlaveNode(config), SLAVE_COLUMNS, slave, Recorded(slave, master, _master_state)
+        ),
+    )
 
 
 def max_deviation(recorded: Table, replayed: Table) -> dict[str, float]:
@@ -137,8 +144,7 @@ def max_deviation(recorded: Table, replayed: Table) -> dict[str, float]:
     return out
 
 
-def compare(recorded: Sequence[Table], replayed: Sequence[Table],
-            tolerance: float) -> dict:  # fmt: skip
+def compare(recorded: Sequence[Table], replayed: Sequence[Table], tolerance: float) -> dict:
     """The replay's metrics: per station its cycles, columns, per-column deviation and the
     largest; the largest over both and whether it is within ``tolerance``."""
     out: dict = {"tolerance": tolerance}

@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 
-from deploy.tables import RunTableError
 from deploy.analysis.metrics import (
     MASTER_COLUMNS,
     SLAVE_COLUMNS,
@@ -32,6 +31,7 @@ from deploy.analysis.metrics import (
     stack,
     vec,
 )
+from deploy.tables import RunTableError
 
 MAX_POINTS = 20_000
 """Largest number of points drawn per line."""
@@ -195,9 +195,7 @@ COLUMN_FACTOR = 8
 """A trace is thinned per pixel column only when it has this many points per column."""
 
 
-def minmax_per_column(
-    t: np.ndarray, y: np.ndarray, columns: int
-) -> tuple[np.ndarray, np.ndarray]:
+def minmax_per_column(t: np.ndarray, y: np.ndarray, columns: int) -> tuple[np.ndarray, np.ndarray]:
     """``(t, y)`` thinned to each of ``columns`` time bins' first, min, max and last sample.
 
     The bins split ``[t[0], t[-1]]`` evenly, like the pixel columns the trace is drawn
@@ -465,28 +463,43 @@ def _delivery(path, master, slave, head):
         return None
     fig = _new_figure((12.0, 6.5), left=0.07, top=0.88, hspace=0.45, wspace=0.25)
     axes = fig.subplots(2, 2, width_ratios=(3, 1))
-    for row, (table, what) in enumerate(((slave, "master to slave, at the slave"),
-                                         (master, "slave to master, at the master"))):  # fmt: skip
+    for row, (table, what) in enumerate(
+        ((slave, "master to slave, at the slave"), (master, "slave to master, at the master"))
+    ):
         t = np.asarray(table["t"], dtype=np.float64)
         left, right = axes[row]
-        _line(left, t, np.asarray(table["rx_delay_s"], dtype=np.float64) * 1e3,
-              color="tab:purple", lw=0.9)  # fmt: skip
+        _line(
+            left,
+            t,
+            np.asarray(table["rx_delay_s"], dtype=np.float64) * 1e3,
+            color="tab:purple",
+            lw=0.9,
+        )
         left.set_ylabel("delay in force (ms)")
         left.set_title(f"{what}: send stamp to use")
         left.grid(alpha=0.3)
         seq = np.asarray(table["rx_seq"], dtype=np.float64)
         steps = np.diff(seq[seq >= 0]).astype(np.int64)
         labels = ["0", "1", "2", "3+"]
-        counts = [int((steps == 0).sum()), int((steps == 1).sum()), int((steps == 2).sum()),
-                  int((steps >= 3).sum())]  # fmt: skip
+        counts = [
+            int((steps == 0).sum()),
+            int((steps == 1).sum()),
+            int((steps == 2).sum()),
+            int((steps >= 3).sum()),
+        ]
         heights = [c if c > 0 else np.nan for c in counts]  # an empty class draws no bar
         bars = right.bar(range(len(labels)), heights, color="tab:gray", log=True)
         right.set_xticks(range(len(labels)), labels)
         right.set_xlim(-0.6, len(labels) - 0.4)
         right.set_ylim(0.5, max(2.0, 3.0 * max(counts)))
         for bar, c in zip(bars, counts, strict=True):
-            right.annotate(str(c), (bar.get_x() + bar.get_width() / 2, max(c, 0.6)),
-                           ha="center", va="bottom", fontsize=8)  # fmt: skip
+            right.annotate(
+                str(c),
+                (bar.get_x() + bar.get_width() / 2, max(c, 0.6)),
+                ha="center",
+                va="bottom",
+                fontsize=8,
+            )
         right.set_title("seq advance per tick")
         right.set_ylabel("ticks")
     axes[1, 0].set_xlabel("t (s)")
@@ -610,13 +623,17 @@ def _report_tables(
         )
     master, slave = tables
     # Held tables are not read back, so check here what load_tables would, naming its file.
-    for name, table, needed in (("master", master, REPORT_MASTER_COLUMNS),
-                                ("slave", slave, REPORT_SLAVE_COLUMNS)):  # fmt: skip
+    for name, table, needed in (
+        ("master", master, REPORT_MASTER_COLUMNS),
+        ("slave", slave, REPORT_SLAVE_COLUMNS),
+    ):
         missing = [c for c in needed if c not in table]
         if missing:
-            raise RunTableError(run_dir / f"{name}.parquet",
-                                f"missing required column(s): {', '.join(missing)}",
-                                columns=missing)  # fmt: skip
+            raise RunTableError(
+                run_dir / f"{name}.parquet",
+                f"missing required column(s): {', '.join(missing)}",
+                columns=missing,
+            )
     return master, slave
 
 

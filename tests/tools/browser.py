@@ -38,8 +38,9 @@ class BrowserError(RuntimeError):
 
 def find_chromium() -> str | None:
     """The Chromium binary (``$CHROMIUM``, then ``chromium`` on the path), or None."""
-    return os.environ.get("CHROMIUM") or shutil.which("chromium") or shutil.which(
-        "chromium-browser")  # fmt: skip
+    return (
+        os.environ.get("CHROMIUM") or shutil.which("chromium") or shutil.which("chromium-browser")
+    )
 
 
 CAPTURE_HANDLE = """(() => {
@@ -82,16 +83,29 @@ class Browser:
         self._from_child, from_child_w = os.pipe()
         # The pipe fds must land on 3 and 4 in the child: dup them there before exec.
         self.proc = subprocess.Popen(
-            [exe, "--headless=new", "--no-sandbox", "--remote-debugging-pipe",
-             "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--no-first-run",
-             "--no-default-browser-check", f"--user-data-dir={self.profile}",
-             # A person's tab in front: no throttled timers or frames for the page.
-             "--disable-background-timer-throttling", "--disable-renderer-backgrounding",
-             "--disable-backgrounding-occluded-windows",
-             f"--window-size={width},{height}", "about:blank"],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            pass_fds=(3, 4), preexec_fn=lambda: _dup_to(to_child_r, from_child_w),
-        )  # fmt: skip
+            [
+                exe,
+                "--headless=new",
+                "--no-sandbox",
+                "--remote-debugging-pipe",
+                "--use-angle=swiftshader",
+                "--enable-unsafe-swiftshader",
+                "--no-first-run",
+                "--no-default-browser-check",
+                f"--user-data-dir={self.profile}",
+                # A person's tab in front: no throttled timers or frames for the page.
+                "--disable-background-timer-throttling",
+                "--disable-renderer-backgrounding",
+                "--disable-backgrounding-occluded-windows",
+                f"--window-size={width},{height}",
+                "about:blank",
+            ],
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+            pass_fds=(3, 4),
+            preexec_fn=lambda: _dup_to(to_child_r, from_child_w),
+        )
         os.close(to_child_r)
         os.close(from_child_w)
         self._next_id = 0
@@ -101,8 +115,13 @@ class Browser:
 
     # ------------------------------------------------------------------ protocol
 
-    def call(self, method: str, params: dict[str, Any] | None = None,
-             timeout_s: float = 30.0, session: bool = True) -> dict[str, Any]:  # fmt: skip
+    def call(
+        self,
+        method: str,
+        params: dict[str, Any] | None = None,
+        timeout_s: float = 30.0,
+        session: bool = True,
+    ) -> dict[str, Any]:
         """One DevTools command; its result (events are skipped)."""
         self._next_id += 1
         msg: dict[str, Any] = {"id": self._next_id, "method": method, "params": params or {}}
@@ -136,21 +155,29 @@ class Browser:
     def open(self, url: str) -> Browser:
         """Open ``url`` in a new page (tab) of the given size, and attach to it."""
         target = self.call("Target.createTarget", {"url": "about:blank"}, session=False)
-        att = self.call("Target.attachToTarget",
-                        {"targetId": target["targetId"], "flatten": True}, session=False)  # fmt: skip
+        att = self.call(
+            "Target.attachToTarget",
+            {"targetId": target["targetId"], "flatten": True},
+            session=False,
+        )
         self.session = att["sessionId"]
         self.call("Page.enable")
         self.call("Page.bringToFront")
         self.call("Emulation.setFocusEmulationEnabled", {"enabled": True})
-        self.call("Emulation.setDeviceMetricsOverride", {"width": self.width,
-                  "height": self.height, "deviceScaleFactor": 1, "mobile": False})  # fmt: skip
+        self.call(
+            "Emulation.setDeviceMetricsOverride",
+            {"width": self.width, "height": self.height, "deviceScaleFactor": 1, "mobile": False},
+        )
         self.call("Page.navigate", {"url": url})
         return self
 
     def evaluate(self, expression: str, timeout_s: float = 30.0) -> Any:
         """Run JavaScript in the page; its value (promises awaited)."""
-        r = self.call("Runtime.evaluate", {"expression": expression, "returnByValue": True,
-                      "awaitPromise": True}, timeout_s=timeout_s)  # fmt: skip
+        r = self.call(
+            "Runtime.evaluate",
+            {"expression": expression, "returnByValue": True, "awaitPromise": True},
+            timeout_s=timeout_s,
+        )
         if "exceptionDetails" in r:
             d = r["exceptionDetails"]
             exc = d.get("exception", {})
@@ -292,9 +319,15 @@ START_ALLOWANCE_S = 60.0
 (the processes' start-up and handshake, the run's writing)."""
 
 
-def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
-               screenshot: Path | None = None, extra: list[str] | None = None,
-               catch_up_s: float = 25.0, fps: bool = False) -> dict[str, Any]:  # fmt: skip
+def watch_demo(
+    out: Path,
+    duration_s: float,
+    every_s: float = 0.5,
+    screenshot: Path | None = None,
+    extra: list[str] | None = None,
+    catch_up_s: float = 25.0,
+    fps: bool = False,
+) -> dict[str, Any]:
     """Run ``teleop demo --viewer web`` into ``out``, watch it in headless Chromium.
 
     Every ``every_s`` it reads, from the viewer itself (:func:`viewer_state`), the layout it
@@ -315,12 +348,31 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
     import sys
     import threading
 
-    cmd = [sys.executable, "-m", "deploy.cli", "demo", "--duration", f"{duration_s:g}",
-           "--viewer", "web", "--linger", "30", "--no-figures", "--out", str(out),
-           *(extra or [])]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "deploy.cli",
+        "demo",
+        "--duration",
+        f"{duration_s:g}",
+        "--viewer",
+        "web",
+        "--linger",
+        "30",
+        "--no-figures",
+        "--out",
+        str(out),
+        *(extra or []),
+    ]
     root = Path(__file__).resolve().parents[1]
-    demo = subprocess.Popen(cmd, cwd=root, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    demo = subprocess.Popen(
+        cmd,
+        cwd=root,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     url, lines = None, []
     for line in demo.stderr:  # type: ignore[union-attr]
         lines.append(line)
@@ -378,9 +430,16 @@ def watch_demo(out: Path, duration_s: float, every_s: float = 0.5,
     finally:
         demo.send_signal(2)  # SIGINT: stop lingering (the run is written by then)
         code = demo.wait(60)
-    return {"samples": samples, "opened_ns": opened_ns, "viewer_start_s": started_s,
-            "cpu": cpu, "fps": frames, "busy": busy, "exit": code,
-            "stderr": "".join(lines)}  # fmt: skip
+    return {
+        "samples": samples,
+        "opened_ns": opened_ns,
+        "viewer_start_s": started_s,
+        "cpu": cpu,
+        "fps": frames,
+        "busy": busy,
+        "exit": code,
+        "stderr": "".join(lines),
+    }
 
 
 def _sample(b: Browser, patience_s: float = 2.0) -> tuple[int, list[str], float | None] | None:

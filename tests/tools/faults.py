@@ -92,17 +92,30 @@ def ns(t_s: float) -> int:
     return round(t_s * 1e9)
 
 
-def run(config: ScenarioConfig, end_s: float, *, m2s_drop: Sequence[Window] = (),
-        s2m_drop: Sequence[Window] = (), m2s_rewrite: Rewrite | None = None,
-        s2m_rewrite: Rewrite | None = None, restart_master_s: float | None = None,
-        m2s_backlog_s: float | None = None) -> FaultRun:  # fmt: skip
+def run(
+    config: ScenarioConfig,
+    end_s: float,
+    *,
+    m2s_drop: Sequence[Window] = (),
+    s2m_drop: Sequence[Window] = (),
+    m2s_rewrite: Rewrite | None = None,
+    s2m_rewrite: Rewrite | None = None,
+    restart_master_s: float | None = None,
+    m2s_backlog_s: float | None = None,
+) -> FaultRun:
     """Both sides for ``end_s`` with the faults injected; a restart swaps the master node;
     ``m2s_backlog_s``: the master's samples queue from then on (:class:`Backlogged`)."""
     period_ns = round(config.period_s * 1e9)
     n = round(end_s / config.period_s)
     m2s, s2m = _links(config, n)
-    master = Side(MasterNode(config), MASTER_COLUMNS, n, Faulty(s2m, s2m_drop, s2m_rewrite),
-                  m2s, _playout(config))  # fmt: skip
+    master = Side(
+        MasterNode(config),
+        MASTER_COLUMNS,
+        n,
+        Faulty(s2m, s2m_drop, s2m_rewrite),
+        m2s,
+        _playout(config),
+    )
     slave_in: Any = Faulty(m2s, m2s_drop, m2s_rewrite)
     if m2s_backlog_s is not None:
         slave_in = Backlogged(slave_in, ns(m2s_backlog_s))
@@ -151,17 +164,24 @@ def first_after(mask: np.ndarray, k: int) -> int:
 def lost_peer_figures(config: ScenarioConfig, at_s: float, lost: str) -> dict[str, float]:
     """The master, the slave or the channel lost at ``at_s``: how each side reacts."""
     window = [(ns(at_s), ns(at_s + 3600.0))]
-    r = run(config, at_s + 3.0, m2s_drop=window if lost in ("master", "channel") else (),
-            s2m_drop=window if lost in ("slave", "channel") else ())  # fmt: skip
+    r = run(
+        config,
+        at_s + 3.0,
+        m2s_drop=window if lost in ("master", "channel") else (),
+        s2m_drop=window if lost in ("slave", "channel") else (),
+    )
     out: dict[str, float] = {}
     if lost != "slave":
         s = r.slave
         arrived = int(np.flatnonzero(s["rx_seq"] == s["rx_seq"].max())[0])
         hold = first_after(s["mode"] == Mode.HOLD, arrived)
         f, x = np.abs(s["f_e_z"][hold:]), vec(s, "x_s")
-        out |= {"slave HOLD after (periods)": hold - arrived,
-                "contact force growth (N)": float(f.max() - f[0]),
-                "arm motion in HOLD (mm)": 1e3 * float(np.linalg.norm(x[hold:] - x[hold], axis=1).max())}  # fmt: skip
+        out |= {
+            "slave HOLD after (periods)": hold - arrived,
+            "contact force growth (N)": float(f.max() - f[0]),
+            "arm motion in HOLD (mm)": 1e3
+            * float(np.linalg.norm(x[hold:] - x[hold], axis=1).max()),
+        }
     if lost != "master":
         m = r.master
         arrived = int(np.flatnonzero(m["rx_seq"] == m["rx_seq"].max())[0])
@@ -179,24 +199,33 @@ def outage_figures(config: ScenarioConfig, at_s: float, outage_s: float = 3.0) -
     tau = joints(s, "tau")
     return {
         "torque step, largest (N m)": float(np.abs(np.diff(tau, axis=0)).max()),
-        "torque step after rejoin (N m)": float(np.abs(np.diff(tau[back - 1:], axis=0)).max()),
-        "reference step after rejoin (mm)": 1e3 * float(
-            np.linalg.norm(np.diff(vec(s, "x_ref")[back - 1:], axis=0), axis=1).max()),
+        "torque step after rejoin (N m)": float(np.abs(np.diff(tau[back - 1 :], axis=0)).max()),
+        "reference step after rejoin (mm)": 1e3
+        * float(np.linalg.norm(np.diff(vec(s, "x_ref")[back - 1 :], axis=0), axis=1).max()),
         "contact force step after rejoin (N)": float(np.abs(np.diff(s["f_e_z"][back:])).max()),
-    }  # fmt: skip
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
     """Print the fault matrix of a scenario."""
-    parser = argparse.ArgumentParser(prog="python -m tests.tools.faults", description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-td0",
-                        help="scenario name or TOML path (default: %(default)s)")
-    parser.add_argument("--at", type=float, default=7.0,
-                        help="fault time, s (default: %(default)s, paper-td0: in contact)")
+    parser = argparse.ArgumentParser(
+        prog="python -m tests.tools.faults", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument(
+        "--scenario", default="paper-td0", help="scenario name or TOML path (default: %(default)s)"
+    )
+    parser.add_argument(
+        "--at",
+        type=float,
+        default=7.0,
+        help="fault time, s (default: %(default)s, paper-td0: in contact)",
+    )
     args = parser.parse_args(argv)
     config = with_overrides(resolve(args.scenario), duration_s=args.at + 10.0)
-    rows = {f"{lost} lost": lost_peer_figures(config, args.at, lost)
-            for lost in ("master", "slave", "channel")}  # fmt: skip
+    rows = {
+        f"{lost} lost": lost_peer_figures(config, args.at, lost)
+        for lost in ("master", "slave", "channel")
+    }
     rows["3 s outage, master to slave"] = outage_figures(config, args.at)
     for name, figures in rows.items():
         print(name)
