@@ -1,17 +1,19 @@
 """Speed and memory of `teleop sim` (lockstep, simulated clock), per shipped scenario.
 
-Runs each scenario in its own process through the real CLI and prints, per scenario:
-the real-time factor of the loop (simulated seconds per wall second, start-up and
-output writing excluded and reported apart), the per-cycle cost, and the peak resident
-memory of the whole process. Nothing is asserted: these are measurements.
+Runs each scenario in its own process through the real CLI, in one process and split
+in two, and prints, per scenario and mode: the real-time factor of the loop (simulated
+seconds per wall second, start-up and output writing excluded and reported apart), the
+cost of a tick, and the peak resident memory of the whole run. Then the Pinocchio floor
+of a tick (the Pinocchio calls a tick needs, timed alone) and each tick against it.
+Nothing is asserted: these are measurements.
 
     .venv/bin/python benchmarks/lockstep.py [--scenario paper-td0 ...] [--repeat 3]
+        [--one-process | --split]
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -20,8 +22,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from _bench import ROOT, read_json
 
 
 def _pss_mb(pid: int) -> float:
@@ -69,7 +70,7 @@ def run_once(scenario: str, out: Path, one_process: bool = False) -> dict:
         if proc.returncode != 0:
             err.seek(0)
             raise SystemExit(f"{scenario} failed:\n{err.read().decode()[-2000:]}")
-    metrics = json.loads((out / "metrics.json").read_text())
+    metrics = read_json(out / "metrics.json")
     return {
         "realtime_factor": metrics["realtime_factor"],
         "loop_s": metrics["wall_s"],
@@ -83,14 +84,30 @@ def run_once(scenario: str, out: Path, one_process: bool = False) -> dict:
     }
 
 
-def pinocchio_floor_us(n: int = 20_000) -> float:
-    """Time of the Pinocchio calls one lockstep cycle makes, alone (us a cycle).
+def _per_tick_us(fn, n: int, repeat: int = 5) -> float:
+    """Best of ``repeat`` timings of ``n`` calls of ``fn``, in us a call."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        best = min(best, (time.perf_counter() - t0) / n)
+    return best * 1e6
 
-    The same calls on the same models as the stations and plants: per arm, the plant's
-    aba and tool kinematics and the station's kinematics and Jacobian derivative; then
-    the slave law's crba, Coriolis and gravity and the master law's rnea. No Python
-    arithmetic, no conversions: the floor under any implementation that keeps the
-    stations in Python on Pinocchio's bindings.
+
+def pinocchio_floor_us(n: int = 20_000) -> dict[str, float]:
+    """The Pinocchio calls of a tick timed alone, on the stations' models (us a tick).
+
+    ``slave`` and ``master``: the floor of the issue ("a tick near its floor"): per
+    station its forward kinematics (frame Jacobian and placement), the Jacobian's time
+    variation, its model terms (slave: M, C, g; master: RNEA) and the ABA that integrates
+    its plant. ``plants_fk``: the simulated plants' own tool kinematics (their contact
+    and hand forces need it at each new state), one frame Jacobian and placement per arm.
+    ``tick``: the calls one lockstep tick makes today, which is less than the floor plus
+    the plants' kinematics: each station takes its plant's kinematics at the same joint
+    angles from a memo (``common.arm.ArmWorkspace.forward_rows``) and the slave reads Jd
+    from its Coriolis pass. No Python arithmetic and no conversions are timed: the
+    floor under any implementation that keeps the stations in Python on these bindings.
     """
     import numpy as np
     import pinocchio as pin
@@ -101,28 +118,56 @@ def pinocchio_floor_us(n: int = 20_000) -> float:
 
     lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     q, qd, tau = np.array([0.2, -0.8, 1.8]), np.array([0.1, -0.2, 0.3]), np.ones(3)
-    arms = [(ArmWorkspace(p), ArmWorkspace(p)) for p in (CATALYST_5, PHANTOM_PREMIUM_1_0)]
+    s, m = ArmWorkspace(CATALYST_5), ArmWorkspace(PHANTOM_PREMIUM_1_0)
+    (sm, sd, st), (mm, md, mt) = (s.model, s.data, s.tool), (m.model, m.data, m.tool)
+    fj, fp = pin.computeFrameJacobian, pin.updateFramePlacement
+    jtv, fjtv = pin.computeJointJacobiansTimeVariation, pin.getFrameJacobianTimeVariation
+    crba, cor, grav, rnea, aba = (pin.crba, pin.computeCoriolisMatrix,
+                                  pin.computeGeneralizedGravity, pin.rnea, pin.aba)  # fmt: skip
 
-    def one_cycle() -> None:
-        for k, (plant, station) in enumerate(arms):
-            for a in (plant, station):
-                pin.computeFrameJacobian(a.model, a.data, q, a.tool, lwa)
-                pin.updateFramePlacement(a.model, a.data, a.tool)
-            pin.aba(plant.model, plant.data, q, qd, tau)
-            m, d = station.model, station.data
-            pin.computeJointJacobiansTimeVariation(m, d, q, qd)
-            pin.getFrameJacobianTimeVariation(m, d, station.tool, lwa)
-            if k == 0:
-                pin.crba(m, d, q)
-                pin.computeCoriolisMatrix(m, d, q, qd)
-                pin.computeGeneralizedGravity(m, d, q)
-            else:
-                pin.rnea(m, d, q, qd, tau)
+    def slave() -> None:
+        fj(sm, sd, q, st, lwa)
+        fp(sm, sd, st)
+        jtv(sm, sd, q, qd)
+        fjtv(sm, sd, st, lwa)
+        crba(sm, sd, q)
+        cor(sm, sd, q, qd)
+        grav(sm, sd, q)
+        aba(sm, sd, q, qd, tau)
 
-    t0 = time.perf_counter()
-    for _ in range(n):
-        one_cycle()
-    return (time.perf_counter() - t0) / n * 1e6
+    def master() -> None:
+        fj(mm, md, q, mt, lwa)
+        fp(mm, md, mt)
+        jtv(mm, md, q, qd)
+        fjtv(mm, md, mt, lwa)
+        rnea(mm, md, q, qd, tau)
+        aba(mm, md, q, qd, tau)
+
+    def plants_fk() -> None:
+        fj(sm, sd, q, st, lwa)
+        fp(sm, sd, st)
+        fj(mm, md, q, mt, lwa)
+        fp(mm, md, mt)
+
+    def tick() -> None:
+        fj(sm, sd, q, st, lwa)  # slave plant: its kinematics, then ABA
+        fp(sm, sd, st)
+        aba(sm, sd, q, qd, tau)
+        cor(sm, sd, q, qd)  # slave station: C and, from the same pass, Jd
+        fjtv(sm, sd, st, lwa)
+        crba(sm, sd, q)
+        grav(sm, sd, q)
+        fj(mm, md, q, mt, lwa)  # master plant
+        fp(mm, md, mt)
+        aba(mm, md, q, qd, tau)
+        jtv(mm, md, q, qd)  # master station
+        fjtv(mm, md, mt, lwa)
+        rnea(mm, md, q, qd, tau)
+
+    groups = (("slave", slave), ("master", master), ("plants_fk", plants_fk), ("tick", tick))
+    out = {name: _per_tick_us(fn, n) for name, fn in groups}
+    out["floor"] = out["slave"] + out["master"]
+    return out
 
 
 def main() -> None:
@@ -131,37 +176,66 @@ def main() -> None:
     parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
     parser.add_argument("--repeat", type=int, default=3)
     parser.add_argument(
-        "--one-process", action="store_true", help="both sides in one process (`sim --one-process`)"
+        "--one-process", action="store_true", help="one-process runs only (`sim --one-process`)"
+    )
+    parser.add_argument(
+        "--split", action="store_true", help="split runs only (two processes, where allowed)"
     )
     args = parser.parse_args()
+    modes = [m for m, on in (("one", not args.split), ("split", not args.one_process)) if on]
     print(
-        f"{'scenario':<12} {'sim s':>6} {'RT factor (median, min-max)':>30} {'us/cycle':>9} "
-        f"{'start-up s':>10} {'total s':>8} {'peak PSS MB':>11} {'RSS main':>8} {'processes':>9}"
+        f"{'scenario':<12} {'mode':<6} {'sim s':>6} {'RT factor (median, min-max)':>30} "
+        f"{'us/tick':>8} {'start-up s':>10} {'total s':>8} {'peak PSS MB':>11} {'RSS main':>8} "
+        f"{'processes':>9}"
     )
+    ticks: dict[tuple[str, str], float] = {}
+    # The floor is timed before the runs and after each group of them, and the best of
+    # these kept: on a shared machine either figure only ever grows with the load.
+    floors = [pinocchio_floor_us()]
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenario:
-            runs = [run_once(scenario, Path(tmp) / f"{scenario}-{i}", args.one_process)
-                    for i in range(args.repeat)]  # fmt: skip
-            rtf = [r["realtime_factor"] for r in runs]
-            print(
-                f"{scenario:<12} {runs[0]['duration_s']:>6.0f} "
-                f"{statistics.median(rtf):>14.1f}x ({min(rtf):.1f}-{max(rtf):.1f}x)      "
-                f"{statistics.median(r['cycle_us'] for r in runs):>9.0f} "
-                f"{statistics.median(r['startup_s'] for r in runs):>10.2f} "
-                f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
-                f"{max(r['peak_pss_mb'] for r in runs):>11.0f} "
-                f"{max(r['peak_rss_main_mb'] for r in runs):>8.0f} {runs[0]['processes']:>9}"
-            )
+            for mode in modes:
+                runs = [run_once(scenario, Path(tmp) / f"{scenario}-{mode}-{i}", mode == "one")
+                        for i in range(args.repeat)]  # fmt: skip
+                rtf = [r["realtime_factor"] for r in runs]
+                ticks[scenario, mode] = min(r["cycle_us"] for r in runs)
+                print(
+                    f"{scenario:<12} {mode:<6} {runs[0]['duration_s']:>6.0f} "
+                    f"{statistics.median(rtf):>14.1f}x ({min(rtf):.1f}-{max(rtf):.1f}x)      "
+                    f"{statistics.median(r['cycle_us'] for r in runs):>8.1f} "
+                    f"{statistics.median(r['startup_s'] for r in runs):>10.2f} "
+                    f"{statistics.median(r['total_s'] for r in runs):>8.1f} "
+                    f"{max(r['peak_pss_mb'] for r in runs):>11.0f} "
+                    f"{max(r['peak_rss_main_mb'] for r in runs):>8.0f} {runs[0]['processes']:>9}"
+                )
+                floors.append(pinocchio_floor_us())
     print(
-        "RT factor = simulated seconds per wall second of the loop (master + channel + slave "
-        "ticks and per-cycle logging); total includes start-up, Parquet, recording, figures. "
-        "Peak PSS: all processes of the run, shared pages split between them."
+        "mode: one = both sides in one process (`sim --one-process`), split = two processes "
+        "where the scenario allows (`processes` says). RT factor = simulated seconds per wall "
+        "second of the loop (master + channel + slave ticks and per-cycle logging); us/tick "
+        "= loop wall time per tick (median); total includes start-up, Parquet, recording, "
+        "figures. Peak PSS: all processes of the run, shared pages split between them."
     )
-    floor = pinocchio_floor_us()
+    f = {key: min(fl[key] for fl in floors) for key in floors[0]}
+    f["floor"] = f["slave"] + f["master"]
     print(
-        f"Pinocchio calls of one cycle, alone: {floor:.0f} us, i.e. at most "
-        f"{1000.0 / floor:.0f}x real time with every line of Python around them free."
+        f"\nPinocchio floor, timed alone (us a tick, best of {len(floors)} timings spread over "
+        f"the runs): slave {f['slave']:.1f} (forward, "
+        f"jacobian_dot, M, C, g, ABA) + master {f['master']:.1f} (forward, jacobian_dot, RNEA, "
+        f"ABA) = {f['floor']:.1f}; the plants' tool kinematics {f['plants_fk']:.1f} more; the "
+        f"calls a tick makes today {f['tick']:.1f} (at most {1000.0 / f['floor']:.0f}x real "
+        f"time with every line of Python around the floor free)."
     )
+    print("Ticks against the floor, each the best of its runs (as the floor is the best of its "
+          "timings; a shared machine only ever adds):")  # fmt: skip
+    print(f"{'scenario':<12} {'one us':>8} {'one/floor':>10} {'split us':>9} {'split/floor':>12} "
+          f"{'split/one':>10}")  # fmt: skip
+    for scenario in args.scenario:
+        one, split = ticks.get((scenario, "one")), ticks.get((scenario, "split"))
+        cells = [f"{one:>8.1f} {one / f['floor']:>9.1f}x" if one else f"{'-':>8} {'-':>10}",
+                 f"{split:>9.1f} {split / f['floor']:>11.1f}x" if split else f"{'-':>9} {'-':>12}",
+                 f"{split / one:>10.2f}" if one and split else f"{'-':>10}"]  # fmt: skip
+        print(f"{scenario:<12} " + " ".join(cells))
 
 
 if __name__ == "__main__":

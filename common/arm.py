@@ -16,6 +16,8 @@ LOCAL_WORLD_ALIGNED convention, so J qd is the end-effector velocity in the base
 from __future__ import annotations
 
 import math
+import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +25,19 @@ import pinocchio as pin
 
 GRAVITY_M_S2 = 9.81
 _LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+# Bound once: the 1 ms path calls these every tick of both stations and both plants.
+_frame_jacobian = pin.computeFrameJacobian
+_frame_placement = pin.updateFramePlacement
+_jacobians_time_variation = pin.computeJointJacobiansTimeVariation
+_frame_jacobian_time_variation = pin.getFrameJacobianTimeVariation
+_crba = pin.crba
+_coriolis = pin.computeCoriolisMatrix
+_gravity = pin.computeGeneralizedGravity
+_rnea = pin.rnea
+_aba = pin.aba
+_pack3 = struct.Struct("=3d").pack_into
+"""Writes three floats into a float64 3-vector in place (a third of ``np.array``'s cost)."""
 
 
 @dataclass(frozen=True)
@@ -97,12 +112,35 @@ def build_model(params: ArmParameters) -> tuple[pin.Model, int]:
     return model, frame
 
 
+class _LastKinematics:
+    """The last (q bytes, x, J rows) of :meth:`ArmWorkspace.forward_rows` for one arm.
+
+    One object per distinct :class:`ArmParameters` (equal parameters build the same
+    model, hence the same kinematics), shared by all their workspaces; replaced in one
+    assignment, so a reader in another thread sees an old entry or a new one.
+    """
+
+    __slots__ = ("last",)
+
+    def __init__(self) -> None:
+        self.last: tuple = (None, None, None)
+
+
+_SHARED_KINEMATICS: dict[ArmParameters, _LastKinematics] = {}
+_F64 = np.dtype(np.float64)
+
+
 class ArmWorkspace:
     """Kinematics and dynamics of one arm, with its own ``pin.Data`` (one owner each).
 
     The model is shared and read-only; every method writes only into this workspace.
     ``min_abs_det`` (m^3) is the smallest |det J| a controller accepts before it stops
     with :class:`~common.errors.SingularityError`: the arm has left its workspace.
+
+    The methods returning numpy arrays are the reference API; the ``*_rows`` ones make
+    the same Pinocchio calls and hand the results over as plain lists (a vector, or the
+    rows of a matrix), for the 1 ms path, whose arithmetic is in plain floats
+    (:mod:`common.vec3`): one ``tolist`` each instead of one per use.
     """
 
     def __init__(self, params: ArmParameters, min_abs_det: float = 1e-4) -> None:
@@ -110,12 +148,66 @@ class ArmWorkspace:
         self.model, self.tool = build_model(params)
         self.data = self.model.createData()
         self.min_abs_det = min_abs_det
+        self._kinematics = _SHARED_KINEMATICS.setdefault(params, _LastKinematics())
 
     def forward(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """End-effector position x (m) and translational Jacobian J (3x3) at ``q``."""
         jac = pin.computeFrameJacobian(self.model, self.data, q, self.tool, _LWA)[:3]
         x = pin.updateFramePlacement(self.model, self.data, self.tool).translation
         return x, jac
+
+    def forward_rows(self, q: np.ndarray) -> tuple[list[float], list[list[float]]]:
+        """:meth:`forward` as lists: x, and the three rows of J (read-only: shared).
+
+        Memoised on the bits of ``q`` across the workspaces of equal parameters: a
+        simulated plant and its station's workspace evaluate the kinematics at the same
+        joint angles every tick, and the second gets the first's result (the same
+        function of ``q``, so the same bits) instead of recomputing it.
+        """
+        shared = self._kinematics
+        if q.dtype is _F64:
+            key = q.tobytes()
+            last = shared.last
+            if last[0] == key:
+                return last[1], last[2]
+        else:
+            key = None
+        model, data = self.model, self.data
+        jac = _frame_jacobian(model, data, q, self.tool, _LWA)
+        x = _frame_placement(model, data, self.tool).translation.tolist()
+        rows = jac[:3].tolist()
+        if key is not None:
+            shared.last = (key, x, rows)
+        return x, rows
+
+    def jacobian_dot_rows(self, q: np.ndarray, qd: np.ndarray) -> list[list[float]]:
+        """:meth:`jacobian_dot` as the three rows of Jd."""
+        model, data = self.model, self.data
+        _jacobians_time_variation(model, data, q, qd)
+        return _frame_jacobian_time_variation(model, data, self.tool, _LWA)[:3].tolist()
+
+    def coriolis_jacobian_dot_rows(
+        self, q: np.ndarray, qd: np.ndarray
+    ) -> tuple[list[list[float]], list[list[float]]]:
+        """C(q, qd) and Jd(q, qd) as rows, from one pass: :meth:`coriolis`, :meth:`jacobian_dot`.
+
+        Pinocchio's Coriolis pass fills the joint Jacobians and their time variation
+        (data.J, data.dJ, with oMi, v, ov) with the same expressions as
+        computeJointJacobiansTimeVariation (src/algorithm/rnea.hxx and jacobian.hxx,
+        Pinocchio 3-4), so Jd is read from it, bit for bit (tested), one pass fewer.
+        """
+        model, data = self.model, self.data
+        c = _coriolis(model, data, q, qd).tolist()
+        return c, _frame_jacobian_time_variation(model, data, self.tool, _LWA)[:3].tolist()
+
+    def mass_gravity_rows(self, q: np.ndarray) -> tuple[list[list[float]], list[float]]:
+        """H(q) and g(q) as lists (:meth:`mass_matrix`, :meth:`gravity`)."""
+        model, data = self.model, self.data
+        return _crba(model, data, q).tolist(), _gravity(model, data, q).tolist()
+
+    def inverse_dynamics_list(self, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray) -> list[float]:
+        """:meth:`inverse_dynamics` as a list."""
+        return _rnea(self.model, self.data, q, qd, qdd).tolist()
 
     def position(self, q: np.ndarray) -> np.ndarray:
         """End-effector position (m) at ``q``."""
@@ -212,6 +304,9 @@ class ArmSimulator:
     driver does) and the tool force evaluated at the start of the step. Its energy
     error stays bounded instead of drifting (tested), and one ``aba`` call a step keeps
     it cheap enough for faster-than-real-time runs.
+
+    ``q`` and ``qd`` are float64 arrays updated in place each step (a reader that keeps
+    them copies them, as the devices' ``sense`` does); ``qdd`` is a new array each step.
     """
 
     def __init__(self, params: ArmParameters, q0: np.ndarray, qd0: np.ndarray | None = None):
@@ -219,14 +314,53 @@ class ArmSimulator:
         self.q = np.array(q0, dtype=float)
         self.qd = np.zeros(3) if qd0 is None else np.array(qd0, dtype=float)
         self.qdd = np.zeros(3)
+        self._u = np.zeros(3)  # the generalised force of a step, for aba
 
     def tool_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """True tool position (m), velocity (m/s) and Jacobian at the current state."""
         x, jac = self.arm.forward(self.q)
         return x.copy(), jac @ self.qd, jac.copy()
 
-    def step(self, tau: np.ndarray, f_tool: np.ndarray, jac: np.ndarray, dt: float) -> None:
-        """Advance by ``dt`` under joint torques ``tau`` and a world force on the tool."""
-        self.qdd = self.arm.forward_dynamics(self.q, self.qd, tau + jac.T @ f_tool)
-        self.qd = self.qd + dt * self.qdd
-        self.q = self.q + dt * self.qd
+    def tool_rows(self) -> tuple[list[float], list[float], list[list[float]]]:
+        """:meth:`tool_state` as lists: x, xd and the rows of J, the same values.
+
+        xd = J qd stays numpy's product: numpy hands it to BLAS, whose kernel may fuse
+        multiply and add (this one does), so a sum in Python would round differently.
+        The kinematics are left for the station's workspace to find
+        (:meth:`ArmWorkspace.forward_rows`): read-only.
+        """
+        arm, q = self.arm, self.q
+        model, data = arm.model, arm.data
+        jac = _frame_jacobian(model, data, q, arm.tool, _LWA)[:3]
+        x = _frame_placement(model, data, arm.tool).translation.tolist()
+        rows = jac.tolist()
+        if q.dtype is _F64:  # what the station's forward_rows(q) will find
+            arm._kinematics.last = (q.tobytes(), x, rows)
+        return x, jac.dot(self.qd).tolist(), rows
+
+    def step(self, tau: Sequence[float], f_tool: Sequence[float], jac: np.ndarray | Sequence,
+             dt: float) -> None:  # fmt: skip
+        """Advance by ``dt`` under joint torques ``tau`` and a world force on the tool.
+
+        ``jac``: the tool Jacobian, an array or its rows. In plain floats but for ``aba``,
+        in numpy's order of operations, so with the same bits: ``tau + jac.T @ f_tool``,
+        which numpy hands to BLAS's dgemv_n, is summed column by column there without
+        fused multiply-adds for three rows (OpenBLAS's scalar tail; checked bit for bit on
+        200 000 random cases and whole runs), then the elementwise Euler steps.
+        """
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = (
+            jac.tolist() if isinstance(jac, np.ndarray) else jac
+        )
+        f0, f1, f2 = f_tool
+        t0, t1, t2 = tau
+        arm, q, qd, u = self.arm, self.q, self.qd, self._u
+        _pack3(u, 0, t0 + (j00 * f0 + j10 * f1 + j20 * f2),
+               t1 + (j01 * f0 + j11 * f1 + j21 * f2),
+               t2 + (j02 * f0 + j12 * f1 + j22 * f2))  # fmt: skip
+        self.qdd = qdd = _aba(arm.model, arm.data, q, qd, u)
+        a0, a1, a2 = qdd.tolist()
+        v0, v1, v2 = qd.tolist()
+        p0, p1, p2 = q.tolist()
+        v0, v1, v2 = v0 + dt * a0, v1 + dt * a1, v2 + dt * a2
+        _pack3(qd, 0, v0, v1, v2)
+        _pack3(q, 0, p0 + dt * v0, p1 + dt * v1, p2 + dt * v2)

@@ -82,6 +82,8 @@ class LevantDifferentiator:
         "_v2",
         "_n",
         "_started",
+        "_h",
+        "_axes",
     )
 
     def __init__(self, config: DifferentiatorConfig) -> None:
@@ -97,6 +99,8 @@ class LevantDifferentiator:
             raise ValueError("substeps apply to the explicit methods only")
         self._a1 = tuple(l1 * math.sqrt(l0) for l0, l1 in zip(self._l0, self._l1, strict=True))
         self._n = len(self._l0)
+        self._h = None  # the step the per-axis constants of the implicit step are for
+        self._axes: tuple = ()
         self.reset()
 
     def reset(
@@ -193,27 +197,42 @@ class LevantDifferentiator:
 
         Eq. (11) in its non-recursive form, discretised implicitly: departs from the paper's
         explicit Euler, same continuous-time differentiator.
+
+        The products of h and the gains are computed once per step length (every step of
+        a lockstep run has the same), in the order the formulas below group them.
         """
+        if h != self._h:
+            self._set_step(h)
         w0, w1, w2 = self._w0, self._w1, self._w2
-        h2, h3 = h * h, h * h * h
-        for j in range(self._n):
-            a0, a1, a2 = self._l0[j], self._a1[j], self._l2[j]
+        half_h2 = 0.5 * (h * h)
+        for j, (ha0, ha1, ha2, h2a1, h2a2, c) in enumerate(self._axes):
             p2 = w2[j]
-            p1 = w1[j] + h * p2
-            p0 = w0[j] + h * w1[j] + 0.5 * h2 * p2
+            v = w1[j]
+            p1 = v + h * p2
+            p0 = w0[j] + h * v + half_h2 * p2
             b = p0 - f[j]
-            c = h3 * a2
             mag = abs(b)
-            if mag <= c:  # e+ = 0: the sign is interior, s = b / c
+            if mag <= c:  # e+ = 0: the sign is interior, s = b / c; u = 0 drops its terms
                 s = b / c
-                u = 0.0
+                w2[j] = p2 - ha2 * s
+                w1[j] = p1 - h2a2 * s
+                w0[j] = p0 - c * s
             else:
                 s = 1.0 if b > 0.0 else -1.0
-                u = _cubic_root(h * a0, h2 * a1, c - mag)
-            w2[j] = p2 - h * a2 * s
-            w1[j] = p1 - (h * a1 * u + h2 * a2) * s
-            w0[j] = p0 - (h * a0 * u * u + h2 * a1 * u + c) * s
+                u = _cubic_root(ha0, h2a1, c - mag)
+                w2[j] = p2 - ha2 * s  # w2+ = p2 - h a2 s
+                w1[j] = p1 - (ha1 * u + h2a2) * s  # w1+ = p1 - h a1 u s - h^2 a2 s
+                w0[j] = p0 - (ha0 * u * u + h2a1 * u + c) * s  # w0+ = p0 - h a0 u^2 s - ...
         return (tuple(w0), tuple(w1), tuple(w2))
+
+    def _set_step(self, h: float) -> None:
+        """Per axis: h a0, h a1, h a2, h^2 a1, h^2 a2 and c = h^3 a2 for the step ``h``."""
+        h2, h3 = h * h, h * h * h
+        self._axes = tuple(
+            (h * a0, h * a1, h * a2, h2 * a1, h2 * a2, h3 * a2)
+            for a0, a1, a2 in zip(self._l0, self._a1, self._l2, strict=True)
+        )
+        self._h = h
 
 
 def _cubic_root(a: float, b: float, c: float) -> float:

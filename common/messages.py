@@ -16,6 +16,7 @@ return a message or raise :class:`~common.errors.DecodeError`.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Final
 
@@ -101,9 +102,9 @@ def to_row(msg: MasterState | SlaveForce) -> list:
 def from_row(kind: int, row: list) -> MasterState | SlaveForce:
     """The message of kind ``kind`` from its :func:`to_row` row (trusted: no checks)."""
     if kind == KIND_MASTER_STATE:
-        return MasterState(int(row[0]), int(row[1]), tuple(row[2:5]), tuple(row[5:8]),
-                           tuple(row[8:11]))  # fmt: skip
-    return SlaveForce(int(row[0]), int(row[1]), tuple(row[2:5]))
+        return MasterState(int(row[0]), int(row[1]), (row[2], row[3], row[4]),
+                           (row[5], row[6], row[7]), (row[8], row[9], row[10]))  # fmt: skip
+    return SlaveForce(int(row[0]), int(row[1]), (row[2], row[3], row[4]))
 
 
 ROW_LENGTH: Final = {
@@ -117,23 +118,67 @@ def encode(msg: MasterState | SlaveForce) -> bytes:
     """Serialise a message to its compact msgpack array (see the module docstring).
 
     Raises ``TypeError`` for anything that is not one of the two message types.
+
+    The bytes of ``msgpack.packb([SCHEMA_VERSION, kind, *to_row(msg)])``, from one
+    ``Packer`` per thread (``packb`` builds one a call) and one list.
     """
-    kind = KIND_MASTER_STATE if type(msg) is MasterState else KIND_SLAVE_FORCE
-    return msgpack.packb([SCHEMA_VERSION, kind, *to_row(msg)])
+    if type(msg) is MasterState:
+        x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
+        arr = [
+            SCHEMA_VERSION, KIND_MASTER_STATE, msg.seq, msg.t_send_ns,
+            float(x[0]), float(x[1]), float(x[2]),
+            float(xd[0]), float(xd[1]), float(xd[2]),
+            float(xdd[0]), float(xdd[1]), float(xdd[2]),
+        ]  # fmt: skip
+    elif type(msg) is SlaveForce:
+        f = msg.f_e
+        arr = [SCHEMA_VERSION, KIND_SLAVE_FORCE, msg.seq, msg.t_send_ns,
+               float(f[0]), float(f[1]), float(f[2])]  # fmt: skip
+    else:
+        raise TypeError(f"cannot encode {type(msg).__name__}")
+    try:
+        pack = _packers.pack
+    except AttributeError:
+        pack = _packers.pack = msgpack.Packer().pack
+    return pack(arr)
+
+
+_packers = threading.local()  # a Packer keeps a buffer: one per thread
 
 
 def decode_master_state(buf: bytes) -> MasterState:
     """Decode and validate a :class:`MasterState`; raise ``DecodeError`` on any fault."""
     arr = _unpack(buf, KIND_MASTER_STATE, _MASTER_STATE_LEN)
-    _check_floats(arr, _MASTER_STATE_LIMITS)
-    return MasterState(arr[2], arr[3], arr[4:7], arr[7:10], arr[10:13])
+    x0, x1, x2, v0, v1, v2, a0, a1, a2 = arr[4:]
+    # The checks of _check_floats, all at once; it runs on a failure, for the reason.
+    if not (
+        type(x0) is float and type(x1) is float and type(x2) is float
+        and type(v0) is float and type(v1) is float and type(v2) is float
+        and type(a0) is float and type(a1) is float and type(a2) is float
+        and -MAX_POSITION_M <= x0 <= MAX_POSITION_M and -MAX_POSITION_M <= x1 <= MAX_POSITION_M
+        and -MAX_POSITION_M <= x2 <= MAX_POSITION_M
+        and -MAX_VELOCITY_M_PER_S <= v0 <= MAX_VELOCITY_M_PER_S
+        and -MAX_VELOCITY_M_PER_S <= v1 <= MAX_VELOCITY_M_PER_S
+        and -MAX_VELOCITY_M_PER_S <= v2 <= MAX_VELOCITY_M_PER_S
+        and -MAX_ACCELERATION_M_PER_S2 <= a0 <= MAX_ACCELERATION_M_PER_S2
+        and -MAX_ACCELERATION_M_PER_S2 <= a1 <= MAX_ACCELERATION_M_PER_S2
+        and -MAX_ACCELERATION_M_PER_S2 <= a2 <= MAX_ACCELERATION_M_PER_S2
+    ):  # fmt: skip
+        _check_floats(arr, _MASTER_STATE_LIMITS)
+    return MasterState(arr[2], arr[3], (x0, x1, x2), (v0, v1, v2), (a0, a1, a2))
 
 
 def decode_slave_force(buf: bytes) -> SlaveForce:
     """Decode and validate a :class:`SlaveForce`; raise ``DecodeError`` on any fault."""
     arr = _unpack(buf, KIND_SLAVE_FORCE, _SLAVE_FORCE_LEN)
-    _check_floats(arr, _SLAVE_FORCE_LIMITS)
-    return SlaveForce(arr[2], arr[3], arr[4:7])
+    f0, f1, f2 = arr[4:]
+    if not (
+        type(f0) is float and type(f1) is float and type(f2) is float
+        and -MAX_FORCE_N <= f0 <= MAX_FORCE_N and -MAX_FORCE_N <= f1 <= MAX_FORCE_N
+        and -MAX_FORCE_N <= f2 <= MAX_FORCE_N
+    ):  # fmt: skip
+        _check_floats(arr, _SLAVE_FORCE_LIMITS)
+    return SlaveForce(arr[2], arr[3], (f0, f1, f2))
 
 
 # ------------------------------------------------------------------ start announcement

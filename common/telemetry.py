@@ -8,6 +8,7 @@ full ring drops and counts instead of blocking the 1 ms path.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -63,7 +64,13 @@ class CycleLog:
                     f"buffer must be float64 {shape}, got {buffer.dtype} {buffer.shape}"
                 )
             self._rows = buffer
-        self._stage = np.zeros((STAGE_ROWS, len(self.columns)))
+        # The stage is a numpy view of a bytearray that rows are packed into as float64
+        # (struct: a third of the cost of assigning a tuple to a numpy row, same bits).
+        self._stage_bytes = bytearray(STAGE_ROWS * len(self.columns) * 8)
+        self._stage = np.frombuffer(self._stage_bytes).reshape(STAGE_ROWS, len(self.columns))
+        self._pack = struct.Struct(f"={len(self.columns)}d").pack_into
+        self._row_bytes = len(self.columns) * 8
+        self._capacity = shape[0]
         self._staged = 0
         self.committed = 0
         self.size = 0
@@ -74,15 +81,20 @@ class CycleLog:
         """Rows the log can hold."""
         return self._rows.shape[0]
 
-    def append(self, row: np.ndarray) -> bool:
+    def append(self, row: Sequence[float]) -> bool:
         """Copy one row in; returns False (and counts a drop) when full."""
-        if self.size >= self._rows.shape[0]:
+        size = self.size
+        if size >= self._capacity:
             self.dropped += 1
             return False
-        self._stage[self._staged] = row
-        self._staged += 1
-        self.size += 1
-        if self._staged == STAGE_ROWS:
+        staged = self._staged
+        try:
+            self._pack(self._stage_bytes, staged * self._row_bytes, *row)
+        except struct.error:
+            self._stage[staged] = row  # numpy's conversion, and its error if it fails
+        self._staged = staged = staged + 1
+        self.size = size + 1
+        if staged == STAGE_ROWS:
             self.flush()
         return True
 

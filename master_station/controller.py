@@ -16,6 +16,7 @@ which is one recursive Newton-Euler call, rnea(q, qd_hat, J^-1 (a_d - Jd qd_hat)
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -23,6 +24,8 @@ import numpy as np
 from common import vec3 as v
 from common.arm import ArmWorkspace
 from common.config import MasterConfig
+
+_pack3 = struct.Struct("=3d").pack_into  # three floats into a float64 3-vector, in place
 
 
 class MasterImpedanceController:
@@ -34,6 +37,9 @@ class MasterImpedanceController:
         self.inv_mass = tuple(1.0 / m for m in config.mass_kg)
         self.damping = tuple(config.damping_n_s_per_m)
         self.stiffness = tuple(config.stiffness_n_per_m)
+        # Pinocchio's inputs of a step, written in place: qd_hat and qdd_d.
+        self._qd_hat = np.zeros(3)
+        self._qdd_d = np.zeros(3)
 
     def reset(self) -> None:
         """The controller is static: nothing to forget."""
@@ -42,24 +48,51 @@ class MasterImpedanceController:
         self,
         q: np.ndarray,
         x_m: Sequence[float],
-        jac: np.ndarray,
+        jac: np.ndarray | Sequence[Sequence[float]],
         xd_hat: Sequence[float],
         f_h: Sequence[float],
         f_e_delayed: Sequence[float],
-    ) -> np.ndarray:
-        """Joint torques tau_m (N m) for one cycle."""
-        force_error = v.sub(f_h, v.scale(self.kf, f_e_delayed))  # F_h - k_f F_e^Td, (10) in (12)
-        # eq. (12) solved for xdd_m: the bracket of (14) times Mm^-1, with xd_hat_m from (11)
-        accel_d = v.mul(
-            self.inv_mass,
-            v.sub(force_error, v.add(v.mul(self.damping, xd_hat), v.mul(self.stiffness, x_m))),
-        )
-        j = jac.tolist()
-        j_inv = v.inv(j, self.arm.min_abs_det)
+    ) -> list[float]:
+        """Joint torques tau_m (N m) for one cycle.
+
+        ``jac``: the translational Jacobian, an array or its three rows. Plain floats per
+        axis (:mod:`common.vec3`'s operations written out, in their order); numpy only
+        into Pinocchio.
+        """
+        kf = self.kf
+        im0, im1, im2 = self.inv_mass
+        b0, b1, b2 = self.damping
+        k0, k1, k2 = self.stiffness
+        x0, x1, x2 = x_m
+        v0, v1, v2 = xd_hat
+        h0, h1, h2 = f_h
+        e0, e1, e2 = f_e_delayed
+        # F_h - k_f F_e^Td, (10) in (12); eq. (12) solved for xdd_m: the bracket of (14)
+        # times Mm^-1, with xd_hat_m from (11)
+        a0 = im0 * ((h0 - kf * e0) - (b0 * v0 + k0 * x0))
+        a1 = im1 * ((h1 - kf * e1) - (b1 * v1 + k1 * x1))
+        a2 = im2 * ((h2 - kf * e2) - (b2 * v2 + k2 * x2))
+        j = jac.tolist() if isinstance(jac, np.ndarray) else jac
+        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = v.inv(j, self.arm.min_abs_det)
         # eq. (5) folded in: Cartesian acceleration to joints, no Cartesian H_m, C_m formed
-        qd_hat = np.array(v.matvec(j_inv, xd_hat))
-        jdot_qd = v.matvec(self.arm.jacobian_dot(q, qd_hat).tolist(), qd_hat.tolist())
-        qdd_d = np.array(v.matvec(j_inv, v.sub(accel_d, jdot_qd)))
+        u0 = i00 * v0 + i01 * v1 + i02 * v2  # qd_hat = J^-1 xd_hat
+        u1 = i10 * v0 + i11 * v1 + i12 * v2
+        u2 = i20 * v0 + i21 * v1 + i22 * v2
+        qd_hat = self._qd_hat
+        _pack3(qd_hat, 0, u0, u1, u2)
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = self.arm.jacobian_dot_rows(q, qd_hat)
+        a0 -= d00 * u0 + d01 * u1 + d02 * u2  # a_d - Jd qd_hat
+        a1 -= d10 * u0 + d11 * u1 + d12 * u2
+        a2 -= d20 * u0 + d21 * u1 + d22 * u2
+        qdd_d = self._qdd_d
+        _pack3(qdd_d, 0, i00 * a0 + i01 * a1 + i02 * a2, i10 * a0 + i11 * a1 + i12 * a2,
+               i20 * a0 + i21 * a1 + i22 * a2)  # fmt: skip
         # eq. (14)-(15) via (5): J^T (H_m a_d + C_m xd_hat_m + G_m), one RNEA call
-        tau = self.arm.inverse_dynamics(q, qd_hat, qdd_d)
-        return tau - np.array(v.matTvec(j, f_h))  # the -F_h of (13)-(14), through (15)
+        t0, t1, t2 = self.arm.inverse_dynamics_list(q, qd_hat, qdd_d)
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
+        # the -F_h of (13)-(14), through (15): - J^T F_h
+        return [
+            t0 - (j00 * h0 + j10 * h1 + j20 * h2),
+            t1 - (j01 * h0 + j11 * h1 + j21 * h2),
+            t2 - (j02 * h0 + j12 * h1 + j22 * h2),
+        ]

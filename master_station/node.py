@@ -39,29 +39,28 @@ class MasterNode:
         The torque and hand force of the previous tick are held over the interval.
         """
         dt = self._interval(t_ns)
+        device, operator = self.device, self.operator
         if self._held is not None:
             tau, f_h = self._held
-            # The torque is held (zero-order hold); the hand acts continuously: over a
-            # stall it is re-evaluated every nominal period (common.interval.substeps).
-            n = substeps(dt, self.config.period_s)
-            for i in range(n):
-                if i:
-                    x_i, xd_i = self.device.true_tool()
-                    f_h = self.operator.hand_force(x_i.tolist(), xd_i.tolist())
-                self.device.actuate(tau, f_h, dt / n)
-                self.operator.step(f_h, dt / n)
-        x_true, xd_true = self.device.true_tool()
-        xd_true = xd_true.tolist()
-        f_h = self.operator.hand_force(x_true.tolist(), xd_true)
-        tau, msg = self.station.cycle(t_ns, self.device.sense(), f_h, inbox)
+            period = self.config.period_s
+            if dt == period:  # the usual tick: substeps(period, period) is 1
+                device.actuate(tau, f_h, dt)
+                operator.step(f_h, dt)
+            else:
+                # The torque is held (zero-order hold); the hand acts continuously: over a
+                # stall it is re-evaluated every nominal period (common.interval.substeps).
+                n = substeps(dt, period)
+                for i in range(n):
+                    if i:
+                        f_h = operator.hand_force(*device.true_tool_rows())
+                    device.actuate(tau, f_h, dt / n)
+                    operator.step(f_h, dt / n)
+        x_true, xd_true = device.true_tool_rows()
+        f_h = operator.hand_force(x_true, xd_true)
+        tau, msg = self.station.cycle(t_ns, device.sense(), f_h, inbox)
         self._held = (tau, f_h)
 
-        self.record = (
-            *self.station.record,
-            *self.operator.x_hand,
-            *xd_true,
-            float(self.operator.phase),
-        )
+        self.record = (*self.station.record, *operator.x_hand, *xd_true, float(operator.phase))
         return msg
 
     def halt(self) -> None:

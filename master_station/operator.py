@@ -44,6 +44,13 @@ class Phase(enum.IntEnum):
     HOLD = 7
 
 
+# Bound once: an Enum member read as a class attribute costs a lookup through the
+# metaclass, and every period walks the phase chain.
+_REACH, _DESCEND, _PRESS, _CIRCLE = Phase.REACH, Phase.DESCEND, Phase.PRESS, Phase.CIRCLE
+_SEGMENT, _RELEASE, _PRESS_SEGMENT, _HOLD = (Phase.SEGMENT, Phase.RELEASE, Phase.PRESS_SEGMENT,
+                                             Phase.HOLD)  # fmt: skip
+
+
 class Operator:
     """Hand impedance plus the task state machine of Figure 3.
 
@@ -62,7 +69,7 @@ class Operator:
 
     def reset(self) -> None:
         """Back to the start pose, phase REACH."""
-        self.phase = Phase.REACH
+        self.phase = _REACH
         self.x_d = list(self.config.start_m)
         self.xd_d = (0.0, 0.0, 0.0)
         # Where the hand is pulled to: the plan x_d through the intent lag (see config).
@@ -74,12 +81,16 @@ class Operator:
     @property
     def done(self) -> bool:
         """True once the whole task has been performed."""
-        return self.phase is Phase.HOLD
+        return self.phase is _HOLD
 
     def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
         """Force of the hand on the tool (N) for the device's true tool state."""
-        return v.add(
-            v.mul(self._k, v.sub(self.x_hand, x_m)), v.mul(self._b, v.sub(self.xd_hand, xd_m))
+        (k0, k1, k2), (b0, b1, b2) = self._k, self._b
+        x, xd = self.x_hand, self.xd_hand
+        return (
+            k0 * (x[0] - x_m[0]) + b0 * (xd[0] - xd_m[0]),
+            k1 * (x[1] - x_m[1]) + b1 * (xd[1] - xd_m[1]),
+            k2 * (x[2] - x_m[2]) + b2 * (xd[2] - xd_m[2]),
         )
 
     def step(self, f_h: Sequence[float], dt: float) -> None:
@@ -89,45 +100,48 @@ class Operator:
         pressing_z = -f_h[2]  # downward push felt by the hand, N
         previous = tuple(self.x_d)
         x_d = self.x_d
-        if self.phase is Phase.REACH:
+        phase = self.phase
+        if phase is _REACH:
             target = (*self._start_point, c.start_m[2])
             if self._move_towards(target, c.approach_speed_m_per_s, dt):
-                self._enter(Phase.DESCEND)
-        elif self.phase is Phase.DESCEND:
+                self._enter(_DESCEND)
+        elif phase is _DESCEND:
             x_d[2] -= c.approach_speed_m_per_s * dt
             if pressing_z > c.contact_threshold_n:
-                self._enter(Phase.PRESS)
-        elif self.phase is Phase.PRESS:
+                self._enter(_PRESS)
+        elif phase is _PRESS:
             self._regulate_force(pressing_z, dt)
             if self._phase_t >= c.settle_s:
-                self._enter(Phase.CIRCLE)
-        elif self.phase is Phase.CIRCLE:
+                self._enter(_CIRCLE)
+        elif phase is _CIRCLE:
             self._regulate_force(pressing_z, dt)
             angle = 2.0 * math.pi * min(self._phase_t / c.circle_period_s, 1.0)
             cx, cy = c.circle_center_m
             x_d[0] = cx + c.circle_radius_m * math.cos(angle)
             x_d[1] = cy + c.circle_radius_m * math.sin(angle)
             if self._phase_t >= c.circle_period_s:
-                self._enter(Phase.SEGMENT)
-        elif self.phase is Phase.SEGMENT:
+                self._enter(_SEGMENT)
+        elif phase is _SEGMENT:
             self._regulate_force(pressing_z, dt)
             if self._move_xy(self._segment_end, c.segment_speed_m_per_s, dt):
                 self._lift_z = x_d[2] + c.release_height_m + pressing_z / self._k[2]
-                self._enter(Phase.RELEASE)
-        elif self.phase is Phase.RELEASE:
+                self._enter(_RELEASE)
+        elif phase is _RELEASE:
             x_d[2] = min(x_d[2] + c.approach_speed_m_per_s * dt, self._lift_z)
             if x_d[2] >= self._lift_z and self._phase_t >= c.release_dwell_s:
-                self._enter(Phase.PRESS_SEGMENT)
-        elif self.phase is Phase.PRESS_SEGMENT:
+                self._enter(_PRESS_SEGMENT)
+        elif phase is _PRESS_SEGMENT:
             if pressing_z > c.contact_threshold_n:
                 self._regulate_force(pressing_z, dt)
                 if self._move_xy(self._final_end, c.segment_speed_m_per_s, dt):
-                    self._enter(Phase.HOLD)
+                    self._enter(_HOLD)
             else:
                 x_d[2] -= c.approach_speed_m_per_s * dt
         else:  # HOLD
             self._regulate_force(pressing_z, dt)
-        self.xd_d = v.scale(1.0 / dt, v.sub(x_d, previous))
+        r = 1.0 / dt
+        self.xd_d = (r * (x_d[0] - previous[0]), r * (x_d[1] - previous[1]),
+                     r * (x_d[2] - previous[2]))  # fmt: skip
         self._follow_plan(dt)
 
     # ------------------------------------------------------------------ internals
@@ -146,9 +160,11 @@ class Operator:
             return
         x, xd, plan = self.x_hand, self.xd_hand, self.x_d
         k, b = wn * wn * dt, 2.0 * wn * dt
-        for j in range(3):
-            xd[j] += k * (plan[j] - x[j]) - b * xd[j]
-            x[j] += dt * xd[j]
+        v0 = xd[0] + (k * (plan[0] - x[0]) - b * xd[0])  # xd += k (x_d - x) - b xd
+        v1 = xd[1] + (k * (plan[1] - x[1]) - b * xd[1])
+        v2 = xd[2] + (k * (plan[2] - x[2]) - b * xd[2])
+        xd[0], xd[1], xd[2] = v0, v1, v2
+        x[0], x[1], x[2] = x[0] + dt * v0, x[1] + dt * v1, x[2] + dt * v2
 
     def _enter(self, phase: Phase) -> None:
         self.phase = phase

@@ -16,6 +16,8 @@ are centred on the device.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from common.arm import ArmParameters, ArmSimulator, uniform_rod
@@ -45,7 +47,7 @@ class SimulatedPhantom:
 
     def __init__(self, q0: np.ndarray) -> None:
         self.plant = ArmSimulator(PHANTOM_PREMIUM_1_0, q0)
-        self._x, self._xd, self._jac = self.plant.tool_state()
+        self._x, self._xd, self._jac = self.plant.tool_rows()
 
     def sense(self) -> np.ndarray:
         """Joint angles (rad)."""
@@ -53,9 +55,13 @@ class SimulatedPhantom:
 
     def true_tool(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth tool position (m) and velocity (m/s)."""
+        return np.array(self._x), np.array(self._xd)
+
+    def true_tool_rows(self) -> tuple[list[float], list[float]]:
+        """:meth:`true_tool` as lists (the simulation's own, not to be changed)."""
         return self._x, self._xd
 
-    def actuate(self, tau: np.ndarray, f_hand: np.ndarray, dt: float) -> None:
+    def actuate(self, tau: Sequence[float], f_hand: Sequence[float], dt: float) -> None:
         """Hold ``tau`` (N m) for ``dt`` with the hand pushing on the tool with ``f_hand`` (N)."""
         self.plant.step(tau, f_hand, self._jac, dt)
-        self._x, self._xd, self._jac = self.plant.tool_state()
+        self._x, self._xd, self._jac = self.plant.tool_rows()

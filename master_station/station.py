@@ -22,13 +22,13 @@ Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COL
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
-from common import vec3 as v
 from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
@@ -49,6 +49,9 @@ COLUMNS = (
     + ["rx_delay_s", "rx_seq", "mode", "rx_invalid"]
 )
 _ZERO = (0.0, 0.0, 0.0)
+# Bound once: an Enum member read as a class attribute costs a lookup through the
+# metaclass (about as much as ten float operations), and the cycle tests the mode often.
+_ENGAGED, _HOLD, _FAULT = Mode.ENGAGED, Mode.HOLD, Mode.FAULT
 
 
 class MasterStation:
@@ -73,7 +76,7 @@ class MasterStation:
         self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
                                      safety.bad_burst)  # fmt: skip
         self.guard = TorqueGuard(safety.master_torque_limit_nm, safety.master_torque_step_nm)
-        self.mode = Mode.HOLD
+        self.mode = _HOLD
         self.gain = 0.0  # of the rendered force: 1 engaged, fading to 0 in HOLD
         self.f_e_last: tuple[float, float, float] = _ZERO  # the last good F_e^Td
         self.f_e_delayed: tuple[float, float, float] = _ZERO  # what is rendered
@@ -90,54 +93,63 @@ class MasterStation:
         return -b <= f0 <= b and -b <= f1 <= b and -b <= f2 <= b  # NaN fails too
 
     def cycle(
-        self, t_ns: int, q_m: np.ndarray, f_h: np.ndarray, inbox: SlaveForce | None
-    ) -> tuple[np.ndarray, MasterState]:
+        self, t_ns: int, q_m: np.ndarray, f_h: Sequence[float], inbox: SlaveForce | None
+    ) -> tuple[list[float], MasterState]:
         """One control period: joint torques for the device and the sample for the slave."""
-        good = None if inbox is None else self.valid(inbox)
-        if good:
-            self.f_e_last = inbox.f_e
-            self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
-            self.rx_seq = inbox.seq
-        elif good is not None:
-            self.invalid += 1
-        alive = self.watchdog.observe(good)
+        if inbox is not None:
+            if self.valid(inbox):
+                self.f_e_last = inbox.f_e
+                self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+                self.rx_seq = inbox.seq
+                alive = self.watchdog.observe(True)
+            else:
+                self.invalid += 1
+                alive = self.watchdog.observe(False)
+        else:
+            alive = self.watchdog.observe(None)
         dt = self.interval(t_ns)
         self._fade(alive, dt)
-        x_np, jac = self.arm.forward(q_m)
-        x = tuple(x_np.tolist())
+        x, jac = self.arm.forward_rows(q_m)
+        x = tuple(x)
         f = f_h.tolist() if isinstance(f_h, np.ndarray) else f_h
         _, w1, w2 = self.differentiator.step(x, dt)
         tau = self._torque(q_m, x, jac, w1, f)
-        msg = MasterState(seq=self.seq, t_send_ns=t_ns, x_m=x, xd_m=w1, xdd_m=w2)
-        self.seq += 1
+        seq = self.seq
+        msg = MasterState(seq, t_ns, x, w1, w2)
+        self.seq = seq + 1
 
         self.record = (
             t_ns * 1e-9, *x, *w1, *w2, *f, *self.f_e_delayed, *q_m.tolist(), *tau,
             self.rx_delay_s, self.rx_seq, float(self.mode), float(self.invalid),
         )  # fmt: skip
-        return np.array(tau), msg
+        return tau, msg
 
     def _fade(self, alive: bool, dt: float) -> None:
         """The mode, and the force gain: 1 from the first sample, ramps after a loss."""
-        if self.mode is Mode.FAULT:
+        mode = self.mode
+        if mode is _FAULT:
             return
-        if alive and self.mode is Mode.HOLD and self.watchdog.losses == 0:
-            self.gain = 1.0  # the first join: nothing was rendered before
-        rate = dt / self.safety.fade_s
-        self.gain = min(1.0, self.gain + rate) if alive else max(0.0, self.gain - rate)
-        self.mode = Mode.ENGAGED if alive else Mode.HOLD
-        g = self.gain
-        self.f_e_delayed = self.f_e_last if g == 1.0 else v.scale(g, self.f_e_last)
+        if alive:
+            if mode is _HOLD and self.watchdog.losses == 0:
+                self.gain = 1.0  # the first join: nothing was rendered before
+            g = self.gain = min(1.0, self.gain + dt / self.safety.fade_s)
+            self.mode = _ENGAGED
+        else:
+            g = self.gain = max(0.0, self.gain - dt / self.safety.fade_s)
+            self.mode = _HOLD
+        f = self.f_e_last
+        self.f_e_delayed = f if g == 1.0 else (g * f[0], g * f[1], g * f[2])
 
-    def _torque(self, q_m: np.ndarray, x: tuple, jac: np.ndarray, w1: tuple,
-                f: list[float]) -> list[float]:  # fmt: skip
+    def _torque(self, q_m: np.ndarray, x: tuple, jac: list, w1: tuple,
+                f: Sequence[float]) -> list[float]:  # fmt: skip
         """The law's torques through the guard; none in FAULT."""
-        if self.mode is not Mode.FAULT:
+        if self.mode is not _FAULT:
             try:
-                tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed).tolist()
-                if math.isfinite(sum(x) + sum(f)):  # the state; the guard checks tau
+                tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed)
+                # the state (as sum(x) + sum(f) would); the guard checks tau
+                if math.isfinite((x[0] + x[1] + x[2]) + (f[0] + f[1] + f[2])):
                     return self.guard.apply(tau)
             except SingularityError:
                 pass
-            self.mode = Mode.FAULT
+            self.mode = _FAULT
         return self.guard.apply([0.0, 0.0, 0.0])

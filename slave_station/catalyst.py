@@ -10,6 +10,8 @@ semi-implicit Euler at the 1 ms loop period, torque held over the step).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from common.arm import ArmParameters, ArmSimulator, uniform_rod
@@ -44,26 +46,31 @@ class SimulatedCatalyst:
         self.plane = plane
         self._refresh()
 
-    def sense(self) -> tuple[np.ndarray, np.ndarray]:
+    def sense(self) -> tuple[np.ndarray, tuple[float, float, float]]:
         """Joint angles (rad) and the measured environment force F_e (N)."""
         return self.plant.q.copy(), self._f_e
 
     def true_tool(self) -> tuple[np.ndarray, np.ndarray]:
         """Ground-truth tool position and velocity, for telemetry only."""
+        return np.array(self._x), np.array(self._xd)
+
+    def true_tool_rows(self) -> tuple[list[float], list[float]]:
+        """:meth:`true_tool` as lists (the simulation's own, not to be changed)."""
         return self._x, self._xd
 
-    def actuate(self, tau: np.ndarray, dt: float, max_step_s: float | None = None) -> None:
+    def actuate(self, tau: Sequence[float], dt: float, max_step_s: float | None = None) -> None:
         """Hold ``tau`` (N m) for ``dt``; the environment's reaction is -F_e.
 
         With ``max_step_s``, a longer ``dt`` (a stall) is covered in sub-steps no longer
         than it, the contact force re-evaluated at each (``common.interval.substeps``).
         """
-        n = substeps(dt, max_step_s) if max_step_s else 1
+        n = 1 if not max_step_s or dt == max_step_s else substeps(dt, max_step_s)
         for _ in range(n):
-            self.plant.step(tau, -self._f_e, self._jac, dt / n)
+            f0, f1, f2 = self._f_e
+            self.plant.step(tau, (-f0, -f1, -f2), self._jac, dt / n)
             self._refresh()
 
     def _refresh(self) -> None:
         """Tool state and contact force at the plant's current state (once a step)."""
-        self._x, self._xd, self._jac = self.plant.tool_state()
-        self._f_e = self.plane.force(self._x)
+        self._x, self._xd, self._jac = self.plant.tool_rows()
+        self._f_e = self.plane.force3(self._x)

@@ -40,6 +40,7 @@ Cartesian arithmetic uses :mod:`common.vec3` (tuples); numpy only crosses into P
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -49,6 +50,7 @@ from common.arm import ArmWorkspace
 from common.config import SlaveConfig
 
 _ZERO = (0.0, 0.0, 0.0)
+_pack3 = struct.Struct("=3d").pack_into  # three floats into a float64 3-vector, in place
 
 
 class SosmImpedanceController:
@@ -65,6 +67,7 @@ class SosmImpedanceController:
         self.ki = tuple(config.ki)
         self.kappa = config.kappa_per_s
         self.implicit_sign = config.sign == "implicit"
+        self._qd_hat = np.zeros(3)  # Pinocchio's input of a step, written in place
         self.reset()
 
     def reset(self) -> None:
@@ -128,52 +131,97 @@ class SosmImpedanceController:
         ``hold``: the integrals stay frozen and (19) is the derivative of the frozen (18)
         (module docstring); the references must then be still.
         """
+        (ms0, ms1, ms2), (bs0, bs1, bs2), (ks0, ks1, ks2) = self.ms, self.bs, self.ks
+        (ki0, ki1, ki2), (im0, im1, im2) = self.ki, self.inv_ms
         if self.engaged and not hold:  # the integrals of (18)-(19): explicit Euler
-            self.int_f = v.add(self.int_f, v.scale(dt, self._last_f))
-            self.int2_sign = v.add(self.int2_sign, v.scale(dt, self.int_sign))
-            self.int_sign = v.add(self.int_sign, v.scale(dt, self._last_sign))
-        e = v.sub(x_s, x_ref)  # tracking errors x~, x~', x~'' of (16)
-        ed = v.sub(xd_s, xd_ref)
-        edd = v.sub(xdd_s, xdd_ref)
+            i_f, i1, i2, lf, ls = (self.int_f, self.int_sign, self.int2_sign, self._last_f,
+                                   self._last_sign)  # fmt: skip
+            self.int_f = (i_f[0] + dt * lf[0], i_f[1] + dt * lf[1], i_f[2] + dt * lf[2])
+            self.int2_sign = (i2[0] + dt * i1[0], i2[1] + dt * i1[1], i2[2] + dt * i1[2])
+            self.int_sign = (i1[0] + dt * ls[0], i1[1] + dt * ls[1], i1[2] + dt * ls[2])
+        # tracking errors x~, x~', x~'' of (16)
+        e0, e1, e2 = x_s[0] - x_ref[0], x_s[1] - x_ref[1], x_s[2] - x_ref[2]
+        ed0, ed1, ed2 = xd_s[0] - xd_ref[0], xd_s[1] - xd_ref[1], xd_s[2] - xd_ref[2]
+        edd0, edd1, edd2 = xdd_s[0] - xdd_ref[0], xdd_s[1] - xdd_ref[1], xdd_s[2] - xdd_ref[2]
         if not self.engaged:
-            self.engage(t_s, e, ed, edd)
+            self.engage(t_s, (e0, e1, e2), (ed0, ed1, ed2), (edd0, edd1, edd2))
         # vanishing term of (18)-(19), I_ep(t0) e^(-kappa t) with t counted from t0
-        vanishing = v.scale(math.exp(-self.kappa * (t_s - self.t0_s)), self.i_ep0)
-        ks_e = v.mul(self.ks, e)
-        impedance = v.add3(v.mul(self.ms, edd), v.mul(self.bs, ed), ks_e)
-        self.iq = v.sub(v.add(impedance, f_e), vanishing)  # I_q (under (19)): (17) - vanishing
-        f_t = v.sub(v.add(ks_e, f_e), vanishing)  # F(t), defined under (18)
-        ki_int2 = v.mul(self.ki, self.int2_sign)
-        ki_int1 = v.mul(self.ki, self.int_sign)
+        w = math.exp(-self.kappa * (t_s - self.t0_s))
+        p = self.i_ep0
+        van0, van1, van2 = w * p[0], w * p[1], w * p[2]
+        kse0, kse1, kse2 = ks0 * e0, ks1 * e1, ks2 * e2
+        fe0, fe1, fe2 = f_e
+        # I_q (under (19)): (17) - vanishing, (17) = Ms x~'' + Bs x~' + Ks x~ + F_e
+        self.iq = iq = (
+            ((ms0 * edd0 + bs0 * ed0 + kse0) + fe0) - van0,
+            ((ms1 * edd1 + bs1 * ed1 + kse1) + fe1) - van1,
+            ((ms2 * edd2 + bs2 * ed2 + kse2) + fe2) - van2,
+        )
+        # F(t), defined under (18)
+        ft0, ft1, ft2 = (kse0 + fe0) - van0, (kse1 + fe1) - van1, (kse2 + fe2) - van2
+        i_f, i1, i2 = self.int_f, self.int_sign, self.int2_sign
         # eq. (18): nominal reference velocity xd_r
-        xd_r = v.sub(xd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, e), self.int_f, ki_int2)))
+        xdr0 = xd_ref[0] - im0 * ((bs0 * e0 + i_f[0]) + ki0 * i2[0])
+        xdr1 = xd_ref[1] - im1 * ((bs1 * e1 + i_f[1]) + ki1 * i2[1])
+        xdr2 = xd_ref[2] - im2 * ((bs2 * e2 + i_f[2]) + ki2 * i2[2])
         if hold:  # d/dt of the held (18): the integrals are constant
-            xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.mul(self.bs, ed)))
+            xddr0 = xdd_ref[0] - im0 * (bs0 * ed0)
+            xddr1 = xdd_ref[1] - im1 * (bs1 * ed1)
+            xddr2 = xdd_ref[2] - im2 * (bs2 * ed2)
         else:  # eq. (19): xdd_r in closed form, not a numerical derivative of xd_r
-            xdd_r = v.sub(xdd_ref, v.mul(self.inv_ms, v.add3(v.mul(self.bs, ed), f_t, ki_int1)))
-        self.omega = v.sub(xd_s, xd_r)  # eq. (22), its first form: Omega = xd_s - xd_r
+            xddr0 = xdd_ref[0] - im0 * ((bs0 * ed0 + ft0) + ki0 * i1[0])
+            xddr1 = xdd_ref[1] - im1 * ((bs1 * ed1 + ft1) + ki1 * i1[1])
+            xddr2 = xdd_ref[2] - im2 * ((bs2 * ed2 + ft2) + ki2 * i1[2])
+        # eq. (22), its first form: Omega = xd_s - xd_r
+        self.omega = (xd_s[0] - xdr0, xd_s[1] - xdr1, xd_s[2] - xdr2)
 
-        tau = self._joint_torques(q, jac, xd_s, xd_r, xdd_r, f_e)
-        self._last_f = f_t
-        self._last_sign = self._sign(self.iq, dt)
+        tau = self._joint_torques(q, jac, xd_s, (xdr0, xdr1, xdr2), (xddr0, xddr1, xddr2), f_e)
+        self._last_f = (ft0, ft1, ft2)
+        self._last_sign = self._sign(iq, dt)
         return tau
 
-    def _joint_torques(self, q: np.ndarray, jac: np.ndarray, xd_s: Sequence[float],
-                       xd_r: Sequence[float], xdd_r: Sequence[float],
+    def _joint_torques(self, q: np.ndarray, jac: np.ndarray | Sequence[Sequence[float]],
+                       xd_s: Sequence[float], xd_r: Sequence[float], xdd_r: Sequence[float],
                        f_e: Sequence[float]) -> tuple[float, float, float]:  # fmt: skip
-        """Eq. (24) in joint space with the terms of (5); (20) from the model, not a regressor."""
-        j = jac.tolist()
-        j_inv = v.inv(j, self.arm.min_abs_det)
-        qd_hat = np.array(v.matvec(j_inv, xd_s))
-        qd_r = v.matvec(j_inv, xd_r)
-        jdot = self.arm.jacobian_dot(q, qd_hat).tolist()
-        qdd_r = v.matvec(j_inv, v.sub(xdd_r, v.matvec(jdot, qd_r)))
-        h = self.arm.mass_matrix(q).tolist()
-        c = self.arm.coriolis(q, qd_hat).tolist()
-        g = self.arm.gravity(q).tolist()
-        wrench = v.sub(f_e, v.mul(self.kg, self.omega))  # F_e - Kg Omega of (24)
-        # eq. (24) in joint space: tau_s = J^T F_s, as (15) on the master
-        return v.add(v.add(v.matvec(h, qdd_r), v.matvec(c, qd_r)), v.add(g, v.matTvec(j, wrench)))
+        """Eq. (24) in joint space with the terms of (5); (20) from the model, not a regressor.
+
+        Plain floats per axis (:mod:`common.vec3`'s operations written out, in their
+        order); numpy only into Pinocchio.
+        """
+        j = jac.tolist() if isinstance(jac, np.ndarray) else jac
+        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = v.inv(j, self.arm.min_abs_det)
+        s0, s1, s2 = xd_s
+        qd_hat = self._qd_hat  # qd_hat = J^-1 xd_s
+        _pack3(qd_hat, 0, i00 * s0 + i01 * s1 + i02 * s2, i10 * s0 + i11 * s1 + i12 * s2,
+               i20 * s0 + i21 * s1 + i22 * s2)  # fmt: skip
+        r0, r1, r2 = xd_r  # qd_r = J^-1 xd_r
+        u0 = i00 * r0 + i01 * r1 + i02 * r2
+        u1 = i10 * r0 + i11 * r1 + i12 * r2
+        u2 = i20 * r0 + i21 * r1 + i22 * r2
+        arm = self.arm
+        (k0, k1, k2), jd = arm.coriolis_jacobian_dot_rows(q, qd_hat)  # C(q, qd_hat), Jd
+        (d00, d01, d02), (d10, d11, d12), (d20, d21, d22) = jd
+        a0 = xdd_r[0] - (d00 * u0 + d01 * u1 + d02 * u2)  # xdd_r - Jd qd_r
+        a1 = xdd_r[1] - (d10 * u0 + d11 * u1 + d12 * u2)
+        a2 = xdd_r[2] - (d20 * u0 + d21 * u1 + d22 * u2)
+        c0 = i00 * a0 + i01 * a1 + i02 * a2  # qdd_r = J^-1 (xdd_r - Jd qd_r)
+        c1 = i10 * a0 + i11 * a1 + i12 * a2
+        c2 = i20 * a0 + i21 * a1 + i22 * a2
+        (h0, h1, h2), g = arm.mass_gravity_rows(q)
+        kg0, kg1, kg2 = self.kg
+        om = self.omega
+        # F_e - Kg Omega of (24)
+        w0, w1, w2 = f_e[0] - kg0 * om[0], f_e[1] - kg1 * om[1], f_e[2] - kg2 * om[2]
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
+        # eq. (24) in joint space: tau_s = H qdd_r + C qd_r + g + J^T F_s, as (15) on the master
+        return (
+            ((h0[0] * c0 + h0[1] * c1 + h0[2] * c2) + (k0[0] * u0 + k0[1] * u1 + k0[2] * u2))
+            + (g[0] + (j00 * w0 + j10 * w1 + j20 * w2)),
+            ((h1[0] * c0 + h1[1] * c1 + h1[2] * c2) + (k1[0] * u0 + k1[1] * u1 + k1[2] * u2))
+            + (g[1] + (j01 * w0 + j11 * w1 + j21 * w2)),
+            ((h2[0] * c0 + h2[1] * c1 + h2[2] * c2) + (k2[0] * u0 + k2[1] * u1 + k2[2] * u2))
+            + (g[2] + (j02 * w0 + j12 * w1 + j22 * w2)),
+        )
 
     def _sign(self, iq: Sequence[float], h: float) -> tuple[float, float, float]:
         """sign(I_q) of (18)-(19) integrated over the next step: explicit, or implicit.
@@ -188,7 +236,10 @@ class SosmImpedanceController:
         period), used for the next.
         """
         if not self.implicit_sign or h <= 0.0:
-            return v.sign(iq)
+            q0, q1, q2 = iq
+            return (1.0 if q0 > 0.0 else (-1.0 if q0 < 0.0 else 0.0),
+                    1.0 if q1 > 0.0 else (-1.0 if q1 < 0.0 else 0.0),
+                    1.0 if q2 > 0.0 else (-1.0 if q2 < 0.0 else 0.0))  # fmt: skip
         return tuple(
             max(-1.0, min(1.0, q / (h * k))) for q, k in zip(iq, self.ki, strict=True)
         )  # type: ignore[return-value]

@@ -6,6 +6,8 @@ one-sided (zero off the plane); in contact F_e < 0 as printed, though (33) write
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from common.config import EnvironmentConfig
@@ -20,5 +22,9 @@ class VirtualPlane:
 
     def force(self, x: np.ndarray) -> np.ndarray:
         """Force the tool at ``x`` exerts on the plane (N), in the base frame."""
+        return np.array(self.force3(x))
+
+    def force3(self, x: Sequence[float]) -> tuple[float, float, float]:
+        """:meth:`force` as a tuple of floats."""
         depth = float(x[2]) - self.z_e  # dz of F_e = K_ez dz (unnumbered), applied in contact only
-        return np.array((0.0, 0.0, self.k_ez * depth if depth < 0.0 else 0.0))
+        return (0.0, 0.0, self.k_ez * depth if depth < 0.0 else 0.0)

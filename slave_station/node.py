@@ -28,7 +28,7 @@ class SlaveNode:
         self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), plane)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
-        self._tau: np.ndarray | None = None  # torque held since the previous tick
+        self._tau: list[float] | None = None  # torque held since the previous tick
 
     def tick(self, t_ns: int, inbox: MasterState | None) -> SlaveForce:
         """One period: move the robot to ``t_ns`` under the held torque, then cycle.
@@ -38,10 +38,10 @@ class SlaveNode:
         dt = self._interval(t_ns)
         if self._tau is not None:
             self.robot.actuate(self._tau, dt, self.config.period_s)
-        q, f_e = self.robot.sense()
+        robot = self.robot
+        q, f_e = robot.sense()
         self._tau, msg = self.station.cycle(t_ns, q, f_e, inbox)
-        _, xd_true = self.robot.true_tool()
-        self.record = (*self.station.record, *xd_true.tolist())
+        self.record = (*self.station.record, *robot.true_tool_rows()[1])
         return msg
 
     def halt(self) -> None:

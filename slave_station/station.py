@@ -25,6 +25,7 @@ Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COL
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -55,6 +56,10 @@ COLUMNS = (
     + ["rx_delay_s", "rx_seq", "engaged", "mode", "rx_invalid"]
 )
 _ZERO = (0.0, 0.0, 0.0)
+# Bound once: an Enum member read as a class attribute costs a lookup through the
+# metaclass (about as much as ten float operations), and the cycle tests the mode often.
+_ENGAGED, _HOLD, _FAULT = Mode.ENGAGED, Mode.HOLD, Mode.FAULT
+_sqrt = math.sqrt
 REJOIN_MIN_S = 0.1
 """Shortest re-engagement blend: the references' rates stay small even for a short way."""
 _PEAK_RATE = 1.875  # max of the quintic blend's slope, ds/dtau, at tau = 1/2
@@ -106,7 +111,7 @@ class SlaveStation:
         self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
                                      safety.bad_burst)  # fmt: skip
         self.guard = TorqueGuard(safety.slave_torque_limit_nm, safety.slave_torque_step_nm)
-        self.mode = Mode.HOLD
+        self.mode = _HOLD
         self.x_ref: tuple[float, float, float] | None = None  # reference in force
         self.xd_ref = _ZERO
         self.xdd_ref = _ZERO
@@ -130,76 +135,90 @@ class SlaveStation:
         rejoin) no faster than ``max_reference_speed_m_per_s``.
         """
         s, kp = self.safety, self.kp
-        # Written as "not <=" so that a NaN fails every check.
+        x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
+        # Written as "not <=" so that a NaN fails every check; norms as common.vec3.norm.
         if not (
-            self.reach.contains(v.scale(kp, msg.x_m))
-            and kp * v.norm(msg.xd_m) <= s.max_reference_velocity_m_per_s
-            and kp * v.norm(msg.xdd_m) <= s.max_reference_acceleration_m_per_s2
+            self.reach.contains((kp * x[0], kp * x[1], kp * x[2]))
+            and kp * _sqrt(xd[0] * xd[0] + xd[1] * xd[1] + xd[2] * xd[2])
+            <= s.max_reference_velocity_m_per_s
+            and kp * _sqrt(xdd[0] * xdd[0] + xdd[1] * xdd[1] + xdd[2] * xdd[2])
+            <= s.max_reference_acceleration_m_per_s2
         ):
             return False
-        last = self._target if self.mode is Mode.ENGAGED else self._seen
+        last = self._target if self.mode is _ENGAGED else self._seen
         self._seen = msg
         if last is None:
             return True
         dt_ns = max(msg.t_send_ns - last.t_send_ns, self._period_ns)
-        return kp * v.norm(v.sub(msg.x_m, last.x_m)) <= s.max_reference_speed_m_per_s * dt_ns * 1e-9
+        y = last.x_m
+        d0, d1, d2 = x[0] - y[0], x[1] - y[1], x[2] - y[2]
+        step = kp * _sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        return step <= s.max_reference_speed_m_per_s * dt_ns * 1e-9
 
     def cycle(
-        self, t_ns: int, q_s: np.ndarray, f_e: np.ndarray, inbox: MasterState | None
-    ) -> tuple[np.ndarray, SlaveForce]:
+        self, t_ns: int, q_s: np.ndarray, f_e: Sequence[float], inbox: MasterState | None
+    ) -> tuple[list[float], SlaveForce]:
         """One control period: joint torques for the robot and the sample for the master."""
         t_s = t_ns * 1e-9
         dt = self.interval(t_ns)
-        x_np, jac = self.arm.forward(q_s)
-        x_s = x_np.tolist()
-        f = f_e.tolist()
+        x_s, jac = self.arm.forward_rows(q_s)
+        f = f_e.tolist() if isinstance(f_e, np.ndarray) else f_e
         _, w1, w2 = self.differentiator.step(x_s, dt)
         if self.x_ref is None:  # no master yet: hold the initial pose
             self.x_ref = tuple(x_s)
-        good = None if inbox is None else self.valid(inbox)
-        if good:
-            self._target = inbox
-            self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
-            self.rx_seq = inbox.seq
-        elif good is not None:
-            self.invalid += 1
-        alive = self.watchdog.observe(good)
-        if self.mode is not Mode.FAULT:
+        if inbox is not None:
+            if self.valid(inbox):
+                self._target = inbox
+                self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
+                self.rx_seq = inbox.seq
+                alive = self.watchdog.observe(True)
+            else:
+                self.invalid += 1
+                alive = self.watchdog.observe(False)
+        else:
+            alive = self.watchdog.observe(None)
+        if self.mode is not _FAULT:
             self._set_mode(alive, x_s, t_s)
             self._references(t_s)
         tau = self._torque(t_s, q_s, x_s, jac, w1, w2, f, dt)
-        msg = SlaveForce(seq=self.seq, t_send_ns=t_ns, f_e=tuple(f))
-        self.seq += 1
+        seq = self.seq
+        msg = SlaveForce(seq, t_ns, tuple(f))
+        self.seq = seq + 1
 
+        ctrl = self.controller
         self.record = (
-            t_s, *x_s, *self.x_ref, *self.xd_ref, *w1, *w2, *f, *self.controller.iq,
-            *self.controller.omega, *tau, *q_s.tolist(), self.rx_delay_s, self.rx_seq,
-            1.0 if self.mode is Mode.ENGAGED else 0.0, float(self.mode), float(self.invalid),
+            t_s, *x_s, *self.x_ref, *self.xd_ref, *w1, *w2, *f, *ctrl.iq, *ctrl.omega, *tau,
+            *q_s.tolist(), self.rx_delay_s, self.rx_seq,
+            1.0 if self.mode is _ENGAGED else 0.0, float(self.mode), float(self.invalid),
         )  # fmt: skip
-        return np.array(tau), msg
+        return tau, msg
 
     def _set_mode(self, alive: bool, x_s: list[float], t_s: float) -> None:
         """ENGAGED while the master is alive, HOLD otherwise; the transitions' work."""
-        if alive and self.mode is Mode.HOLD:
+        if alive and self.mode is _HOLD:
             if self.held:  # re-engage: from the held reference, blended into k_p x_m
                 distance = v.norm(v.sub(v.scale(self.kp, self._target.x_m), self.x_ref))
-                duration = max(REJOIN_MIN_S, _PEAK_RATE * distance / self.safety.rejoin_speed_m_per_s)
+                speed = self.safety.rejoin_speed_m_per_s
+                duration = max(REJOIN_MIN_S, _PEAK_RATE * distance / speed)
                 self._blend = (t_s, duration, self.x_ref)
-            self.mode, self.held = Mode.ENGAGED, False
+            self.mode, self.held = _ENGAGED, False
             self.controller.reset()  # (re-)engage: I_q(t0) and the vanishing term afresh
-        elif not alive and self.mode is Mode.ENGAGED:
-            self.mode, self.held, self._blend = Mode.HOLD, True, None
+        elif not alive and self.mode is _ENGAGED:
+            self.mode, self.held, self._blend = _HOLD, True, None
             self.x_ref = self.controller.hold_point(x_s)
 
     def _references(self, t_s: float) -> None:
         """The references of this tick, eq. (9), for the mode (and the re-engagement)."""
-        if self.mode is Mode.HOLD:
+        if self.mode is _HOLD:
             if self.held:
                 self.xd_ref = self.xdd_ref = _ZERO
             return
         m, kp = self._target, self.kp
         # eq. (9): the references are k_p times the delayed master sample (6).
-        x, xd, xdd = v.scale(kp, m.x_m), v.scale(kp, m.xd_m), v.scale(kp, m.xdd_m)
+        a, b, c = m.x_m, m.xd_m, m.xdd_m
+        x = (kp * a[0], kp * a[1], kp * a[2])
+        xd = (kp * b[0], kp * b[1], kp * b[2])
+        xdd = (kp * c[0], kp * c[1], kp * c[2])
         if self._blend is not None:
             t0, duration, x_from = self._blend
             tau = (t_s - t0) / duration
@@ -209,18 +228,19 @@ class SlaveStation:
                 self._blend = None
         self.x_ref, self.xd_ref, self.xdd_ref = x, xd, xdd
 
-    def _torque(self, t_s: float, q_s: np.ndarray, x_s: list[float], jac: np.ndarray,
-                w1: tuple, w2: tuple, f: list[float], dt: float) -> list[float]:  # fmt: skip
+    def _torque(self, t_s: float, q_s: np.ndarray, x_s: list[float], jac: list, w1: tuple,
+                w2: tuple, f: Sequence[float], dt: float) -> list[float]:  # fmt: skip
         """The law's torques through the guard; the safe torque in FAULT."""
-        if self.mode is not Mode.FAULT:
+        if self.mode is not _FAULT:
             try:
                 tau = self.controller.step(t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref,
-                                           self.xdd_ref, f, dt, hold=self.held)  # fmt: skip
-                if math.isfinite(sum(x_s) + sum(f)):  # the state; the guard checks tau
+                                           self.xdd_ref, f, dt, self.held)  # fmt: skip
+                # the state (as sum(x_s) + sum(f) would); the guard checks tau
+                if math.isfinite((x_s[0] + x_s[1] + x_s[2]) + (f[0] + f[1] + f[2])):
                     return self.guard.apply(tau)
             except SingularityError:
                 pass
-            self.mode = Mode.FAULT
+            self.mode = _FAULT
         try:  # gravity compensation only, where it can still be computed
             tau = self.arm.gravity(q_s).tolist()
         except Exception:  # noqa: BLE001 - a broken state must still give a command
