@@ -31,39 +31,43 @@ class MasterNode:
         self.device = SimulatedPhantom(q0)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
-        self._held: tuple | None = None  # (torque, hand force) since the last tick
+        self._ticked = False  # the device holds the previous tick's command from then on
 
     def tick(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
         """One period: move device and operator to ``t_ns``, then hand force and cycle.
 
-        The torque and hand force of the previous tick are held over the interval.
+        The torque and hand force of the previous tick are held over the interval. The
+        station reads the device and commands it only through its
+        :class:`~master_station.device.HapticDevice` protocol; the simulated world (the
+        plant's time, the hand pushing) acts on it through ``advance`` and
+        ``set_hand_force``.
         """
         dt = self._interval(t_ns)
         device, operator = self.device, self.operator
-        if self._held is not None:
-            tau, f_h = self._held
+        if self._ticked:
             period = self.config.period_s
             if dt == period:  # the usual tick: substeps(period, period) is 1
-                device.actuate(tau, f_h, dt)
-                operator.step(f_h, dt)
+                device.advance(dt)
+                operator.step(device.hand_force(), dt)
             else:
                 # The torque is held (zero-order hold); the hand acts continuously: over a
                 # stall it is re-evaluated every nominal period (common.interval.substeps).
                 n = substeps(dt, period)
                 for i in range(n):
                     if i:
-                        f_h = operator.hand_force(*device.true_tool_rows())
-                    device.actuate(tau, f_h, dt / n)
-                    operator.step(f_h, dt / n)
+                        device.set_hand_force(operator.hand_force(*device.true_tool_rows()))
+                    device.advance(dt / n)
+                    operator.step(device.hand_force(), dt / n)
         x_true, xd_true = device.true_tool_rows()
-        f_h = operator.hand_force(x_true, xd_true)
-        tau, msg = self.station.cycle(t_ns, device.sense(), f_h, inbox)
-        self._held = (tau, f_h)
+        device.set_hand_force(operator.hand_force(x_true, xd_true))
+        tau, msg = self.station.cycle(t_ns, device.joint_angles(), device.hand_force(), inbox)
+        device.send_joint_torques(tau)
+        self._ticked = True
 
         self.record = (*self.station.record, *operator.x_hand, *xd_true, float(operator.phase))
         return msg
 
     def halt(self) -> None:
-        """Command the safe torque: zero, held on the device from now on."""
-        f_h = self._held[1] if self._held is not None else [0.0, 0.0, 0.0]
-        self._held = ([0.0, 0.0, 0.0], f_h)  # the hand is the operator's, not commanded
+        """Command the safe torque: zero, held on the device from now on (the hand is the
+        operator's, not commanded)."""
+        self.device.send_joint_torques([0.0, 0.0, 0.0])

@@ -414,7 +414,7 @@ def test_halt_holds_zero_torque() -> None:
     slave.tick(0, None)
     master.halt()
     slave.halt()
-    assert list(master._held[0]) == [0.0, 0.0, 0.0] and list(slave._tau) == [0.0, 0.0, 0.0]
+    assert list(master.device._tau) == [0.0, 0.0, 0.0] and list(slave._tau) == [0.0, 0.0, 0.0]
 
 
 def test_a_crash_says_one_line_and_the_traceback_only_with_debug(capsys) -> None:
