@@ -169,22 +169,29 @@ print(json.dumps({"got": got, "during": during, "after": after}))
 """
 
 
-def test_realtime_setup_is_granted_or_reported_and_undone():
-    """In a child process (the test runner keeps its scheduler): what is granted holds."""
+def _in_child(code: str) -> dict:
+    """Run ``code`` in a child interpreter (the test runner keeps its own scheduler and
+    affinity) from the project root; the JSON it printed."""
     import json
-    import os
     import subprocess
     import sys
     from pathlib import Path
 
     out = subprocess.run(
-        [sys.executable, "-c", _REALTIME_CHILD],
+        [sys.executable, "-c", code],
         capture_output=True,
         text=True,
         cwd=Path(__file__).resolve().parents[1],
         check=True,
     )
-    r = json.loads(out.stdout)
+    return json.loads(out.stdout)
+
+
+def test_realtime_setup_is_granted_or_reported_and_undone():
+    """In a child process (the test runner keeps its scheduler): what is granted holds."""
+    import os
+
+    r = _in_child(_REALTIME_CHILD)
     got, during, after = r["got"], r["during"], r["after"]
     if got["sched_fifo"] == 17:
         assert during["policy"] == os.SCHED_FIFO
@@ -258,19 +265,7 @@ print(json.dumps({"got": got, "pinned": pinned, "used": runner.timing_summary()[
 
 def test_the_cpu_asked_of_the_runner_is_the_cpu_it_runs_on():
     """``cpu=`` through the runner itself (it was once overwritten by the CPU accounting)."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    out = subprocess.run(
-        [sys.executable, "-c", _RUNNER_CPU_CHILD],
-        capture_output=True,
-        text=True,
-        cwd=Path(__file__).resolve().parents[1],
-        check=True,
-    )
-    r = json.loads(out.stdout)
+    r = _in_child(_RUNNER_CPU_CHILD)
     if r["got"]["cpu"] == 0:
         assert r["pinned"] == [0]
     else:  # refused (a container without CPU 0): said so
