@@ -76,8 +76,10 @@ def main() -> None:
     }
     results = {p.name: count(p, args.n, rng) for p in (CATALYST_5, PHANTOM_PREMIUM_1_0)}
     names = list(results)
-    print(f"{'mismatches in ' + str(args.n) + ' random states':<58} " +
-          " ".join(f"{n:>20}" for n in names))  # fmt: skip
+    print(
+        f"{'mismatches in ' + str(args.n) + ' random states':<58} "
+        + " ".join(f"{n:>20}" for n in names)
+    )
     for key, label in labels.items():
         print(f"{label:<58} " + " ".join(f"{results[n][key]:>20}" for n in names))
 

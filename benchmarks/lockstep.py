@@ -122,8 +122,13 @@ def pinocchio_floor_us(n: int = 20_000) -> dict[str, float]:
     (sm, sd, st), (mm, md, mt) = (s.model, s.data, s.tool), (m.model, m.data, m.tool)
     fj, fp = pin.computeFrameJacobian, pin.updateFramePlacement
     jtv, fjtv = pin.computeJointJacobiansTimeVariation, pin.getFrameJacobianTimeVariation
-    crba, cor, grav, rnea, aba = (pin.crba, pin.computeCoriolisMatrix,
-                                  pin.computeGeneralizedGravity, pin.rnea, pin.aba)  # fmt: skip
+    crba, cor, grav, rnea, aba = (
+        pin.crba,
+        pin.computeCoriolisMatrix,
+        pin.computeGeneralizedGravity,
+        pin.rnea,
+        pin.aba,
+    )
 
     def slave() -> None:
         fj(sm, sd, q, st, lwa)
@@ -195,8 +200,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for scenario in args.scenario:
             for mode in modes:
-                runs = [run_once(scenario, Path(tmp) / f"{scenario}-{mode}-{i}", mode == "one")
-                        for i in range(args.repeat)]  # fmt: skip
+                runs = [
+                    run_once(scenario, Path(tmp) / f"{scenario}-{mode}-{i}", mode == "one")
+                    for i in range(args.repeat)
+                ]
                 rtf = [r["realtime_factor"] for r in runs]
                 ticks[scenario, mode] = min(r["cycle_us"] for r in runs)
                 print(
@@ -226,15 +233,21 @@ def main() -> None:
         f"calls a tick makes today {f['tick']:.1f} (at most {1000.0 / f['floor']:.0f}x real "
         f"time with every line of Python around the floor free)."
     )
-    print("Ticks against the floor, each the best of its runs (as the floor is the best of its "
-          "timings; a shared machine only ever adds):")  # fmt: skip
-    print(f"{'scenario':<12} {'one us':>8} {'one/floor':>10} {'split us':>9} {'split/floor':>12} "
-          f"{'split/one':>10}")  # fmt: skip
+    print(
+        "Ticks against the floor, each the best of its runs (as the floor is the best of its "
+        "timings; a shared machine only ever adds):"
+    )
+    print(
+        f"{'scenario':<12} {'one us':>8} {'one/floor':>10} {'split us':>9} {'split/floor':>12} "
+        f"{'split/one':>10}"
+    )
     for scenario in args.scenario:
         one, split = ticks.get((scenario, "one")), ticks.get((scenario, "split"))
-        cells = [f"{one:>8.1f} {one / f['floor']:>9.1f}x" if one else f"{'-':>8} {'-':>10}",
-                 f"{split:>9.1f} {split / f['floor']:>11.1f}x" if split else f"{'-':>9} {'-':>12}",
-                 f"{split / one:>10.2f}" if one and split else f"{'-':>10}"]  # fmt: skip
+        cells = [
+            f"{one:>8.1f} {one / f['floor']:>9.1f}x" if one else f"{'-':>8} {'-':>10}",
+            f"{split:>9.1f} {split / f['floor']:>11.1f}x" if split else f"{'-':>9} {'-':>12}",
+            f"{split / one:>10.2f}" if one and split else f"{'-':>10}",
+        ]
         print(f"{scenario:<12} " + " ".join(cells))
 
 

@@ -62,7 +62,7 @@ _PARTS = (
                 "interval.py",
             )
         ),
-    ),  # fmt: skip
+    ),
 )
 
 
@@ -179,15 +179,18 @@ def main() -> None:
         part = _part(file, name)
         parts[part] = parts.get(part, 0.0) + s
     total = sum(parts.values())
-    print(f"{args.scenario}, {ticks} ticks: {tick_us:.1f} us a tick (best of 2, no profiler); "
-          f"{wrapped.wall_s / ticks * 1e6:.1f} us with Pinocchio wrapped; "
-          f"{tool} shares:")  # fmt: skip
+    print(
+        f"{args.scenario}, {ticks} ticks: {tick_us:.1f} us a tick (best of 2, no profiler); "
+        f"{wrapped.wall_s / ticks * 1e6:.1f} us with Pinocchio wrapped; "
+        f"{tool} shares:"
+    )
     print(f"{'part':<34} {'us/tick':>8} {'share':>6}")
     for part, s in sorted(parts.items(), key=lambda kv: -kv[1]):
         print(f"{part:<34} {s / total * tick_us:>8.1f} {s / total:>6.1%}")
     print(f"\n{'us/tick':>8}  function (self time)  [part]")
-    rows = sorted(((s, f"{Path(f).name}:{n}", _part(f, n)) for (f, n), s in times.items()),
-                  reverse=True)  # fmt: skip
+    rows = sorted(
+        ((s, f"{Path(f).name}:{n}", _part(f, n)) for (f, n), s in times.items()), reverse=True
+    )
     for s, name, part in rows[: args.top]:
         print(f"{s / total * tick_us:>8.2f}  {name}  [{part}]")
 

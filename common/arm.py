@@ -72,8 +72,14 @@ class ArmParameters:
             LinkParameters(k["mass_kg"], tuple(k["com_m"]), tuple(k["inertia_kg_m2"]))
             for k in d["links"]
         )
-        return cls(d["name"], d["shoulder_height_m"], d["upper_arm_m"], d["forearm_m"],
-                   links, tuple(d["armature_kg_m2"]))  # type: ignore[arg-type]  # fmt: skip
+        return cls(
+            d["name"],
+            d["shoulder_height_m"],
+            d["upper_arm_m"],
+            d["forearm_m"],
+            links,
+            tuple(d["armature_kg_m2"]),
+        )  # type: ignore[arg-type]
 
 
 def uniform_rod(mass_kg: float, length_m: float, radius_m: float, axis: str) -> LinkParameters:
@@ -271,8 +277,7 @@ class Reach:
         rho2 = x[0] * x[0] + x[1] * x[1]
         h = x[2] - self.shoulder_z
         r = math.sqrt(rho2 + h * h)
-        return (x[2] >= 0.0 and self.r_min <= r <= self.r_max
-                and rho2 >= self.rho_min * self.rho_min)  # fmt: skip
+        return x[2] >= 0.0 and self.r_min <= r <= self.r_max and rho2 >= self.rho_min * self.rho_min
 
 
 def ik_yaw_pitch_pitch(params: ArmParameters, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
@@ -338,8 +343,9 @@ class ArmSimulator:
             arm._kinematics.last = (q.tobytes(), x, rows)
         return x, jac.dot(self.qd).tolist(), rows
 
-    def step(self, tau: Sequence[float], f_tool: Sequence[float], jac: np.ndarray | Sequence,
-             dt: float) -> None:  # fmt: skip
+    def step(
+        self, tau: Sequence[float], f_tool: Sequence[float], jac: np.ndarray | Sequence, dt: float
+    ) -> None:
         """Advance by ``dt`` under joint torques ``tau`` and a world force on the tool.
 
         ``jac``: the tool Jacobian, an array or its rows. In plain floats but for ``aba``,
@@ -354,9 +360,13 @@ class ArmSimulator:
         f0, f1, f2 = f_tool
         t0, t1, t2 = tau
         arm, q, qd, u = self.arm, self.q, self.qd, self._u
-        _pack3(u, 0, t0 + (j00 * f0 + j10 * f1 + j20 * f2),
-               t1 + (j01 * f0 + j11 * f1 + j21 * f2),
-               t2 + (j02 * f0 + j12 * f1 + j22 * f2))  # fmt: skip
+        _pack3(
+            u,
+            0,
+            t0 + (j00 * f0 + j10 * f1 + j20 * f2),
+            t1 + (j01 * f0 + j11 * f1 + j21 * f2),
+            t2 + (j02 * f0 + j12 * f1 + j22 * f2),
+        )
         self.qdd = qdd = _aba(arm.model, arm.data, q, qd, u)
         a0, a1, a2 = qdd.tolist()
         v0, v1, v2 = qd.tolist()

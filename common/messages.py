@@ -88,11 +88,18 @@ def to_row(msg: MasterState | SlaveForce) -> list:
     if type(msg) is MasterState:
         x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
         return [
-            msg.seq, msg.t_send_ns,
-            float(x[0]), float(x[1]), float(x[2]),
-            float(xd[0]), float(xd[1]), float(xd[2]),
-            float(xdd[0]), float(xdd[1]), float(xdd[2]),
-        ]  # fmt: skip
+            msg.seq,
+            msg.t_send_ns,
+            float(x[0]),
+            float(x[1]),
+            float(x[2]),
+            float(xd[0]),
+            float(xd[1]),
+            float(xd[2]),
+            float(xdd[0]),
+            float(xdd[1]),
+            float(xdd[2]),
+        ]
     if type(msg) is SlaveForce:
         f = msg.f_e
         return [msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
@@ -102,8 +109,13 @@ def to_row(msg: MasterState | SlaveForce) -> list:
 def from_row(kind: int, row: list) -> MasterState | SlaveForce:
     """The message of kind ``kind`` from its :func:`to_row` row (trusted: no checks)."""
     if kind == KIND_MASTER_STATE:
-        return MasterState(int(row[0]), int(row[1]), (row[2], row[3], row[4]),
-                           (row[5], row[6], row[7]), (row[8], row[9], row[10]))  # fmt: skip
+        return MasterState(
+            int(row[0]),
+            int(row[1]),
+            (row[2], row[3], row[4]),
+            (row[5], row[6], row[7]),
+            (row[8], row[9], row[10]),
+        )
     return SlaveForce(int(row[0]), int(row[1]), (row[2], row[3], row[4]))
 
 
@@ -125,15 +137,31 @@ def encode(msg: MasterState | SlaveForce) -> bytes:
     if type(msg) is MasterState:
         x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
         arr = [
-            SCHEMA_VERSION, KIND_MASTER_STATE, msg.seq, msg.t_send_ns,
-            float(x[0]), float(x[1]), float(x[2]),
-            float(xd[0]), float(xd[1]), float(xd[2]),
-            float(xdd[0]), float(xdd[1]), float(xdd[2]),
-        ]  # fmt: skip
+            SCHEMA_VERSION,
+            KIND_MASTER_STATE,
+            msg.seq,
+            msg.t_send_ns,
+            float(x[0]),
+            float(x[1]),
+            float(x[2]),
+            float(xd[0]),
+            float(xd[1]),
+            float(xd[2]),
+            float(xdd[0]),
+            float(xdd[1]),
+            float(xdd[2]),
+        ]
     elif type(msg) is SlaveForce:
         f = msg.f_e
-        arr = [SCHEMA_VERSION, KIND_SLAVE_FORCE, msg.seq, msg.t_send_ns,
-               float(f[0]), float(f[1]), float(f[2])]  # fmt: skip
+        arr = [
+            SCHEMA_VERSION,
+            KIND_SLAVE_FORCE,
+            msg.seq,
+            msg.t_send_ns,
+            float(f[0]),
+            float(f[1]),
+            float(f[2]),
+        ]
     else:
         raise TypeError(f"cannot encode {type(msg).__name__}")
     try:
@@ -152,10 +180,17 @@ def decode_master_state(buf: bytes) -> MasterState:
     x0, x1, x2, v0, v1, v2, a0, a1, a2 = arr[4:]
     # The checks of _check_floats, all at once; it runs on a failure, for the reason.
     if not (
-        type(x0) is float and type(x1) is float and type(x2) is float
-        and type(v0) is float and type(v1) is float and type(v2) is float
-        and type(a0) is float and type(a1) is float and type(a2) is float
-        and -MAX_POSITION_M <= x0 <= MAX_POSITION_M and -MAX_POSITION_M <= x1 <= MAX_POSITION_M
+        type(x0) is float
+        and type(x1) is float
+        and type(x2) is float
+        and type(v0) is float
+        and type(v1) is float
+        and type(v2) is float
+        and type(a0) is float
+        and type(a1) is float
+        and type(a2) is float
+        and -MAX_POSITION_M <= x0 <= MAX_POSITION_M
+        and -MAX_POSITION_M <= x1 <= MAX_POSITION_M
         and -MAX_POSITION_M <= x2 <= MAX_POSITION_M
         and -MAX_VELOCITY_M_PER_S <= v0 <= MAX_VELOCITY_M_PER_S
         and -MAX_VELOCITY_M_PER_S <= v1 <= MAX_VELOCITY_M_PER_S
@@ -163,7 +198,7 @@ def decode_master_state(buf: bytes) -> MasterState:
         and -MAX_ACCELERATION_M_PER_S2 <= a0 <= MAX_ACCELERATION_M_PER_S2
         and -MAX_ACCELERATION_M_PER_S2 <= a1 <= MAX_ACCELERATION_M_PER_S2
         and -MAX_ACCELERATION_M_PER_S2 <= a2 <= MAX_ACCELERATION_M_PER_S2
-    ):  # fmt: skip
+    ):
         _check_floats(arr, _MASTER_STATE_LIMITS)
     return MasterState(arr[2], arr[3], (x0, x1, x2), (v0, v1, v2), (a0, a1, a2))
 
@@ -173,10 +208,13 @@ def decode_slave_force(buf: bytes) -> SlaveForce:
     arr = _unpack(buf, KIND_SLAVE_FORCE, _SLAVE_FORCE_LEN)
     f0, f1, f2 = arr[4:]
     if not (
-        type(f0) is float and type(f1) is float and type(f2) is float
-        and -MAX_FORCE_N <= f0 <= MAX_FORCE_N and -MAX_FORCE_N <= f1 <= MAX_FORCE_N
+        type(f0) is float
+        and type(f1) is float
+        and type(f2) is float
+        and -MAX_FORCE_N <= f0 <= MAX_FORCE_N
+        and -MAX_FORCE_N <= f1 <= MAX_FORCE_N
         and -MAX_FORCE_N <= f2 <= MAX_FORCE_N
-    ):  # fmt: skip
+    ):
         _check_floats(arr, _SLAVE_FORCE_LIMITS)
     return SlaveForce(arr[2], arr[3], (f0, f1, f2))
 
@@ -205,9 +243,15 @@ class StartAnnouncement:
 def encode_start(origin_ns: int, period_ns: int, now_ns: int, clock_id: str) -> bytes:
     """The start announcement of a grid at ``origin_ns``, sent at ``now_ns``."""
     return msgpack.packb(
-        [SCHEMA_VERSION, KIND_START, int(origin_ns - now_ns), int(period_ns), int(origin_ns),
-         clock_id]
-    )  # fmt: skip
+        [
+            SCHEMA_VERSION,
+            KIND_START,
+            int(origin_ns - now_ns),
+            int(period_ns),
+            int(origin_ns),
+            clock_id,
+        ]
+    )
 
 
 _DAY_NS: Final = 86_400 * 10**9

@@ -85,8 +85,13 @@ class MasterImpedanceController:
         a1 -= d10 * u0 + d11 * u1 + d12 * u2
         a2 -= d20 * u0 + d21 * u1 + d22 * u2
         qdd_d = self._qdd_d
-        _pack3(qdd_d, 0, i00 * a0 + i01 * a1 + i02 * a2, i10 * a0 + i11 * a1 + i12 * a2,
-               i20 * a0 + i21 * a1 + i22 * a2)  # fmt: skip
+        _pack3(
+            qdd_d,
+            0,
+            i00 * a0 + i01 * a1 + i02 * a2,
+            i10 * a0 + i11 * a1 + i12 * a2,
+            i20 * a0 + i21 * a1 + i22 * a2,
+        )
         # eq. (14)-(15) via (5): J^T (H_m a_d + C_m xd_hat_m + G_m), one RNEA call
         t0, t1, t2 = self.arm.inverse_dynamics_list(q, qd_hat, qdd_d)
         (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j

@@ -47,8 +47,12 @@ class Phase(enum.IntEnum):
 # Bound once: an Enum member read as a class attribute costs a lookup through the
 # metaclass, and every period walks the phase chain.
 _REACH, _DESCEND, _PRESS, _CIRCLE = Phase.REACH, Phase.DESCEND, Phase.PRESS, Phase.CIRCLE
-_SEGMENT, _RELEASE, _PRESS_SEGMENT, _HOLD = (Phase.SEGMENT, Phase.RELEASE, Phase.PRESS_SEGMENT,
-                                             Phase.HOLD)  # fmt: skip
+_SEGMENT, _RELEASE, _PRESS_SEGMENT, _HOLD = (
+    Phase.SEGMENT,
+    Phase.RELEASE,
+    Phase.PRESS_SEGMENT,
+    Phase.HOLD,
+)
 
 
 class Operator:
@@ -140,8 +144,11 @@ class Operator:
         else:  # HOLD
             self._regulate_force(pressing_z, dt)
         r = 1.0 / dt
-        self.xd_d = (r * (x_d[0] - previous[0]), r * (x_d[1] - previous[1]),
-                     r * (x_d[2] - previous[2]))  # fmt: skip
+        self.xd_d = (
+            r * (x_d[0] - previous[0]),
+            r * (x_d[1] - previous[1]),
+            r * (x_d[2] - previous[2]),
+        )
         self._follow_plan(dt)
 
     # ------------------------------------------------------------------ internals

@@ -73,8 +73,9 @@ class MasterStation:
         safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
-                                     safety.bad_burst)  # fmt: skip
+        self.watchdog = PeerWatchdog(
+            safety.peer_timeout_periods, safety.rejoin_samples, safety.bad_burst
+        )
         self.guard = TorqueGuard(safety.master_torque_limit_nm, safety.master_torque_step_nm)
         self.mode = _HOLD
         self.gain = 0.0  # of the rendered force: 1 engaged, fading to 0 in HOLD
@@ -119,9 +120,19 @@ class MasterStation:
         self.seq = seq + 1
 
         self.record = (
-            t_ns * 1e-9, *x, *w1, *w2, *f, *self.f_e_delayed, *q_m.tolist(), *tau,
-            self.rx_delay_s, self.rx_seq, float(self.mode), float(self.invalid),
-        )  # fmt: skip
+            t_ns * 1e-9,
+            *x,
+            *w1,
+            *w2,
+            *f,
+            *self.f_e_delayed,
+            *q_m.tolist(),
+            *tau,
+            self.rx_delay_s,
+            self.rx_seq,
+            float(self.mode),
+            float(self.invalid),
+        )
         return tau, msg
 
     def _fade(self, alive: bool, dt: float) -> None:
@@ -140,8 +151,9 @@ class MasterStation:
         f = self.f_e_last
         self.f_e_delayed = f if g == 1.0 else (g * f[0], g * f[1], g * f[2])
 
-    def _torque(self, q_m: np.ndarray, x: tuple, jac: list, w1: tuple,
-                f: Sequence[float]) -> list[float]:  # fmt: skip
+    def _torque(
+        self, q_m: np.ndarray, x: tuple, jac: list, w1: tuple, f: Sequence[float]
+    ) -> list[float]:
         """The law's torques through the guard; none in FAULT."""
         if self.mode is not _FAULT:
             try:

@@ -134,8 +134,13 @@ class SosmImpedanceController:
         (ms0, ms1, ms2), (bs0, bs1, bs2), (ks0, ks1, ks2) = self.ms, self.bs, self.ks
         (ki0, ki1, ki2), (im0, im1, im2) = self.ki, self.inv_ms
         if self.engaged and not hold:  # the integrals of (18)-(19): explicit Euler
-            i_f, i1, i2, lf, ls = (self.int_f, self.int_sign, self.int2_sign, self._last_f,
-                                   self._last_sign)  # fmt: skip
+            i_f, i1, i2, lf, ls = (
+                self.int_f,
+                self.int_sign,
+                self.int2_sign,
+                self._last_f,
+                self._last_sign,
+            )
             self.int_f = (i_f[0] + dt * lf[0], i_f[1] + dt * lf[1], i_f[2] + dt * lf[2])
             self.int2_sign = (i2[0] + dt * i1[0], i2[1] + dt * i1[1], i2[2] + dt * i1[2])
             self.int_sign = (i1[0] + dt * ls[0], i1[1] + dt * ls[1], i1[2] + dt * ls[2])
@@ -180,9 +185,15 @@ class SosmImpedanceController:
         self._last_sign = self._sign(iq, dt)
         return tau
 
-    def _joint_torques(self, q: np.ndarray, jac: np.ndarray | Sequence[Sequence[float]],
-                       xd_s: Sequence[float], xd_r: Sequence[float], xdd_r: Sequence[float],
-                       f_e: Sequence[float]) -> tuple[float, float, float]:  # fmt: skip
+    def _joint_torques(
+        self,
+        q: np.ndarray,
+        jac: np.ndarray | Sequence[Sequence[float]],
+        xd_s: Sequence[float],
+        xd_r: Sequence[float],
+        xdd_r: Sequence[float],
+        f_e: Sequence[float],
+    ) -> tuple[float, float, float]:
         """Eq. (24) in joint space with the terms of (5); (20) from the model, not a regressor.
 
         Plain floats per axis (:mod:`common.vec3`'s operations written out, in their
@@ -192,8 +203,13 @@ class SosmImpedanceController:
         (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = v.inv(j, self.arm.min_abs_det)
         s0, s1, s2 = xd_s
         qd_hat = self._qd_hat  # qd_hat = J^-1 xd_s
-        _pack3(qd_hat, 0, i00 * s0 + i01 * s1 + i02 * s2, i10 * s0 + i11 * s1 + i12 * s2,
-               i20 * s0 + i21 * s1 + i22 * s2)  # fmt: skip
+        _pack3(
+            qd_hat,
+            0,
+            i00 * s0 + i01 * s1 + i02 * s2,
+            i10 * s0 + i11 * s1 + i12 * s2,
+            i20 * s0 + i21 * s1 + i22 * s2,
+        )
         r0, r1, r2 = xd_r  # qd_r = J^-1 xd_r
         u0 = i00 * r0 + i01 * r1 + i02 * r2
         u1 = i10 * r0 + i11 * r1 + i12 * r2
@@ -237,9 +253,9 @@ class SosmImpedanceController:
         """
         if not self.implicit_sign or h <= 0.0:
             q0, q1, q2 = iq
-            return (1.0 if q0 > 0.0 else (-1.0 if q0 < 0.0 else 0.0),
-                    1.0 if q1 > 0.0 else (-1.0 if q1 < 0.0 else 0.0),
-                    1.0 if q2 > 0.0 else (-1.0 if q2 < 0.0 else 0.0))  # fmt: skip
-        return tuple(
-            max(-1.0, min(1.0, q / (h * k))) for q, k in zip(iq, self.ki, strict=True)
-        )  # type: ignore[return-value]
+            return (
+                1.0 if q0 > 0.0 else (-1.0 if q0 < 0.0 else 0.0),
+                1.0 if q1 > 0.0 else (-1.0 if q1 < 0.0 else 0.0),
+                1.0 if q2 > 0.0 else (-1.0 if q2 < 0.0 else 0.0),
+            )
+        return tuple(max(-1.0, min(1.0, q / (h * k))) for q, k in zip(iq, self.ki, strict=True))  # type: ignore[return-value]

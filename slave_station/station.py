@@ -65,8 +65,9 @@ REJOIN_MIN_S = 0.1
 _PEAK_RATE = 1.875  # max of the quintic blend's slope, ds/dtau, at tau = 1/2
 
 
-def _blend(x_from: tuple, x: tuple, xd: tuple, xdd: tuple, tau: float, duration: float
-           ) -> tuple[tuple, tuple, tuple]:  # fmt: skip
+def _blend(
+    x_from: tuple, x: tuple, xd: tuple, xdd: tuple, tau: float, duration: float
+) -> tuple[tuple, tuple, tuple]:
     """References going from the still ``x_from`` into the moving (x, xd, xdd).
 
     ``(1 - s) x_from + s x`` with the quintic s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5, whose
@@ -108,8 +109,9 @@ class SlaveStation:
         safety = self.safety
         self.differentiator.reset()
         self.controller.reset()
-        self.watchdog = PeerWatchdog(safety.peer_timeout_periods, safety.rejoin_samples,
-                                     safety.bad_burst)  # fmt: skip
+        self.watchdog = PeerWatchdog(
+            safety.peer_timeout_periods, safety.rejoin_samples, safety.bad_burst
+        )
         self.guard = TorqueGuard(safety.slave_torque_limit_nm, safety.slave_torque_step_nm)
         self.mode = _HOLD
         self.x_ref: tuple[float, float, float] | None = None  # reference in force
@@ -187,10 +189,23 @@ class SlaveStation:
 
         ctrl = self.controller
         self.record = (
-            t_s, *x_s, *self.x_ref, *self.xd_ref, *w1, *w2, *f, *ctrl.iq, *ctrl.omega, *tau,
-            *q_s.tolist(), self.rx_delay_s, self.rx_seq,
-            1.0 if self.mode is _ENGAGED else 0.0, float(self.mode), float(self.invalid),
-        )  # fmt: skip
+            t_s,
+            *x_s,
+            *self.x_ref,
+            *self.xd_ref,
+            *w1,
+            *w2,
+            *f,
+            *ctrl.iq,
+            *ctrl.omega,
+            *tau,
+            *q_s.tolist(),
+            self.rx_delay_s,
+            self.rx_seq,
+            1.0 if self.mode is _ENGAGED else 0.0,
+            float(self.mode),
+            float(self.invalid),
+        )
         return tau, msg
 
     def _set_mode(self, alive: bool, x_s: list[float], t_s: float) -> None:
@@ -228,13 +243,34 @@ class SlaveStation:
                 self._blend = None
         self.x_ref, self.xd_ref, self.xdd_ref = x, xd, xdd
 
-    def _torque(self, t_s: float, q_s: np.ndarray, x_s: list[float], jac: list, w1: tuple,
-                w2: tuple, f: Sequence[float], dt: float) -> list[float]:  # fmt: skip
+    def _torque(
+        self,
+        t_s: float,
+        q_s: np.ndarray,
+        x_s: list[float],
+        jac: list,
+        w1: tuple,
+        w2: tuple,
+        f: Sequence[float],
+        dt: float,
+    ) -> list[float]:
         """The law's torques through the guard; the safe torque in FAULT."""
         if self.mode is not _FAULT:
             try:
-                tau = self.controller.step(t_s, q_s, x_s, jac, w1, w2, self.x_ref, self.xd_ref,
-                                           self.xdd_ref, f, dt, self.held)  # fmt: skip
+                tau = self.controller.step(
+                    t_s,
+                    q_s,
+                    x_s,
+                    jac,
+                    w1,
+                    w2,
+                    self.x_ref,
+                    self.xd_ref,
+                    self.xdd_ref,
+                    f,
+                    dt,
+                    self.held,
+                )
                 # the state (as sum(x_s) + sum(f) would); the guard checks tau
                 if math.isfinite((x_s[0] + x_s[1] + x_s[2]) + (f[0] + f[1] + f[2])):
                     return self.guard.apply(tau)
