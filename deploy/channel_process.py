@@ -39,7 +39,9 @@ from deploy.process import (
     check_out_dir,
     crash_record,
     log,
+    nonnegative,
     open_block,
+    positive,
     process_config,
     say_crashed,
     start_live,
@@ -73,13 +75,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--spin-us",
-        type=float,
+        type=nonnegative,
         default=60.0,
         help="spin this long before a due release instead of sleeping, us (default: %(default)s)",
     )
     parser.add_argument(
         "--poll-us",
-        type=float,
+        type=positive,
         default=500.0,
         help="drain the stations' samples at least this often, us (default: %(default)s)",
     )

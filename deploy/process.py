@@ -259,6 +259,17 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
     return SharedBlock(arrays)
 
 
+def nonnegative(text: str) -> float:
+    """An argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
+    return value
+
+
 def positive(text: str) -> float:
     """An argparse type: a finite number > 0."""
     try:

@@ -49,6 +49,7 @@ from deploy.process import (
     check_out_dir,
     crash_record,
     log,
+    nonnegative,
     open_block,
     process_config,
     say_crashed,
@@ -91,7 +92,7 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     add_process_args(parser)
     parser.add_argument(
         "--spin-us",
-        type=float,
+        type=nonnegative,
         default=DEFAULT_SPIN_US,
         help="spin this long before each deadline instead of sleeping, us (default: %(default)s)",
     )

@@ -271,3 +271,21 @@ def test_the_cpu_asked_of_the_runner_is_the_cpu_it_runs_on():
     else:  # refused (a container without CPU 0): said so
         assert str(r["got"]["cpu"]).startswith("refused")
     assert set(r["used"]) == {"user_s", "system_s", "core_share"}
+
+
+@pytest.mark.parametrize(
+    ("module", "argv"),
+    [
+        ("channel_process", ["--poll-us", "0"]),
+        ("channel_process", ["--spin-us", "-1"]),
+        ("station", ["--spin-us", "nan"]),
+    ],
+)
+def test_a_loop_timing_option_out_of_range_is_refused_by_name(module, argv, capsys):
+    import importlib
+
+    mod = importlib.import_module(f"deploy.{module}")
+    parser = mod.build_parser() if module == "channel_process" else mod.build_parser("slave")
+    with pytest.raises(SystemExit) as exc:
+        parser.parse_args(argv)
+    assert exc.value.code == 2 and argv[0] in capsys.readouterr().err
