@@ -29,7 +29,6 @@ class OverloadNotice:
         self.role = role
         self.period_ms = period_s * 1e3
         self.quiet = quiet
-        self.said = 0
         self.next_s = float("-inf")
         self.seconds = 0
 
@@ -39,7 +38,6 @@ class OverloadNotice:
         if self.quiet or figures["t_s"] < self.next_s:
             return
         self.next_s = figures["t_s"] + REPEAT_EVERY_S
-        self.said += 1
         print(
             f"[{self.role}] overloaded at t = {figures['t_s']:.1f} s: "
             f"{figures['slow']} of {figures['ticks']} ticks over "
