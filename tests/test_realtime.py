@@ -130,7 +130,10 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
         assert link["relayed"] > 0 and link["lost"] == 0 and link["rejected"] == 0
         assert link["measured_delay_ms"]["min"] >= td_s * 1e3 - 1e-6
         log = read_table(tmp_path / f"channel_{d}.parquet")
-        assert len(log["seq"]) == link["relayed"]
+        # One row per sample taken: relayed (t_out set) or dropped as late (NaN t_out).
+        # A VM stall of over max_lateness_s may make a few late; none is ever relayed late.
+        assert np.isfinite(log["t_out_s"]).sum() == link["relayed"]
+        assert len(log["seq"]) == link["relayed"] + link["late"] + link["lost"]
         assert np.all(np.diff(log["seq"]) > 0)  # order kept
     master = read_table(tmp_path / "master.parquet")
     slave = read_table(tmp_path / "slave.parquet")
