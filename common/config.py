@@ -220,6 +220,70 @@ class SafetyConfig:
     slave_torque_step_nm: Vec3 = positive((0.5, 0.5, 0.5))
 
 
+# --------------------------------------------------------------------------- schemes
+# One table per scheme of common/schemes/, read only when that scheme runs. Gains are in
+# the slave's Cartesian units (the master's position scaled by k_p, forces in N).
+
+
+@dataclass(frozen=True)
+class PositionForceConfig:
+    """``pf`` (common/schemes/pf.py): slave task-space PD on k_p x_m^T1, master renders
+    k_f F_e^T2 (both with gravity compensation)."""
+
+    slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
+    slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
+    master_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
+
+
+@dataclass(frozen=True)
+class PdConfig:
+    """``pd``, P+d (common/schemes/pd.py): P coupling of the two positions, damping
+    injection and gravity compensation on both sides."""
+
+    coupling_stiffness_n_per_m: Vec3 = positive((600.0, 600.0, 600.0))
+    master_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
+    slave_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
+    # The largest one-way delay the damping must cover; 0 sizes it for the scenario's.
+    delay_bound_s: float = nonnegative(0.0)
+
+
+@dataclass(frozen=True)
+class WaveConfig:
+    """``wave``, wave variables (common/schemes/wave.py)."""
+
+    impedance_n_s_per_m: float = positive(30.0)
+    filter_hz: float = positive(20.0)
+    slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
+    slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
+    drift_gain_per_s: float = nonnegative(1.0)
+
+
+@dataclass(frozen=True)
+class TdpaConfig:
+    """``tdpa``, time-domain passivity on position-force (common/schemes/tdpa.py)."""
+
+    slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
+    slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
+    velocity_floor_m_per_s: float = positive(1e-4)
+    max_damping_n_s_per_m: float = positive(200.0)
+
+
+@dataclass(frozen=True)
+class SchemeConfig:
+    """The bilateral control scheme (common/schemes/): its name and each one's table.
+
+    ``unsafe_gains``: run gains that violate the scheme's own stability condition
+    (``--unsafe-gains``); refused otherwise, naming the condition.
+    """
+
+    name: Literal["paper", "pf", "pd", "wave", "tdpa"] = "paper"
+    unsafe_gains: bool = False
+    pf: PositionForceConfig = field(default_factory=PositionForceConfig)
+    pd: PdConfig = field(default_factory=PdConfig)
+    wave: WaveConfig = field(default_factory=WaveConfig)
+    tdpa: TdpaConfig = field(default_factory=TdpaConfig)
+
+
 @dataclass(frozen=True)
 class ScenarioConfig:
     """One experiment: every part's config plus run length, loop period and seed."""
@@ -235,6 +299,7 @@ class ScenarioConfig:
     playout: PlayoutConfig = field(default_factory=PlayoutConfig)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    scheme: SchemeConfig = field(default_factory=SchemeConfig)
 
 
 # --------------------------------------------------------------------------- loading

@@ -3,10 +3,17 @@
 Wire format: one flat msgpack array, no maps and no strings, so that a message costs a
 few tens of bytes and decodes in microseconds::
 
-    [SCHEMA_VERSION, kind, seq, t_send_ns, v0, v1, ...]
+    [version, kind, seq, t_send_ns, v0, v1, ..., a0, a1, ...]
 
 ``kind`` is :data:`KIND_MASTER_STATE` (9 floats: x_m, xd_m, xdd_m) or
 :data:`KIND_SLAVE_FORCE` (3 floats: f_e). Floats travel as float64.
+
+Every scheme (:mod:`common.schemes`) sends these two messages, so that the safety layer
+checks the same state whatever the law; a scheme other than the paper's appends its own
+payload ``aux`` (wave variables, energies, the slave's position: at most
+:data:`MAX_AUX` floats, each within :data:`MAX_AUX_VALUE`). Version 1 is the paper's
+layout, with no ``aux``; version 2 is the same array with ``aux`` after the floats,
+its length implied by the array's.
 
 Decoding never trusts its input: the buffer size is bounded before msgpack sees it,
 msgpack runs with explicit container limits, and every field is checked for type,
@@ -27,6 +34,13 @@ from common.errors import DecodeError
 Vec3 = tuple[float, float, float]
 
 SCHEMA_VERSION: Final = 1
+"""The paper's layout, no scheme payload."""
+SCHEMA_VERSION_AUX: Final = 2
+"""The same layout followed by the scheme's payload ``aux``."""
+MAX_AUX: Final = 8
+"""Most floats a scheme may append to a message."""
+MAX_AUX_VALUE: Final = 1e6
+"""Bound on every ``aux`` float (wave variables in sqrt(W), energies in J, positions in m)."""
 KIND_MASTER_STATE: Final = 1
 KIND_SLAVE_FORCE: Final = 2
 
@@ -59,7 +73,8 @@ class MasterState:
     """Master -> slave sample, eq. (6): position and Levant estimates of its derivatives.
 
     ``x_m`` (m), ``xd_m`` (m/s), ``xdd_m`` (m/s^2) are in the master's base frame;
-    ``seq`` counts samples from 0; ``t_send_ns`` is the sender's clock at send time.
+    ``seq`` counts samples from 0; ``t_send_ns`` is the sender's clock at send time;
+    ``aux``: the scheme's payload (module docstring), empty for the paper's.
     """
 
     seq: int
@@ -67,19 +82,24 @@ class MasterState:
     x_m: Vec3
     xd_m: Vec3
     xdd_m: Vec3
+    aux: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
 class SlaveForce:
-    """Slave -> master sample, eq. (7): the environment force ``f_e`` (N) on the slave."""
+    """Slave -> master sample, eq. (7): the environment force ``f_e`` (N) on the slave.
+
+    ``aux``: the scheme's payload (module docstring), empty for the paper's.
+    """
 
     seq: int
     t_send_ns: int
     f_e: Vec3
+    aux: tuple[float, ...] = ()
 
 
 def to_row(msg: MasterState | SlaveForce) -> list:
-    """The message as one flat row ``[seq, t_send_ns, v0, v1, ...]`` (floats as float).
+    """The message as one flat row ``[seq, t_send_ns, v0, v1, ..., a0, ...]`` (floats as float).
 
     The wire array after its two header items, and the slot layout of the split lockstep
     run's shared rings (:func:`from_row` is the inverse). Components go through
@@ -87,7 +107,7 @@ def to_row(msg: MasterState | SlaveForce) -> list:
     """
     if type(msg) is MasterState:
         x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
-        return [
+        row = [
             msg.seq,
             msg.t_send_ns,
             float(x[0]),
@@ -100,14 +120,21 @@ def to_row(msg: MasterState | SlaveForce) -> list:
             float(xdd[1]),
             float(xdd[2]),
         ]
-    if type(msg) is SlaveForce:
+    elif type(msg) is SlaveForce:
         f = msg.f_e
-        return [msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
-    raise TypeError(f"cannot encode {type(msg).__name__}")
+        row = [msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
+    else:
+        raise TypeError(f"cannot encode {type(msg).__name__}")
+    if msg.aux:
+        row.extend(float(a) for a in msg.aux)
+    return row
 
 
 def from_row(kind: int, row: list) -> MasterState | SlaveForce:
-    """The message of kind ``kind`` from its :func:`to_row` row (trusted: no checks)."""
+    """The message of kind ``kind`` from its :func:`to_row` row (trusted: no checks).
+
+    Items past the kind's :data:`ROW_LENGTH` are the ``aux`` payload.
+    """
     if kind == KIND_MASTER_STATE:
         return MasterState(
             int(row[0]),
@@ -115,8 +142,9 @@ def from_row(kind: int, row: list) -> MasterState | SlaveForce:
             (row[2], row[3], row[4]),
             (row[5], row[6], row[7]),
             (row[8], row[9], row[10]),
+            tuple(row[11:]),
         )
-    return SlaveForce(int(row[0]), int(row[1]), (row[2], row[3], row[4]))
+    return SlaveForce(int(row[0]), int(row[1]), (row[2], row[3], row[4]), tuple(row[5:]))
 
 
 ROW_LENGTH: Final = {
@@ -164,6 +192,12 @@ def encode(msg: MasterState | SlaveForce) -> bytes:
         ]
     else:
         raise TypeError(f"cannot encode {type(msg).__name__}")
+    aux = msg.aux
+    if aux:
+        if len(aux) > MAX_AUX:
+            raise ValueError(f"aux payload of {len(aux)} floats, at most {MAX_AUX}")
+        arr[0] = SCHEMA_VERSION_AUX
+        arr.extend(float(a) for a in aux)
     try:
         pack = _packers.pack
     except AttributeError:
@@ -177,7 +211,7 @@ _packers = threading.local()  # a Packer keeps a buffer: one per thread
 def decode_master_state(buf: bytes) -> MasterState:
     """Decode and validate a :class:`MasterState`; raise ``DecodeError`` on any fault."""
     arr = _unpack(buf, KIND_MASTER_STATE, _MASTER_STATE_LEN)
-    x0, x1, x2, v0, v1, v2, a0, a1, a2 = arr[4:]
+    x0, x1, x2, v0, v1, v2, a0, a1, a2 = arr[4:_MASTER_STATE_LEN]
     # The checks of _check_floats, all at once; it runs on a failure, for the reason.
     if not (
         type(x0) is float
@@ -200,13 +234,14 @@ def decode_master_state(buf: bytes) -> MasterState:
         and -MAX_ACCELERATION_M_PER_S2 <= a2 <= MAX_ACCELERATION_M_PER_S2
     ):
         _check_floats(arr, _MASTER_STATE_LIMITS)
-    return MasterState(arr[2], arr[3], (x0, x1, x2), (v0, v1, v2), (a0, a1, a2))
+    aux = _aux(arr, _MASTER_STATE_LEN)
+    return MasterState(arr[2], arr[3], (x0, x1, x2), (v0, v1, v2), (a0, a1, a2), aux)
 
 
 def decode_slave_force(buf: bytes) -> SlaveForce:
     """Decode and validate a :class:`SlaveForce`; raise ``DecodeError`` on any fault."""
     arr = _unpack(buf, KIND_SLAVE_FORCE, _SLAVE_FORCE_LEN)
-    f0, f1, f2 = arr[4:]
+    f0, f1, f2 = arr[4:_SLAVE_FORCE_LEN]
     if not (
         type(f0) is float
         and type(f1) is float
@@ -216,7 +251,7 @@ def decode_slave_force(buf: bytes) -> SlaveForce:
         and -MAX_FORCE_N <= f2 <= MAX_FORCE_N
     ):
         _check_floats(arr, _SLAVE_FORCE_LIMITS)
-    return SlaveForce(arr[2], arr[3], (f0, f1, f2))
+    return SlaveForce(arr[2], arr[3], (f0, f1, f2), _aux(arr, _SLAVE_FORCE_LEN))
 
 
 # ------------------------------------------------------------------ start announcement
@@ -307,14 +342,20 @@ def _unpack(buf: bytes, kind: int, length: int) -> tuple:
     if len(arr) < 2:
         raise DecodeError(f"array too short: {len(arr)} items")
     version = arr[0]
-    if type(version) is not int or version != SCHEMA_VERSION:
+    if type(version) is not int or version not in (SCHEMA_VERSION, SCHEMA_VERSION_AUX):
         raise DecodeError(
-            f"unsupported schema version {_short(version)} (expected {SCHEMA_VERSION})"
+            f"unsupported schema version {_short(version)} "
+            f"(expected {SCHEMA_VERSION} or {SCHEMA_VERSION_AUX})"
         )
     if type(arr[1]) is not int or arr[1] != kind:
         raise DecodeError(f"wrong message kind {_short(arr[1])} (expected {kind})")
-    if len(arr) != length:
-        raise DecodeError(f"wrong length: {len(arr)} items (expected {length})")
+    if version == SCHEMA_VERSION:
+        if len(arr) != length:
+            raise DecodeError(f"wrong length: {len(arr)} items (expected {length})")
+    elif not length < len(arr) <= length + MAX_AUX:
+        raise DecodeError(
+            f"wrong length: {len(arr)} items (expected {length + 1} to {length + MAX_AUX})"
+        )
     seq = arr[2]
     t_send_ns = arr[3]
     # `type(...) is int` refuses bools, which msgpack decodes as a distinct type.
@@ -323,6 +364,17 @@ def _unpack(buf: bytes, kind: int, length: int) -> tuple:
     if type(t_send_ns) is not int or not 0 <= t_send_ns < _MAX_INT64:
         raise DecodeError(f"bad t_send_ns {_short(t_send_ns)}: expected an int in [0, 2**63)")
     return arr
+
+
+def _aux(arr: tuple, length: int) -> tuple[float, ...]:
+    """The scheme payload after the first ``length`` items, each a float within bounds."""
+    if len(arr) == length:
+        return ()
+    aux = arr[length:]
+    for v in aux:
+        if type(v) is not float or not -MAX_AUX_VALUE <= v <= MAX_AUX_VALUE:
+            raise DecodeError(f"bad aux item {_short(v)}: expected a float in +-{MAX_AUX_VALUE:g}")
+    return aux
 
 
 def _check_floats(arr: tuple, limits: tuple[tuple[str, float], ...]) -> None:

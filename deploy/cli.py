@@ -30,6 +30,7 @@ from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
 from deploy.analysis.summary import add_json_arg, emit
 from deploy.progress import Progress
+from deploy.scenarios import scheme_args
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
 
@@ -43,6 +44,8 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
         td_s=getattr(args, "td", None),
         duration_s=getattr(args, "duration", None),
         seed=getattr(args, "seed", None),
+        scheme=getattr(args, "scheme", None),
+        unsafe_gains=getattr(args, "unsafe_gains", False),
     )
 
 
@@ -235,6 +238,7 @@ def scenario_args(p: argparse.ArgumentParser, default: str = "paper-td0") -> Non
     )
     p.add_argument("--duration", type=float, help="simulated duration, s (default: the scenario's)")
     p.add_argument("--seed", type=int, help="seed of every random source (default: the scenario's)")
+    scheme_args(p)
 
 
 def build_parser() -> argparse.ArgumentParser:

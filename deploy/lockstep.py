@@ -33,6 +33,7 @@ import numpy as np
 
 from channel.link import Link
 from channel.models import make_delay_model
+from common import schemes
 from common.config import ScenarioConfig
 from common.messages import KIND_MASTER_STATE, KIND_SLAVE_FORCE, ROW_LENGTH, from_row, to_row
 from common.playout import PlayoutBuffer, station_playout
@@ -276,7 +277,11 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
     period_ns, n_cycles = _grid(config)
     master_rows = _shared((n_cycles, len(MASTER_COLUMNS)), order="F")
     master_rows.fill(0.0)  # faulted in now, in both processes' page tables as needed
-    rings = {k: _shared((_RING, ROW_LENGTH[k])) for k in (KIND_MASTER_STATE, KIND_SLAVE_FORCE)}
+    aux = schemes.payload(config.scheme.name)  # a ring slot holds a row and the scheme's payload
+    rings = {
+        KIND_MASTER_STATE: _shared((_RING, ROW_LENGTH[KIND_MASTER_STATE] + aux.m2s)),
+        KIND_SLAVE_FORCE: _shared((_RING, ROW_LENGTH[KIND_SLAVE_FORCE] + aux.s2m)),
+    }
     done = _shared((3,), dtype=np.int64)
     done[:2] = -1
     ctx = multiprocessing.get_context("fork")

@@ -23,7 +23,7 @@ from typing import Any
 from common.config import ScenarioConfig
 from common.errors import ConfigError
 from deploy import keys
-from deploy.scenarios import resolve, with_overrides
+from deploy.scenarios import resolve, scheme_args, with_overrides
 
 DEFAULT_FIFO_PRIORITY = 50
 """Asked for by every real-time process; without root or CAP_SYS_NICE it is refused and
@@ -70,6 +70,7 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
         help="Zenoh JSON5 config file; the flags above and --keys apply over it",
     )
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    scheme_args(parser)
     a(
         "--out",
         default=None,
@@ -170,7 +171,13 @@ def zenoh_security(args: argparse.Namespace, role: str) -> dict[str, Any] | None
 
 def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:
     """The scenario of ``--scenario`` with ``--duration`` (and the channel's ``--td``)."""
-    return with_overrides(resolve(args.scenario), td_s=td_s, duration_s=args.duration)
+    return with_overrides(
+        resolve(args.scenario),
+        td_s=td_s,
+        duration_s=args.duration,
+        scheme=args.scheme,
+        unsafe_gains=args.unsafe_gains,
+    )
 
 
 def check_out_dir(out: str | None) -> None:

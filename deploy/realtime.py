@@ -40,7 +40,7 @@ from deploy.overload import HINT, overloaded_processes
 from deploy.process import positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
-from deploy.scenarios import resolve, with_overrides
+from deploy.scenarios import resolve, scheme_args, with_overrides
 from deploy.tables import read_table
 
 ROLES = topology.ROLES
@@ -110,6 +110,8 @@ def launch(
     recording_id: str | None = None,
     keys_dir: Path | None = None,
     prefix: dict[str, list[str]] | None = None,
+    scheme: str | None = None,
+    unsafe_gains: bool = False,
 ) -> dict[str, subprocess.Popen]:
     """Start the three processes (in ``order``) writing into ``work_dir``.
 
@@ -140,6 +142,10 @@ def launch(
         common += ["--rerun-url", rerun_url, "--recording-id", recording_id or new_recording_id()]
     if duration_s is not None:
         common += ["--duration", str(duration_s)]
+    if scheme is not None:
+        common += ["--scheme", scheme]
+    if unsafe_gains:
+        common += ["--unsafe-gains"]
     listener = topology.load().listener
     per_role = {r: ["--listen" if r == listener else "--connect", endpoint] for r in ROLES}
     if td_s is not None:
@@ -280,9 +286,21 @@ def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> di
     return codes
 
 
-def effective_config(scenario: str, td_s: float | None, duration_s: float | None) -> ScenarioConfig:
+def effective_config(
+    scenario: str,
+    td_s: float | None,
+    duration_s: float | None,
+    scheme: str | None = None,
+    unsafe_gains: bool = False,
+) -> ScenarioConfig:
     """The scenario with the demo's overrides, as the processes apply them."""
-    return with_overrides(resolve(scenario), td_s=td_s, duration_s=duration_s)
+    return with_overrides(
+        resolve(scenario),
+        td_s=td_s,
+        duration_s=duration_s,
+        scheme=scheme,
+        unsafe_gains=unsafe_gains,
+    )
 
 
 def _e2e(table: dict[str, np.ndarray]) -> dict[str, float | None]:
@@ -412,6 +430,7 @@ def demo_parser() -> argparse.ArgumentParser:
         help="constant one-way delay in both directions, s (default: the scenario's)",
     )
     a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    scheme_args(parser)
     a("--out", default=None, help="run directory (default: runs/demo-<time>)")
     a("--id", default="demo", help="teleop id: the key prefix of this pair (default: %(default)s)")
     a(
@@ -548,7 +567,9 @@ def main_demo(argv: list[str] | None = None) -> int:
     """``teleop demo``: run the three processes locally, write one run directory."""
     args = demo_parser().parse_args(argv)
     try:
-        config = effective_config(args.scenario, args.td, args.duration)
+        config = effective_config(
+            args.scenario, args.td, args.duration, args.scheme, args.unsafe_gains
+        )
     except TeleopError as exc:
         print(f"teleop demo: error: {exc}", file=sys.stderr)
         return 2
@@ -613,6 +634,8 @@ def _run_demo(
         recording_id=recording_id,
         keys_dir=keys_dir,
         extra={r: live for r in ROLES},
+        scheme=args.scheme,
+        unsafe_gains=args.unsafe_gains,
     )
     try:
         # Start-up slack: the handshake, and each child's start (the log writer's always,

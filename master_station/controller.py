@@ -31,9 +31,14 @@ _pack3 = struct.Struct("=3d").pack_into  # three floats into a float64 3-vector,
 class MasterImpedanceController:
     """Eq. (14)-(15): joint torques that make the device behave as the impedance (12)."""
 
-    def __init__(self, config: MasterConfig, arm: ArmWorkspace) -> None:
+    aux: tuple[float, ...] = ()
+    """The paper's sample (6) carries no scheme payload (:mod:`common.schemes`)."""
+
+    def __init__(self, config: MasterConfig, arm: ArmWorkspace, position_scale: float) -> None:
         self.arm = arm
         self.kf = config.force_scale
+        self.kp = position_scale
+        self.port_power_w = 0.0
         self.inv_mass = tuple(1.0 / m for m in config.mass_kg)
         self.damping = tuple(config.damping_n_s_per_m)
         self.stiffness = tuple(config.stiffness_n_per_m)
@@ -52,12 +57,17 @@ class MasterImpedanceController:
         xd_hat: Sequence[float],
         f_h: Sequence[float],
         f_e_delayed: Sequence[float],
+        peer: object = None,
+        gain: float = 1.0,
+        dt: float = 0.0,
     ) -> list[float]:
         """Joint torques tau_m (N m) for one cycle.
 
         ``jac``: the translational Jacobian, an array or its three rows. Plain floats per
         axis (:mod:`common.vec3`'s operations written out, in their order); numpy only
-        into Pinocchio.
+        into Pinocchio. ``peer``, ``gain``, ``dt``: the scheme interface
+        (:mod:`common.schemes`); this law needs only ``f_e_delayed``, already faded.
+        Port power: F_e^Td . k_p xd_hat_m, into the channel.
         """
         kf = self.kf
         im0, im1, im2 = self.inv_mass
@@ -67,6 +77,7 @@ class MasterImpedanceController:
         v0, v1, v2 = xd_hat
         h0, h1, h2 = f_h
         e0, e1, e2 = f_e_delayed
+        self.port_power_w = self.kp * (e0 * v0 + e1 * v1 + e2 * v2)
         # F_h - k_f F_e^Td, (10) in (12); eq. (12) solved for xdd_m: the bracket of (14)
         # times Mm^-1, with xd_hat_m from (11)
         a0 = im0 * ((h0 - kf * e0) - (b0 * v0 + k0 * x0))

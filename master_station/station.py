@@ -6,9 +6,11 @@ slave force due this tick from the playout buffer (or None):
 1. the slave sample checked (``|F_e| <= max_force_n`` per axis) and the watchdog told;
 2. forward kinematics x_m = f(q_m) and the Jacobian;
 3. Levant differentiator (11) on x_m: xd_hat_m, xdd_hat_m;
-4. impedance law (14)-(15) with the last good F_e^Td times the force gain, and the
-   torque guard (finite, saturated, rate-limited);
-5. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m.
+4. the scheme's master law (:mod:`common.schemes`; the paper's is the impedance law
+   (14)-(15) with the last good F_e^Td times the force gain), and the torque guard
+   (finite, saturated, rate-limited);
+5. the outgoing sample (6) for the slave: x_m, xd_hat_m, xdd_hat_m (and the scheme's
+   payload).
 
 Modes (:class:`common.safety.Mode`): ENGAGED renders the slave's force from its first
 good sample on. When the slave is lost (no good sample for the timeout, or a burst of
@@ -33,6 +35,8 @@ from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.safety import Mode, PeerWatchdog, TorqueGuard
+from common.schemes import check_gains
+from common.schemes import module as scheme_module
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
 from master_station.phantom import PHANTOM_PREMIUM_1_0
@@ -46,7 +50,7 @@ COLUMNS = (
     + vector_columns("f_e_delayed")
     + joint_columns("q_m")
     + joint_columns("tau_m")
-    + ["rx_delay_s", "rx_seq", "mode", "rx_invalid"]
+    + ["rx_delay_s", "rx_seq", "mode", "rx_invalid", "p_port_w"]
 )
 _ZERO = (0.0, 0.0, 0.0)
 # Bound once: an Enum member read as a class attribute costs a lookup through the
@@ -54,16 +58,25 @@ _ZERO = (0.0, 0.0, 0.0)
 _ENGAGED, _HOLD, _FAULT = Mode.ENGAGED, Mode.HOLD, Mode.FAULT
 
 
+def master_law(config: ScenarioConfig, arm: ArmWorkspace) -> MasterImpedanceController:
+    """The configured scheme's master law (:mod:`common.schemes`); the paper's by default."""
+    name = config.scheme.name
+    if name == "paper":
+        return MasterImpedanceController(config.master, arm, config.slave.position_scale)
+    return scheme_module(name).MasterLaw(config, arm)
+
+
 class MasterStation:
     """The master's control cycle around a Phantom Premium 1.0 (real or simulated)."""
 
     def __init__(self, config: ScenarioConfig) -> None:
+        check_gains(config, config.name)  # the scheme's own stability condition
         self.config = config
         self.period_s = config.period_s
         self.interval = SampleInterval(config.period_s)
         self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
         self.differentiator = LevantDifferentiator(config.master.differentiator)
-        self.controller = MasterImpedanceController(config.master, self.arm)
+        self.controller = master_law(config, self.arm)
         self.safety = config.safety
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()
@@ -80,6 +93,7 @@ class MasterStation:
         self.mode = _HOLD
         self.gain = 0.0  # of the rendered force: 1 engaged, fading to 0 in HOLD
         self.f_e_last: tuple[float, float, float] = _ZERO  # the last good F_e^Td
+        self.peer: SlaveForce | None = None  # the last good sample (for the scheme's law)
         self.f_e_delayed: tuple[float, float, float] = _ZERO  # what is rendered
         self.invalid = 0
         self.rx_delay_s = float("nan")
@@ -100,6 +114,7 @@ class MasterStation:
         if inbox is not None:
             if self.valid(inbox):
                 self.f_e_last = inbox.f_e
+                self.peer = inbox
                 self.rx_delay_s = (t_ns - inbox.t_send_ns) * 1e-9
                 self.rx_seq = inbox.seq
                 alive = self.watchdog.observe(True)
@@ -114,9 +129,10 @@ class MasterStation:
         x = tuple(x)
         f = f_h.tolist() if isinstance(f_h, np.ndarray) else f_h
         _, w1, w2 = self.differentiator.step(x, dt)
-        tau = self._torque(q_m, x, jac, w1, f)
+        tau = self._torque(q_m, x, jac, w1, f, dt)
         seq = self.seq
-        msg = MasterState(seq, t_ns, x, w1, w2)
+        ctrl = self.controller
+        msg = MasterState(seq, t_ns, x, w1, w2, ctrl.aux)
         self.seq = seq + 1
 
         self.record = (
@@ -132,6 +148,7 @@ class MasterStation:
             self.rx_seq,
             float(self.mode),
             float(self.invalid),
+            ctrl.port_power_w if self.mode is not _FAULT else 0.0,
         )
         return tau, msg
 
@@ -152,12 +169,14 @@ class MasterStation:
         self.f_e_delayed = f if g == 1.0 else (g * f[0], g * f[1], g * f[2])
 
     def _torque(
-        self, q_m: np.ndarray, x: tuple, jac: list, w1: tuple, f: Sequence[float]
+        self, q_m: np.ndarray, x: tuple, jac: list, w1: tuple, f: Sequence[float], dt: float
     ) -> list[float]:
         """The law's torques through the guard; none in FAULT."""
         if self.mode is not _FAULT:
             try:
-                tau = self.controller.step(q_m, x, jac, w1, f, self.f_e_delayed)
+                tau = self.controller.step(
+                    q_m, x, jac, w1, f, self.f_e_delayed, self.peer, self.gain, dt
+                )
                 # the state (as sum(x) + sum(f) would); the guard checks tau
                 if math.isfinite((x[0] + x[1] + x[2]) + (f[0] + f[1] + f[2])):
                     return self.guard.apply(tau)

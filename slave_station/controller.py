@@ -56,8 +56,12 @@ _pack3 = struct.Struct("=3d").pack_into  # three floats into a float64 3-vector,
 class SosmImpedanceController:
     """Eq. (16)-(25) on the Catalyst-5; one object per slave station."""
 
+    aux: tuple[float, ...] = ()
+    """The paper's sample (7) carries no scheme payload (:mod:`common.schemes`)."""
+
     def __init__(self, config: SlaveConfig, arm: ArmWorkspace) -> None:
         self.arm = arm
+        self.port_power_w = 0.0
         self.kp = config.position_scale
         self.ms = tuple(config.mass_kg)
         self.inv_ms = tuple(1.0 / m for m in config.mass_kg)
@@ -123,13 +127,16 @@ class SosmImpedanceController:
         f_e: Sequence[float],
         dt: float,
         hold: bool = False,
+        peer: object = None,
     ) -> tuple[float, float, float]:
         """Joint torques tau_s (N m) for one cycle; references are k_p times the master's.
 
         ``dt`` is the time since the previous step: the integrals first advance over it
         (explicit Euler, with the integrands of that step), then the law is evaluated.
         ``hold``: the integrals stay frozen and (19) is the derivative of the frozen (18)
-        (module docstring); the references must then be still.
+        (module docstring); the references must then be still. ``peer``: the scheme
+        interface (:mod:`common.schemes`), unused: the references carry the master.
+        Port power: -F_e . xd_ref, into the channel.
         """
         (ms0, ms1, ms2), (bs0, bs1, bs2), (ks0, ks1, ks2) = self.ms, self.bs, self.ks
         (ki0, ki1, ki2), (im0, im1, im2) = self.ki, self.inv_ms
@@ -156,6 +163,7 @@ class SosmImpedanceController:
         van0, van1, van2 = w * p[0], w * p[1], w * p[2]
         kse0, kse1, kse2 = ks0 * e0, ks1 * e1, ks2 * e2
         fe0, fe1, fe2 = f_e
+        self.port_power_w = -(fe0 * xd_ref[0] + fe1 * xd_ref[1] + fe2 * xd_ref[2])
         # I_q (under (19)): (17) - vanishing, (17) = Ms x~'' + Bs x~' + Ks x~ + F_e
         self.iq = iq = (
             ((ms0 * edd0 + bs0 * ed0 + kse0) + fe0) - van0,

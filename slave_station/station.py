@@ -7,8 +7,9 @@ due this tick from the playout buffer (or None):
 2. Levant differentiator (11) on x_s: xd_hat_s, xdd_hat_s;
 3. the master sample checked (:meth:`SlaveStation.valid`) and the peer watchdog told;
 4. references k_p x_m^Td, k_p xd_m^Td, k_p xdd_m^Td from the last good master sample;
-5. SOSM impedance law (18)-(25), and the torque guard (finite, saturated, rate-limited);
-6. the outgoing sample (7) for the master: F_e.
+5. the scheme's slave law (:mod:`common.schemes`; the paper's is the SOSM impedance law
+   (18)-(25)), and the torque guard (finite, saturated, rate-limited);
+6. the outgoing sample (7) for the master: F_e (and the scheme's payload).
 
 Modes (:class:`common.safety.Mode`). Before the first master sample the slave holds
 the pose it started in; it engages on the first good sample. When the master is lost
@@ -37,6 +38,8 @@ from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.safety import Mode, PeerWatchdog, TorqueGuard, finite3
+from common.schemes import check_gains
+from common.schemes import module as scheme_module
 from common.telemetry import joint_columns, vector_columns
 from slave_station.catalyst import CATALYST_5
 from slave_station.controller import SosmImpedanceController
@@ -53,7 +56,7 @@ COLUMNS = (
     + vector_columns("omega")
     + joint_columns("tau")
     + joint_columns("q_s")
-    + ["rx_delay_s", "rx_seq", "engaged", "mode", "rx_invalid"]
+    + ["rx_delay_s", "rx_seq", "engaged", "mode", "rx_invalid", "p_port_w"]
 )
 _ZERO = (0.0, 0.0, 0.0)
 # Bound once: an Enum member read as a class attribute costs a lookup through the
@@ -86,10 +89,19 @@ def _blend(
     )
 
 
+def slave_law(config: ScenarioConfig, arm: ArmWorkspace) -> SosmImpedanceController:
+    """The configured scheme's slave law (:mod:`common.schemes`); the paper's by default."""
+    name = config.scheme.name
+    if name == "paper":
+        return SosmImpedanceController(config.slave, arm)
+    return scheme_module(name).SlaveLaw(config, arm)
+
+
 class SlaveStation:
     """The slave's control cycle around a Catalyst-5 (real or simulated)."""
 
     def __init__(self, config: ScenarioConfig) -> None:
+        check_gains(config, config.name)  # the scheme's own stability condition
         self.config = config
         self.period_s = config.period_s
         self._period_ns = round(config.period_s * 1e9)
@@ -97,7 +109,7 @@ class SlaveStation:
         self.kp = config.slave.position_scale
         self.arm = ArmWorkspace(CATALYST_5)
         self.differentiator = LevantDifferentiator(config.slave.differentiator)
-        self.controller = SosmImpedanceController(config.slave, self.arm)
+        self.controller = slave_law(config, self.arm)
         self.safety = config.safety
         self.reach = Reach(CATALYST_5, config.safety.workspace_margin_m)
         self.ks = tuple(config.slave.stiffness_n_per_m)
@@ -184,10 +196,10 @@ class SlaveStation:
             self._references(t_s)
         tau = self._torque(t_s, q_s, x_s, jac, w1, w2, f, dt)
         seq = self.seq
-        msg = SlaveForce(seq, t_ns, tuple(f))
+        ctrl = self.controller
+        msg = SlaveForce(seq, t_ns, tuple(f), ctrl.aux)
         self.seq = seq + 1
 
-        ctrl = self.controller
         self.record = (
             t_s,
             *x_s,
@@ -205,6 +217,7 @@ class SlaveStation:
             1.0 if self.mode is _ENGAGED else 0.0,
             float(self.mode),
             float(self.invalid),
+            ctrl.port_power_w if self.mode is not _FAULT else 0.0,
         )
         return tau, msg
 
@@ -270,6 +283,7 @@ class SlaveStation:
                     f,
                     dt,
                     self.held,
+                    self._target,
                 )
                 # the state (as sum(x_s) + sum(f) would); the guard checks tau
                 if math.isfinite((x_s[0] + x_s[1] + x_s[2]) + (f[0] + f[1] + f[2])):

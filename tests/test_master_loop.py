@@ -43,7 +43,7 @@ def f_zero(t):
 def simulate(cfg, duration, dt=1e-3, est=None, f_e=f_zero):
     q0 = ArmWorkspace(PHANTOM_PREMIUM_1_0).inverse_kinematics(X0)
     sim = ArmSimulator(PHANTOM_PREMIUM_1_0, q0)
-    ctrl = MasterImpedanceController(cfg, ArmWorkspace(PHANTOM_PREMIUM_1_0))
+    ctrl = MasterImpedanceController(cfg, ArmWorkspace(PHANTOM_PREMIUM_1_0), 2.7)
     diff = LevantDifferentiator(est) if est is not None else None
     n = int(round(duration / dt))
     xs, vs = np.zeros((n + 1, 3)), np.zeros((n + 1, 3))

@@ -12,7 +12,10 @@ from common.errors import DecodeError
 from common.messages import (
     KIND_MASTER_STATE,
     KIND_SLAVE_FORCE,
+    MAX_AUX,
+    MAX_AUX_VALUE,
     SCHEMA_VERSION,
+    SCHEMA_VERSION_AUX,
     MasterState,
     SlaveForce,
     decode_master_state,
@@ -140,10 +143,30 @@ def _rejects(buf: object, decoder=decode_master_state, *words: str) -> DecodeErr
     return info.value
 
 
-@pytest.mark.parametrize("version", [0, 2, 255, -1, 2**64 - 1, True, 1.0, None, [1]])
+@pytest.mark.parametrize("version", [0, 3, 255, -1, 2**64 - 1, True, 1.0, None, [1]])
 def test_rejects_wrong_version(version: object) -> None:
     _rejects(_pack(_raw_master(version=version)), decode_master_state, "version")
     _rejects(_pack(_raw_force(version=version)), decode_slave_force, "version")
+
+
+def test_scheme_payload_round_trips_and_is_checked() -> None:
+    """A scheme's ``aux`` travels as version 2; the paper's messages stay version 1."""
+    m = MasterState(4, 9, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.5, -2.0))
+    f = SlaveForce(4, 9, (1.0, 2.0, 3.0), tuple(float(i) for i in range(MAX_AUX)))
+    assert decode_master_state(encode(m)) == m and decode_slave_force(encode(f)) == f
+    assert msgpack.unpackb(encode(m))[0] == SCHEMA_VERSION_AUX
+    assert msgpack.unpackb(encode(MasterState(4, 9, m.x_m, m.xd_m, m.xdd_m)))[0] == SCHEMA_VERSION
+    with pytest.raises(ValueError):
+        encode(SlaveForce(4, 9, (1.0, 2.0, 3.0), (0.0,) * (MAX_AUX + 1)))
+    # version 2 with no payload, a payload too long, or a bad payload item: refused
+    _rejects(_pack(_raw_force(version=SCHEMA_VERSION_AUX)), decode_slave_force, "length")
+    too_long = _raw_force(version=SCHEMA_VERSION_AUX, floats=[1.0] * (3 + MAX_AUX + 1))
+    _rejects(_pack(too_long), decode_slave_force, "length")
+    for bad in (float("nan"), float("inf"), 2 * MAX_AUX_VALUE, 1, True):
+        arr = _raw_master(version=SCHEMA_VERSION_AUX)
+        _rejects(_pack([*arr, 0.5, bad]), decode_master_state, "aux")
+    # version 1 with extra items is refused as before
+    _rejects(_pack([*_raw_master(), 0.5]), decode_master_state, "length")
 
 
 def test_rejects_binary_version() -> None:

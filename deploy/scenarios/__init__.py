@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from common.config import ScenarioConfig, load_toml, replace_path, validate
 from common.errors import ConfigError
+from common.schemes import NAMES, check_gains
 
 HERE = Path(__file__).resolve().parent
 
@@ -40,12 +42,17 @@ def with_overrides(
     td_s: float | None = None,
     duration_s: float | None = None,
     seed: int | None = None,
+    scheme: str | None = None,
+    unsafe_gains: bool = False,
     source: str = "<command line>",
 ) -> ScenarioConfig:
     """``config`` with the command line's overrides, checked like a scenario file.
 
     ``td_s``: a constant one-way delay in both directions (``--td``); ``seed``: the seed
-    of every random source (``--seed``).
+    of every random source (``--seed``); ``scheme``: the control scheme (``--scheme``,
+    :mod:`common.schemes`); ``unsafe_gains``: run gains that violate the scheme's
+    stability condition (``--unsafe-gains``). The scheme's gains are checked against
+    that condition here (:func:`common.schemes.check_gains`), and again by the stations.
     """
     if td_s is not None:
         if not td_s >= 0:
@@ -58,5 +65,24 @@ def with_overrides(
     if seed is not None:
         config = replace_path(config, "seed", int(seed), "--seed")
         config = replace_path(config, "channel.seed", int(seed), "--seed")
+    if scheme is not None:
+        config = replace_path(config, "scheme.name", scheme, "--scheme")
+    if unsafe_gains:
+        config = replace_path(config, "scheme.unsafe_gains", True, "--unsafe-gains")
     validate(config, source)
+    check_gains(config, config.name)
     return config
+
+
+def scheme_args(parser: argparse.ArgumentParser) -> None:
+    """``--scheme`` and ``--unsafe-gains`` (:mod:`common.schemes`), for :func:`with_overrides`."""
+    parser.add_argument(
+        "--scheme",
+        choices=NAMES,
+        help="bilateral control scheme (default: the scenario's [scheme] name, paper)",
+    )
+    parser.add_argument(
+        "--unsafe-gains",
+        action="store_true",
+        help="run gains that violate the scheme's own stability condition",
+    )

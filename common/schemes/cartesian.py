@@ -1,0 +1,82 @@
+"""What the schemes other than the paper's share: a Cartesian force on the tool point,
+rendered through J^T with gravity compensation, and the slave's hold.
+
+Every such law commands ``tau = g(q) + J^T F`` (a torque-controlled arm with its gravity
+compensated: the "gravity compensation" of each scheme's published law), with F the
+scheme's Cartesian force. While the master is lost (``hold``), the slave holds the
+still reference ``x_ref`` the station set at :meth:`SlaveHold.hold_point` (where the arm
+was) with a task-space PD, integrals frozen: the arm stays where it is, in contact or
+not, whatever the scheme.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from common.arm import ArmWorkspace
+
+Vec3 = tuple[float, float, float]
+ZERO: Vec3 = (0.0, 0.0, 0.0)
+
+
+def force_torques(
+    arm: ArmWorkspace, q: np.ndarray, jac: Sequence[Sequence[float]], force: Sequence[float]
+) -> list[float]:
+    """``g(q) + J^T F``: joint torques that apply ``force`` (N) at the tool point of an arm
+    whose gravity is compensated. ``jac``: the translational Jacobian's rows."""
+    g = arm.gravity(q)
+    (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = jac
+    f0, f1, f2 = force
+    return [
+        float(g[0]) + (j00 * f0 + j10 * f1 + j20 * f2),
+        float(g[1]) + (j01 * f0 + j11 * f1 + j21 * f2),
+        float(g[2]) + (j02 * f0 + j12 * f1 + j22 * f2),
+    ]
+
+
+def pd_force(
+    stiffness: Sequence[float],
+    damping: Sequence[float],
+    x_ref: Sequence[float],
+    x: Sequence[float],
+    xd_ref: Sequence[float],
+    xd: Sequence[float],
+) -> Vec3:
+    """Task-space PD, per axis: K (x_ref - x) + B (xd_ref - xd)."""
+    return (
+        stiffness[0] * (x_ref[0] - x[0]) + damping[0] * (xd_ref[0] - xd[0]),
+        stiffness[1] * (x_ref[1] - x[1]) + damping[1] * (xd_ref[1] - xd[1]),
+        stiffness[2] * (x_ref[2] - x[2]) + damping[2] * (xd_ref[2] - xd[2]),
+    )
+
+
+def dot(a: Sequence[float], b: Sequence[float]) -> float:
+    """a . b of two 3-vectors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+class SlaveHold:
+    """The hold every non-paper slave law shares (module docstring).
+
+    A law sets ``hold_stiffness`` and ``hold_damping`` (its own PD gains, or gains of
+    its choosing) and calls :meth:`hold_force` when the station says ``hold``.
+    """
+
+    hold_stiffness: Vec3 = (2000.0, 2000.0, 2000.0)
+    hold_damping: Vec3 = (60.0, 60.0, 60.0)
+    aux: tuple[float, ...] = ()
+    port_power_w: float = 0.0
+    iq: Vec3 = ZERO
+    omega: Vec3 = ZERO
+
+    def hold_point(self, x_s: Sequence[float]) -> Vec3:
+        """Hold the arm where it is: the still reference is its position."""
+        return (x_s[0], x_s[1], x_s[2])
+
+    def hold_force(
+        self, x_ref: Sequence[float], x_s: Sequence[float], xd_s: Sequence[float]
+    ) -> Vec3:
+        """The PD force that keeps the arm at the still ``x_ref``."""
+        return pd_force(self.hold_stiffness, self.hold_damping, x_ref, x_s, ZERO, xd_s)
