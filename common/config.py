@@ -337,17 +337,23 @@ def from_mapping(cls: type, data: Mapping[str, Any], source: str, prefix: str = 
     return cls(**values)
 
 
-def replace_path(config: Any, dotted: str, value: Any, source: str = "<command line>") -> Any:
-    """Return ``config`` with the field at ``dotted`` (e.g. ``channel.m2s.delay_s``) set."""
+def replace_path(
+    config: Any, dotted: str, value: Any, source: str = "<command line>", prefix: str = ""
+) -> Any:
+    """Return ``config`` with the field at ``dotted`` (e.g. ``channel.m2s.delay_s``) set.
+
+    An error names the whole key, ``prefix`` (the tables above, when recursing) included.
+    """
     head, _, rest = dotted.partition(".")
     fields = {f.name: f for f in dataclasses.fields(config)}
     if head not in fields:
-        raise ConfigError(source, dotted, "unknown key")
+        raise ConfigError(source, prefix + dotted, "unknown key")
     if rest:
-        new = replace_path(getattr(config, head), rest, value, source)
+        new = replace_path(getattr(config, head), rest, value, source, f"{prefix}{head}.")
     else:
-        new = _coerce(typing.get_type_hints(type(config))[head], value, source, dotted)
-        _check(fields[head], new, source, dotted)
+        key = prefix + dotted
+        new = _coerce(typing.get_type_hints(type(config))[head], value, source, key)
+        _check(fields[head], new, source, key)
     return dataclasses.replace(config, **{head: new})
 
 

@@ -120,9 +120,11 @@ def _write_data(
                 force_scale=config.master.force_scale,
                 plane_z_m=config.environment.plane_z_m,
                 period_s=config.period_s,
-                impedance=slave_impedance(config),
+                # the target impedance (16) is the paper's law's; other schemes have none
+                impedance=slave_impedance(config) if config.scheme.name == "paper" else None,
             )
         )
+        metrics["scheme"] = config.scheme.name
         metrics["plane_z_m"] = config.environment.plane_z_m
         metrics["force_scale"] = config.master.force_scale
         text = json.dumps(metrics, indent=2) + "\n"

@@ -129,8 +129,7 @@ def control_rows(metrics: Any) -> Rows:
             "transparency",
             "RMS |f_h - k_f f_e| " + num(get(metrics, "transparency.rmse_fh_minus_kf_fe_n"), "N"),
         ),
-        ("I_q RMS settled", iq_text),
-    ]
+    ] + ([("I_q RMS settled", iq_text)] if get(metrics, "scheme") in (None, "paper") else [])
 
 
 def crash_rows(metrics: Any) -> Rows:
@@ -142,7 +141,9 @@ def crash_rows(metrics: Any) -> Rows:
 
 
 def _title(command: str, metrics: Any, what: str) -> str:
-    return f"teleop {command}: {text(get(metrics, 'scenario'))}, {what}"
+    scheme = get(metrics, "scheme")
+    named = f" ({text(scheme)} scheme)" if scheme not in (None, "paper") else ""
+    return f"teleop {command}: {text(get(metrics, 'scenario'))}{named}, {what}"
 
 
 # --------------------------------------------------------------------------- tables

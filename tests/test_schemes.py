@@ -1,0 +1,127 @@
+"""Every scheme behind the one seam: same stations, same safety, same drivers.
+
+Each scheme's defining property has its own test file (test_scheme_<name>.py); this one
+checks what the seam promises for all of them: the paper's runs unchanged, the payload
+each scheme declares is what it sends, every command within the safety layer's limits,
+and the same three real-time processes running any scheme.
+"""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from common import schemes
+from common.config import replace_path
+from common.messages import SCHEMA_VERSION, SCHEMA_VERSION_AUX, encode
+from common.safety import Mode
+from deploy.lockstep import run_lockstep
+from deploy.realtime import launch, terminate
+from deploy.scenarios import resolve, with_overrides
+from deploy.tables import read_table
+from master_station.node import MasterNode
+from slave_station.node import SlaveNode
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(scheme: str, duration_s: float = 2.0, td_s: float = 0.0):
+    return with_overrides(resolve("paper-td0"), duration_s=duration_s, td_s=td_s, scheme=scheme)
+
+
+def test_paper_is_the_default_and_its_runs_are_unchanged_by_naming_it() -> None:
+    """``[scheme] name = "paper"`` is the default, and naming it changes no bit."""
+    base = resolve("paper-td0")
+    assert base.scheme.name == "paper"
+    short = with_overrides(base, duration_s=1.5)
+    a = run_lockstep(short, split=False)
+    b = run_lockstep(_config("paper", 1.5), split=False)
+    for side in ("master", "slave"):
+        ta, tb = getattr(a, side), getattr(b, side)
+        assert set(ta) == set(tb)
+        for name in ta:
+            assert np.array_equal(ta[name], tb[name], equal_nan=True), (side, name)
+
+
+@pytest.mark.parametrize("name", schemes.NAMES)
+def test_each_scheme_sends_its_payload_and_stays_within_the_limits(name: str) -> None:
+    """Both nodes ticked back to back (no channel): the payload is the declared length
+    (the paper's messages stay version 1), every torque is finite and within the guard's
+    limits, and both stations engage and stay engaged."""
+    config = _config(name)
+    want = schemes.payload(name)
+    master, slave = MasterNode(config), SlaveNode(config)
+    limits = {
+        "master": np.array(config.safety.master_torque_limit_nm),
+        "slave": np.array(config.safety.slave_torque_limit_nm),
+    }
+    to_slave = to_master = None
+    period_ns = round(config.period_s * 1e9)
+    for k in range(1500):
+        t_ns = k * period_ns
+        m_msg = master.tick(t_ns, to_master)
+        s_msg = slave.tick(t_ns, to_slave)
+        to_slave, to_master = m_msg, s_msg
+        assert len(m_msg.aux) == want.m2s and len(s_msg.aux) == want.s2m
+        for role, node in (("master", master), ("slave", slave)):
+            tau = np.array(node.station.guard.last)
+            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= limits[role] + 1e-12)
+    assert master.station.mode is Mode.ENGAGED and slave.station.mode is Mode.ENGAGED
+    assert all(math.isfinite(v) for v in m_msg.aux + s_msg.aux)
+    for msg in (m_msg, s_msg):  # a payload travels as version 2, none (the paper's) as 1
+        version = msgpack.unpackb(encode(msg))[0]
+        assert version == (SCHEMA_VERSION_AUX if msg.aux else SCHEMA_VERSION)
+    if name == "paper":
+        assert want == schemes.Payload(0, 0)
+
+
+def test_an_unknown_scheme_is_refused_before_anything_runs(tmp_path: Path) -> None:
+    """The command line refuses it by name (exit 2), the loader names the key."""
+    run = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "sim", "--scheme", "nope", "--out", str(tmp_path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert run.returncode == 2 and "nope" in run.stderr
+    assert not any(tmp_path.iterdir())
+    with pytest.raises(Exception, match="scheme.name"):
+        replace_path(resolve("paper-td0"), "scheme.name", "nope")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in schemes.NAMES if n != "paper"])
+def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str) -> None:
+    """``--scheme`` reaches both stations through the launcher: the three processes end
+    cleanly, the slave engages on the master's samples and acts on them (its reference
+    follows the master), and every logged torque is within the guard's limits."""
+    procs = launch("paper-td0", tmp_path, td_s=0.01, duration_s=3.0, teleop_id="sch", scheme=name)
+    try:
+        deadline = time.monotonic() + 60
+        codes = {r: p.wait(max(0.1, deadline - time.monotonic())) for r, p in procs.items()}
+    finally:
+        terminate(procs)
+    assert codes == {"channel": 0, "slave": 0, "master": 0}
+    master = read_table(tmp_path / "master.parquet")
+    slave = read_table(tmp_path / "slave.parquet")
+    engaged = slave["mode"] == float(Mode.ENGAGED)
+    assert engaged.mean() > 0.5 and not np.any(slave["mode"] == float(Mode.FAULT))
+    assert np.all(slave["rx_seq"][engaged] >= 0)
+    config = _config(name)
+    for table, limit in (
+        (master, config.safety.master_torque_limit_nm),
+        (slave, config.safety.slave_torque_limit_nm),
+    ):
+        prefix = "tau_m" if table is master else "tau"
+        for j, lim in enumerate(limit, start=1):
+            tau = table[f"{prefix}_{j}"]
+            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= lim + 1e-12)
+        assert np.all(np.isfinite(table["p_port_w"]))
