@@ -67,3 +67,6 @@ def test_replay_refuses_tables_it_cannot_replay(jittery_run) -> None:
     cut = {c: v[:100] for c, v in master.items()}
     with pytest.raises(ValueError, match="lacks"):
         replay(config, cut, slave)
+    # a scheme whose messages carry a payload: refused by name, not replayed wrong
+    with pytest.raises(ValueError, match="payload"):
+        replay(replace_path(config, "scheme.name", "wave"), master, slave)

@@ -116,6 +116,11 @@ def replay(config: ScenarioConfig, master: Table, slave: Table) -> tuple[Table, 
     each holding every cycle from the first. Returns the replayed tables, with the
     columns of a lockstep run.
     """
+    if config.scheme.name != "paper":
+        raise ValueError(
+            f"a {config.scheme.name} run cannot be replayed: its messages carry a scheme "
+            "payload the tables do not log (replay knows the paper's messages only)"
+        )
     for name, table in (("master", master), ("slave", slave)):
         missing = {"t", "rx_seq"} - set(table)
         if missing:
