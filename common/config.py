@@ -240,10 +240,20 @@ class PdConfig:
     """``pd``, P+d (common/schemes/pd.py): P coupling of the two positions, damping
     injection and gravity compensation on both sides."""
 
-    coupling_stiffness_n_per_m: Vec3 = positive((600.0, 600.0, 600.0))
+    # K: the P coupling at most (lowered where the damping the condition needs for the
+    # delay bound would pass the max_* below: common/schemes/pd.py, gains()).
+    coupling_stiffness_n_per_m: Vec3 = positive((300.0, 300.0, 300.0))
+    # B_m, B_s on each side's own velocity, slave units; 0: sized from the condition
+    # 4 B_m B_s > margin K^2 (T_m + T_s)^2 for the delay bound (pd.py's docstring).
     master_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
     slave_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
-    # The largest one-way delay the damping must cover; 0 sizes it for the scenario's.
+    # The most damping each side renders stably at the 1 ms step (sampled-data limit).
+    max_master_damping_n_s_per_m: Vec3 = positive((5.0, 5.0, 5.0))
+    max_slave_damping_n_s_per_m: Vec3 = positive((300.0, 300.0, 300.0))
+    # Factor (> 1) on the product B_m B_s the condition asks for, when sized from it.
+    damping_margin: float = positive(2.0)
+    # The largest one-way channel delay (incl. jitter) the damping must cover; 0 sizes it
+    # for the scenario's own. The playout hold and the watchdog's timeout are added.
     delay_bound_s: float = nonnegative(0.0)
 
 
@@ -260,12 +270,23 @@ class WaveConfig:
 
 @dataclass(frozen=True)
 class TdpaConfig:
-    """``tdpa``, time-domain passivity on position-force (common/schemes/tdpa.py)."""
+    """``tdpa``, time-domain passivity on position-force (common/schemes/tdpa.py).
+
+    Guards (slave units): no damping below ``velocity_floor_m_per_s`` (master PC) or
+    ``force_floor_n`` (slave PC); each cap must cover one tick's need at its floor,
+    max_force_n / velocity_floor and 2 v_max / force_floor (tdpa.check).
+    ``drift_gain_per_s``: pull of the slave's integrated reference back to k_p x_m^T1.
+    ``passivity_control``: off is plain position-force (refused unless unsafe_gains).
+    """
 
     slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
     slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
-    velocity_floor_m_per_s: float = positive(1e-4)
-    max_damping_n_s_per_m: float = positive(200.0)
+    velocity_floor_m_per_s: float = positive(1e-6)
+    max_damping_n_s_per_m: float = positive(5e7)
+    force_floor_n: float = positive(1e-3)
+    max_admittance_m_per_n_s: float = positive(1e3)
+    drift_gain_per_s: float = nonnegative(1.0)
+    passivity_control: bool = True
 
 
 @dataclass(frozen=True)

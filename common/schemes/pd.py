@@ -1,0 +1,286 @@
+"""``pd``: P+d, proportional coupling with damping injection (Nuño, Ortega, Basañez).
+
+Sources: E. Nuño, R. Ortega, N. Barabanov, L. Basañez, "A globally stable PD controller
+for bilateral teleoperators", IEEE Trans. Robotics 24(3), 753-758, 2008; the tutorial
+E. Nuño, L. Basañez, R. Ortega, "Passivity-based control for bilateral teleoperation: A
+tutorial", Automatica 47(3), 485-495, 2011 (section 5, the P+d controller).
+
+**The laws** (task space, in the slave's units: the master's position scaled by k_p,
+y_m = k_p x_m; both arms torque controlled with gravity compensated, ``tau = g(q) + J^T
+F``, :mod:`common.schemes.cartesian`)::
+
+    F_cm = gain K (x_s(t - T_s) - y_m)                 coupling at the master  (PD-1)
+    F_m  = F_cm - B_m yd_m                             damping injection       (PD-2)
+    tau_m = g_m(q_m) + J_m^T (k_f F_m)                 rendered, scaled by k_f (PD-3)
+
+    F_cs = K (y_m(t - T_m) - x_s)                      coupling at the slave   (PD-4)
+    F_s  = F_cs - B_s xd_s                             damping injection       (PD-5)
+    tau_s = g_s(q_s) + J_s^T F_s                                               (PD-6)
+
+the papers' tau_i = -K_i (q_i - q_j(t - T_j)) - B_i qd_i + g_i(q_i) with the
+joint coordinates replaced by the tool points (J^T maps a task-space force with the
+same passivity property, qd^T J^T F = xd^T F). T_m is the master-to-slave delay (T1),
+T_s the slave-to-master one (T2). The slave's y_m(t - T_m) is the station's reference
+``x_ref`` (eq. (9)); the master's x_s(t - T_s) comes in ``SlaveForce.aux`` (3 floats:
+``PAYLOAD`` s2m = 3). In contact at rest, F_cm = -F_cs = -F_e: the operator feels
+-k_f F_e, as the paper's (12), and F_h = k_f F_e. Before the first slave sample the
+master has no coupling (only its damping); the slave tracks ``x_ref`` (its start pose).
+
+**The stability condition, derived here** (a Lyapunov-Krasovskii argument as the
+tutorial's; it is *sufficient*). Let T̄_m >= T_m(t), T̄_s >= T_s(t) bound the (possibly
+time-varying) delays, K the coupling, e = y_m - x_s, and V_m = (k_p/k_f) E_m, V_s = E_s
+the arms' kinetic energies (so that dV_m/dt = yd_m . (F_m + F_h / k_f), dV_s/dt = xd_s .
+(F_s - F_e)). Writing x_s(t - T_s) = x_s - int_{t-T_s}^t xd_s, the function
+
+    V = (V_m + V_s) / K + |e|^2 / 2
+        + sum over (i, j) in {(m, s), (s, m)} of
+          (T̄_j / (2 a_i)) int_{-T̄_j}^0 int_{t+th}^t |xd_j(r)|^2 dr dth
+
+has, with Cauchy-Schwarz on |int xd| (|int_{t-T}^t xd|^2 <= T int_{t-T}^t |xd|^2) and
+2 u.v <= a |u|^2 + |v|^2 / a, along the closed loop with F_h = F_e = 0:
+
+    dV/dt <= -(B_m/K - a_m/2 - T̄_m^2/(2 a_s)) |yd_m|^2 - (B_s/K - a_s/2 - T̄_s^2/(2 a_m)) |xd_s|^2.
+
+Both brackets are positive for some a_m, a_s > 0 if and only if (minimising the product
+of the two right-hand sides over a_m a_s: a_m a_s = T̄_m T̄_s)
+
+    4 B_m B_s > K^2 (T̄_m + T̄_s)^2                                              (PD-C)
+
+per axis. Then V is non-increasing, velocities are square integrable and the positions
+bounded; with F_h = F_e = 0 the velocities and e go to zero (Barbalat), as the papers
+conclude. The tutorial states the P+d condition as 4 B_m B_s > (T̄_m^2 + T̄_s^2) K_m K_s
+(as far as I recall its text, not checked against it here); (PD-C) is the same form, up
+to 2 times more conservative (equal delays: 4 T̄^2 against 2 T̄^2), and is what ``check``
+enforces. The sampled-data effects (the 1 ms zero-order hold, the Levant velocity
+estimate in place of the true one) are not in the argument; they are what the damping
+caps and the margin below are for.
+
+**The delay bound.** T̄_m, T̄_s: ``delay_bound_s`` (0: each direction's own largest
+channel delay: ``delay_s`` for constant, ``range_s[1]`` for unknown, ``delay_s +
+jitter_s`` for varying), plus the age a sample can reach at the law after the channel:
+the playout hold (``playout.max_extra_s``) and the watchdog's timeout
+(``safety.peer_timeout_periods`` periods, through which the last good sample is held).
+A channel whose own delay exceeds a nonzero ``delay_bound_s`` is refused.
+
+**The tuning rule** (:func:`gains`, per axis). Damping left at 0 is sized from (PD-C):
+the product P = margin K^2 (T̄_m + T̄_s)^2 / 4, split in the ratio of the caps
+(``max_master_damping_n_s_per_m``, ``max_slave_damping_n_s_per_m``: the most damping
+each side renders stably at the 1 ms step; the Phantom's tool point has an effective
+mass of about 0.01-0.07 kg, the Catalyst's about 0.3-1.8 kg). Where that would pass the
+caps, the damping is the caps and K is lowered instead, to the largest the condition
+allows with them: K = sqrt(4 B_m B_s / (margin (T̄_m + T̄_s)^2)). This is P+d's price
+for a long delay: a soft coupling (about 27 N/m at 1 s one-way, 101 N/m at 250 ms,
+300 N/m up to about 50 ms) and a slow slave (its lag is about B_s / K). With one
+damping given, the other is sized from it the same way.
+Defaults: K = 300 N/m, caps 5 and 300 N s/m (slave units; the master renders
+k_f k_p B_m on its own velocity), margin 2, ``delay_bound_s`` 0: every scenario gets
+the damping its own delay needs, 1 s one-way included.
+
+**Port powers** (:mod:`common.schemes`: into the channel, slave units):
+
+- master: ``-F_cm . k_p xd_m`` (the channel pulls the master with F_cm);
+- slave: ``-F_cs . xd_ref`` (the coupling spring's end moves with the reference).
+
+With no delay F_cm = -F_cs and xd_ref = k_p xd_m: the two cancel.
+
+Telemetry: ``iq`` is the slave's coupling force F_cs (N, PD-4), ``omega`` the position
+error y_m(t - T_m) - x_s (m). The hold is :class:`~common.schemes.cartesian.SlaveHold`
+with its own (stiff) gains: the soft coupling of a long delay would let the arm sag.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Sequence
+
+import numpy as np
+
+from common.arm import ArmWorkspace
+from common.config import LinkConfig, ScenarioConfig
+from common.schemes import Payload
+from common.schemes.cartesian import ZERO, SlaveHold, force_torques
+
+PAYLOAD = Payload(m2s=0, s2m=3)
+
+Vec3 = tuple[float, float, float]
+
+
+def link_bound_s(link: LinkConfig) -> float:
+    """The largest one-way delay of a channel direction (incl. jitter)."""
+    if link.model == "unknown":
+        return link.range_s[1]
+    if link.model == "varying":
+        return link.delay_s + link.jitter_s
+    return link.delay_s
+
+
+def delay_bounds(config: ScenarioConfig) -> tuple[float, float]:
+    """(T̄_m, T̄_s): the bounds on the age of the peer's sample at each law (docstring)."""
+    table = config.scheme.pd
+    extra = config.playout.max_extra_s + config.safety.peer_timeout_periods * config.period_s
+    if table.delay_bound_s > 0.0:
+        return table.delay_bound_s + extra, table.delay_bound_s + extra
+    return link_bound_s(config.channel.m2s) + extra, link_bound_s(config.channel.s2m) + extra
+
+
+def gains(config: ScenarioConfig) -> tuple[Vec3, Vec3, Vec3]:
+    """(K, B_m, B_s) per axis, slave units, by the tuning rule of the module docstring."""
+    table = config.scheme.pd
+    t_m, t_s = delay_bounds(config)
+    span2 = (t_m + t_s) ** 2
+    margin = table.damping_margin
+    ks, bms, bss = [], [], []
+    for i in range(3):
+        k = table.coupling_stiffness_n_per_m[i]
+        bm = table.master_damping_n_s_per_m[i]
+        bs = table.slave_damping_n_s_per_m[i]
+        cap_m = table.max_master_damping_n_s_per_m[i]
+        cap_s = table.max_slave_damping_n_s_per_m[i]
+        need = margin * k * k * span2 / 4.0  # eq. (PD-C) with the margin: B_m B_s
+        if bm == 0.0 and bs == 0.0:
+            if need > cap_m * cap_s:
+                bm, bs = cap_m, cap_s
+                k = math.sqrt(4.0 * bm * bs / (margin * span2))
+            else:
+                scale = math.sqrt(need / (cap_m * cap_s))
+                bm, bs = scale * cap_m, scale * cap_s
+        elif bm == 0.0:
+            bm = need / bs
+            if bm > cap_m:
+                bm = cap_m
+                k = math.sqrt(4.0 * bm * bs / (margin * span2))
+        elif bs == 0.0:
+            bs = need / bm
+            if bs > cap_s:
+                bs = cap_s
+                k = math.sqrt(4.0 * bm * bs / (margin * span2))
+        ks.append(k)
+        bms.append(bm)
+        bss.append(bs)
+    return tuple(ks), tuple(bms), tuple(bss)
+
+
+def check(config: ScenarioConfig) -> Iterator[str]:
+    """Violations of (PD-C) by the gains :func:`gains` gives, for the delay bound."""
+    table = config.scheme.pd
+    if table.damping_margin <= 1.0:
+        yield f"pd.damping_margin {table.damping_margin} must exceed 1"
+    if table.delay_bound_s > 0.0:
+        for name in ("m2s", "s2m"):
+            own = link_bound_s(getattr(config.channel, name))
+            if own > table.delay_bound_s:
+                yield (
+                    f"the {name} delay (up to {own:g} s) exceeds pd.delay_bound_s "
+                    f"{table.delay_bound_s:g} s"
+                )
+    t_m, t_s = delay_bounds(config)
+    k, bm, bs = gains(config)
+    for i, axis in enumerate("xyz"):
+        lhs, rhs = 4.0 * bm[i] * bs[i], k[i] * k[i] * (t_m + t_s) ** 2
+        if not lhs > rhs:  # eq. (PD-C)
+            yield (
+                f"pd axis {axis}: 4 B_m B_s = {lhs:.4g} <= K^2 (T_m + T_s)^2 = {rhs:.4g} "
+                f"(K {k[i]:g} N/m, B_m {bm[i]:g}, B_s {bs[i]:g} N s/m, "
+                f"T_m {t_m:g} s, T_s {t_s:g} s)"
+            )
+
+
+class MasterLaw:
+    """PD-1..PD-3: the P coupling to the delayed slave position, damping, gravity."""
+
+    aux: tuple[float, ...] = ()
+
+    def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
+        self.arm = arm
+        self.kf = config.master.force_scale
+        self.kp = config.slave.position_scale
+        self.stiffness, self.damping, _ = gains(config)
+        self.port_power_w = 0.0
+
+    def reset(self) -> None:
+        """The law is static: nothing to forget."""
+        self.port_power_w = 0.0
+
+    def step(
+        self,
+        q: np.ndarray,
+        x: Sequence[float],
+        jac: Sequence[Sequence[float]],
+        xd: Sequence[float],
+        f_h: Sequence[float],
+        f_e: Sequence[float],
+        peer: object,
+        gain: float,
+        dt: float,
+    ) -> list[float]:
+        """Joint torques of the master; the coupling fades with ``gain``."""
+        kp, kf = self.kp, self.kf
+        b0, b1, b2 = self.damping
+        v0, v1, v2 = kp * xd[0], kp * xd[1], kp * xd[2]  # yd_m = k_p xd_m
+        aux = peer.aux if peer is not None else ()
+        if len(aux) >= 3:
+            k0, k1, k2 = self.stiffness
+            s0, s1, s2 = aux[0], aux[1], aux[2]  # x_s(t - T_s), the slave's payload
+            # eq. (PD-1): F_cm = gain K (x_s(t - T_s) - k_p x_m)
+            c0 = gain * k0 * (s0 - kp * x[0])
+            c1 = gain * k1 * (s1 - kp * x[1])
+            c2 = gain * k2 * (s2 - kp * x[2])
+        else:
+            c0 = c1 = c2 = 0.0
+        # port power: -F_cm . k_p xd_m, into the channel (module docstring)
+        self.port_power_w = -(c0 * v0 + c1 * v1 + c2 * v2)
+        # eq. (PD-2), (PD-3): k_f (F_cm - B_m yd_m)
+        force = (kf * (c0 - b0 * v0), kf * (c1 - b1 * v1), kf * (c2 - b2 * v2))
+        return force_torques(self.arm, q, jac, force)
+
+
+class SlaveLaw(SlaveHold):
+    """PD-4..PD-6: the P coupling to k_p x_m(t - T_m), damping, gravity; x_s as payload."""
+
+    def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
+        self.arm = arm
+        self.stiffness, _, self.damping = gains(config)
+        self.aux = (0.0, 0.0, 0.0)
+        self.reset()
+
+    def reset(self) -> None:
+        """The law is static (no integral): only its telemetry is cleared."""
+        self.port_power_w = 0.0
+        self.iq = self.omega = ZERO
+
+    def step(
+        self,
+        t_s: float,
+        q: np.ndarray,
+        x_s: Sequence[float],
+        jac: Sequence[Sequence[float]],
+        xd_s: Sequence[float],
+        xdd_s: Sequence[float],
+        x_ref: Sequence[float],
+        xd_ref: Sequence[float],
+        xdd_ref: Sequence[float],
+        f_e: Sequence[float],
+        dt: float,
+        hold: bool,
+        peer: object,
+    ) -> list[float]:
+        """Joint torques of the slave (the coupling, or the hold)."""
+        p0, p1, p2 = x_s[0], x_s[1], x_s[2]
+        self.aux = (p0, p1, p2)  # x_s for the master's (PD-1)
+        e0, e1, e2 = x_ref[0] - p0, x_ref[1] - p1, x_ref[2] - p2
+        self.omega = (e0, e1, e2)
+        if hold:
+            force = self.iq = self.hold_force(x_ref, x_s, xd_s)
+            self.port_power_w = 0.0
+        else:
+            k0, k1, k2 = self.stiffness
+            b0, b1, b2 = self.damping
+            # eq. (PD-4): F_cs = K (k_p x_m(t - T_m) - x_s)
+            c0, c1, c2 = self.iq = (k0 * e0, k1 * e1, k2 * e2)
+            w = xd_ref
+            # port power: -F_cs . xd_ref, into the channel (module docstring)
+            self.port_power_w = -(c0 * w[0] + c1 * w[1] + c2 * w[2])
+            # eq. (PD-5): F_s = F_cs - B_s xd_s
+            force = (c0 - b0 * xd_s[0], c1 - b1 * xd_s[1], c2 - b2 * xd_s[2])
+        # eq. (PD-6): tau_s = g_s(q) + J_s^T F_s
+        return force_torques(self.arm, q, jac, force)
