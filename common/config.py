@@ -259,13 +259,20 @@ class PdConfig:
 
 @dataclass(frozen=True)
 class WaveConfig:
-    """``wave``, wave variables (common/schemes/wave.py)."""
+    """``wave``, wave variables (common/schemes/wave.py).
 
-    impedance_n_s_per_m: float = positive(30.0)
-    filter_hz: float = positive(20.0)
+    b (slave units, N s/m): the master renders k_f k_p b at rest, and the Phantom with
+    its differentiator at 1 ms loses stability between k_f k_p b = 81 and 121 N s/m
+    (b = 30 works, 45 does not): 25 leaves margin. The slave damping matches b (no
+    reflection); the filter at 50 Hz (20 Hz drifted more at no delay); the correction at
+    2 /s (5 % loss: less drift than 0 or 10 /s).
+    """
+
+    impedance_n_s_per_m: float = positive(25.0)
+    filter_hz: float = positive(50.0)
     slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
-    slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
-    drift_gain_per_s: float = nonnegative(1.0)
+    slave_damping_n_s_per_m: Vec3 = positive((25.0, 25.0, 25.0))
+    drift_gain_per_s: float = nonnegative(2.0)
 
 
 @dataclass(frozen=True)
