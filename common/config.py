@@ -196,7 +196,9 @@ class SafetyConfig:
     ``max_reference_speed_m_per_s`` from the last good one, or carries a velocity or
     acceleration beyond the bounds below, or whose force exceeds ``max_force_n``, is
     counted and dropped. Every torque command is finite, within ``*_torque_limit_nm``
-    (the actuators' peak torques) and steps by at most ``*_torque_step_nm`` a tick.
+    (the actuators' peak torques) and steps by at most ``*_torque_step_nm`` a tick. In
+    FAULT the slave commands gravity compensation and a joint brake,
+    ``fault_brake_nm_s_per_rad`` times the encoders' rate.
     A sample older than the playout hold plus ``max_lateness_s`` (by default the
     watchdog's 20 periods at 1 ms) is not used: to the watchdog, a backlog upstream is a
     silent peer (:mod:`common.playout`); the channel drops what it cannot relay within
@@ -218,6 +220,9 @@ class SafetyConfig:
     master_torque_step_nm: Vec3 = positive((0.05, 0.05, 0.05))
     slave_torque_limit_nm: Vec3 = positive((15.0, 30.0, 15.0))
     slave_torque_step_nm: Vec3 = positive((0.5, 0.5, 0.5))
+    # The slave's brake in FAULT: joint damping on the encoders' rate, beside gravity
+    # compensation (time constants of tens of ms on the Catalyst-5's joint inertias).
+    fault_brake_nm_s_per_rad: Vec3 = nonnegative((4.0, 4.0, 1.0))
 
 
 # --------------------------------------------------------------------------- schemes

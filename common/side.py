@@ -10,7 +10,7 @@ they differ only in their link ends and in who owns time (docs/ARCHITECTURE.md).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -150,15 +150,39 @@ class Side:
         }
 
 
-def drive(sides: Sequence[Side], n_cycles: int, period_ns: int, progress: Any = None) -> None:
+STOP_EVERY = 100
+"""Ticks between two calls of :func:`drive`'s ``stop``."""
+
+
+def drive(
+    sides: Sequence[Side],
+    n_cycles: int,
+    period_ns: int,
+    progress: Any = None,
+    stop: Callable[[int], bool] | None = None,
+) -> int:
     """Step ``sides`` in order on ticks ``0 .. n_cycles - 1`` of a simulated clock.
 
     ``progress(k, n_cycles)``, when given, is called about 200 times over the run.
+    ``stop(k)``, when given, is called after tick ``k`` every :data:`STOP_EVERY` ticks
+    (every side has logged its row of tick ``k``); True ends the run there. Returns the
+    number of ticks run (``n_cycles`` unless stopped).
     """
     every = max(1, n_cycles // 200)
+    if stop is None:
+        for k in range(n_cycles):
+            t_ns = k * period_ns
+            for side in sides:
+                side.step(t_ns)
+            if progress is not None and k % every == 0:
+                progress(k, n_cycles)
+        return n_cycles
     for k in range(n_cycles):
         t_ns = k * period_ns
         for side in sides:
             side.step(t_ns)
         if progress is not None and k % every == 0:
             progress(k, n_cycles)
+        if k % STOP_EVERY == STOP_EVERY - 1 and stop(k):
+            return k + 1
+    return n_cycles

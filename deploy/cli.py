@@ -6,6 +6,7 @@ Subcommands:
 - ``teleop report DIR``: redraw a run directory's figures;
 - ``teleop passivity``: conditions (34)-(37) per axis over frequency;
 - ``teleop replay DIR``: re-run a run directory on its own recorded schedule, compare;
+- ``teleop compare``: every scheme over a grid of delay, jitter and loss (:mod:`deploy.compare`);
 - ``teleop master|slave|channel|demo``: the distributed real-time runtime;
 - ``teleop keys init DIR``: the keys of a pair (mutual TLS and access rules).
 
@@ -107,6 +108,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     gc.freeze()
     return EXIT_OK
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """The scheme comparison grid (:mod:`deploy.compare`)."""
+    from deploy.compare import run
+
+    return run(args)
 
 
 def _print_timings(t_setup: float, loop_s: float, write_s: float, stages: dict[str, float]) -> None:
@@ -282,6 +290,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     add_json_arg(p)
     p.set_defaults(func=cmd_replay)
+
+    from deploy.compare import add_arguments as compare_arguments
+
+    p = sub.add_parser("compare", help="every scheme over a grid of delay, jitter and loss")
+    compare_arguments(p)
+    p.set_defaults(func=cmd_compare)
 
     for name, text in _REALTIME.items():
         p = sub.add_parser(name, help=text, add_help=False)

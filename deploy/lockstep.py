@@ -44,6 +44,7 @@ from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from slave_station.node import SlaveNode
 
 ProgressFn = Callable[[float, float], None]
+StopFn = Callable[[tuple[float, ...], tuple[float, ...]], bool]
 
 
 @dataclass
@@ -58,6 +59,7 @@ class LockstepResult:
     startup_s: float
     wall_s: float
     split_peak_rss_mb: float | None = None  # the master side's process, when split
+    stopped: bool = False  # ended early by run_lockstep's ``stop``
 
 
 def can_split(config: ScenarioConfig) -> bool:
@@ -84,19 +86,33 @@ def can_split(config: ScenarioConfig) -> bool:
 
 
 def run_lockstep(
-    config: ScenarioConfig, progress: ProgressFn | None = None, split: bool | None = None
+    config: ScenarioConfig,
+    progress: ProgressFn | None = None,
+    split: bool | None = None,
+    stop: StopFn | None = None,
 ) -> LockstepResult:
     """Run ``config.duration_s`` of simulated time as fast as the CPU allows.
 
     ``split``: tick the two sides in two processes (default: where :func:`can_split`).
+    ``stop(master_row, slave_row)``: an early stop, one process only; it gets each
+    side's latest logged row (in ``MASTER_COLUMNS`` and ``SLAVE_COLUMNS`` order) every
+    :data:`common.side.STOP_EVERY` ticks and ends the run where it returns True (the
+    tables then hold the ticks run, ``stopped`` is set). Without it, nothing changes.
     """
+    if stop is not None:
+        if split:
+            raise ValueError("an early stop runs in one process (split=False)")
+        split = False
     if split is None:
         split = can_split(config)
     elif split and not can_split(config):
         raise ValueError("this scenario cannot be split (see can_split)")
     if round(config.duration_s / config.period_s) < 2:
         split = False  # nothing to overlap
-    result = (_run_split if split else _run_single)(config, progress)
+    if stop is not None:
+        result = _run_single(config, progress, stop)
+    else:
+        result = (_run_split if split else _run_single)(config, progress)
     if progress is not None:
         progress(config.duration_s, config.duration_s)
     return result
@@ -126,23 +142,30 @@ def _on_ticks(progress: ProgressFn | None, config: ScenarioConfig) -> Callable |
     return lambda k, _n: progress(k * config.period_s, config.duration_s)
 
 
-def _run_single(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepResult:
+def _run_single(
+    config: ScenarioConfig, progress: ProgressFn | None, stop: StopFn | None = None
+) -> LockstepResult:
     t_start = time.perf_counter()
     period_ns, n_cycles = _grid(config)
     m2s, s2m = _links(config, n_cycles)
     master = Side(MasterNode(config), MASTER_COLUMNS, n_cycles, s2m, m2s, _playout(config))
     slave = Side(SlaveNode(config), SLAVE_COLUMNS, n_cycles, m2s, s2m, _playout(config))
+    on_stop = None
+    if stop is not None:
+        m_node, s_node = master.node, slave.node
+        on_stop = lambda _k: stop(m_node.record, s_node.record)  # noqa: E731
     t_loop = time.perf_counter()
-    drive((master, slave), n_cycles, period_ns, _on_ticks(progress, config))
+    ran = drive((master, slave), n_cycles, period_ns, _on_ticks(progress, config), on_stop)
     t_end = time.perf_counter()
     return LockstepResult(
         master=master.table(),
         slave=slave.table(),
         m2s=m2s,
         s2m=s2m,
-        cycles=n_cycles,
+        cycles=ran,
         startup_s=t_loop - t_start,
         wall_s=t_end - t_loop,
+        stopped=ran < n_cycles,
     )
 
 

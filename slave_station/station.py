@@ -18,7 +18,9 @@ at :meth:`~slave_station.controller.SosmImpedanceController.hold_point`, integra
 frozen, so that it stays where it is, in contact or not. It re-engages after a run of
 good samples: the sliding surface re-based (I_q(t0) and the vanishing term restarted)
 and the reference brought from where the arm is to k_p x_m at ``rejoin_speed_m_per_s``.
-A non-finite reading or a singular arm is a FAULT (latched): gravity compensation only.
+A non-finite reading or a singular arm is a FAULT (latched): gravity compensation and a
+joint brake (``[safety] fault_brake_nm_s_per_rad`` times the encoders' rate), so that an
+arm that was moving stops.
 
 Each cycle leaves its telemetry row in ``record``, a tuple in the order of ``COLUMNS``.
 """
@@ -138,6 +140,7 @@ class SlaveStation:
         self.rx_delay_s = float("nan")
         self.rx_seq = -1  # seq of the master sample in force; -1 before the first
         self.seq = 0
+        self._q_last: list[float] | None = None
         self.interval.reset()
 
     def valid(self, msg: MasterState) -> bool:
@@ -195,6 +198,8 @@ class SlaveStation:
             self._set_mode(alive, x_s, t_s)
             self._references(t_s)
         tau = self._torque(t_s, q_s, x_s, jac, w1, w2, f, dt)
+        q = q_s.tolist()
+        self._q_last = q  # for the brake in FAULT: the encoders' last reading
         seq = self.seq
         ctrl = self.controller
         msg = SlaveForce(seq, t_ns, tuple(f), ctrl.aux)
@@ -211,7 +216,7 @@ class SlaveStation:
             *ctrl.iq,
             *ctrl.omega,
             *tau,
-            *q_s.tolist(),
+            *q,
             self.rx_delay_s,
             self.rx_seq,
             1.0 if self.mode is _ENGAGED else 0.0,
@@ -291,8 +296,18 @@ class SlaveStation:
             except SingularityError:
                 pass
             self.mode = _FAULT
-        try:  # gravity compensation only, where it can still be computed
+        try:  # gravity compensation and the brake, where they can still be computed
             tau = self.arm.gravity(q_s).tolist()
         except Exception:  # noqa: BLE001 - a broken state must still give a command
             tau = [0.0, 0.0, 0.0]
+        if not finite3(tau):
+            tau = [0.0, 0.0, 0.0]
+        last, q = self._q_last, q_s.tolist()
+        if last is not None and dt > 0.0 and finite3(q):  # the brake: -D (q - q_last) / dt
+            d0, d1, d2 = self.safety.fault_brake_nm_s_per_rad
+            tau = [
+                tau[0] - d0 * (q[0] - last[0]) / dt,
+                tau[1] - d1 * (q[1] - last[1]) / dt,
+                tau[2] - d2 * (q[2] - last[2]) / dt,
+            ]
         return self.guard.apply(tau if finite3(tau) else [0.0, 0.0, 0.0])

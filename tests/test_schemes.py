@@ -125,3 +125,36 @@ def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str
             tau = table[f"{prefix}_{j}"]
             assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= lim + 1e-12)
         assert np.all(np.isfinite(table["p_port_w"]))
+
+
+@pytest.mark.parametrize("brake", [True, False])
+def test_a_faulted_slave_brakes_an_arm_that_was_moving(brake: bool) -> None:
+    """FAULT commands gravity compensation and the joint brake: an arm spinning at
+    3 rad/s when the fault latches comes to rest within 0.3 s (without the brake it keeps
+    turning, as gravity compensation alone lets it: the property broken, shown)."""
+    config = _config("pf")
+    if not brake:
+        config = replace_path(config, "safety.fault_brake_nm_s_per_rad", (0.0, 0.0, 0.0))
+    node = SlaveNode(config)
+    period_ns = round(config.period_s * 1e9)
+    node.tick(0, None)
+    node.robot.plant.qd[:] = (3.0, -3.0, 3.0)
+    node.station.mode = Mode.FAULT  # as a non-finite reading or a singular arm latches it
+    for k in range(1, 301):
+        node.tick(k * period_ns, None)
+    speed = float(np.abs(node.robot.plant.qd).max())
+    assert node.station.mode is Mode.FAULT
+    if brake:
+        assert speed < 0.05, speed
+    else:
+        assert speed > 1.0, speed
+
+
+@pytest.mark.parametrize("name", schemes.NAMES)
+def test_a_singular_arm_is_a_fault_for_every_scheme(name: str) -> None:
+    """At the stretched-out elbow (q3 = 0: det J = 0) every scheme's law refuses to map a
+    task-space force, and the station latches FAULT, as the paper's does."""
+    config = replace_path(_config(name), "slave.q0_rad", (0.2, -0.8, 0.0))
+    node = SlaveNode(config)
+    node.tick(0, None)
+    assert node.station.mode is Mode.FAULT

@@ -16,6 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from common.arm import ArmWorkspace
+from common.errors import SingularityError
 
 Vec3 = tuple[float, float, float]
 ZERO: Vec3 = (0.0, 0.0, 0.0)
@@ -25,9 +26,22 @@ def force_torques(
     arm: ArmWorkspace, q: np.ndarray, jac: Sequence[Sequence[float]], force: Sequence[float]
 ) -> list[float]:
     """``g(q) + J^T F``: joint torques that apply ``force`` (N) at the tool point of an arm
-    whose gravity is compensated. ``jac``: the translational Jacobian's rows."""
-    g = arm.gravity(q)
+    whose gravity is compensated. ``jac``: the translational Jacobian's rows.
+
+    Raises :class:`~common.errors.SingularityError` where ``|det J|`` is below the arm's
+    ``min_abs_det``, as the paper's laws do where they invert J: near a singularity a
+    task-space force asks for unbounded joint motion, and the station makes it a FAULT
+    (gravity compensation only), for every scheme alike.
+    """
     (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = jac
+    det = (
+        j00 * (j11 * j22 - j12 * j21)
+        + j01 * (j12 * j20 - j10 * j22)
+        + j02 * (j10 * j21 - j11 * j20)
+    )
+    if not abs(det) > arm.min_abs_det:  # also catches NaN
+        raise SingularityError(f"singular arm (det J = {det:.3g})")
+    g = arm.gravity(q)
     f0, f1, f2 = force
     return [
         float(g[0]) + (j00 * f0 + j10 * f1 + j20 * f2),

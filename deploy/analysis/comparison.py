@@ -1,0 +1,296 @@
+"""The metrics of ``teleop compare``: one definition each, the same for every scheme.
+
+A pure function of a cell's two station tables (one row per tick, the stations' logged
+columns: :data:`master_station.node.COLUMNS`, :data:`slave_station.node.COLUMNS`) and
+its config (:func:`cell_metrics`). Nothing here knows which scheme ran: every scheme's
+stations log the same columns, and the schemes' own telemetry (``iq``, ``omega``) is not
+read. Vectors are compared by their Euclidean norm.
+
+Definitions (``k_p`` = ``slave.position_scale``, ``k_f`` = ``master.force_scale``):
+
+- **contact**: a slave tick whose |F_e| exceeds :data:`CONTACT_THRESHOLD_N` (0.05 N,
+  0.14 mm into the 360 N/m plane: above rounding, far below the operator's 0.3 N
+  contact threshold and the 2.5 N press). The master's tick is in contact when the
+  slave sample in force there (its ``rx_seq``) is.
+- ``free_rmse_m``: over the slave's ticks not in contact that have a master sample in
+  force (``rx_seq >= 0``: slave row n uses master row ``rx_seq[n]``, master row m being
+  its sample of seq m), the RMS of |x_s - k_p x_m(t - T1)|, x_m(t - T1) being that
+  sample's x_m. None when there is no such tick.
+- ``force_rmse_n``: over the master's ticks in contact, the RMS of
+  |F_h - k_f F_e(t - T2)|, F_h the operator's force (``f_h``) and F_e(t - T2) the slave
+  force the master was given (``f_e_delayed``). None when never in contact.
+- ``drift_m``: the mean over the last :data:`DRIFT_WINDOW_S` (0.5 s) of the run of
+  |x_s - k_p x_m|, both at the same tick (the task ends at rest, so no delay enters).
+- ``peak_force_n``: max |F_e| over the run.
+- ``penetration_m``: the deepest excursion of the tool past the plane z = z_e (the
+  environment pushes back while z_s < z_e, :mod:`slave_station.environment`):
+  max(z_e - z_s), 0 if never past it.
+- ``channel_energy_min_j``: the channel's observed energy E(t) = sum over ticks of
+  (master ``p_port_w`` + slave ``p_port_w``) * period, the passivity observer of both
+  ports (:mod:`common.schemes`: the power each side puts into the channel), and its
+  minimum over the run, E(0) = 0 included: 0 for a channel that never gave out more
+  than it took, negative when it made energy.
+- ``stable``: energy and states bounded, precisely all of (:func:`stability`):
+
+  1. no FAULT (``mode`` 2, :class:`common.safety.Mode`) on either station: a station's
+     own state became unusable (non-finite, singular);
+  2. no HOLD entered after a station's first engagement with samples rejected by the
+     safety layer in the ``peer_timeout_periods`` ticks before it (``rx_invalid``
+     grew): the peer's state left the safety envelope (reference too fast or out of
+     reach, force over ``max_force_n``), which is how a divergence shows at the
+     station. A HOLD from lost samples alone is the channel's doing, not instability;
+  3. every logged position, force and power finite;
+  4. tracking error |x_s - k_p x_m(t - T1)| at most :data:`TRACKING_BOUND_M` (0.1 m:
+     the whole task spans about 0.1 m at the slave, k_p times an 18 mm circle, so a
+     larger error means the slave left the task);
+  5. |F_e| and |F_h| at most ``safety.max_force_n`` (50 N, the largest force the safety
+     layer passes on; the task presses with 2.5 N);
+  6. the slave's true speed at most :data:`SPEED_BOUND_FACTOR` (2) times
+     ``safety.max_reference_velocity_m_per_s`` (1 m/s: the kinetic energy of a slave
+     moving faster than twice the fastest reference it may be given is not the task's);
+  7. the run was not stopped early (:func:`early_stop`: 1, 3, 4 (against the
+     station's own reference), 5 or 6 seen while it ran).
+
+The channel's energy is not a criterion: a scheme that makes energy in the channel and
+stays bounded is stable and shows it in ``channel_energy_min_j``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from common.config import ScenarioConfig
+from common.safety import Mode
+from common.telemetry import vector_columns
+
+CONTACT_THRESHOLD_N = 0.05
+"""|F_e| above which a slave tick is in contact (module docstring)."""
+DRIFT_WINDOW_S = 0.5
+"""The end of the run over which ``drift_m`` is averaged."""
+TRACKING_BOUND_M = 0.1
+"""Largest tracking error of a stable cell."""
+SPEED_BOUND_FACTOR = 2.0
+"""A stable slave moves at most this times ``safety.max_reference_velocity_m_per_s``."""
+
+METRICS = (
+    "free_rmse_m",
+    "force_rmse_n",
+    "drift_m",
+    "peak_force_n",
+    "penetration_m",
+    "channel_energy_min_j",
+)
+"""The headline metrics, in table order."""
+
+_FAULT, _HOLD, _ENGAGED = int(Mode.FAULT), int(Mode.HOLD), int(Mode.ENGAGED)
+
+
+def metrics_version() -> str:
+    """The code version of these definitions: a hash of this module's source (cache keys)."""
+    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+
+
+def _vec(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    return np.stack([np.asarray(table[c], dtype=float) for c in vector_columns(name)], axis=1)
+
+
+def _norm(v: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(v, axis=1)
+
+
+def _rms(v: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(v * v))) if len(v) else None
+
+
+def _max(v: np.ndarray, empty: float = 0.0) -> float:
+    return float(np.max(v)) if len(v) else empty
+
+
+def _sample_in_force(rx_seq: np.ndarray, n_peer: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(mask, index)``: the ticks with a peer sample in force and its peer row."""
+    seq = np.asarray(rx_seq, dtype=float)
+    ok = np.isfinite(seq) & (seq >= 0) & (seq < n_peer)
+    index = np.where(ok, seq, 0).astype(np.int64)
+    return ok, index
+
+
+def cell_metrics(
+    master: Mapping[str, np.ndarray],
+    slave: Mapping[str, np.ndarray],
+    config: ScenarioConfig,
+    *,
+    stopped: bool = False,
+) -> dict[str, Any]:
+    """The metrics of one cell (module docstring), ``stable`` and why not.
+
+    ``stopped``: the run was ended early by :func:`early_stop`. Returns the
+    :data:`METRICS` (float, or None where their set is empty), ``stable`` (bool),
+    ``unstable_reason`` (the failed criteria, ``""`` when stable) and ``ticks``.
+    """
+    n = min(len(master["t"]), len(slave["t"]))
+    m = {k: np.asarray(v)[:n] for k, v in master.items()}
+    s = {k: np.asarray(v)[:n] for k, v in slave.items()}
+    k_p, k_f = config.slave.position_scale, config.master.force_scale
+    x_m, x_s = _vec(m, "x_m"), _vec(s, "x_s")
+    f_e, f_h, f_e_delayed = _vec(s, "f_e"), _vec(m, "f_h"), _vec(m, "f_e_delayed")
+    f_e_abs = _norm(f_e)
+    contact = f_e_abs > CONTACT_THRESHOLD_N
+
+    # Free motion: the slave against the master sample in force at the slave.
+    has_m, m_row = _sample_in_force(s["rx_seq"], n)
+    track_err = _norm(x_s - k_p * x_m[m_row])
+    track_err = np.where(has_m, track_err, 0.0)
+    free_rmse = _rms(track_err[has_m & ~contact])
+
+    # Force in contact: what the operator feels against the slave force it was given.
+    has_s, s_row = _sample_in_force(m["rx_seq"], n)
+    m_contact = has_s & contact[s_row]
+    force_rmse = _rms(_norm(f_h - k_f * f_e_delayed)[m_contact])
+
+    window = max(1, round(DRIFT_WINDOW_S / config.period_s))
+    drift = float(np.mean(_norm(x_s[-window:] - k_p * x_m[-window:]))) if n else None
+
+    peak_force = _max(f_e_abs)
+    penetration = max(0.0, _max(config.environment.plane_z_m - x_s[:, 2]))
+
+    power = np.asarray(m["p_port_w"], dtype=float) + np.asarray(s["p_port_w"], dtype=float)
+    energy = np.cumsum(power) * config.period_s
+    energy_min = min(0.0, float(np.min(energy))) if n else 0.0
+
+    reasons = stability(
+        m,
+        s,
+        config,
+        track_err=track_err,
+        f_e_abs=f_e_abs,
+        energy=energy,
+        stopped=stopped,
+    )
+    out: dict[str, Any] = {
+        "free_rmse_m": free_rmse,
+        "force_rmse_n": force_rmse,
+        "drift_m": drift,
+        "peak_force_n": peak_force,
+        "penetration_m": penetration,
+        "channel_energy_min_j": energy_min,
+    }
+    out = {k: (v if v is None or math.isfinite(v) else None) for k, v in out.items()}
+    out.update(stable=not reasons, unstable_reason="; ".join(reasons), ticks=int(n))
+    return out
+
+
+def _rejected_hold(table: Mapping[str, np.ndarray], window: int) -> bool:
+    """A HOLD entered after the first engagement with samples rejected just before it."""
+    mode = np.asarray(table["mode"], dtype=float)
+    invalid = np.asarray(table["rx_invalid"], dtype=float)
+    engaged = np.flatnonzero(mode == _ENGAGED)
+    if not len(engaged):
+        return False
+    first = engaged[0]
+    enters = np.flatnonzero((mode[1:] == _HOLD) & (mode[:-1] != _HOLD)) + 1
+    for i in enters[enters > first]:
+        if invalid[i] > invalid[max(0, i - window)]:
+            return True
+    return False
+
+
+def stability(
+    master: Mapping[str, np.ndarray],
+    slave: Mapping[str, np.ndarray],
+    config: ScenarioConfig,
+    *,
+    track_err: np.ndarray,
+    f_e_abs: np.ndarray,
+    energy: np.ndarray,
+    stopped: bool = False,
+) -> list[str]:
+    """The stability criteria (module docstring) a cell fails; empty when stable."""
+    reasons: list[str] = []
+    for side, table in (("master", master), ("slave", slave)):
+        if np.any(np.asarray(table["mode"]) == _FAULT):
+            reasons.append(f"{side} FAULT")
+    window = config.safety.peer_timeout_periods
+    for side, table in (("master", master), ("slave", slave)):
+        if _rejected_hold(table, window):
+            reasons.append(f"{side} HOLD on rejected samples")
+    logged = [_vec(master, "x_m"), _vec(slave, "x_s"), _vec(master, "f_h"), f_e_abs, energy]
+    if not all(np.all(np.isfinite(v)) for v in logged):
+        reasons.append("non-finite state")
+    with np.errstate(invalid="ignore"):
+        worst = _max(np.nan_to_num(track_err, nan=np.inf))
+        if worst > TRACKING_BOUND_M:
+            reasons.append(f"tracking error {worst:.4g} m > {TRACKING_BOUND_M:g} m")
+        max_force = config.safety.max_force_n
+        f_h_peak = _max(np.nan_to_num(_norm(_vec(master, "f_h")), nan=np.inf))
+        f_e_peak = _max(np.nan_to_num(f_e_abs, nan=np.inf))
+        if f_e_peak > max_force:
+            reasons.append(f"|F_e| {f_e_peak:.3g} N > {max_force} N")
+        if f_h_peak > max_force:
+            reasons.append(f"|F_h| {f_h_peak:.3g} N > {max_force} N")
+        speed_bound = SPEED_BOUND_FACTOR * config.safety.max_reference_velocity_m_per_s
+        speed = _max(np.nan_to_num(_norm(_vec(slave, "xd_true_s")), nan=np.inf))
+        if speed > speed_bound:
+            reasons.append(f"slave speed {speed:.3g} m/s > {speed_bound} m/s")
+    if stopped:
+        reasons.append("stopped early")
+    return reasons
+
+
+def early_stop(config: ScenarioConfig) -> Callable[[tuple, tuple], bool]:
+    """A ``stop`` for :func:`deploy.lockstep.run_lockstep`: True once a cell diverges.
+
+    It reads each side's latest row and stops on criteria 1, 3, 4, 5 and 6 of
+    ``stable`` (module docstring), criterion 4 against the slave station's own
+    reference ``x_ref`` (k_p x_m(t - T1) while engaged; the still hold point in HOLD).
+    """
+    from master_station.node import COLUMNS as MASTER_COLUMNS
+    from slave_station.node import COLUMNS as SLAVE_COLUMNS
+
+    mi = {c: i for i, c in enumerate(MASTER_COLUMNS)}
+    si = {c: i for i, c in enumerate(SLAVE_COLUMNS)}
+    m_mode, s_mode = mi["mode"], si["mode"]
+    x_m = [mi[c] for c in vector_columns("x_m")]
+    f_h = [mi[c] for c in vector_columns("f_h")]
+    x_s = [si[c] for c in vector_columns("x_s")]
+    x_ref = [si[c] for c in vector_columns("x_ref")]
+    f_e = [si[c] for c in vector_columns("f_e")]
+    xd_s = [si[c] for c in vector_columns("xd_true_s")]
+    ports = (mi["p_port_w"], si["p_port_w"])
+    max_force = config.safety.max_force_n
+    speed_bound = SPEED_BOUND_FACTOR * config.safety.max_reference_velocity_m_per_s
+    fault = float(_FAULT)
+
+    def norm(row: tuple, idx: list[int], minus: list[int] | None = None) -> float:
+        if minus is None:
+            return math.sqrt(sum(row[i] * row[i] for i in idx))
+        return math.sqrt(sum((row[i] - row[j]) ** 2 for i, j in zip(idx, minus, strict=True)))
+
+    def stop(master_row: tuple, slave_row: tuple) -> bool:
+        if master_row[m_mode] == fault or slave_row[s_mode] == fault:
+            return True
+        values = (
+            norm(master_row, x_m),
+            norm(master_row, f_h),
+            norm(slave_row, x_s),
+            master_row[ports[0]],
+            slave_row[ports[1]],
+        )
+        if not all(math.isfinite(v) for v in values):
+            return True
+        f_e_abs, speed = norm(slave_row, f_e), norm(slave_row, xd_s)
+        if not (math.isfinite(f_e_abs) and math.isfinite(speed)):
+            return True
+        return (
+            norm(slave_row, x_s, x_ref) > TRACKING_BOUND_M
+            or f_e_abs > max_force
+            or values[1] > max_force
+            or speed > speed_bound
+        )
+
+    return stop
