@@ -303,7 +303,8 @@ def test_drift_peak_force_and_penetration():
     master, slave = synthetic()
     x_m = _vec(master, "x_m")
     x_s = _vec(slave, "x_s")
-    x_s[-500:] = K_P * x_m[-500:] + np.array([0.0, 0.002, 0.0])  # the last 0.5 s
+    # the last 0.5 s: 2 mm off along the plane, and 5 mm pressed in (compliance, not drift)
+    x_s[-500:] = K_P * x_m[-500:] + np.array([0.0, 0.002, -0.005])
     x_s[700, 2] = PLANE - 0.004  # 4 mm past the plane z = z_e, once
     _put(slave, "x_s", x_s)
     f_e = np.zeros((N, 3))

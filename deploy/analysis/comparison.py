@@ -19,8 +19,11 @@ Definitions (``k_p`` = ``slave.position_scale``, ``k_f`` = ``master.force_scale`
 - ``force_rmse_n``: over the master's ticks in contact, the RMS of
   |F_h - k_f F_e(t - T2)|, F_h the operator's force (``f_h``) and F_e(t - T2) the slave
   force the master was given (``f_e_delayed``). None when never in contact.
-- ``drift_m``: the mean over the last :data:`DRIFT_WINDOW_S` (0.5 s) of the run of
-  |x_s - k_p x_m|, both at the same tick (the task ends at rest, so no delay enters).
+- ``drift_m``: the mean over the last :data:`DRIFT_WINDOW_S` (0.5 s) of the run of the
+  offset of x_s from k_p x_m along the plane (x and y), both at the same tick (the task
+  ends at rest, so no delay enters). It ends pressing on the plane, where the offset
+  along z is each law's compliance under the press force (F_e over its stiffness), not
+  drift: z is left out so that the metric measures what drifted.
 - ``peak_force_n``: max |F_e| over the run.
 - ``penetration_m``: the deepest excursion of the tool past the plane z = z_e (the
   environment pushes back while z_s < z_e, :mod:`slave_station.environment`):
@@ -154,7 +157,8 @@ def cell_metrics(
     force_rmse = _rms(_norm(f_h - k_f * f_e_delayed)[m_contact])
 
     window = max(1, round(DRIFT_WINDOW_S / config.period_s))
-    drift = float(np.mean(_norm(x_s[-window:] - k_p * x_m[-window:]))) if n else None
+    offset = x_s[-window:, :2] - k_p * x_m[-window:, :2]  # along the plane: x, y
+    drift = float(np.mean(np.sqrt(np.sum(offset * offset, axis=1)))) if n else None
 
     peak_force = _max(f_e_abs)
     penetration = max(0.0, _max(config.environment.plane_z_m - x_s[:, 2]))
