@@ -442,3 +442,21 @@ def test_dask_without_distributed_is_a_clear_error(tmp_path, capsys, monkeypatch
     err = capsys.readouterr().err
     assert "distributed" in err and ".[dask]" in err
     assert not out.exists()
+
+
+def test_the_cache_key_covers_the_code_that_makes_a_cell():
+    """A cached cell is reused only while the code that made it is unchanged: the key's
+    code version hashes every scheme, both stations, the channel and lockstep."""
+    from deploy.analysis.comparison import code_files
+
+    names = {p.relative_to(ROOT).as_posix() for p in code_files()}
+    for needed in (
+        "common/schemes/wave.py",
+        "common/schemes/pd.py",
+        "slave_station/controller.py",
+        "master_station/station.py",
+        "channel/link.py",
+        "deploy/lockstep.py",
+        "deploy/analysis/comparison.py",
+    ):
+        assert needed in names, needed

@@ -60,6 +60,7 @@ stays bounded is stable and shows it in ``channel_energy_min_j``.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 from collections.abc import Callable, Mapping
@@ -94,9 +95,30 @@ METRICS = (
 _FAULT, _HOLD, _ENGAGED = int(Mode.FAULT), int(Mode.HOLD), int(Mode.ENGAGED)
 
 
+CODE_PACKAGES = ("common", "master_station", "slave_station", "channel")
+"""The packages whose code makes a cell's tables (with deploy/lockstep.py)."""
+
+
+def code_files() -> list[Path]:
+    """The source files :func:`metrics_version` hashes, in a fixed order."""
+    root = Path(__file__).resolve().parents[2]
+    files = [Path(__file__).resolve(), root / "deploy" / "lockstep.py"]
+    for package in CODE_PACKAGES:
+        files.extend(sorted((root / package).rglob("*.py")))
+    return files
+
+
+@functools.cache
 def metrics_version() -> str:
-    """The code version of these definitions: a hash of this module's source (cache keys)."""
-    return hashlib.sha256(Path(__file__).read_bytes()).hexdigest()[:16]
+    """The code version of a cell's result, for cache keys: a hash of these definitions
+    and of every source file that computes a run (the schemes, the stations, the arms,
+    the channel, the lockstep driver), so that a change to any of them recomputes the
+    cells it may change, and nothing else does."""
+    root = Path(__file__).resolve().parents[2]
+    digest = hashlib.sha256()
+    for path in code_files():
+        digest.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return digest.hexdigest()[:16]
 
 
 def _vec(table: Mapping[str, np.ndarray], name: str) -> np.ndarray:
