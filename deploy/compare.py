@@ -7,7 +7,12 @@ kept) and one random loss probability, run in lockstep in one process
 (:func:`deploy.analysis.comparison.early_stop`); its metrics are
 :func:`deploy.analysis.comparison.cell_metrics`. The channel's seed is derived from the
 cell's config without its scheme (every scheme sees the same losses and jitter), never
-from time: a cell is deterministic.
+from time: a cell is deterministic. In a cell with jitter, both stations' playout
+buffers hold each sample long enough to cover it (``[playout] max_extra_s`` at least the
+jitter plus :data:`JITTER_BUFFER_MARGIN_S`), as a deployed pair sizes its jitter buffer:
+the schemes then see the jitter as the part of the delay it adds, and each one's
+reaction to the raw jitter (none of them is designed for samples that come on no
+schedule) is not what the grid compares.
 
 The cells run in parallel, on a local process pool (every core by default,
 ``--workers``) or on an existing Dask cluster (``--dask ADDRESS``, the ``dask`` extra).
@@ -45,6 +50,9 @@ from typing import Any
 from common.config import ScenarioConfig, from_mapping, replace_path, to_dict, to_toml
 from common.errors import ConfigError
 from common.schemes import NAMES
+
+JITTER_BUFFER_MARGIN_S = 0.001
+"""What a jitter cell's playout hold adds beyond the jitter (one period at 1 ms)."""
 
 DEFAULT_DELAYS = (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
 DEFAULT_JITTER = (0.0, 0.005)
@@ -257,6 +265,9 @@ def cell_config(
         config = replace_path(config, f"{prefix}.reorder", False, src)
         config = replace_path(config, f"{prefix}.loss.model", "random" if loss else "none", src)
         config = replace_path(config, f"{prefix}.loss.probability", float(loss), src)
+    if jitter_s:  # the jitter buffer covers the jitter (module docstring)
+        extra = max(config.playout.max_extra_s, float(jitter_s) + JITTER_BUFFER_MARGIN_S)
+        config = replace_path(config, "playout.max_extra_s", extra, src)
     config = replace_path(config, "channel.seed", channel_seed(config), src)
     return with_overrides(
         config, duration_s=duration_s, scheme=scheme, unsafe_gains=unsafe_gains, source=src

@@ -460,3 +460,16 @@ def test_the_cache_key_covers_the_code_that_makes_a_cell():
         "deploy/analysis/comparison.py",
     ):
         assert needed in names, needed
+
+
+def test_a_jitter_cell_sizes_the_jitter_buffer_to_its_jitter():
+    """Jitter reaches every scheme as the delay it adds, not as samples off schedule:
+    the playout hold covers it; a cell without jitter keeps the scenario's."""
+    from deploy.scenarios import resolve
+
+    base = resolve("paper-td0")
+    plain = compare.cell_config(base, "paper", 0.05, 0.0, 0.0)
+    jittery = compare.cell_config(base, "paper", 0.05, 0.005, 0.0)
+    assert plain.playout.max_extra_s == base.playout.max_extra_s
+    assert jittery.playout.max_extra_s >= 0.005 + compare.JITTER_BUFFER_MARGIN_S - 1e-12
+    assert jittery.channel.m2s.model == "varying" and jittery.channel.m2s.jitter_s == 0.005
