@@ -533,6 +533,7 @@ def write_parquet(path: Path, rows: Sequence[dict[str, Any]]) -> None:
 _UNITS = {
     "free_rmse_m": ("free-motion tracking RMS", "mm", 1e3),
     "force_rmse_n": ("force tracking RMS in contact", "N", 1.0),
+    "free_force_n": ("operator's force in free motion (feel), RMS", "N", 1.0),
     "drift_m": ("drift at rest at the end", "mm", 1e3),
     "peak_force_n": ("peak contact force", "N", 1.0),
     "penetration_m": ("penetration", "mm", 1e3),

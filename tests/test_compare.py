@@ -295,6 +295,8 @@ def test_force_rmse_counts_contact_only_against_the_force_given():
     out = cell_metrics(master, slave, ScenarioConfig())
     assert out["force_rmse_n"] == pytest.approx(0.5, rel=1e-9)
     assert out["peak_force_n"] == pytest.approx(2.0)
+    # The feel of free motion: the operator's 5 N off contact, the contact ticks left out.
+    assert out["free_force_n"] == pytest.approx(5.0, rel=1e-9)
     # Without contact there is no force tracking to measure.
     assert cell_metrics(*synthetic(), ScenarioConfig())["force_rmse_n"] is None
 

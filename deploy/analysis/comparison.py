@@ -19,6 +19,10 @@ Definitions (``k_p`` = ``slave.position_scale``, ``k_f`` = ``master.force_scale`
 - ``force_rmse_n``: over the master's ticks in contact, the RMS of
   |F_h - k_f F_e(t - T2)|, F_h the operator's force (``f_h``) and F_e(t - T2) the slave
   force the master was given (``f_e_delayed``). None when never in contact.
+- ``free_force_n``: the feel of free motion, the impedance the scheme puts in the
+  operator's hand: over the master's ticks not in contact (the slave sample in force
+  not in contact) that have a slave sample, the RMS of |F_h|, the force the operator
+  must apply to move the device along the task. None when there is no such tick.
 - ``drift_m``: the mean over the last :data:`DRIFT_WINDOW_S` (0.5 s) of the run of the
   offset of x_s from k_p x_m along the plane (x and y), both at the same tick (the task
   ends at rest, so no delay enters). It ends pressing on the plane, where the offset
@@ -85,6 +89,7 @@ SPEED_BOUND_FACTOR = 2.0
 METRICS = (
     "free_rmse_m",
     "force_rmse_n",
+    "free_force_n",
     "drift_m",
     "peak_force_n",
     "penetration_m",
@@ -177,6 +182,7 @@ def cell_metrics(
     has_s, s_row = _sample_in_force(m["rx_seq"], n)
     m_contact = has_s & contact[s_row]
     force_rmse = _rms(_norm(f_h - k_f * f_e_delayed)[m_contact])
+    free_force = _rms(_norm(f_h)[has_s & ~contact[s_row]])  # the feel of free motion
 
     window = max(1, round(DRIFT_WINDOW_S / config.period_s))
     offset = x_s[-window:, :2] - k_p * x_m[-window:, :2]  # along the plane: x, y
@@ -201,6 +207,7 @@ def cell_metrics(
     out: dict[str, Any] = {
         "free_rmse_m": free_rmse,
         "force_rmse_n": force_rmse,
+        "free_force_n": free_force,
         "drift_m": drift,
         "peak_force_n": peak_force,
         "penetration_m": penetration,
