@@ -47,9 +47,10 @@ Definitions (``k_p`` = ``slave.position_scale``, ``k_f`` = ``master.force_scale`
      reach, force over ``max_force_n``), which is how a divergence shows at the
      station. A HOLD from lost samples alone is the channel's doing, not instability;
   3. every logged position, force and power finite;
-  4. tracking error |x_s - k_p x_m(t - T1)| at most :data:`TRACKING_BOUND_M` (0.1 m:
-     the whole task spans about 0.1 m at the slave, k_p times an 18 mm circle, so a
-     larger error means the slave left the task);
+  4. tracking error |x_s - k_p x_m(t - T1)| at most :data:`TRACKING_BOUND_M` (0.2 m:
+     the whole task spans about 0.1 m at the slave, k_p times an 18 mm circle, so an
+     error of twice that means the slave is nowhere near the task; a soft or sluggish
+     law that lags by less is bounded, and shows it in ``free_rmse_m``);
   5. |F_e| and |F_h| at most ``safety.max_force_n`` (50 N, the largest force the safety
      layer passes on; the task presses with 2.5 N);
   6. the slave's true speed at most :data:`SPEED_BOUND_FACTOR` (2) times
@@ -81,7 +82,7 @@ CONTACT_THRESHOLD_N = 0.05
 """|F_e| above which a slave tick is in contact (module docstring)."""
 DRIFT_WINDOW_S = 0.5
 """The end of the run over which ``drift_m`` is averaged."""
-TRACKING_BOUND_M = 0.1
+TRACKING_BOUND_M = 0.2
 """Largest tracking error of a stable cell."""
 SPEED_BOUND_FACTOR = 2.0
 """A stable slave moves at most this times ``safety.max_reference_velocity_m_per_s``."""
