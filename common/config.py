@@ -302,6 +302,26 @@ class TdpaConfig:
 
 
 @dataclass(frozen=True)
+class LawrenceConfig:
+    """``lawrence``, the 4-channel architecture (common/schemes/lawrence.py).
+
+    Cs, Cm: the task-space PDs of the slave (on k_p x_m^T1 - x_s) and of the master (on
+    x_s^T2 - k_p x_m, rendered times k_f), slave units. C2: the force feedback k_f F_e^T2
+    at the master; C3: the feedforward of the operator's force F_h^T1 / k_f at the slave;
+    ``slave_force_feedback``: the share of the contact force the slave compensates
+    locally. Zero-delay transparency: C2 C3 = 1 - slave_force_feedback (lawrence.check).
+    """
+
+    slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
+    slave_damping_n_s_per_m: Vec3 = nonnegative((60.0, 60.0, 60.0))
+    master_stiffness_n_per_m: Vec3 = positive((300.0, 300.0, 300.0))
+    master_damping_n_s_per_m: Vec3 = nonnegative((3.0, 3.0, 3.0))
+    force_feedback_c2: float = 1.0
+    force_feedforward_c3: float = 1.0
+    slave_force_feedback: float = 0.0
+
+
+@dataclass(frozen=True)
 class SchemeConfig:
     """The bilateral control scheme (common/schemes/): its name and each one's table.
 
@@ -309,12 +329,13 @@ class SchemeConfig:
     (``--unsafe-gains``); refused otherwise, naming the condition.
     """
 
-    name: Literal["paper", "pf", "pd", "wave", "tdpa"] = "paper"
+    name: Literal["paper", "pf", "pd", "wave", "tdpa", "lawrence"] = "paper"
     unsafe_gains: bool = False
     pf: PositionForceConfig = field(default_factory=PositionForceConfig)
     pd: PdConfig = field(default_factory=PdConfig)
     wave: WaveConfig = field(default_factory=WaveConfig)
     tdpa: TdpaConfig = field(default_factory=TdpaConfig)
+    lawrence: LawrenceConfig = field(default_factory=LawrenceConfig)
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,7 @@ from types import ModuleType
 from common.config import ScenarioConfig
 from common.errors import ConfigError
 
-NAMES = ("paper", "pf", "pd", "wave", "tdpa")
+NAMES = ("paper", "pf", "pd", "wave", "tdpa", "lawrence")
 """Every scheme, in the order tables list them."""
 
 
