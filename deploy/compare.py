@@ -751,7 +751,12 @@ def write_figures(folder: Path, rows: Sequence[dict[str, Any]], grid: Grid) -> l
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The arguments of ``teleop compare`` (their defaults: the issue's grid)."""
-    p.add_argument("--schemes", help=f"comma-separated schemes (default: all, {','.join(NAMES)})")
+    p.add_argument(
+        "--schemes",
+        "--scheme",
+        dest="schemes",
+        help=f"comma-separated schemes (default: all, {','.join(NAMES)}); --scheme as on sim",
+    )
     p.add_argument(
         "--delays",
         help="one-way delays in s, both directions (default: "

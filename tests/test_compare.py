@@ -158,6 +158,7 @@ def test_a_cell_that_raises_is_recorded_not_fatal(monkeypatch):
     "extra, problem",
     [
         (["--schemes", "paper,nope"], "unknown scheme 'nope'"),
+        (["--scheme", "nope"], "unknown scheme 'nope'"),  # the spelling of sim's flag
         (["--delays", "0,-0.1"], "a delay must be >= 0"),
         (["--loss", "1.0"], "loss probability must be in [0, 1)"),
         (["--jitter", "x"], "not a number"),
