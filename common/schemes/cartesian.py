@@ -85,6 +85,11 @@ class SlaveHold:
     iq: Vec3 = ZERO
     omega: Vec3 = ZERO
 
+    def reset(self) -> None:
+        """Engage afresh; a static law (no integral) only clears its telemetry."""
+        self.port_power_w = 0.0
+        self.iq = self.omega = ZERO
+
     def hold_point(self, x_s: Sequence[float]) -> Vec3:
         """Hold the arm where it is: the still reference is its position."""
         return (x_s[0], x_s[1], x_s[2])

@@ -113,7 +113,7 @@ import numpy as np
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import ZERO, SlaveHold, force_torques
+from common.schemes.cartesian import SlaveHold, force_torques
 
 PAYLOAD = Payload(m2s=3, s2m=6)
 
@@ -224,11 +224,6 @@ class SlaveLaw(SlaveHold):
         self.c6 = t.slave_force_feedback
         self.aux = (0.0,) * 6
         self.reset()
-
-    def reset(self) -> None:
-        """The law is static (no integral): only its telemetry is cleared."""
-        self.port_power_w = 0.0
-        self.iq = self.omega = ZERO
 
     def step(
         self,

@@ -98,7 +98,7 @@ import numpy as np
 from common.arm import ArmWorkspace
 from common.config import LinkConfig, ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import ZERO, SlaveHold, force_torques
+from common.schemes.cartesian import SlaveHold, force_torques
 
 PAYLOAD = Payload(m2s=0, s2m=3)
 
@@ -242,11 +242,6 @@ class SlaveLaw(SlaveHold):
         self.stiffness, _, self.damping = gains(config)
         self.aux = (0.0, 0.0, 0.0)
         self.reset()
-
-    def reset(self) -> None:
-        """The law is static (no integral): only its telemetry is cleared."""
-        self.port_power_w = 0.0
-        self.iq = self.omega = ZERO
 
     def step(
         self,

@@ -54,7 +54,7 @@ import numpy as np
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import ZERO, SlaveHold, force_torques
+from common.schemes.cartesian import SlaveHold, force_torques
 
 PAYLOAD = Payload(m2s=0, s2m=0)
 
@@ -116,11 +116,6 @@ class SlaveLaw(SlaveHold):
         self.hold_stiffness = self.stiffness
         self.hold_damping = self.damping
         self.reset()
-
-    def reset(self) -> None:
-        """The law is static (no integral): only its telemetry is cleared."""
-        self.port_power_w = 0.0
-        self.iq = self.omega = ZERO
 
     def step(
         self,
