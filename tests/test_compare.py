@@ -197,7 +197,8 @@ def test_grid_file_sets_the_grid_and_flags_override_it(tmp_path, capsys):
 
 def test_the_default_grid_is_the_issues():
     grid = compare.Grid()
-    assert grid.schemes == NAMES and set(grid.schemes) == {"paper", "wave", "tdpa", "pd", "pf"}
+    # every scheme, the issue's five among them
+    assert grid.schemes == NAMES and {"paper", "wave", "tdpa", "pd", "pf"} <= set(grid.schemes)
     assert grid.delays == (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
     assert grid.jitter == (0.0, 0.005) and grid.loss == (0.0, 0.05)
     assert grid.tasks == ("paper-td0",) and grid.duration_s is None
