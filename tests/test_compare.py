@@ -202,7 +202,7 @@ def test_the_default_grid_is_the_issues():
     assert grid.delays == (0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 1.0)
     assert grid.jitter == (0.0, 0.005) and grid.loss == (0.0, 0.05)
     assert grid.tasks == ("paper-td0",) and grid.duration_s is None
-    assert grid.size == 140
+    assert grid.size == len(NAMES) * 7 * 2 * 2
 
 
 def test_cells_are_seeded_from_their_config_and_set_both_links():
