@@ -29,6 +29,16 @@ _ID_RE: Final = re.compile(r"[A-Za-z0-9_-]+")
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*")
 
 
+TX_QUEUE_PATH: Final = "transport/link/tx/queue/size/real_time"
+TX_QUEUE_BATCHES: Final = 16
+"""Zenoh's send queue for the control samples (REAL_TIME priority, each an express batch):
+16 samples, 16 ms of one 1 kHz stream. Zenoh's default, 2, drops a sample whenever its
+I/O thread is kept off the CPU for more than about 2 ms (a busy host): the channel's
+put returned, its relay log says relayed, and the station never got it. With 16, a
+sample is dropped only once it would be past ``[safety] max_lateness_s`` anyway. A
+config file's own value is replaced; the overrides may set another."""
+
+
 def session_config(
     config_file: str | None,
     listen: list[str],
@@ -56,7 +66,7 @@ def session_config(
         cfg = zenoh.Config()
     if mode is not None and mode not in _MODES:
         raise ConfigError(source, "mode", f"must be one of {list(_MODES)}, got {mode!r}")
-    changes: list[tuple[str, object]] = []
+    changes: list[tuple[str, object]] = [(TX_QUEUE_PATH, TX_QUEUE_BATCHES)]
     if mode is not None:
         changes.append(("mode", mode))
     if listen or not config_file:

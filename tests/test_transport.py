@@ -67,6 +67,15 @@ def test_session_config_overrides_apply() -> None:
     assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
 
 
+def test_the_control_send_queue_holds_16_samples_not_zenohs_2() -> None:
+    """Zenoh's default queue (2 batches) drops a relayed sample whenever its I/O thread is
+    kept off the CPU for about 2 ms; every session of the project queues 16."""
+    cfg = session_config(None, [], [])
+    assert json.loads(cfg.get_json("transport/link/tx/queue/size"))["real_time"] == 16
+    with zenoh.open(cfg):  # and Zenoh opens a session with it
+        pass
+
+
 def test_session_config_file_then_overrides(tmp_path: Path) -> None:
     path = tmp_path / "zenoh.json5"
     path.write_text(

@@ -12,6 +12,12 @@ that got no sample is explained by the logs (the due sample had not arrived yet,
 station's own tick came late); that a sample never arrived is the channel's word (never
 relayed, or lost by its model), never the station's own, so a station that loses
 samples the channel relayed to it is caught.
+
+One loss the logs cannot tell from a station's: a sample Zenoh dropped after the
+channel's put (the control publishers drop when congested, by design). Every session
+queues 16 control samples (:data:`common.transport.TX_QUEUE_BATCHES`; Zenoh's default of
+2 dropped them whenever its I/O thread was off the CPU for 2 ms, and the audit then
+named a lapse no station made), so it now takes that thread kept off the CPU for 16 ms.
 """
 
 from __future__ import annotations
