@@ -3,7 +3,8 @@ channel starved of its CPU in bursts. Whatever the host does, checked on the run
 
 - no ENGAGED tick used a peer sample older than the playout hold plus max_lateness;
 - no FAULT;
-- in HOLD the slave stays where it was (the bounds of tests/test_faults.py);
+- in HOLD the slave comes to rest as its impedance brings it (within its stopping
+  distance from its speed at the HOLD, plus 1 mm), never driven on;
 - every cycle is logged;
 - a process whose summary says it was overloaded said so on stderr as it ran.
 
@@ -28,7 +29,7 @@ import numpy as np
 import pytest
 from conftest import check_station_run
 
-from common.config import SafetyConfig
+from common.config import SafetyConfig, SlaveConfig
 from common.safety import Mode
 from deploy.realtime import launch, terminate
 from deploy.tables import read_table
@@ -40,7 +41,13 @@ PEER_TIMEOUT_S = 30.0
 MAX_LATE_S = SafetyConfig().peer_timeout_periods * 1e-3
 """The documented default of ``[safety] max_lateness_s``: the watchdog's 20 periods."""
 ROOT = Path(__file__).resolve().parents[1]
-HOLD_MOTION_M = 2e-3  # tests/test_faults.py: the arm in HOLD moves at most 2 mm
+HOLD_MARGIN_M = 1e-3
+"""What a HOLD may move the slave beyond the stopping distance of its impedance: the
+estimator's and the contact's share (tests/test_faults.py: 0.57 mm held at rest)."""
+_SLAVE = SlaveConfig()
+STOP_TIME_S = max(m / b for m, b in zip(_SLAVE.mass_kg, _SLAVE.damping_n_s_per_m, strict=True))
+"""The slowest axis's time constant Ms / Bs of the held impedance (16): an arm that
+enters HOLD at speed v comes to rest within about v Ms / Bs (67 ms on y)."""
 TWO_CPUS = len(os.sched_getaffinity(0)) >= 2 and {0, 1} <= os.sched_getaffinity(0)
 
 _HOG = """
@@ -115,18 +122,41 @@ def stale_engaged_ticks(table: dict) -> int:
     return int(np.count_nonzero(engaged & (age > hold_s + MAX_LATE_S + 1e-9)))
 
 
-def hold_motion_m(slave: dict) -> float:
-    """The slave's largest excursion within a HOLD stretch, from where it started."""
+def hold_overshoot_m(slave: dict) -> float:
+    """How far the slave went within a HOLD stretch beyond what its impedance allows: the
+    largest excursion from where the stretch started, less the stopping distance from
+    its speed there (|v| Ms / Bs, :data:`STOP_TIME_S`), over every stretch."""
     mode = np.asarray(slave["mode"])
     x = np.stack([slave[f"x_s_{a}"] for a in "xyz"], axis=1)
+    v = np.stack([slave[f"xd_true_s_{a}"] for a in "xyz"], axis=1)
     held = np.concatenate(([0], (mode == Mode.HOLD).astype(np.int8), [0]))
     edges = np.flatnonzero(np.diff(held))
-    worst = 0.0
+    worst = -np.inf
     for start, end in zip(edges[::2], edges[1::2], strict=True):
         if start == 0:  # before the first engagement: the start pose, never driven
             continue
-        worst = max(worst, float(np.linalg.norm(x[start:end] - x[start], axis=1).max()))
-    return worst
+        moved = float(np.linalg.norm(x[start:end] - x[start], axis=1).max())
+        stop = float(np.linalg.norm(v[start])) * STOP_TIME_S
+        worst = max(worst, moved - stop)
+    return max(worst, 0.0)
+
+
+def test_the_hold_check_catches_an_arm_driven_on_in_hold() -> None:
+    """The check above can fail: an arm that enters HOLD at 54 mm/s and stops as its
+    impedance does passes, one that keeps going at that speed for 0.2 s does not."""
+    n, dt, v = 400, 1e-3, 0.054
+    t = np.arange(n) * dt
+    mode = np.where(t >= 0.1, float(Mode.HOLD), float(Mode.ENGAGED))
+    held = t - 0.1
+    stop = np.where(held > 0, v * STOP_TIME_S * (1 - np.exp(-held / STOP_TIME_S)), 0.0)
+    speed = np.where(held > 0, v * np.exp(-held / STOP_TIME_S), v)
+    x = np.where(held > 0, 0.2 + stop, 0.2 + v * held)
+    slave = {"t": t, "mode": mode, "x_s_y": x, "xd_true_s_y": speed}
+    for a in "xz":
+        slave[f"x_s_{a}"] = slave[f"xd_true_s_{a}"] = np.zeros(n)
+    assert hold_overshoot_m(slave) <= HOLD_MARGIN_M
+    driven = dict(slave, x_s_y=np.where(held > 0, 0.2 + v * held, 0.2 + v * held))
+    assert hold_overshoot_m(driven) > 5 * HOLD_MARGIN_M
 
 
 def check_safe_and_complete(work: Path) -> dict[str, dict]:
@@ -144,7 +174,8 @@ def check_safe_and_complete(work: Path) -> dict[str, dict]:
         log = (work / "logs" / f"{role}.log").read_text(errors="replace")
         assert (f"[{role}] overloaded at t = " in log) == bool(said), (role, said)
         infos[role] = info
-    assert hold_motion_m(read_table(work / "slave.parquet")) <= HOLD_MOTION_M
+    # A HOLD brings the arm to rest as its impedance does, and never drives it on.
+    assert hold_overshoot_m(read_table(work / "slave.parquet")) <= HOLD_MARGIN_M
     chan = json.loads((work / "channel.json").read_text())
     for d in ("m2s", "s2m"):
         assert len(read_table(work / f"channel_{d}.parquet")["seq"]) > 0
