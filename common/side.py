@@ -169,20 +169,12 @@ def drive(
     number of ticks run (``n_cycles`` unless stopped).
     """
     every = max(1, n_cycles // 200)
-    if stop is None:
-        for k in range(n_cycles):
-            t_ns = k * period_ns
-            for side in sides:
-                side.step(t_ns)
-            if progress is not None and k % every == 0:
-                progress(k, n_cycles)
-        return n_cycles
     for k in range(n_cycles):
         t_ns = k * period_ns
         for side in sides:
             side.step(t_ns)
         if progress is not None and k % every == 0:
             progress(k, n_cycles)
-        if k % STOP_EVERY == STOP_EVERY - 1 and stop(k):
+        if stop is not None and k % STOP_EVERY == STOP_EVERY - 1 and stop(k):
             return k + 1
     return n_cycles

@@ -109,10 +109,7 @@ def run_lockstep(
         raise ValueError("this scenario cannot be split (see can_split)")
     if round(config.duration_s / config.period_s) < 2:
         split = False  # nothing to overlap
-    if stop is not None:
-        result = _run_single(config, progress, stop)
-    else:
-        result = (_run_split if split else _run_single)(config, progress)
+    result = _run_split(config, progress) if split else _run_single(config, progress, stop)
     if progress is not None:
         progress(config.duration_s, config.duration_s)
     return result
