@@ -352,6 +352,7 @@ def _report(
     dropped = side.log.dropped + (live_summary["dropped_rows"] if live_summary else 0)
     summary = {
         "role": role,
+        "scheme": side.node.config.scheme.name,
         "timing": timing,
         "link": link,
         "telemetry_dropped": dropped,

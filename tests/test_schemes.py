@@ -8,6 +8,7 @@ and the same three real-time processes running any scheme.
 
 from __future__ import annotations
 
+import json
 import math
 import subprocess
 import sys
@@ -101,8 +102,11 @@ def test_an_unknown_scheme_is_refused_before_anything_runs(tmp_path: Path) -> No
 @pytest.mark.parametrize("name", [n for n in schemes.NAMES if n != "paper"])
 def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str) -> None:
     """``--scheme`` reaches both stations through the launcher: the three processes end
-    cleanly, the slave engages on the master's samples and acts on them (its reference
-    follows the master), and every logged torque is within the guard's limits."""
+    cleanly, each station ran the scheme (its summary says so), the slave engages on the
+    master's samples, nothing FAULTs, and every logged torque is within the guard's
+    limits. How long a scheme stays engaged in real time depends on the scheduler (wave's
+    master chatters when samples come late, and the slave's checks then hold it: README,
+    "How the schemes compare"), so it is not asserted here."""
     procs = launch("paper-td0", tmp_path, td_s=0.01, duration_s=3.0, teleop_id="sch", scheme=name)
     try:
         deadline = time.monotonic() + 60
@@ -112,8 +116,11 @@ def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     master = read_table(tmp_path / "master.parquet")
     slave = read_table(tmp_path / "slave.parquet")
+    for role in ("master", "slave"):
+        assert json.loads((tmp_path / f"{role}.json").read_text())["scheme"] == name, role
     engaged = slave["mode"] == float(Mode.ENGAGED)
-    assert engaged.mean() > 0.5 and not np.any(slave["mode"] == float(Mode.FAULT))
+    assert np.any(engaged) and not np.any(slave["mode"] == float(Mode.FAULT))
+    assert not np.any(master["mode"] == float(Mode.FAULT))
     assert np.all(slave["rx_seq"][engaged] >= 0)
     config = _config(name)
     for table, limit in (
