@@ -38,7 +38,11 @@ from common.errors import DecodeError
 from common.runner import process_cpu
 
 LOG_COLUMNS = ("seq", "t_in_s", "t_out_s", "delay_s")
-"""Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost."""
+"""Per-sample log of one direction: times relative to the grid origin, NaN t_out = lost.
+
+Rows come in the order of their events: a relayed sample is logged at its release, a
+dropped one when it is dropped, so one dropped late on arrival comes ahead of earlier
+samples still held. Relayed rows are in ``seq`` order (unless the link reorders)."""
 
 
 RING_DEPTH = 128

@@ -526,3 +526,25 @@ def test_a_sample_stamped_in_the_future_is_refused_and_cannot_lower_the_floor() 
     direction.service(0)
     assert direction.future == 1 and direction.lag_floor_ns == 100_000
     assert [s for s, _ in direction.pub.out] == [0]
+
+
+def test_a_late_arrival_is_logged_ahead_of_held_samples_and_the_relayed_stay_in_order() -> None:
+    """What CI met at Td = 0.2 s: a stall makes one sample late on arrival while earlier
+    ones are held. Its row comes first (rows follow events); the relayed go out in order."""
+    link_cfg = LinkConfig(model="constant", delay_s=0.2)
+    config = ScenarioConfig(period_s=PERIOD_S, channel=ChannelConfig(m2s=link_cfg))
+    direction, clock = _fake_direction(config, 1000)
+    stall = 5  # seq 5 reaches the channel past max_lateness after its stamp
+    for k in range(10):
+        t_send = k * PERIOD_NS
+        clock.now = t_send + (direction.late_ns + PERIOD_NS if k == stall else 0)
+        direction.on_sample(_Sample(_wire(k, t_send)))
+        direction.service(0)
+    for t in range(clock.now, clock.now + round(0.2e9) + PERIOD_NS, PERIOD_NS // 4):
+        clock.now = t  # the relay loop, on time, releases the held ones
+        direction.service(0)
+    rows = direction.log[: direction.n_log]
+    relayed = np.isfinite(rows[:, 2])
+    assert direction.late == 1 and rows[~relayed, 0].tolist() == [stall]
+    assert rows[0, 0] == stall  # logged on arrival, before the held 0-4 went out
+    assert rows[relayed, 0].tolist() == [k for k in range(10) if k != stall]

@@ -195,8 +195,9 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monk
         for d in ("m2s", "s2m"):
             table = read_table(tmp_path / f"channel_{d}.parquet")
             assert list(table) == CHANNEL_COLUMNS
-            assert np.all(np.diff(table["seq"]) > 0)
-            assert t_kill - 1.0 <= table["t_in_s"][-1] <= t_kill + 0.1
+            relayed = np.isfinite(table["t_out_s"])  # rows come as events do (relay.LOG_COLUMNS)
+            assert np.all(np.diff(table["seq"][relayed]) > 0)
+            assert t_kill - 1.0 <= table["t_in_s"].max() <= t_kill + 0.1
         assert "crashed" in _json(tmp_path / "channel.json")
 
 

@@ -134,7 +134,9 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
         # A VM stall of over max_lateness_s may make a few late; none is ever relayed late.
         assert np.isfinite(log["t_out_s"]).sum() == link["relayed"]
         assert len(log["seq"]) == link["relayed"] + link["late"] + link["lost"]
-        assert np.all(np.diff(log["seq"]) > 0)  # order kept
+        # Rows come as events do (relay.LOG_COLUMNS): a sample dropped late on arrival is
+        # logged then, ahead of earlier ones still held. What is relayed goes out in order.
+        assert np.all(np.diff(log["seq"][np.isfinite(log["t_out_s"])]) > 0)
     master = read_table(tmp_path / "master.parquet")
     slave = read_table(tmp_path / "slave.parquet")
     extra_s = 1e-3  # [playout] max_extra_s of the scenario
