@@ -20,8 +20,10 @@ import zenoh
 from common.errors import ConfigError, DecodeError
 from common.messages import encode
 
-INBOX_DEPTH: Final = 64
-"""Samples a station's subscriber ring keeps between two cycles."""
+INBOX_DEPTH: Final = 256
+"""Samples a station's subscriber ring keeps between two cycles: 256 ms of the peer's
+stream, the playout buffer's own capacity, so a station kept off the CPU while the
+channel relays on loses no sample its playout rule could still name."""
 
 KEY_PREFIX: Final = "teleop"
 _MODES: Final = ("peer", "client", "router")
@@ -32,11 +34,14 @@ _NAME_RE: Final = re.compile(r"[A-Za-z0-9_-]+(/[A-Za-z0-9_-]+)*")
 TX_QUEUE_PATH: Final = "transport/link/tx/queue/size/real_time"
 TX_QUEUE_BATCHES: Final = 16
 """Zenoh's send queue for the control samples (REAL_TIME priority, each an express batch):
-16 samples, 16 ms of one 1 kHz stream. Zenoh's default, 2, drops a sample whenever its
-I/O thread is kept off the CPU for more than about 2 ms (a busy host): the channel's
-put returned, its relay log says relayed, and the station never got it. With 16, a
-sample is dropped only once it would be past ``[safety] max_lateness_s`` anyway. A
-config file's own value is replaced; the overrides may set another."""
+16 samples, the most Zenoh allows (its pipeline's ring, ``RBLEN``: a larger value panics
+as a link is set up). Zenoh's default, 2, drops a sample whenever its I/O thread is kept
+off the CPU for more than about 2 ms (a busy host): the channel's put returned, its
+relay log says relayed, and the station never got it. With 16 that takes the I/O thread
+kept off the CPU for 16 ms, or a burst of more than 16 puts it does not drain within
+Zenoh's ``wait_before_drop`` (1 ms): the channel, back from a stall of over 16 ms, puts
+every held sample still within ``[safety] max_lateness_s`` at once (up to 20 at the
+defaults). A config file's own value is replaced; the overrides may set another."""
 
 
 def session_config(

@@ -39,6 +39,11 @@ MIN_FREE_OUT_BYTES = 64 * 2**20
 """Space ``--out`` must have at start: a 10 min run's logs with room to spare."""
 
 
+PEER_TIMEOUT_S = 30.0
+"""How long a process waits for its peers at start (``--peer-timeout``): a slow, busy
+host takes seconds to import and open a session, and a second host is started by hand."""
+
+
 def add_process_args(parser: argparse.ArgumentParser) -> None:
     """Arguments every real-time process takes."""
     a = parser.add_argument
@@ -79,7 +84,7 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
     a(
         "--peer-timeout",
         type=float,
-        default=10.0,
+        default=PEER_TIMEOUT_S,
         help="give up waiting for peers after this many seconds (default: %(default)s)",
     )
     a(

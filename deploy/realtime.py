@@ -36,8 +36,9 @@ from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.summary import add_json_arg, emit
+from deploy.log_writer import STOP_TIMEOUT_S
 from deploy.overload import HINT, overloaded_processes
-from deploy.process import positive
+from deploy.process import PEER_TIMEOUT_S, positive
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
 from deploy.scenarios import resolve, scheme_args, with_overrides
@@ -103,7 +104,7 @@ def launch(
     duration_s: float | None = None,
     teleop_id: str = "demo",
     order: tuple[str, ...] = ROLES,
-    peer_timeout_s: float = 10.0,
+    peer_timeout_s: float = PEER_TIMEOUT_S,
     endpoint: str | None = None,
     extra: dict[str, list[str]] | None = None,
     rerun_url: str | None = None,
@@ -270,8 +271,13 @@ def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
     return url, proc
 
 
-def terminate(procs: dict[str, subprocess.Popen], timeout_s: float = 10.0) -> dict[str, int]:
-    """SIGINT every live process, wait, SIGKILL what is left; returns exit codes."""
+def terminate(
+    procs: dict[str, subprocess.Popen], timeout_s: float = STOP_TIMEOUT_S + 10.0
+) -> dict[str, int]:
+    """SIGINT every live process, wait, SIGKILL what is left; returns exit codes.
+
+    The default wait is longer than a process may take to finish its log on SIGINT
+    (:data:`deploy.log_writer.STOP_TIMEOUT_S`), so a run is never cut short of its record."""
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGINT)
@@ -448,7 +454,7 @@ def demo_parser() -> argparse.ArgumentParser:
     a(
         "--peer-timeout",
         type=float,
-        default=10.0,
+        default=PEER_TIMEOUT_S,
         help="give up waiting for peers after this many seconds (default: %(default)s)",
     )
     a(

@@ -77,28 +77,30 @@ def _grid_origin(endpoint: str, teleop_id: str, timeout_s: float = 40.0) -> int:
     raise AssertionError(f"no grid announced within {timeout_s} s")
 
 
-def _kill_at(proc: subprocess.Popen, origin_ns: int, t_s: float) -> float:
-    """kill -9 ``proc`` at grid time ``t_s``; returns the grid time read just before."""
+def _kill_at(proc: subprocess.Popen, origin_ns: int, t_s: float) -> tuple[float, float]:
+    """kill -9 ``proc`` at grid time ``t_s``; returns the grid times read just before the
+    signal and once it is dead (this process may be descheduled between the two)."""
     while time.perf_counter_ns() < origin_ns + round(t_s * 1e9):
         time.sleep(0.005)
     assert proc.poll() is None, "the process ended before it could be killed"
     t_kill = (time.perf_counter_ns() - origin_ns) * 1e-9
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
-    return t_kill
+    return t_kill, (time.perf_counter_ns() - origin_ns) * 1e-9
 
 
 def _json(path: Path) -> dict:
     return json.loads(path.read_text())
 
 
-def _check_killed_log(t: np.ndarray, t_kill: float) -> None:
-    """Rows on the grid, in order, from the start up to at least a second before the kill."""
+def _check_killed_log(t: np.ndarray, t_kill: float, t_dead: float) -> None:
+    """Rows on the grid, in order, from the start up to at least a second before the kill,
+    and none after it."""
     k = t / PERIOD_S
     assert np.allclose(k, np.round(k), atol=1e-6)
     assert np.all(np.diff(t) > 0)
     assert t[0] < 1.0  # it ran from the start of the run (joined at most a second late)
-    assert t_kill - 1.0 <= t[-1] <= t_kill + 0.1, (t[-1], t_kill)
+    assert t_kill - 1.0 <= t[-1] <= t_dead + 0.1, (t[-1], t_kill, t_dead)
 
 
 def _stat(pid: int) -> tuple[int, str, int] | None:
@@ -171,7 +173,7 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monk
     writers: list[dict] = []
     try:
         writers = [_writer_of(p) for p in procs.values()]
-        t_kill = _kill_at(procs[victim], _grid_origin(endpoint, tid, 60.0), 3.0)
+        t_kill, t_dead = _kill_at(procs[victim], _grid_origin(endpoint, tid, 60.0), 3.0)
         codes = _wait_all({r: p for r, p in procs.items() if r != victim})
     finally:
         terminate(procs)
@@ -185,7 +187,7 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monk
     if victim != "channel":
         table = read_table(tmp_path / f"{victim}.parquet")
         assert list(table) == COLUMNS[victim]
-        _check_killed_log(table["t"], t_kill)
+        _check_killed_log(table["t"], t_kill, t_dead)
         assert np.all(np.isfinite(table["period_ms"][1:-1]))
         crashed = _json(tmp_path / f"{victim}.json")["crashed"]
         assert crashed["cycle"] == len(table["t"]) and crashed["t_s"] == table["t"][-1]
@@ -197,7 +199,7 @@ def test_kill_9_of_any_process_keeps_every_log(tmp_path: Path, victim: str, monk
             assert list(table) == CHANNEL_COLUMNS
             relayed = np.isfinite(table["t_out_s"])  # rows come as events do (relay.LOG_COLUMNS)
             assert np.all(np.diff(table["seq"][relayed]) > 0)
-            assert t_kill - 1.0 <= table["t_in_s"].max() <= t_kill + 0.1
+            assert t_kill - 1.0 <= table["t_in_s"].max() <= t_dead + 0.1
         assert "crashed" in _json(tmp_path / "channel.json")
 
 
@@ -330,11 +332,13 @@ def test_the_parent_waits_for_its_writer_to_attach_but_not_forever(
 @pytest.mark.slow
 @pytest.mark.parametrize("victim", ["master", "slave"])
 def test_a_restarted_station_rejoins_the_running_grid(tmp_path: Path, victim: str) -> None:
-    endpoint, tid, duration = free_tcp_endpoint(), f"re{victim}", 10.0
+    # 20 s: the restarted process (import, writer, session, join) has 18.5 s to join on
+    # a slow, busy host; the run is cut short by its end, never by a timeout.
+    endpoint, tid, duration = free_tcp_endpoint(), f"re{victim}", 20.0
     kw = dict(duration_s=duration, teleop_id=tid, endpoint=endpoint, peer_timeout_s=PEER_TIMEOUT_S)
     procs = launch("paper-td0", tmp_path, **kw)
     try:
-        t_kill = _kill_at(procs[victim], _grid_origin(endpoint, tid), 1.5)
+        t_kill, _ = _kill_at(procs[victim], _grid_origin(endpoint, tid), 1.5)
         first = procs.pop(victim)
         procs.update(launch("paper-td0", tmp_path, order=(victim,), **kw))  # the same args
         codes = _wait_all(procs)
@@ -347,7 +351,9 @@ def test_a_restarted_station_rejoins_the_running_grid(tmp_path: Path, victim: st
     assert info["timing"]["first_index"] * PERIOD_S > t_kill
     assert "crashed" not in info
     other = "slave" if victim == "master" else "master"
-    assert check_station_run(tmp_path, other, duration)["timing"]["first_index"] == 0
+    # The other ran on from before the kill (its first tick may trail the origin if its
+    # start was late: what matters is that it was never restarted).
+    assert check_station_run(tmp_path, other, duration)["timing"]["first_index"] * PERIOD_S < t_kill
     log = (tmp_path / "logs" / f"{victim}.log").read_text()
     assert "joining the running grid" in log
 
@@ -452,7 +458,11 @@ def test_the_log_writer_streams_the_table_the_process_wrote(tmp_path: Path) -> N
     ).start()
     try:
         block.count_cell(0)[0] = 1200
-        time.sleep(3.0)  # a few passes (the child's start-up included)
+        # Until the child (however slow its start) has written a row group of these.
+        deadline = time.monotonic() + 60.0
+        while not any(tmp_path.glob(".master.parquet.*.partial")):
+            assert time.monotonic() < deadline, "the writer wrote no row group in 60 s"
+            time.sleep(0.05)
         block.count_cell(0)[0] = n
         summary = writer.stop(FINISH)
     finally:

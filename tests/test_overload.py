@@ -115,20 +115,55 @@ def run(work: Path, prefix: dict[str, list[str]] | None = None) -> dict[str, int
 
 
 def stale_engaged_ticks(table: dict) -> int:
-    """ENGAGED ticks whose peer sample was older than the hold of that tick (the playout
-    buffer's, logged per tick: it settles from the first delays seen) plus max_lateness."""
+    """ENGAGED ticks whose peer sample, when it was taken, was older than the playout hold
+    of the tick that took it plus max_lateness: what the playout buffer guarantees.
+    ``rx_delay_s`` is the sample's age when taken and stays until the next; the hold
+    (logged per tick) only settles lower as smaller delays are seen, so each tick is
+    judged by the hold its sample was taken under, never a later one."""
     engaged = np.asarray(table["mode"]) == Mode.ENGAGED
     age, hold_s = np.asarray(table["rx_delay_s"]), np.asarray(table["playout_hold_ms"]) * 1e-3
-    return int(np.count_nonzero(engaged & (age > hold_s + MAX_LATE_S + 1e-9)))
+    seq = np.asarray(table["rx_seq"])
+    taken = np.flatnonzero(np.concatenate(([True], np.diff(seq) != 0)))
+    at = np.zeros(len(seq), dtype=np.int64)
+    at[taken] = taken
+    at = np.maximum.accumulate(at)  # the tick that took each tick's sample
+    used = engaged & (seq >= 0)
+    return int(np.count_nonzero(used & (age > hold_s[at] + MAX_LATE_S + 1e-9)))
+
+
+def test_the_staleness_check_judges_a_sample_by_the_hold_it_was_taken_under() -> None:
+    """It can fail: a sample older than hold + max_lateness counts on every ENGAGED tick
+    it is used; one taken in time does not count when the hold settles lower later."""
+    n = 10
+    hold_ms = np.array([2.0] * 5 + [1.0] * 5)  # settles from 2 ms to 1 ms at tick 5
+    seq = np.array([0, 1, 2, 3, 3, 3, 3, 4, 5, 6], dtype=float)
+    ok = 2e-3 + MAX_LATE_S - 1e-4  # in time for a 2 ms hold, not for a 1 ms one
+    age = np.array([1e-3, 1e-3, 1e-3, ok, ok, ok, ok, 1e-3, 1e-3, 1e-3])
+    table = {
+        "mode": np.full(n, float(Mode.ENGAGED)),
+        "rx_delay_s": age,
+        "playout_hold_ms": hold_ms,
+        "rx_seq": seq,
+    }
+    assert stale_engaged_ticks(table) == 0
+    stale = dict(table, rx_delay_s=np.where(seq == 3, 2e-3 + MAX_LATE_S + 1e-4, age))
+    assert stale_engaged_ticks(stale) == 4  # taken late at tick 3, used on ticks 3-6
 
 
 def hold_overshoot_m(slave: dict) -> float:
     """How far the slave went within a HOLD stretch beyond what its impedance allows: the
     largest excursion from where the stretch started, less the stopping distance from
-    its speed there (|v| Ms / Bs, :data:`STOP_TIME_S`), over every stretch."""
+    its speed there, over every stretch.
+
+    The stopping distance is |v| Ms / Bs (:data:`STOP_TIME_S`), plus |v| times the grid
+    time the slave's own loop skipped while it stopped (gaps in ``t``): a loop kept off
+    the CPU holds its last torque, and the arm coasts on it until the next tick."""
     mode = np.asarray(slave["mode"])
+    t = np.asarray(slave["t"])
     x = np.stack([slave[f"x_s_{a}"] for a in "xyz"], axis=1)
     v = np.stack([slave[f"xd_true_s_{a}"] for a in "xyz"], axis=1)
+    period = float(np.median(np.diff(t)))
+    skipped = np.concatenate(([0.0], np.maximum(np.diff(t) - period, 0.0)))
     held = np.concatenate(([0], (mode == Mode.HOLD).astype(np.int8), [0]))
     edges = np.flatnonzero(np.diff(held))
     worst = -np.inf
@@ -136,7 +171,10 @@ def hold_overshoot_m(slave: dict) -> float:
         if start == 0:  # before the first engagement: the start pose, never driven
             continue
         moved = float(np.linalg.norm(x[start:end] - x[start], axis=1).max())
-        stop = float(np.linalg.norm(v[start])) * STOP_TIME_S
+        # Gaps that began while it stopped (after the HOLD's first tick, within Ms / Bs).
+        gaps = skipped[start + 1 : end]
+        coast_s = float(gaps[t[start : end - 1] <= t[start] + STOP_TIME_S].sum())
+        stop = float(np.linalg.norm(v[start])) * (STOP_TIME_S + coast_s)
         worst = max(worst, moved - stop)
     return max(worst, 0.0)
 
@@ -155,8 +193,18 @@ def test_the_hold_check_catches_an_arm_driven_on_in_hold() -> None:
     for a in "xz":
         slave[f"x_s_{a}"] = slave[f"xd_true_s_{a}"] = np.zeros(n)
     assert hold_overshoot_m(slave) <= HOLD_MARGIN_M
-    driven = dict(slave, x_s_y=np.where(held > 0, 0.2 + v * held, 0.2 + v * held))
+    driven = dict(slave, x_s_y=0.2 + v * held)
     assert hold_overshoot_m(driven) > 5 * HOLD_MARGIN_M
+    # A slave loop kept off the CPU for 90 ms as the HOLD began: the arm coasted on its
+    # last torque, then stopped. That passes; driven on for 0.2 s after it, it does not.
+    kept = ~((t > 0.1) & (t < 0.19))  # all but the ticks it skipped
+    after = np.maximum(held - 0.09, 0.0)
+    coasted = (
+        0.2 + v * np.clip(held, 0.0, 0.09) + v * STOP_TIME_S * (1 - np.exp(-after / STOP_TIME_S))
+    )
+    stalled = {k: a[kept] for k, a in dict(slave, x_s_y=np.where(held > 0, coasted, x)).items()}
+    assert hold_overshoot_m(stalled) <= HOLD_MARGIN_M
+    assert hold_overshoot_m({k: a[kept] for k, a in driven.items()}) > 5 * HOLD_MARGIN_M
 
 
 def check_safe_and_complete(work: Path) -> dict[str, dict]:

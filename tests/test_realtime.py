@@ -195,7 +195,7 @@ def test_bad_messages_are_rejected_and_the_run_goes_on(tmp_path: Path) -> None:
     procs = launch(
         "paper-td0",
         tmp_path,
-        duration_s=3.0,
+        duration_s=60.0,  # ended by SIGINT once the bad samples are in, however slow the host
         teleop_id="t3",
         endpoint=endpoint,
         peer_timeout_s=PEER_TIMEOUT_S,
@@ -218,13 +218,16 @@ def test_bad_messages_are_rejected_and_the_run_goes_on(tmp_path: Path) -> None:
                     for payload in bad:
                         pub.put(payload)
                 time.sleep(0.01)
-            time.sleep(0.2)
-        codes = _wait_all(procs)
+            time.sleep(1.0)  # taken by the loops, which ran on through them
+        assert all(p.poll() is None for p in procs.values())
+        for p in procs.values():
+            p.send_signal(signal.SIGINT)
+        codes = _wait_all(procs, timeout_s=20.0)
     finally:
         terminate(procs)
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     for role in ("master", "slave"):
-        _check_station_output(tmp_path, role, duration_s=3.0)  # the loop never stopped
+        _check_station_output(tmp_path, role)  # the loop never stopped
         assert _info(tmp_path, role)["link"]["rejected"] > 0
     chan = _info(tmp_path, "channel")
     assert chan["link"]["m2s"]["rejected"] > 0

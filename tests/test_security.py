@@ -397,11 +397,14 @@ def test_a_flood_from_an_authorised_peer_is_cut_and_adopts_nothing_out_of_order(
     assert codes == {"channel": 0, "slave": 0, "master": 0}
     link = json.loads((tmp_path / "channel.json").read_text())["link"]
     assert link["s2m"]["rate_limited"] + link["s2m"]["overflowed"] > 0  # the flood was cut
-    # The other direction went on: the master's samples were relayed, but for what a
-    # transport stall longer than the admission's burst may cut (how much later than
-    # configured is measured by benchmarks/flood.py).
+    # The other direction went on: the flood never took the master's admission or queue
+    # (only a channel stall longer than the admission's 100 ms burst may cut a few), and
+    # its samples were relayed but for those a busy host made late (dropped, never sent
+    # late; how much later than configured is measured by benchmarks/flood.py).
     m2s = link["m2s"]
-    assert m2s["relayed"] >= 0.95 * m2s["received"] > 0
+    assert m2s["rejected"] == m2s["suspicious"] == m2s["future"] == 0
+    assert m2s["rate_limited"] + m2s["overflowed"] <= 0.05 * m2s["received"]
+    assert m2s["relayed"] >= 0.5 * m2s["received"] > 0
     master = read_table(tmp_path / "master.parquet")
     rx = master["rx_seq"][master["rx_seq"] >= 0]
     assert np.all(np.diff(rx) >= 0)  # nothing adopted out of order

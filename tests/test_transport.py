@@ -69,11 +69,26 @@ def test_session_config_overrides_apply() -> None:
 
 def test_the_control_send_queue_holds_16_samples_not_zenohs_2() -> None:
     """Zenoh's default queue (2 batches) drops a relayed sample whenever its I/O thread is
-    kept off the CPU for about 2 ms; every session of the project queues 16."""
+    kept off the CPU for about 2 ms; every session of the project queues 16, the most
+    Zenoh takes: a larger value opens a session but panics as a link is set up, so the
+    check is a real link carrying a sample."""
     cfg = session_config(None, [], [])
     assert json.loads(cfg.get_json("transport/link/tx/queue/size"))["real_time"] == 16
-    with zenoh.open(cfg):  # and Zenoh opens a session with it
-        pass
+    endpoint = free_tcp_endpoint()
+    with (
+        zenoh.open(session_config(None, [endpoint], [])) as a,
+        zenoh.open(session_config(None, [], [endpoint])) as b,
+        LatestSubscriber(a, "teleop/q/x", depth=4) as sub,
+    ):
+        pub = control_publisher(b, "teleop/q/x")
+        assert wait_for_matching(pub, 20.0)
+        deadline = time.monotonic() + 20.0
+        got = None
+        while got is None and time.monotonic() < deadline:
+            pub.put(b"sample")
+            time.sleep(0.01)
+            got = sub.try_take()
+        assert got == b"sample"
 
 
 def test_session_config_file_then_overrides(tmp_path: Path) -> None:
@@ -175,7 +190,8 @@ def test_latest_subscriber_keeps_newest_only(pair: tuple[zenoh.Session, zenoh.Se
                 seq += 1
             time.sleep(0.005)
         assert last is not None and last.seq >= n
-        assert sub.try_take() is None  # taken once, not again
+        again = newest()  # a newer one may still have been on its way
+        assert again is None or again.seq > last.seq  # taken once, not again
         assert 1 <= sub.received < n  # the ring overwrote most of them
     assert sub.try_take() is None  # closed
 
@@ -259,26 +275,29 @@ def test_two_peers_both_directions(pair: tuple[zenoh.Session, zenoh.Session]) ->
 
 _PUBLISHER = textwrap.dedent(
     """
-    import sys, time
+    import os, sys, time
     import zenoh
     from common.messages import MasterState, encode
     from common.transport import control_publisher, session_config, wait_for_matching
 
-    endpoint, key_expr, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    endpoint, key_expr, n, stop = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     with zenoh.open(session_config(None, [], [endpoint])) as session:
         pub = control_publisher(session, key_expr)
-        if not wait_for_matching(pub, 10.0):
+        if not wait_for_matching(pub, 30.0):
             sys.exit(3)
         period_ns = 1_000_000
         next_ns = time.perf_counter_ns()
-        for seq in range(n):
+        end = time.monotonic() + 120.0  # never outlives a test that forgot it
+        seq = 0
+        # n samples, then newer ones until told to stop: the control publisher drops under
+        # congestion, by design, so any one sample (the n-th too) may be lost.
+        while (seq < n or not os.path.exists(stop)) and time.monotonic() < end:
             x = (0.001 * seq % 1.0, 0.0, 0.1)
             zero = (0.0, 0.0, 0.0)
             pub.put(encode(MasterState(seq, time.perf_counter_ns(), x, zero, zero)))
+            seq += 1
             next_ns += period_ns
             time.sleep(max(0.0, (next_ns - time.perf_counter_ns()) / 1e9))
-        # Give the last express samples time to leave before the session closes.
-        time.sleep(0.2)
     """
 )
 
@@ -295,7 +314,7 @@ def test_across_two_processes(tmp_path: Path) -> None:
         LatestSubscriber(session, k) as sub,
     ):
         proc = subprocess.Popen(
-            [sys.executable, str(script), endpoint, k, str(n)],
+            [sys.executable, str(script), endpoint, k, str(n), str(tmp_path / "stop")],
             env=env,
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
@@ -313,6 +332,7 @@ def test_across_two_processes(tmp_path: Path) -> None:
                     seqs.append(decode_master_state(buf).seq)
                 except DecodeError:
                     bad += 1
+            (tmp_path / "stop").touch()
             _, stderr = proc.communicate(timeout=TIMEOUT_S)
         finally:
             if proc.poll() is None:
@@ -320,7 +340,7 @@ def test_across_two_processes(tmp_path: Path) -> None:
                 proc.wait()
         assert proc.returncode == 0, stderr.decode(errors="replace")[-2000:]
     assert bad == 0
-    assert seqs and seqs[-1] == n - 1
+    assert seqs and seqs[-1] >= n - 1  # the stream reached its end
     assert seqs == sorted(set(seqs))  # one publisher, one TCP link: never out of order
     # How many the newest-only ring passed on depends on the scheduler (not asserted).
     assert sub.received == len(seqs)

@@ -15,9 +15,10 @@ samples the channel relayed to it is caught.
 
 One loss the logs cannot tell from a station's: a sample Zenoh dropped after the
 channel's put (the control publishers drop when congested, by design). Every session
-queues 16 control samples (:data:`common.transport.TX_QUEUE_BATCHES`; Zenoh's default of
-2 dropped them whenever its I/O thread was off the CPU for 2 ms, and the audit then
-named a lapse no station made), so it now takes that thread kept off the CPU for 16 ms.
+queues 16 control samples, the most Zenoh allows (:data:`common.transport.TX_QUEUE_BATCHES`;
+Zenoh's default of 2 dropped them whenever its I/O thread was off the CPU for 2 ms, and
+the audit then named a lapse no station made), so it now takes that thread kept off the
+CPU for 16 ms, or not draining a burst of over 16 the channel puts after a long stall.
 """
 
 from __future__ import annotations
