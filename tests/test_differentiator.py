@@ -125,11 +125,11 @@ def test_accuracy_scales_with_tau(method):
         tn, err, _ = run(sig, 4.0, tau=tau, method=method)
         worst.append(err[tn > 2.0].max(axis=0))
     worst = np.array(worst)
-    ratios = worst[:-1] / worst[1:]
     expected = np.array([8.0, 2.0 if method == "euler" else 4.0, 2.0])
     if method == "implicit":  # once converged, w0 lands on each sample: no error to scale
         assert np.all(worst[:, 0] < 1e-12), worst[:, 0]
-        ratios, expected = ratios[:, 1:], expected[1:]
+        worst, expected = worst[:, 1:], expected[1:]
+    ratios = worst[:-1] / worst[1:]
     assert np.all(ratios > 0.7 * expected) and np.all(ratios < 1.4 * expected), ratios
 
 
