@@ -325,15 +325,18 @@ def watch_demo(
     every_s: float = 0.5,
     screenshot: Path | None = None,
     extra: list[str] | None = None,
-    catch_up_s: float = 25.0,
+    catch_up_s: float = 30.0,
     fps: bool = False,
+    catch_up_max_s: float = 300.0,
 ) -> dict[str, Any]:
     """Run ``teleop demo --viewer web`` into ``out``, watch it in headless Chromium.
 
     Every ``every_s`` it reads, from the viewer itself (:func:`viewer_state`), the layout it
     shows (view titles) and how far its data reaches in sim time, stamped on
     ``perf_counter_ns`` (the grid's clock: CLOCK_MONOTONIC, one host), through the run and
-    then, for up to ``catch_up_s``, until the viewer holds the run's last sample. The
+    then, once the run is written, until the viewer holds the run's last sample: for as
+    long as its newest keeps advancing (a slow viewer on a busy host takes its time), up
+    to ``catch_up_max_s``, giving up once it has not advanced for ``catch_up_s``. The
     viewer answers only between its frames: a read it leaves unanswered for 2 s is
     counted in ``busy``, not sampled.
 
@@ -358,7 +361,7 @@ def watch_demo(
         "--viewer",
         "web",
         "--linger",
-        "30",
+        f"{catch_up_max_s + 60:g}",  # ended by SIGINT once the watch is done
         "--no-figures",
         "--out",
         str(out),
@@ -404,13 +407,18 @@ def watch_demo(
             # Through the run (its start waits for the processes' handshake: allow a
             # minute for that), then on while the viewer catches up (the demo lingers).
             give_up = time.monotonic() + duration_s + START_ALLOWANCE_S
-            catch_up_until = None
+            catch_up_until = catch_up_end = None
+            advanced = None  # the newest the viewer held at the last advance
             while demo.poll() is None:
                 if written.is_set():
+                    now = time.monotonic()
                     if catch_up_until is None:
                         cpu = meter.shares()  # from the page's opening to the run's end
-                        catch_up_until = time.monotonic() + catch_up_s
-                    if time.monotonic() >= catch_up_until:
+                        catch_up_until, catch_up_end = now + catch_up_s, now + catch_up_max_s
+                    newest = samples[-1][2] if samples else None
+                    if newest is not None and (advanced is None or newest > advanced):
+                        advanced, catch_up_until = newest, now + catch_up_s
+                    if now >= min(catch_up_until, catch_up_end):
                         break
                 elif time.monotonic() > give_up:
                     break
