@@ -49,7 +49,7 @@ from typing import Any
 
 from common.config import ScenarioConfig, from_mapping, replace_path, to_dict, to_toml
 from common.errors import ConfigError
-from common.schemes import NAMES
+from common.schemes import NAMES, check_gains
 
 JITTER_BUFFER_MARGIN_S = 0.001
 """What a jitter cell's playout hold adds beyond the jitter (one period at 1 ms)."""
@@ -64,16 +64,19 @@ GRID_KEYS = ("schemes", "delays", "jitter", "loss", "tasks", "duration")
 
 def columns() -> dict[str, str]:
     """The columns of ``cells.parquet`` and their Arrow types."""
-    from deploy.analysis.comparison import METRICS
+    from deploy.analysis.comparison import METRICS, VERDICT_COLUMNS
 
     return {
         "scheme": "string",
+        "gains": "string",
+        "tuning": "string",
         "task": "string",
         "delay_s": "float64",
         "jitter_s": "float64",
         "loss": "float64",
         "stable": "bool",
         **dict.fromkeys(METRICS, "float64"),
+        **dict.fromkeys(VERDICT_COLUMNS, "string"),
         "wall_s": "float64",
         "duration_s": "float64",
         "simulated_s": "float64",
@@ -119,6 +122,13 @@ class Cell:
     config: ScenarioConfig
     toml: str
     key: str
+    gains: str = "published"  # or "tuned" (--tune: deploy.analysis.tuning)
+    tuning: str = ""  # what the tuned gains changed
+
+    @property
+    def label(self) -> str:
+        """The scheme as the tables name it: ``pd``, ``pd tuned``."""
+        return self.scheme if self.gains == "published" else f"{self.scheme} {self.gains}"
 
 
 def _listed(value: Any, source: str, key: str) -> list:
@@ -281,16 +291,21 @@ def cell_key(toml_text: str) -> str:
     return hashlib.sha256((toml_text + "\n#metrics " + metrics_version()).encode()).hexdigest()
 
 
-def build_cells(grid: Grid, unsafe_gains: bool = False) -> list[Cell]:
-    """Every cell of ``grid``, in table order (task, scheme, jitter, loss, delay)."""
+def resolve_task(task: str, duration_s: float | None = None) -> ScenarioConfig:
+    """A task's scenario (a shipped name or a path), with the grid's duration if set."""
     from deploy.scenarios import resolve
 
+    base = resolve(task)
+    if duration_s is not None:
+        base = replace_path(base, "duration_s", duration_s, "--duration")
+    return base
+
+
+def build_cells(grid: Grid, unsafe_gains: bool = False) -> list[Cell]:
+    """Every cell of ``grid``, in table order (task, scheme, jitter, loss, delay)."""
     cells = []
     for task in grid.tasks:
-        base = resolve(task)
-        duration = grid.duration_s
-        if duration is not None:
-            base = replace_path(base, "duration_s", duration, "--duration")
+        base = resolve_task(task, grid.duration_s)
         for scheme in grid.schemes:
             for jitter in grid.jitter:
                 for loss in grid.loss:
@@ -309,9 +324,10 @@ def build_cells(grid: Grid, unsafe_gains: bool = False) -> list[Cell]:
 
 
 def _empty_metrics() -> dict[str, Any]:
-    from deploy.analysis.comparison import METRICS
+    from deploy.analysis.comparison import METRICS, VERDICT_COLUMNS
 
-    return {**dict.fromkeys(METRICS), "stable": False, "unstable_reason": "", "ticks": 0}
+    empty = {**dict.fromkeys(METRICS), **dict.fromkeys(VERDICT_COLUMNS, "")}
+    return {**empty, "stable": False, "unstable_reason": "", "ticks": 0}
 
 
 def run_cell(config_toml: str, tables_dir: str | None = None) -> dict[str, Any]:
@@ -340,7 +356,7 @@ def run_cell(config_toml: str, tables_dir: str | None = None) -> dict[str, Any]:
             write_table(folder / "slave.parquet", result.slave)
     except Exception as exc:  # noqa: BLE001 - a cell never crashes the grid
         row.update(_empty_metrics())
-        row["unstable_reason"] = "error"
+        row["unstable_reason"] = row["verdict"] = "error"
         row["error"] = f"{type(exc).__name__}: {exc}\n" + "".join(
             traceback.format_exception(exc)[-3:]
         )
@@ -352,6 +368,8 @@ def _row(cell: Cell, result: dict[str, Any]) -> dict[str, Any]:
     """The full ``cells.parquet`` row of ``cell``."""
     row = {
         "scheme": cell.scheme,
+        "gains": cell.gains,
+        "tuning": cell.tuning,
         "task": cell.task,
         "delay_s": cell.delay_s,
         "jitter_s": cell.jitter_s,
@@ -474,7 +492,8 @@ def run_cells(
 
     def failed(exc: BaseException) -> dict[str, Any]:
         result = _empty_metrics()
-        result.update(unstable_reason="error", stopped=False, simulated_s=0.0, wall_s=0.0)
+        result.update(unstable_reason="error", verdict="error", stopped=False)
+        result.update(simulated_s=0.0, wall_s=0.0)
         result["error"] = f"{type(exc).__name__}: {exc}"
         return result
 
@@ -537,8 +556,20 @@ _UNITS = {
     "drift_m": ("drift at rest at the end", "mm", 1e3),
     "peak_force_n": ("peak contact force", "N", 1.0),
     "penetration_m": ("penetration", "mm", 1e3),
-    "channel_energy_min_j": ("min channel energy", "J", 1.0),
+    "energy_min_j": ("min terminal energy E(t), from the applied forces", "J", 1.0),
+    "energy_min_t_s": ("when the terminal energy is lowest", "s", 1.0),
+    "channel_energy_min_j": ("min of the scheme's own channel observer", "J", 1.0),
+    "osc_amplitude": ("amplitude of the sustained oscillation (N, or mm for x_err)", "", 1.0),
+    "osc_frequency_hz": ("frequency of the sustained oscillation", "Hz", 1.0),
 }
+MARKS = {
+    "stable": "✓",
+    "oscillating": "~",
+    "diverging": "↑",
+    "held": "H",
+    "error": "error",
+}
+"""How a verdict shows in the tables (:mod:`deploy.analysis.stability`)."""
 
 
 def _ms(seconds: float) -> str:
@@ -552,15 +583,103 @@ def _fmt(value: Any, scale: float) -> str:
     return "0" if v == 0 else f"{v:.3g}"
 
 
-def _mark(row: dict[str, Any]) -> str:
+def verdict_of(row: dict[str, Any]) -> str:
+    """A row's verdict (``error`` for a cell that raised)."""
     if row.get("error"):
         return "error"
-    return "✓" if row["stable"] else "✗"
+    return row.get("verdict") or ("stable" if row["stable"] else "diverging")
+
+
+def _mark(row: dict[str, Any]) -> str:
+    return MARKS[verdict_of(row)]
 
 
 def _channel(row_or_pair: Any) -> str:
     jitter, loss = row_or_pair
     return f"jitter {_ms(jitter)}, loss {loss * 100:g} %"
+
+
+def row_label(row: dict[str, Any]) -> str:
+    """The scheme as the tables name it: ``pd``, ``pd tuned``."""
+    gains = row.get("gains") or "published"
+    return row["scheme"] if gains == "published" else f"{row['scheme']} {gains}"
+
+
+def labels(rows: Sequence[dict[str, Any]], grid: Grid) -> list[str]:
+    """Every scheme label of ``rows``, in the grid's order, the tuned after the published."""
+    present = {row_label(r) for r in rows}
+    ordered = [s for s in grid.schemes] + [f"{s} tuned" for s in grid.schemes]
+    return [name for name in ordered if name in present]
+
+
+def _index(rows: Sequence[dict[str, Any]]) -> dict[tuple, dict[str, Any]]:
+    return {(r["task"], row_label(r), r["jitter_s"], r["loss"], r["delay_s"]): r for r in rows}
+
+
+def _md_header(grid: Grid, rows: Sequence[dict[str, Any]], wall_s: float, n_cached: int) -> list:
+    cell_s = sum(r["wall_s"] or 0.0 for r in rows)
+    duration = (
+        f"duration {grid.duration_s:g} s." if grid.duration_s is not None else "each task's own."
+    )
+    return [
+        "# Scheme comparison (`teleop compare`)",
+        "",
+        f"Grid: schemes {', '.join(grid.schemes)}; one-way delay "
+        f"{', '.join(_ms(d) for d in grid.delays)} (both directions); jitter "
+        f"{', '.join(_ms(j) for j in grid.jitter)}; loss "
+        f"{', '.join(f'{p * 100:g} %' for p in grid.loss)}; tasks {', '.join(grid.tasks)}; "
+        f"duration: {duration}",
+        f"{len(rows)} cells ({n_cached} from the cache); grid wall time {wall_s:.1f} s; "
+        f"the cells' own wall time {cell_s:.1f} s in all.",
+        "",
+        "Verdicts: ✓ stable, ~ oscillating, ↑ diverging, H held by the safety layer; after "
+        "a value, the cell's verdict when it is not stable; – no data (e.g. no contact). "
+        "Definitions: `deploy/analysis/comparison.py`, `deploy/analysis/stability.py`, "
+        "docs/SCHEMES.md.",
+        "",
+    ]
+
+
+def _md_table(
+    by: dict[tuple, dict[str, Any]],
+    task: str,
+    names: list[str],
+    grid: Grid,
+    cell: Callable[[dict[str, Any]], str],
+) -> list[str]:
+    out = [
+        "| scheme | channel | " + " | ".join(_ms(d) for d in grid.delays) + " |",
+        "|---|---|" + "---:|" * len(grid.delays),
+    ]
+    for name in names:
+        for jitter in grid.jitter:
+            for loss in grid.loss:
+                keys = [(task, name, jitter, loss, d) for d in grid.delays]
+                cells = ["" if by.get(k) is None else cell(by[k]) for k in keys]
+                out.append(f"| {name} | {_channel((jitter, loss))} | " + " | ".join(cells) + " |")
+    return out
+
+
+def _metric_cell(row: dict[str, Any], metric: str, scale: float) -> str:
+    if row.get("error"):
+        return "error"
+    mark = "" if row["stable"] else " " + _mark(row)
+    return _fmt(row.get(metric), scale) + mark
+
+
+def _md_not_stable(rows: Sequence[dict[str, Any]]) -> list[str]:
+    bad = [r for r in rows if not r["stable"]]
+    if not bad:
+        return []
+    lines = ["## Cells that are not stable", ""]
+    for r in bad:
+        why = r["error"].splitlines()[0] if r.get("error") else r["unstable_reason"]
+        lines.append(
+            f"- {r['task']}, {row_label(r)}, delay {_ms(r['delay_s'])}, "
+            f"{_channel((r['jitter_s'], r['loss']))}: {verdict_of(r)}, {why} "
+            f"(ran {r['simulated_s'] or 0:g} of {r['duration_s']:g} s)"
+        )
+    return lines + [""]
 
 
 def write_markdown(
@@ -569,68 +688,27 @@ def write_markdown(
     grid: Grid,
     wall_s: float,
     n_cached: int,
+    tuning: Sequence[str] = (),
 ) -> None:
     """``comparison.md``: per task, per metric, a table of scheme x channel against delay."""
     from deploy.analysis.comparison import METRICS
 
-    lines = ["# Scheme comparison (`teleop compare`)", ""]
-    cell_s = sum(r["wall_s"] or 0.0 for r in rows)
-    lines += [
-        f"Grid: schemes {', '.join(grid.schemes)}; one-way delay "
-        f"{', '.join(_ms(d) for d in grid.delays)} (both directions); jitter "
-        f"{', '.join(_ms(j) for j in grid.jitter)}; loss "
-        f"{', '.join(f'{p * 100:g} %' for p in grid.loss)}; tasks {', '.join(grid.tasks)}; "
-        + (
-            f"duration {grid.duration_s:g} s."
-            if grid.duration_s is not None
-            else "each task's own duration."
-        ),
-        f"{len(rows)} cells ({n_cached} from the cache); grid wall time {wall_s:.1f} s; "
-        f"the cells' own wall time {cell_s:.1f} s in all.",
-        "",
-        "✓ stable, ✗ unstable (after the value: the cell is unstable), – no data (e.g. no "
-        "contact). Definitions: `deploy/analysis/comparison.py`.",
-        "",
-    ]
-    by = {(r["task"], r["scheme"], r["jitter_s"], r["loss"], r["delay_s"]): r for r in rows}
-    header = "| scheme | channel | " + " | ".join(_ms(d) for d in grid.delays) + " |"
-    rule = "|---|---|" + "---:|" * len(grid.delays)
-    channels = [(j, p) for j in grid.jitter for p in grid.loss]
-
-    def table(cell: Callable[[dict[str, Any]], str]) -> list[str]:
-        out = [header, rule]
-        for scheme in grid.schemes:
-            for jitter, loss in channels:
-                cells = []
-                for delay in grid.delays:
-                    row = by.get((task, scheme, jitter, loss, delay))
-                    cells.append("" if row is None else cell(row))
-                out.append(f"| {scheme} | {_channel((jitter, loss))} | " + " | ".join(cells) + " |")
-        return out
-
+    lines = _md_header(grid, rows, wall_s, n_cached)
+    by, names = _index(rows), labels(rows, grid)
     for task in grid.tasks:
-        lines += [f"## Task {task}", "", "### Stable", ""]
-        lines += table(_mark)
+        lines += [f"## Task {task}", "", "### Verdict", ""]
+        lines += _md_table(by, task, names, grid, _mark)
         for metric in METRICS:
             text, unit, scale = _UNITS[metric]
-            lines += ["", f"### `{metric}`: {text} ({unit})", ""]
-            lines += table(
-                lambda r, m=metric, s=scale: (
-                    "error" if r.get("error") else _fmt(r.get(m), s) + ("" if r["stable"] else " ✗")
-                )
+            lines += ["", f"### `{metric}`: {text}" + (f" ({unit})" if unit else ""), ""]
+            lines += _md_table(
+                by, task, names, grid, lambda r, m=metric, k=scale: _metric_cell(r, m, k)
             )
         lines.append("")
-    bad = [r for r in rows if not r["stable"]]
-    if bad:
-        lines += ["## Unstable cells", ""]
-        for r in bad:
-            why = r["error"].splitlines()[0] if r.get("error") else r["unstable_reason"]
-            lines.append(
-                f"- {r['task']}, {r['scheme']}, delay {_ms(r['delay_s'])}, "
-                f"{_channel((r['jitter_s'], r['loss']))}: {why} "
-                f"(ran {r['simulated_s'] or 0:g} of {r['duration_s']:g} s)"
-            )
-        lines.append("")
+    if tuning:
+        lines += ["## Tuned gains (`--tune`, deploy/analysis/tuning.py)", ""]
+        lines += [f"- {line}" for line in tuning] + [""]
+    lines += _md_not_stable(rows)
     path.write_text("\n".join(lines), encoding="utf-8")
 
 
@@ -639,110 +717,121 @@ def task_label(task: str) -> str:
     return Path(task).stem if task.endswith(".toml") or "/" in task else task
 
 
+VERDICT_COLOURS = {
+    "error": "#bbbbbb",
+    "diverging": "#d73027",
+    "oscillating": "#fdae61",
+    "held": "#4575b4",
+    "stable": "#1a9850",
+}
+"""The verdict map's colours (missing cells are grey, as errors)."""
+
+
+def _metric_figure(plt: Any, by: dict, task: str, names: list[str], grid: Grid, metric: str):
+    """One metric against delay, a line per scheme, a panel per jitter x loss."""
+    text, unit, scale = _UNITS[metric]
+    delays = list(grid.delays)
+    positive = [d for d in delays if d > 0]
+    fig, axes = plt.subplots(
+        len(grid.jitter),
+        len(grid.loss),
+        figsize=(4.2 * len(grid.loss), 3.2 * len(grid.jitter)),
+        squeeze=False,
+        sharex=True,
+        sharey=True,
+    )
+    for a, jitter in enumerate(grid.jitter):
+        for b, loss in enumerate(grid.loss):
+            ax = axes[a][b]
+            for i, name in enumerate(names):
+                rows = [by.get((task, name, jitter, loss, d)) for d in delays]
+                pts = [
+                    (d, r[metric] * scale, r["stable"])
+                    for d, r in zip(delays, rows, strict=True)
+                    if r is not None and r.get(metric) is not None and math.isfinite(r[metric])
+                ]
+                style = "o-" if not name.endswith(" tuned") else "s--"
+                ax.plot([p[0] for p in pts], [p[1] for p in pts], style, color=f"C{i}", ms=4)
+                ax.lines[-1].set_label(name)
+                bad = [(p[0], p[1]) for p in pts if not p[2]]
+                if bad:
+                    ax.plot(*zip(*bad, strict=True), "x", color="k", ms=8, mew=2)
+            ax.set_xscale("symlog", linthresh=min(positive) if positive else 1.0)
+            ax.set_xticks(delays)
+            ax.set_xticklabels([f"{d * 1e3:g}" for d in delays], fontsize=7)
+            ax.set_title(_channel((jitter, loss)), fontsize=9)
+            ax.grid(True, alpha=0.3)
+            if a == len(grid.jitter) - 1:
+                ax.set_xlabel("one-way delay (ms)")
+            if b == 0:
+                ax.set_ylabel(f"{metric} ({unit})" if unit else metric)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle(f"{task}: {text} (x: not stable)", fontsize=10)
+    fig.tight_layout()
+    return fig
+
+
+def _verdict_map(plt: Any, by: dict, task: str, names: list[str], grid: Grid):
+    """The verdict of every cell: scheme against delay x loss, a panel per jitter."""
+    import numpy as np
+    from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Patch
+
+    kinds = list(VERDICT_COLOURS)
+    cols = [(d, p) for d in grid.delays for p in grid.loss]
+    fig, axes = plt.subplots(
+        1,
+        len(grid.jitter),
+        figsize=(0.45 * len(cols) * len(grid.jitter) + 3.5, 0.45 * len(names) + 2.0),
+        squeeze=False,
+    )
+    for a, jitter in enumerate(grid.jitter):
+        ax = axes[0][a]
+        values = np.zeros((len(names), len(cols)))
+        for i, name in enumerate(names):
+            for j, (d, p) in enumerate(cols):
+                row = by.get((task, name, jitter, p, d))
+                values[i, j] = kinds.index("error" if row is None else verdict_of(row))
+        cmap = ListedColormap(list(VERDICT_COLOURS.values()))
+        ax.imshow(values, cmap=cmap, vmin=0, vmax=len(kinds) - 1, aspect="auto")
+        ax.set_yticks(range(len(names)))
+        ax.set_yticklabels(names)
+        ax.set_xticks(range(len(cols)))
+        ax.set_xticklabels([f"{d * 1e3:g} ms\n{p * 100:g} %" for d, p in cols], fontsize=6)
+        ax.set_xticks(np.arange(-0.5, len(cols)), minor=True)
+        ax.set_yticks(np.arange(-0.5, len(names)), minor=True)
+        ax.grid(which="minor", color="w", linewidth=1.5)
+        ax.tick_params(which="minor", length=0)
+        ax.set_title(f"jitter {_ms(jitter)}", fontsize=9)
+        ax.set_xlabel("one-way delay / loss")
+    handles = [Patch(color=c, label=k) for k, c in VERDICT_COLOURS.items()]
+    fig.legend(handles=handles, loc="lower center", ncol=len(kinds), fontsize=7)
+    fig.suptitle(f"{task}: verdict of each cell", fontsize=10)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
+    return fig
+
+
 def write_figures(folder: Path, rows: Sequence[dict[str, Any]], grid: Grid) -> list[Path]:
-    """Per task: a PNG per metric against delay and the stability map (module docstring)."""
+    """Per task: a PNG per metric against delay and the verdict map (module docstring)."""
     import matplotlib
 
     from deploy.analysis.comparison import METRICS
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
-    from matplotlib.colors import ListedColormap
 
     written: list[Path] = []
-    delays = list(grid.delays)
-    positive = [d for d in delays if d > 0]
-    linthresh = min(positive) if positive else 1.0
-    by = {(r["task"], r["scheme"], r["jitter_s"], r["loss"], r["delay_s"]): r for r in rows}
+    by, names = _index(rows), labels(rows, grid)
     for task in grid.tasks:
         out = folder / task_label(task)
         out.mkdir(parents=True, exist_ok=True)
-        for metric in METRICS:
-            text, unit, scale = _UNITS[metric]
-            fig, axes = plt.subplots(
-                len(grid.jitter),
-                len(grid.loss),
-                figsize=(4.2 * len(grid.loss), 3.2 * len(grid.jitter)),
-                squeeze=False,
-                sharex=True,
-                sharey=True,
-            )
-            for a, jitter in enumerate(grid.jitter):
-                for b, loss in enumerate(grid.loss):
-                    ax = axes[a][b]
-                    for i, scheme in enumerate(grid.schemes):
-                        color = f"C{i}"
-                        xs, ys, bad_x, bad_y = [], [], [], []
-                        for d in delays:
-                            row = by.get((task, scheme, jitter, loss, d))
-                            v = None if row is None else row.get(metric)
-                            if v is None or not math.isfinite(v):
-                                continue
-                            xs.append(d)
-                            ys.append(v * scale)
-                            if not row["stable"]:
-                                bad_x.append(d)
-                                bad_y.append(v * scale)
-                        ax.plot(xs, ys, "o-", color=color, label=scheme, ms=4)
-                        if bad_x:
-                            ax.plot(bad_x, bad_y, "x", color="k", ms=8, mew=2)
-                    ax.set_xscale("symlog", linthresh=linthresh)
-                    ax.set_xticks(delays)
-                    ax.set_xticklabels([f"{d * 1e3:g}" for d in delays], fontsize=7)
-                    ax.set_title(_channel((jitter, loss)), fontsize=9)
-                    ax.grid(True, alpha=0.3)
-                    if a == len(grid.jitter) - 1:
-                        ax.set_xlabel("one-way delay (ms)")
-                    if b == 0:
-                        ax.set_ylabel(f"{metric} ({unit})")
-            axes[0][0].legend(fontsize=7)
-            fig.suptitle(f"{task}: {text} (x: unstable)", fontsize=10)
-            fig.tight_layout()
-            path = out / f"{metric}.png"
+        figures = {m: _metric_figure(plt, by, task, names, grid, m) for m in METRICS}
+        figures["stability"] = _verdict_map(plt, by, task, names, grid)
+        for name, fig in figures.items():
+            path = out / f"{name}.png"
             fig.savefig(path, dpi=90)
             plt.close(fig)
             written.append(path)
-
-        # Stability map: scheme against delay x loss, one panel per jitter.
-        cmap = ListedColormap(["#bbbbbb", "#d73027", "#1a9850"])  # missing/error, no, yes
-        fig, axes = plt.subplots(
-            1,
-            len(grid.jitter),
-            figsize=(
-                0.45 * len(delays) * len(grid.loss) * len(grid.jitter) + 2.5,
-                0.45 * len(grid.schemes) + 1.8,
-            ),
-            squeeze=False,
-        )
-        cols = [(d, p) for d in delays for p in grid.loss]
-        for a, jitter in enumerate(grid.jitter):
-            ax = axes[0][a]
-            grid_values = np.zeros((len(grid.schemes), len(cols)))
-            for i, scheme in enumerate(grid.schemes):
-                for j, (d, p) in enumerate(cols):
-                    row = by.get((task, scheme, jitter, p, d))
-                    if row is None or row.get("error"):
-                        grid_values[i, j] = 0
-                    else:
-                        grid_values[i, j] = 2 if row["stable"] else 1
-            ax.imshow(grid_values, cmap=cmap, vmin=0, vmax=2, aspect="auto")
-            ax.set_yticks(range(len(grid.schemes)))
-            ax.set_yticklabels(grid.schemes)
-            ax.set_xticks(range(len(cols)))
-            ax.set_xticklabels([f"{d * 1e3:g} ms\n{p * 100:g} %" for d, p in cols], fontsize=6)
-            ax.set_xticks(np.arange(-0.5, len(cols)), minor=True)
-            ax.set_yticks(np.arange(-0.5, len(grid.schemes)), minor=True)
-            ax.grid(which="minor", color="w", linewidth=1.5)
-            ax.tick_params(which="minor", length=0)
-            ax.set_title(f"jitter {_ms(jitter)}", fontsize=9)
-            ax.set_xlabel("one-way delay / loss")
-        fig.suptitle(f"{task}: stable (green), unstable (red), error (grey)", fontsize=10)
-        fig.tight_layout()
-        path = out / "stability.png"
-        fig.savefig(path, dpi=90)
-        plt.close(fig)
-        written.append(path)
     return written
 
 
@@ -795,6 +884,76 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="run gains that violate a scheme's own stability condition",
     )
+    p.add_argument(
+        "--tune",
+        action="store_true",
+        help="also search each scheme's own gains at each delay (deploy/analysis/tuning.py) "
+        "and add a tuned row per scheme",
+    )
+
+
+def trial_cells(grid: Grid, cells: Sequence[Cell]) -> dict[tuple, list[tuple[float, Any]]]:
+    """``--tune``'s candidates: per (task, scheme, delay), ``(factor, Cell)`` on the
+    nominal channel, or ``(factor, why)`` where refused (:mod:`deploy.analysis.tuning`)."""
+    from deploy.analysis import tuning
+
+    nominal = (grid.jitter[0], grid.loss[0])
+    trials: dict[tuple, list[tuple[float, Any]]] = {}
+    for cell in cells:
+        if (cell.jitter_s, cell.loss) != nominal:
+            continue
+        options = trials.setdefault((cell.task, cell.scheme, cell.delay_s), [])
+        for factor, config in tuning.candidates(cell.config):
+            if isinstance(config, str):
+                options.append((factor, config))
+                continue
+            text = to_toml(config)
+            label = tuning.label(cell.scheme, factor)
+            trial = dataclasses.replace(
+                cell, config=config, toml=text, key=cell_key(text), gains="trial", tuning=label
+            )
+            options.append((factor, trial))
+    return trials
+
+
+def tuned_cells(cells: Sequence[Cell], choices: dict[tuple, float]) -> list[Cell]:
+    """Every cell again with its scheme's tuned gains at its delay (``gains`` "tuned")."""
+    from deploy.analysis import tuning
+
+    out = []
+    for cell in cells:
+        factor = choices.get((cell.task, cell.scheme, cell.delay_s), 1.0)
+        config, label = tuning.apply(cell.config, factor), tuning.label(cell.scheme, factor)
+        try:
+            check_gains(config, "--tune")
+        except ConfigError:  # the channel's jitter asks more of the condition: as published
+            config, label = cell.config, "as published (tuned gains refused on this channel)"
+        text = to_toml(config)
+        out.append(
+            dataclasses.replace(
+                cell, config=config, toml=text, key=cell_key(text), gains="tuned", tuning=label
+            )
+        )
+    return out
+
+
+def _tune(grid: Grid, cells: list[Cell], out: Path, run: Callable) -> tuple[list, list, int]:
+    """Run ``--tune``'s search and the tuned cells; ``(tuned rows, tuning lines, tuned
+    cells from the cache)``; the candidates' rows go to ``DIR/tuning.parquet``."""
+    from deploy.analysis import tuning
+
+    trials = trial_cells(grid, cells)
+    trial_list = [c for options in trials.values() for _, c in options if isinstance(c, Cell)]
+    print(f"teleop compare --tune: {len(trial_list)} candidate cells", file=sys.stderr)
+    trial_rows, _ = run(trial_list)
+    result = {c.key: r for c, r in zip(trial_list, trial_rows, strict=True)}
+    choices = {
+        k: tuning.choose([(f, result[c.key]) for f, c in opts if isinstance(c, Cell)])
+        for k, opts in trials.items()
+    }
+    write_parquet(out / "tuning.parquet", trial_rows)
+    tuned_rows, tuned_cached = run(tuned_cells(cells, choices))
+    return tuned_rows, tuning.describe(choices), tuned_cached
 
 
 def run(args: argparse.Namespace) -> int:
@@ -812,27 +971,47 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     where = f"Dask {args.dask}" if args.dask else f"{args.workers or os.cpu_count()} workers"
     print(f"teleop compare: {len(cells)} cells on {where}, out {out}", file=sys.stderr)
-    rows, n_cached = run_cells(
-        cells,
-        out,
-        workers=args.workers,
-        dask=args.dask,
-        keep_tables=args.keep_tables,
-        progress=GridProgress(len(cells)),
-    )
+
+    def run_some(some: Sequence[Cell]) -> tuple[list[dict[str, Any]], int]:
+        return run_cells(
+            some,
+            out,
+            workers=args.workers,
+            dask=args.dask,
+            keep_tables=args.keep_tables,
+            progress=GridProgress(len(some)),
+        )
+
+    rows, n_cached = run_some(cells)
+    tuning_lines: list[str] = []
+    if args.tune:
+        tuned_rows, tuning_lines, tuned_cached = _tune(grid, cells, out, run_some)
+        rows, n_cached = rows + tuned_rows, n_cached + tuned_cached
     wall_s = time.perf_counter() - t0
     write_parquet(out / "cells.parquet", rows)
-    write_markdown(out / "comparison.md", rows, grid, wall_s, n_cached)
+    write_markdown(out / "comparison.md", rows, grid, wall_s, n_cached, tuning_lines)
     figures = write_figures(out / "figures", rows, grid)
-    n_stable = sum(bool(r["stable"]) for r in rows)
-    n_error = sum(bool(r["error"]) for r in rows)
+    _print_summary(rows, n_cached, wall_s, time.perf_counter() - t0 - wall_s, out, figures)
+    return 0
+
+
+def _print_summary(
+    rows: Sequence[dict[str, Any]],
+    n_cached: int,
+    wall_s: float,
+    outputs_s: float,
+    out: Path,
+    figures: Sequence[Path],
+) -> None:
+    counts = {kind: 0 for kind in MARKS}
+    for row in rows:
+        counts[verdict_of(row)] += 1
+    verdicts = ", ".join(f"{n} {kind}" for kind, n in counts.items() if n)
     print(
         f"teleop compare: {len(rows)} cells ({len(rows) - n_cached} computed, "
-        f"{n_cached} cached), {n_stable} stable, {len(rows) - n_stable} unstable "
-        f"({n_error} errors); grid wall time {wall_s:.1f} s "
-        f"(outputs {time.perf_counter() - t0 - wall_s:.1f} s)"
+        f"{n_cached} cached), {verdicts}; "
+        f"grid wall time {wall_s:.1f} s (outputs {outputs_s:.1f} s)"
     )
     print(f"  table    {out / 'comparison.md'}")
     print(f"  cells    {out / 'cells.parquet'}")
     print(f"  figures  {out / 'figures'} ({len(figures)} PNG)")
-    return 0

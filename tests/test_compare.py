@@ -139,7 +139,8 @@ def test_a_diverging_cell_stops_early_and_the_grid_goes_on(tmp_path):
     # Its data are saved: the tables of what ran.
     slave = pq.read_table(out / "cells" / diverged["key"] / "slave.parquet")
     assert slave.num_rows == round(diverged["simulated_s"] / 1e-3)
-    assert "✗" in (out / "comparison.md").read_text()
+    assert diverged["verdict"] == "diverging" and good["verdict"] == "stable"
+    assert "| paper | jitter 0 ms, loss 0 % | ↑ |" in (out / "comparison.md").read_text()
 
 
 def test_a_cell_that_raises_is_recorded_not_fatal(monkeypatch):
@@ -263,6 +264,9 @@ def synthetic(lag_m: int = 5, lag_s: int = 3) -> tuple[dict, dict]:
     _put(slave, "x_ref", x_s)
     _put(slave, "f_e", zero)
     _put(slave, "xd_true_s", zero)
+    _put(slave, "xd_ref", zero)
+    _put(master, "x_d", x_m)
+    _put(master, "xd_true_m", np.tile([0.01, 0.0, 0.0], (N, 1)))
     return master, slave
 
 
@@ -332,33 +336,37 @@ def test_channel_energy_min_is_negative_when_the_channel_makes_energy():
     assert cell_metrics(master, slave, ScenarioConfig())["channel_energy_min_j"] == 0.0
 
 
-def test_stability_criteria():
+def test_the_terminal_energy_is_the_applied_forces_whatever_the_scheme_reports():
+    master, slave = synthetic()
+    master["p_port_w"] = np.full(N, 1.0)  # the scheme's observer says: passive
+    # ... while the slave drives the plane down at 0.01 m/s with 2 N, the hand still.
+    _put(slave, "f_e", np.tile([0.0, 0.0, -2.0], (N, 1)))
+    _put(slave, "xd_true_s", np.tile([0.0, 0.0, -0.01], (N, 1)))
     config = ScenarioConfig()
-    assert cell_metrics(*synthetic(), config)["stable"]
+    out = cell_metrics(master, slave, config)
+    ratio = config.master.force_scale / config.slave.position_scale
+    assert out["channel_energy_min_j"] == 0.0
+    assert out["energy_min_j"] == pytest.approx(-ratio * 0.02 * (N - 1) * PERIOD, rel=1e-9)
+    assert out["energy_min_t_s"] == pytest.approx((N - 1) * PERIOD)
+
+
+def test_the_bounds_of_a_diverging_run_and_the_verdict_columns():
+    config = ScenarioConfig()
+    out = cell_metrics(*synthetic(), config)
+    assert out["stable"] and out["verdict"] == "stable" and out["osc_amplitude"] is None
 
     master, slave = synthetic()
     slave["mode"] = slave["mode"].copy()
     slave["mode"][1500:] = 2  # FAULT
     out = cell_metrics(master, slave, config)
-    assert not out["stable"] and "slave FAULT" in out["unstable_reason"]
-
-    # HOLD after engagement with samples rejected just before: unstable.
-    master, slave = synthetic()
-    master["mode"] = master["mode"].copy()
-    master["mode"][1000:1100] = 1
-    master["rx_invalid"] = np.r_[np.zeros(995), np.full(N - 995, 5.0)]
-    out = cell_metrics(master, slave, config)
-    assert not out["stable"] and "master HOLD on rejected samples" in out["unstable_reason"]
-    # The same HOLD with nothing rejected (lost samples): stable.
-    master["rx_invalid"] = np.zeros(N)
-    assert cell_metrics(master, slave, config)["stable"]
+    assert out["verdict"] == "held" and "slave FAULT" in out["unstable_reason"]
 
     master, slave = synthetic()
     x_s = _vec(slave, "x_s")
     x_s[1200, 0] += 1.5 * TRACKING_BOUND_M
     _put(slave, "x_s", x_s)
     out = cell_metrics(master, slave, config)
-    assert not out["stable"] and "tracking error" in out["unstable_reason"]
+    assert out["verdict"] == "diverging" and "tracking error" in out["unstable_reason"]
 
     master, slave = synthetic()
     slave["f_e_z"] = slave["f_e_z"].copy()
@@ -374,10 +382,29 @@ def test_stability_criteria():
     slave["x_s_z"] = slave["x_s_z"].copy()
     slave["x_s_z"][900] = np.nan
     out = cell_metrics(master, slave, config)
-    assert not out["stable"] and "non-finite" in out["unstable_reason"]
+    assert out["verdict"] == "diverging" and "non-finite" in out["unstable_reason"]
 
     out = cell_metrics(*synthetic(), config, stopped=True)
-    assert not out["stable"] and out["unstable_reason"] == "stopped early"
+    assert out["verdict"] == "diverging" and out["unstable_reason"] == "stopped early"
+
+
+def test_energy_recomputed_from_the_kept_tables_is_the_rows_number(tmp_path):
+    # TDPA at 100 ms, the scheme whose own observer cannot go negative: the row's
+    # energy is the formula over master.parquet and slave.parquet, recomputed here.
+    out = tmp_path / "cmp"
+    args = ["compare", "--schemes", "tdpa", "--delays", "0.1", "--jitter", "0", "--loss", "0"]
+    proc = run_cli(*args, "--duration", "6", "--keep-tables", "--out", str(out), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (row,) = read_rows(out)
+    folder = out / "cells" / row["key"]
+    m = {k: np.asarray(v) for k, v in pq.read_table(folder / "master.parquet").to_pydict().items()}
+    s = {k: np.asarray(v) for k, v in pq.read_table(folder / "slave.parquet").to_pydict().items()}
+    config = ScenarioConfig()
+    ratio = config.master.force_scale / config.slave.position_scale
+    p_hand = sum(m[f"f_h_{a}"][:-1] * m[f"xd_true_m_{a}"][1:] for a in "xyz")
+    p_env = sum(s[f"f_e_{a}"][:-1] * s[f"xd_true_s_{a}"][1:] for a in "xyz")
+    energy = np.r_[0.0, np.cumsum((p_hand - ratio * p_env) * np.diff(m["t"]))]
+    assert row["energy_min_j"] == pytest.approx(min(0.0, energy.min()), rel=1e-9, abs=1e-15)
 
 
 def test_the_early_stop_hook_changes_nothing_until_it_fires():

@@ -32,35 +32,31 @@ Definitions (``k_p`` = ``slave.position_scale``, ``k_f`` = ``master.force_scale`
 - ``penetration_m``: the deepest excursion of the tool past the plane z = z_e (the
   environment pushes back while z_s < z_e, :mod:`slave_station.environment`):
   max(z_e - z_s), 0 if never past it.
-- ``channel_energy_min_j``: the channel's observed energy E(t) = sum over ticks of
-  (master ``p_port_w`` + slave ``p_port_w``) * period, the passivity observer of both
-  ports (:mod:`common.schemes`: the power each side puts into the channel), and its
-  minimum over the run, E(0) = 0 included: 0 for a channel that never gave out more
-  than it took, negative when it made energy.
-- ``stable``: energy and states bounded, precisely all of (:func:`stability`):
+- ``energy_min_j``: the teleoperator's energy seen from its terminals,
+  E(t) = integral (F_h . xd_m - (k_f / k_p) F_e . xd_s) dt from the applied forces and
+  true velocities (:mod:`deploy.analysis.energy`, the same function for every scheme),
+  and its minimum over the run, E(0) = 0 included: 0 for a passive run, negative when
+  the teleoperator gave out more energy than it took; ``energy_min_t_s`` is when.
+- ``channel_energy_min_j``: the scheme's own observer of its channel, sum over ticks of
+  (master ``p_port_w`` + slave ``p_port_w``) * period (:mod:`common.schemes`: the
+  power each side puts into the channel, in each scheme's own port variables), and
+  its minimum. Kept as a second, labelled column: for wave and TDPA it is made of the
+  very quantities their guards keep passive, so it is >= 0 by construction, and it
+  leaves out what lies outside the ports (clipping, fades); ``energy_min_j`` is the
+  one to compare schemes by.
+- ``verdict``: what the run did (:func:`deploy.analysis.stability.classify`): stable,
+  oscillating (with ``osc_signal``, ``osc_amplitude`` and ``osc_frequency_hz``),
+  diverging or held (by which rule), ``verdict_reason`` saying why; ``stable`` is
+  ``verdict == "stable"``. Divergence bounds no task comes near (:func:`bounds`):
 
-  1. no FAULT (``mode`` 2, :class:`common.safety.Mode`) on either station: a station's
-     own state became unusable (non-finite, singular);
-  2. no HOLD entered after a station's first engagement with samples rejected by the
-     safety layer in the ``peer_timeout_periods`` ticks before it (``rx_invalid``
-     grew): the peer's state left the safety envelope (reference too fast or out of
-     reach, force over ``max_force_n``), which is how a divergence shows at the
-     station. A HOLD from lost samples alone is the channel's doing, not instability;
-  3. every logged position, force and power finite;
-  4. tracking error |x_s - k_p x_m(t - T1)| at most :data:`TRACKING_BOUND_M` (0.2 m:
-     the whole task spans about 0.1 m at the slave, k_p times an 18 mm circle, so an
-     error of twice that means the slave is nowhere near the task; a soft or sluggish
-     law that lags by less is bounded, and shows it in ``free_rmse_m``);
-  5. |F_e| and |F_h| at most ``safety.max_force_n`` (50 N, the largest force the safety
+  1. tracking error |x_s - k_p x_m(t - T1)| at most :data:`TRACKING_BOUND_M` (0.2 m:
+     the whole task spans about 0.1 m at the slave, k_p times an 18 mm circle);
+  2. |F_e| and |F_h| at most ``safety.max_force_n`` (50 N, the largest force the safety
      layer passes on; the task presses with 2.5 N);
-  6. the slave's true speed at most :data:`SPEED_BOUND_FACTOR` (2) times
-     ``safety.max_reference_velocity_m_per_s`` (1 m/s: the kinetic energy of a slave
-     moving faster than twice the fastest reference it may be given is not the task's);
-  7. the run was not stopped early (:func:`early_stop`: 1, 3, 4 (against the
-     station's own reference), 5 or 6 seen while it ran).
-
-The channel's energy is not a criterion: a scheme that makes energy in the channel and
-stays bounded is stable and shows it in ``channel_energy_min_j``.
+  3. the slave's true speed at most :data:`SPEED_BOUND_FACTOR` (2) times
+     ``safety.max_reference_velocity_m_per_s``;
+  4. the run was not stopped early (:func:`early_stop`: a FAULT, a non-finite state or
+     1-3 seen while it ran).
 """
 
 from __future__ import annotations
@@ -77,6 +73,8 @@ import numpy as np
 from common.config import ScenarioConfig
 from common.safety import Mode
 from common.telemetry import vector_columns
+from deploy.analysis.energy import terminal_energy
+from deploy.analysis.stability import classify
 
 CONTACT_THRESHOLD_N = 0.05
 """|F_e| above which a slave tick is in contact (module docstring)."""
@@ -94,11 +92,17 @@ METRICS = (
     "drift_m",
     "peak_force_n",
     "penetration_m",
+    "energy_min_j",
+    "energy_min_t_s",
     "channel_energy_min_j",
+    "osc_amplitude",
+    "osc_frequency_hz",
 )
-"""The headline metrics, in table order."""
+"""The numeric metrics, in table order."""
+VERDICT_COLUMNS = ("verdict", "verdict_reason", "osc_signal")
+"""The verdict's text columns (:func:`deploy.analysis.stability.classify`)."""
 
-_FAULT, _HOLD, _ENGAGED = int(Mode.FAULT), int(Mode.HOLD), int(Mode.ENGAGED)
+_FAULT = int(Mode.FAULT)
 
 
 CODE_PACKAGES = ("common", "master_station", "slave_station", "channel")
@@ -158,11 +162,12 @@ def cell_metrics(
     *,
     stopped: bool = False,
 ) -> dict[str, Any]:
-    """The metrics of one cell (module docstring), ``stable`` and why not.
+    """The metrics of one cell (module docstring) and its verdict.
 
     ``stopped``: the run was ended early by :func:`early_stop`. Returns the
-    :data:`METRICS` (float, or None where their set is empty), ``stable`` (bool),
-    ``unstable_reason`` (the failed criteria, ``""`` when stable) and ``ticks``.
+    :data:`METRICS` (float, or None where their set is empty), the
+    :data:`VERDICT_COLUMNS`, ``stable`` (bool), ``unstable_reason`` (the verdict's
+    reason, ``""`` when stable) and ``ticks``.
     """
     n = min(len(master["t"]), len(slave["t"]))
     m = {k: np.asarray(v)[:n] for k, v in master.items()}
@@ -193,18 +198,16 @@ def cell_metrics(
     penetration = max(0.0, _max(config.environment.plane_z_m - x_s[:, 2]))
 
     power = np.asarray(m["p_port_w"], dtype=float) + np.asarray(s["p_port_w"], dtype=float)
-    energy = np.cumsum(power) * config.period_s
-    energy_min = min(0.0, float(np.min(energy))) if n else 0.0
+    channel = np.cumsum(power) * config.period_s
+    channel_min = min(0.0, float(np.min(channel))) if n else 0.0
+    terminal = terminal_energy(m, s, k_p, k_f)
 
-    reasons = stability(
-        m,
-        s,
-        config,
-        track_err=track_err,
-        f_e_abs=f_e_abs,
-        energy=energy,
-        stopped=stopped,
+    finite = all(
+        np.all(np.isfinite(v))
+        for v in (x_m, x_s, f_h, f_e_abs, channel, terminal.energy_j, _vec(s, "xd_true_s"))
     )
+    verdict = classify(m, s, config, bounds(m, s, config, track_err, stopped), finite=finite)
+    osc = verdict.oscillation
     out: dict[str, Any] = {
         "free_rmse_m": free_rmse,
         "force_rmse_n": force_rmse,
@@ -212,57 +215,40 @@ def cell_metrics(
         "drift_m": drift,
         "peak_force_n": peak_force,
         "penetration_m": penetration,
-        "channel_energy_min_j": energy_min,
+        "energy_min_j": terminal.min_j,
+        "energy_min_t_s": terminal.t_min_s,
+        "channel_energy_min_j": channel_min,
+        "osc_amplitude": osc.amplitude if osc else None,
+        "osc_frequency_hz": osc.frequency_hz if osc else None,
     }
     out = {k: (v if v is None or math.isfinite(v) else None) for k, v in out.items()}
-    out.update(stable=not reasons, unstable_reason="; ".join(reasons), ticks=int(n))
+    out.update(
+        verdict=verdict.kind,
+        verdict_reason=verdict.reason,
+        osc_signal=osc.signal if osc else "",
+        stable=verdict.stable,
+        unstable_reason=verdict.reason,
+        ticks=int(n),
+    )
     return out
 
 
-def _rejected_hold(table: Mapping[str, np.ndarray], window: int) -> bool:
-    """A HOLD entered after the first engagement with samples rejected just before it."""
-    mode = np.asarray(table["mode"], dtype=float)
-    invalid = np.asarray(table["rx_invalid"], dtype=float)
-    engaged = np.flatnonzero(mode == _ENGAGED)
-    if not len(engaged):
-        return False
-    first = engaged[0]
-    enters = np.flatnonzero((mode[1:] == _HOLD) & (mode[:-1] != _HOLD)) + 1
-    for i in enters[enters > first]:
-        if invalid[i] > invalid[max(0, i - window)]:
-            return True
-    return False
-
-
-def stability(
+def bounds(
     master: Mapping[str, np.ndarray],
     slave: Mapping[str, np.ndarray],
     config: ScenarioConfig,
-    *,
     track_err: np.ndarray,
-    f_e_abs: np.ndarray,
-    energy: np.ndarray,
     stopped: bool = False,
 ) -> list[str]:
-    """The stability criteria (module docstring) a cell fails; empty when stable."""
+    """The divergence bounds (module docstring) a run crossed, as text; empty if none."""
     reasons: list[str] = []
-    for side, table in (("master", master), ("slave", slave)):
-        if np.any(np.asarray(table["mode"]) == _FAULT):
-            reasons.append(f"{side} FAULT")
-    window = config.safety.peer_timeout_periods
-    for side, table in (("master", master), ("slave", slave)):
-        if _rejected_hold(table, window):
-            reasons.append(f"{side} HOLD on rejected samples")
-    logged = [_vec(master, "x_m"), _vec(slave, "x_s"), _vec(master, "f_h"), f_e_abs, energy]
-    if not all(np.all(np.isfinite(v)) for v in logged):
-        reasons.append("non-finite state")
     with np.errstate(invalid="ignore"):
         worst = _max(np.nan_to_num(track_err, nan=np.inf))
         if worst > TRACKING_BOUND_M:
             reasons.append(f"tracking error {worst:.4g} m > {TRACKING_BOUND_M:g} m")
         max_force = config.safety.max_force_n
         f_h_peak = _max(np.nan_to_num(_norm(_vec(master, "f_h")), nan=np.inf))
-        f_e_peak = _max(np.nan_to_num(f_e_abs, nan=np.inf))
+        f_e_peak = _max(np.nan_to_num(_norm(_vec(slave, "f_e")), nan=np.inf))
         if f_e_peak > max_force:
             reasons.append(f"|F_e| {f_e_peak:.3g} N > {max_force} N")
         if f_h_peak > max_force:
