@@ -7,6 +7,12 @@ this module only holds the geometry-independent code: the Pinocchio model builde
 kinematics/dynamics workspace (one ``pin.Data`` per owner), closed-form inverse
 kinematics, and a semi-implicit Euler integrator of the rigid-body dynamics.
 
+The workspace and the integrator take any :class:`KinematicModel`: the arms'
+:class:`ArmParameters` here, or the linear stage of :mod:`common.point_mass` (the model
+seam: docs/DEVICES.md). A station gets its forward kinematics, Jacobian, gravity and
+dynamics from the Pinocchio model the chosen model builds, and its inverse kinematics
+(for q0) and reach from the model itself.
+
 Frames: base frame z up; with all joints at zero both links point along +x. A positive
 pitch turns a link from +x towards -z. Cartesian quantities are the end-effector
 position in the base frame (m); Jacobians are the translational rows in the
@@ -19,6 +25,7 @@ import math
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 import pinocchio as pin
@@ -38,6 +45,45 @@ _rnea = pin.rnea
 _aba = pin.aba
 _pack3 = struct.Struct("=3d").pack_into
 """Writes three floats into a float64 3-vector in place (a third of ``np.array``'s cost)."""
+
+
+class Workspace(Protocol):
+    """The tool positions a station may send its arm to (the slave's reference check)."""
+
+    def contains(self, x: tuple[float, float, float]) -> bool:
+        """Whether the tool may be sent to ``x`` (base frame, m)."""
+        ...
+
+
+class KinematicModel(Protocol):
+    """A 3-DOF arm's model as a station uses it: the seam between the station and a robot.
+
+    Hashable and immutable (a frozen dataclass): equal models build the same Pinocchio
+    model and share :meth:`ArmWorkspace.forward_rows`'s memo. ``build_model``: the
+    Pinocchio model and its tool frame (forward kinematics, Jacobian, gravity, dynamics);
+    ``inverse_kinematics``: joint positions of tool positions, (N, 3) to (N, 3), for the
+    initial pose (``elbow_up``: the branch, where the model has several);
+    ``reach``: where the tool may be sent, less ``margin_m``; ``simulator``: the
+    simulated plant of this model, started at ``q0``.
+    """
+
+    name: str
+
+    def build_model(self) -> tuple[pin.Model, int]:
+        """The Pinocchio model and the id of its tool frame."""
+        ...
+
+    def inverse_kinematics(self, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
+        """Joint positions placing the tool at each row of ``x`` (N, 3)."""
+        ...
+
+    def reach(self, margin_m: float) -> Workspace:
+        """The positions the tool may be sent to, ``margin_m`` inside the model's limits."""
+        ...
+
+    def simulator(self, q0: np.ndarray) -> ArmSimulator:
+        """The simulated plant of this model at rest at ``q0``."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -81,6 +127,23 @@ class ArmParameters:
             tuple(d["armature_kg_m2"]),
         )  # type: ignore[arg-type]
 
+    # --- KinematicModel
+    def build_model(self) -> tuple[pin.Model, int]:
+        """:func:`build_model` of these parameters."""
+        return build_model(self)
+
+    def inverse_kinematics(self, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
+        """:func:`ik_yaw_pitch_pitch` of these parameters, (N, 3) to (N, 3)."""
+        return ik_yaw_pitch_pitch(self, x, elbow_up)
+
+    def reach(self, margin_m: float) -> Reach:
+        """:class:`Reach` of this arm."""
+        return Reach(self, margin_m)
+
+    def simulator(self, q0: np.ndarray) -> ArmSimulator:
+        """:class:`ArmSimulator` of this arm (no joint friction)."""
+        return ArmSimulator(self, q0)
+
 
 def uniform_rod(mass_kg: float, length_m: float, radius_m: float, axis: str) -> LinkParameters:
     """A solid cylinder of the given length along ``axis`` ("x" or "z"), CoM at mid-length."""
@@ -121,9 +184,10 @@ def build_model(params: ArmParameters) -> tuple[pin.Model, int]:
 class _LastKinematics:
     """The last (q bytes, x, J rows) of :meth:`ArmWorkspace.forward_rows` for one arm.
 
-    One object per distinct :class:`ArmParameters` (equal parameters build the same
-    model, hence the same kinematics), shared by all their workspaces; replaced in one
-    assignment, so a reader in another thread sees an old entry or a new one.
+    One object per distinct model (:class:`KinematicModel`: equal parameters build the
+    same Pinocchio model, hence the same kinematics), shared by all their workspaces;
+    replaced in one assignment, so a reader in another thread sees an old entry or a new
+    one.
     """
 
     __slots__ = ("last",)
@@ -132,7 +196,7 @@ class _LastKinematics:
         self.last: tuple = (None, None, None)
 
 
-_SHARED_KINEMATICS: dict[ArmParameters, _LastKinematics] = {}
+_SHARED_KINEMATICS: dict[KinematicModel, _LastKinematics] = {}
 _F64 = np.dtype(np.float64)
 
 
@@ -149,9 +213,9 @@ class ArmWorkspace:
     (:mod:`common.vec3`): one ``tolist`` each instead of one per use.
     """
 
-    def __init__(self, params: ArmParameters, min_abs_det: float = 1e-4) -> None:
+    def __init__(self, params: KinematicModel, min_abs_det: float = 1e-4) -> None:
         self.params = params
-        self.model, self.tool = build_model(params)
+        self.model, self.tool = params.build_model()
         self.data = self.model.createData()
         self.min_abs_det = min_abs_det
         self._kinematics = _SHARED_KINEMATICS.setdefault(params, _LastKinematics())
@@ -253,8 +317,9 @@ class ArmWorkspace:
         return float(0.5 * qd @ self.mass_matrix(q) @ qd)
 
     def inverse_kinematics(self, x: np.ndarray, elbow_up: bool = True) -> np.ndarray:
-        """Joint angles placing the tool at ``x`` (closed form; see :func:`ik_yaw_pitch_pitch`)."""
-        return ik_yaw_pitch_pitch(self.params, np.asarray(x, dtype=float)[None, :], elbow_up)[0]
+        """Joint positions placing the tool at ``x``, from the model's own inverse
+        kinematics (the arms': closed form, :func:`ik_yaw_pitch_pitch`)."""
+        return self.params.inverse_kinematics(np.asarray(x, dtype=float)[None, :], elbow_up)[0]
 
 
 class Reach:
@@ -314,7 +379,7 @@ class ArmSimulator:
     them copies them, as the devices' ``sense`` does); ``qdd`` is a new array each step.
     """
 
-    def __init__(self, params: ArmParameters, q0: np.ndarray, qd0: np.ndarray | None = None):
+    def __init__(self, params: KinematicModel, q0: np.ndarray, qd0: np.ndarray | None = None):
         self.arm = ArmWorkspace(params)
         self.q = np.array(q0, dtype=float)
         self.qd = np.zeros(3) if qd0 is None else np.array(qd0, dtype=float)

@@ -64,19 +64,55 @@ class DifferentiatorConfig:
 
 
 @dataclass(frozen=True)
+class PointMassConfig:
+    """A point mass on a gravity-free three-axis stage (:mod:`common.point_mass`), a
+    station's device when its ``model`` is ``"point-mass"``: its mass, the viscous
+    friction on each axis and the travel either side of the origin on each axis."""
+
+    mass_kg: float = positive(1.0)
+    friction_n_s_per_m: float = nonnegative(0.0)
+    travel_m: float = positive(0.5)
+
+
+@dataclass(frozen=True)
+class SlavePointMassConfig(PointMassConfig):
+    """The slave's point mass, and where it starts (m): the master's starts where the
+    operator's hand does (``[operator] start_m``)."""
+
+    start_m: Vec3 = (0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
 class MasterConfig:
-    """Master impedance (12), Table 1, and the force scale k_f."""
+    """Master impedance (12), Table 1, and the force scale k_f; the device and its model.
+
+    ``device``: the driver (``"simulated"``: the model's rigid-body dynamics, held by the
+    simulated operator; a real driver would be named here). ``model``: the device's
+    kinematic and dynamic model (:mod:`master_station.models`): the Phantom Premium 1.0,
+    or the point mass of ``point_mass``. ``mass_kg`` etc. are the target impedance (12)
+    of the paper's law, not the device's.
+    """
 
     mass_kg: Vec3 = positive((0.01, 0.01, 0.01))
     damping_n_s_per_m: Vec3 = positive((1.0, 1.0, 1.0))
     stiffness_n_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
     force_scale: float = positive(1.0)
+    device: Literal["simulated"] = "simulated"
+    model: Literal["phantom-premium-1.0", "point-mass"] = "phantom-premium-1.0"
+    point_mass: PointMassConfig = field(default_factory=PointMassConfig)
     differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
 
 
 @dataclass(frozen=True)
 class SlaveConfig:
-    """Slave impedance (16) and SOSM gains (18)-(25), Table 2, and the position scale k_p."""
+    """Slave impedance (16) and SOSM gains (18)-(25), Table 2, and the position scale k_p;
+    the robot and its model.
+
+    ``robot``: the driver (``"simulated"``: the model's rigid-body dynamics against the
+    environment). ``model``: the robot's kinematic and dynamic model
+    (:mod:`slave_station.robot`): the Catalyst-5's first three joints, starting at
+    ``q0_rad``, or the point mass of ``point_mass``, starting at its ``start_m``.
+    """
 
     mass_kg: Vec3 = positive((10.0, 10.0, 10.0))
     damping_n_s_per_m: Vec3 = positive((500.0, 150.0, 180.0))
@@ -90,15 +126,20 @@ class SlaveConfig:
     # sign(I_q) in the integrals of (18)-(19): "explicit" (the sign of the last I_q) or
     # "implicit" (its set-valued value at the next step, a saturation: controller.py).
     sign: Literal["explicit", "implicit"] = "explicit"
+    robot: Literal["simulated"] = "simulated"
+    model: Literal["catalyst-5", "point-mass"] = "catalyst-5"
+    point_mass: SlavePointMassConfig = field(default_factory=SlavePointMassConfig)
     differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
 
 
 @dataclass(frozen=True)
 class EnvironmentConfig:
-    """The virtual plane z = z_e of the slave's base frame, a spring on z."""
+    """The virtual plane z = z_e of the slave's base frame, a spring on z, and a damper
+    while in contact (0: the paper's spring alone)."""
 
     plane_z_m: float = 0.1
     stiffness_n_per_m: float = positive(360.0)
+    damping_n_s_per_m: float = nonnegative(0.0)
 
 
 @dataclass(frozen=True)
@@ -155,13 +196,29 @@ class PlayoutConfig:
 
 
 @dataclass(frozen=True)
-class OperatorConfig:
-    """The simulated human: a hand impedance following the task of the paper's Figure 3.
+class ReferenceConfig:
+    """The ``spring-damper`` operator's reference: at ``[operator] start_m`` until
+    ``start_s``, then to ``target_m`` (m, master base frame) along a minimum-jerk path
+    of ``duration_s``, then held there."""
 
+    target_m: Vec3 = (0.0, 0.0, 0.0)
+    start_s: float = nonnegative(0.5)
+    duration_s: float = positive(1.0)
+
+
+@dataclass(frozen=True)
+class OperatorConfig:
+    """The simulated human: a hand impedance following an intended path.
+
+    ``kind``: ``"scripted"``, the task of the paper's Figure 3 (the keys below
+    ``start_m``); ``"spring-damper"``, the hand's spring-damper on the device following
+    the fixed path of ``reference`` (:class:`master_station.operator.SpringDamperHand`).
     Positions are in the master's base frame (m). The operator does not know the delay;
-    it is only told, through ``speed_scale``, to move slower, as the paper's operator did.
+    it is only told, through its speeds and periods, to move slower, as the paper's
+    operator did.
     """
 
+    kind: Literal["scripted", "spring-damper"] = "scripted"
     hand_stiffness_n_per_m: Vec3 = positive((1500.0, 1500.0, 1500.0))
     hand_damping_n_s_per_m: Vec3 = positive((6.0, 6.0, 6.0))
     start_m: Vec3 = (0.105, 0.025, 0.075)
@@ -181,6 +238,7 @@ class OperatorConfig:
     # this natural frequency (rad/s): a human's intended motion has no velocity steps.
     # 0: the plan itself (velocity steps at every phase change).
     intent_bandwidth_rad_s: float = nonnegative(20.0)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
 
 
 @dataclass(frozen=True)
@@ -249,16 +307,18 @@ class PdConfig:
     # delay bound would pass the max_* below: common/schemes/pd.py, gains()).
     coupling_stiffness_n_per_m: Vec3 = positive((300.0, 300.0, 300.0))
     # B_m, B_s on each side's own velocity, slave units; 0: sized from the condition
-    # 4 B_m B_s > margin K^2 (T_m + T_s)^2 for the delay bound (pd.py's docstring).
+    # 4 B_m B_s >= margin K^2 (T_m + T_s)^2 for the delay bound (pd.py's docstring).
     master_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
     slave_damping_n_s_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
     # The most damping each side renders stably at the 1 ms step (sampled-data limit).
     max_master_damping_n_s_per_m: Vec3 = positive((5.0, 5.0, 5.0))
     max_slave_damping_n_s_per_m: Vec3 = positive((300.0, 300.0, 300.0))
-    # Factor (> 1) on the product B_m B_s the condition asks for, when sized from it.
-    damping_margin: float = positive(2.0)
+    # Factor (>= 1) on the product B_m B_s the condition asks for, when sized from it;
+    # 1 is the condition itself (Lee & Spong's dissipation, exactly).
+    damping_margin: float = positive(1.0)
     # The largest one-way channel delay (incl. jitter) the damping must cover; 0 sizes it
-    # for the scenario's own. The playout hold and the watchdog's timeout are added.
+    # for the scenario's own. The loop's own lag (playout hold + one tick) is added; the
+    # watchdog's timeout is not (a safety layer, not part of the delay).
     delay_bound_s: float = nonnegative(0.0)
 
 
@@ -278,25 +338,23 @@ class WaveConfig:
     slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
     slave_damping_n_s_per_m: Vec3 = positive((25.0, 25.0, 25.0))
     drift_gain_per_s: float = nonnegative(2.0)
+    # A lost sample's wave at the receiver (wave.py, "Lost samples"): "zero" (Hirche &
+    # Buss's zeroing, passive) or "passive-hold" (the last wave, within the guard W13).
+    lost_wave: Literal["zero", "passive-hold"] = "zero"
 
 
 @dataclass(frozen=True)
 class TdpaConfig:
     """``tdpa``, time-domain passivity on position-force (common/schemes/tdpa.py).
 
-    Guards (slave units): no damping below ``velocity_floor_m_per_s`` (master PC) or
-    ``force_floor_n`` (slave PC); each cap must cover one tick's need at its floor,
-    max_force_n / velocity_floor and 2 v_max / force_floor (tdpa.check).
+    The passivity controllers (Ryu, Kwon, Hannaford 2004) have no floor and no cap to
+    set: each dissipates exactly the observed deficit (tdpa.py, "No floor, no cap").
     ``drift_gain_per_s``: pull of the slave's integrated reference back to k_p x_m^T1.
     ``passivity_control``: off is plain position-force (refused unless unsafe_gains).
     """
 
     slave_stiffness_n_per_m: Vec3 = positive((2000.0, 2000.0, 2000.0))
     slave_damping_n_s_per_m: Vec3 = positive((60.0, 60.0, 60.0))
-    velocity_floor_m_per_s: float = positive(1e-6)
-    max_damping_n_s_per_m: float = positive(5e7)
-    force_floor_n: float = positive(1e-3)
-    max_admittance_m_per_n_s: float = positive(1e3)
     drift_gain_per_s: float = nonnegative(1.0)
     passivity_control: bool = True
 

@@ -1,10 +1,12 @@
 """The seam between the master station and its haptic device, real or simulated.
 
 Modelled on CHAI3D's ``cGenericHapticDevice``: the station reads the device's state and
-sends it a command once per period, and knows the device only through this protocol and
-its :class:`DeviceSpec`. :class:`~master_station.phantom.SimulatedPhantom` implements it
-(with a simulated operator's hand); docs/DEVICES.md says how a 3D Systems Touch or a
-Force Dimension device plugs in, and what each must guarantee at 1 kHz.
+sends it a command once per period, and knows the device only through this protocol,
+its :class:`DeviceSpec` and its :class:`DeviceModel` (the kinematics the station
+computes with). :class:`~master_station.simulated.SimulatedDevice` implements it (with a
+simulated operator's hand), for every model of :mod:`master_station.models`;
+docs/DEVICES.md says how a 3D Systems Touch or a Force Dimension device plugs in, and
+what each must guarantee at 1 kHz.
 
 Frames and units: positions in the device's base frame (m), the tool point's velocity
 (m/s), joint angles (rad) and torques (N m) in the device's own joint order, forces (N)
@@ -17,6 +19,8 @@ from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+from common.arm import KinematicModel
 
 
 @dataclass(frozen=True)
@@ -41,6 +45,21 @@ class DeviceSpec:
                 raise ValueError(f"DeviceSpec.{name} must be > 0, got {value!r}")
         if self.dof < 1:
             raise ValueError(f"DeviceSpec.dof must be >= 1, got {self.dof!r}")
+
+
+@dataclass(frozen=True)
+class DeviceModel:
+    """A device as the station knows it: ``name`` (the ``[master] model`` key), its
+    kinematic and dynamic model (forward kinematics, Jacobian, gravity and inverse
+    kinematics, :class:`~common.arm.KinematicModel`) and its :class:`DeviceSpec`.
+
+    A driver for a real device pairs its hardware with one of these: the station's
+    laws compute with the model, the driver moves the motors.
+    """
+
+    name: str
+    kinematics: KinematicModel
+    spec: DeviceSpec
 
 
 @runtime_checkable

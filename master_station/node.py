@@ -2,7 +2,9 @@
 
 A tick is what one 1 ms period of the real system does: the operator's hand pushes on
 the device, the station senses and computes, the device moves under the torque. The
-same ``tick`` runs under the lockstep clock and under the real-time runner.
+same ``tick`` runs under the lockstep clock and under the real-time runner. The device
+is the one ``[master] device`` and ``model`` name (:mod:`master_station.models`), the
+operator the one ``[operator] kind`` names (:func:`~master_station.operator.make_operator`).
 """
 
 from __future__ import annotations
@@ -14,21 +16,21 @@ from common.interval import SampleInterval, substeps
 from common.messages import MasterState, SlaveForce
 from common.telemetry import vector_columns
 from master_station import station
-from master_station.operator import Operator
-from master_station.phantom import SimulatedPhantom
+from master_station.models import make_device
+from master_station.operator import make_operator
 
 COLUMNS = list(station.COLUMNS) + vector_columns("x_d") + vector_columns("xd_true_m") + ["phase"]
 
 
 class MasterNode:
-    """Master station driving a simulated Phantom held by a simulated operator."""
+    """Master station driving a simulated device held by a simulated operator."""
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.station = station.MasterStation(config)
-        self.operator = Operator(config.operator)
+        self.operator = make_operator(config.operator)
         q0 = self.station.arm.inverse_kinematics(np.array(config.operator.start_m))
-        self.device = SimulatedPhantom(q0)
+        self.device = make_device(config, self.station.model, q0)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._ticked = False  # the device holds the previous tick's command from then on

@@ -1,4 +1,11 @@
-"""Simulated human operator: a hand impedance following the task of the paper's Figure 3.
+"""Simulated human operators: a hand impedance following an intended path.
+
+Two kinds, chosen by ``[operator] kind`` (:func:`make_operator`): ``scripted``, the task
+of the paper's Figure 3 (:class:`Operator`, below), and ``spring-damper``, the same hand
+following a fixed reference with no reaction to what it feels
+(:class:`SpringDamperHand`: the linear task of issue 24, where theory gives the answer).
+
+The scripted operator:
 
 The hand is a spring-damper between an intended position x_d(t) and the device's tool:
 F_h = K_h (x_d - x_m) + B_h (xd_d - xd_m). The intention follows the task in phases:
@@ -26,6 +33,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Sequence
+from typing import Protocol
 
 from common import vec3 as v
 from common.config import OperatorConfig
@@ -55,16 +63,37 @@ _SEGMENT, _RELEASE, _PRESS_SEGMENT, _HOLD = (
 )
 
 
-class Operator:
-    """Hand impedance plus the task state machine of Figure 3.
+class _HandImpedance:
+    """The hand's spring-damper between where it is pulled to (``x_hand``, ``xd_hand``,
+    set by the kind of operator) and the tool: K_h (x_hand - x_m) + B_h (xd_hand - xd_m).
 
     Plain floats throughout: this runs every 1 ms period of the master side.
     """
+
+    x_hand: list[float]
+    xd_hand: list[float]
 
     def __init__(self, config: OperatorConfig) -> None:
         self.config = config
         self._k = tuple(config.hand_stiffness_n_per_m)
         self._b = tuple(config.hand_damping_n_s_per_m)
+
+    def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
+        """Force of the hand on the tool (N) for the device's true tool state."""
+        (k0, k1, k2), (b0, b1, b2) = self._k, self._b
+        x, xd = self.x_hand, self.xd_hand
+        return (
+            k0 * (x[0] - x_m[0]) + b0 * (xd[0] - xd_m[0]),
+            k1 * (x[1] - x_m[1]) + b1 * (xd[1] - xd_m[1]),
+            k2 * (x[2] - x_m[2]) + b2 * (xd[2] - xd_m[2]),
+        )
+
+
+class Operator(_HandImpedance):
+    """Hand impedance plus the task state machine of Figure 3."""
+
+    def __init__(self, config: OperatorConfig) -> None:
+        super().__init__(config)
         cx, cy = config.circle_center_m
         self._start_point = (cx + config.circle_radius_m, cy)
         self._segment_end = (self._start_point[0] - config.segment_length_m, cy)
@@ -86,16 +115,6 @@ class Operator:
     def done(self) -> bool:
         """True once the whole task has been performed."""
         return self.phase is _HOLD
-
-    def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
-        """Force of the hand on the tool (N) for the device's true tool state."""
-        (k0, k1, k2), (b0, b1, b2) = self._k, self._b
-        x, xd = self.x_hand, self.xd_hand
-        return (
-            k0 * (x[0] - x_m[0]) + b0 * (xd[0] - xd_m[0]),
-            k1 * (x[1] - x_m[1]) + b1 * (xd[1] - xd_m[1]),
-            k2 * (x[2] - x_m[2]) + b2 * (xd[2] - xd_m[2]),
-        )
 
     def step(self, f_h: Sequence[float], dt: float) -> None:
         """Advance the intention by ``dt`` given the force the hand currently applies."""
@@ -194,3 +213,67 @@ class Operator:
 
     def _move_xy(self, target_xy: Sequence[float], speed: float, dt: float) -> bool:
         return self._move_towards((target_xy[0], target_xy[1], self.x_d[2]), speed, dt)
+
+
+class Hand(Protocol):
+    """What the master node needs of an operator: the hand's force on the tool for the
+    device's true state, one step of the intention a period, and what is logged."""
+
+    x_hand: list[float]
+    phase: int
+
+    def reset(self) -> None:
+        """Back to the start."""
+        ...
+
+    def hand_force(self, x_m: Sequence[float], xd_m: Sequence[float]) -> v.V3:
+        """Force of the hand on the tool (N) for the device's true tool state."""
+        ...
+
+    def step(self, f_h: Sequence[float], dt: float) -> None:
+        """Advance the intention by ``dt`` given the force the hand applies."""
+        ...
+
+
+class SpringDamperHand(_HandImpedance):
+    """A hand impedance on a fixed reference: F_h = K_h (x_r - x_m) + B_h (xd_r - xd_m).
+
+    x_r(t) is ``[operator] start_m`` until ``reference.start_s``, then goes to
+    ``reference.target_m`` along the minimum-jerk path s(u) = 10 u^3 - 15 u^4 + 6 u^5,
+    u = (t - start_s) / duration_s (velocity and acceleration zero at both ends), and
+    stays there. The hand does not react to what it feels: a linear, time-invariant
+    impedance (K_h, B_h: ``hand_stiffness_n_per_m``, ``hand_damping_n_s_per_m``) driven
+    by a known input, so that the loop through it is what the theory of a scheme
+    analyses. ``phase``: 0 while the reference is still or moving, 1 once it holds.
+    """
+
+    def __init__(self, config: OperatorConfig) -> None:
+        super().__init__(config)
+        self._start = tuple(config.start_m)
+        self._gap = v.sub(config.reference.target_m, config.start_m)
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the start pose, time zero."""
+        self.t_s = 0.0
+        self.phase = 0
+        self.x_hand = list(self._start)
+        self.xd_hand = [0.0, 0.0, 0.0]
+
+    def step(self, f_h: Sequence[float], dt: float) -> None:
+        """Advance the reference by ``dt`` (``f_h`` is not used: the hand is open-loop)."""
+        self.t_s = t = self.t_s + dt
+        ref = self.config.reference
+        u = min(max((t - ref.start_s) / ref.duration_s, 0.0), 1.0)
+        s = u * u * u * (10.0 + u * (-15.0 + 6.0 * u))
+        s1 = 30.0 * u * u * (1.0 - u) ** 2 / ref.duration_s
+        self.x_hand[:] = v.add(self._start, v.scale(s, self._gap))
+        self.xd_hand[:] = v.scale(s1, self._gap)
+        self.phase = 1 if u >= 1.0 else 0
+
+
+def make_operator(config: OperatorConfig) -> Hand:
+    """The operator ``[operator] kind`` names."""
+    if config.kind == "spring-damper":
+        return SpringDamperHand(config)
+    return Operator(config)

@@ -39,7 +39,8 @@ from common.schemes import check_gains
 from common.schemes import module as scheme_module
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
-from master_station.phantom import PHANTOM_PREMIUM_1_0
+from master_station.device import DeviceModel
+from master_station.models import device_model
 
 COLUMNS = (
     ["t"]
@@ -67,14 +68,19 @@ def master_law(config: ScenarioConfig, arm: ArmWorkspace) -> MasterImpedanceCont
 
 
 class MasterStation:
-    """The master's control cycle around a Phantom Premium 1.0 (real or simulated)."""
+    """The master's control cycle around a haptic device (real or simulated).
 
-    def __init__(self, config: ScenarioConfig) -> None:
+    Its kinematics (forward kinematics, Jacobian, gravity, inverse kinematics) are those
+    of ``model``, by default the one ``[master] model`` names (a Phantom Premium 1.0).
+    """
+
+    def __init__(self, config: ScenarioConfig, model: DeviceModel | None = None) -> None:
         check_gains(config, config.name)  # the scheme's own stability condition
         self.config = config
         self.period_s = config.period_s
         self.interval = SampleInterval(config.period_s)
-        self.arm = ArmWorkspace(PHANTOM_PREMIUM_1_0)
+        self.model = device_model(config.master, config.name) if model is None else model
+        self.arm = ArmWorkspace(self.model.kinematics)
         self.differentiator = LevantDifferentiator(config.master.differentiator)
         self.controller = master_law(config, self.arm)
         self.safety = config.safety

@@ -1,31 +1,29 @@
-"""The slave side as one unit a driver ticks: station cycle + simulated Catalyst-5 + plane.
+"""The slave side as one unit a driver ticks: station cycle + simulated robot + plane.
 
-The same ``tick`` runs under the lockstep clock and under the real-time runner.
+The same ``tick`` runs under the lockstep clock and under the real-time runner. The
+robot is the one ``[slave] robot`` and ``model`` name (:mod:`slave_station.robot`): by
+default the simulated Catalyst-5.
 """
 
 from __future__ import annotations
-
-import numpy as np
 
 from common.config import ScenarioConfig
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.telemetry import vector_columns
 from slave_station import station
-from slave_station.catalyst import SimulatedCatalyst
-from slave_station.environment import VirtualPlane
+from slave_station.robot import make_robot
 
 COLUMNS = list(station.COLUMNS) + vector_columns("xd_true_s")
 
 
 class SlaveNode:
-    """Slave station driving a simulated Catalyst-5 against the virtual plane."""
+    """Slave station driving a simulated robot against the virtual plane."""
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
         self.station = station.SlaveStation(config)
-        plane = VirtualPlane(config.environment)
-        self.robot = SimulatedCatalyst(np.array(config.slave.q0_rad), plane)
+        self.robot = make_robot(config, self.station.kinematics)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._tau: list[float] | None = None  # torque held since the previous tick

@@ -33,7 +33,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from common import vec3 as v
-from common.arm import ArmWorkspace, Reach
+from common.arm import ArmWorkspace, KinematicModel
 from common.config import ScenarioConfig
 from common.differentiator import LevantDifferentiator
 from common.errors import SingularityError
@@ -43,8 +43,8 @@ from common.safety import Mode, PeerWatchdog, TorqueGuard, finite3
 from common.schemes import check_gains
 from common.schemes import module as scheme_module
 from common.telemetry import joint_columns, vector_columns
-from slave_station.catalyst import CATALYST_5
 from slave_station.controller import SosmImpedanceController
+from slave_station.robot import robot_model
 
 COLUMNS = (
     ["t"]
@@ -100,20 +100,27 @@ def slave_law(config: ScenarioConfig, arm: ArmWorkspace) -> SosmImpedanceControl
 
 
 class SlaveStation:
-    """The slave's control cycle around a Catalyst-5 (real or simulated)."""
+    """The slave's control cycle around a robot (real or simulated).
 
-    def __init__(self, config: ScenarioConfig) -> None:
+    Its kinematics (forward kinematics, Jacobian, gravity, reach) are those of
+    ``kinematics``, by default the model ``[slave] model`` names (a Catalyst-5).
+    """
+
+    def __init__(self, config: ScenarioConfig, kinematics: KinematicModel | None = None) -> None:
         check_gains(config, config.name)  # the scheme's own stability condition
         self.config = config
         self.period_s = config.period_s
         self._period_ns = round(config.period_s * 1e9)
         self.interval = SampleInterval(config.period_s)
         self.kp = config.slave.position_scale
-        self.arm = ArmWorkspace(CATALYST_5)
+        if kinematics is None:
+            kinematics = robot_model(config.slave, config.name)
+        self.kinematics = kinematics
+        self.arm = ArmWorkspace(kinematics)
         self.differentiator = LevantDifferentiator(config.slave.differentiator)
         self.controller = slave_law(config, self.arm)
         self.safety = config.safety
-        self.reach = Reach(CATALYST_5, config.safety.workspace_margin_m)
+        self.reach = kinematics.reach(config.safety.workspace_margin_m)
         self.ks = tuple(config.slave.stiffness_n_per_m)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self.reset()

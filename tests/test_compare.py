@@ -504,3 +504,25 @@ def test_a_jitter_cell_sizes_the_jitter_buffer_to_its_jitter():
     assert plain.playout.max_extra_s == base.playout.max_extra_s
     assert jittery.playout.max_extra_s >= 0.005 + compare.JITTER_BUFFER_MARGIN_S - 1e-12
     assert jittery.channel.m2s.model == "varying" and jittery.channel.m2s.jitter_s == 0.005
+
+
+def test_tune_searches_each_schemes_own_gains_and_adds_a_tuned_row(tmp_path):
+    # P+d at 0 ms, 2 s: four candidate couplings; the tuned row is the stable candidate
+    # that tracks best, its gains named in the table.
+    from deploy.analysis import tuning
+
+    out = tmp_path / "cmp"
+    args = ["compare", "--schemes", "pd", "--delays", "0", "--jitter", "0", "--loss", "0"]
+    proc = run_cli(*args, "--duration", "2", "--tune", "--out", str(out), timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = {r["gains"]: r for r in read_rows(out)}
+    assert set(rows) == {"published", "tuned"}
+    trials = pq.read_table(out / "tuning.parquet").to_pylist()
+    assert len(trials) == len(tuning.SPACES["pd"][1])
+    stable = [t for t in trials if t["verdict"] == "stable"]
+    best = min(stable, key=lambda t: t["free_rmse_m"])
+    assert rows["tuned"]["tuning"] == best["tuning"]
+    assert rows["tuned"]["free_rmse_m"] == pytest.approx(best["free_rmse_m"])
+    assert rows["tuned"]["free_rmse_m"] <= rows["published"]["free_rmse_m"]
+    md = (out / "comparison.md").read_text()
+    assert "| pd tuned |" in md and "## Tuned gains" in md and best["tuning"] in md

@@ -1,9 +1,12 @@
-"""``tdpa``: the observed energy never goes negative after the PC acts (unit level, and in
-a lockstep run at a delay where the PC-less law goes unstable), and the guards hold."""
+"""``tdpa``: the passivity controllers of Ryu, Kwon and Hannaford (2004) dissipate exactly
+the observed deficit, with no velocity or force floor and no cap; the observed energy never
+goes negative after the PC acts (unit level, and in a lockstep run at a delay where the
+PC-less law goes unstable); tiny or zero velocities keep every output finite."""
 
 from __future__ import annotations
 
 import dataclasses
+import math
 import random
 
 import numpy as np
@@ -15,16 +18,17 @@ from deploy import scenarios
 from deploy.lockstep import run_lockstep
 
 DT = 0.001
-EPS = 1e-12
+BOUND_M = 50.0  # the master port's bound: safety.max_force_n
+BOUND_S = 1.0  # the slave port's: 2 max_reference_velocity_m_per_s
 
 
-def _network(delay: int, steps: int, seed: int, on: bool = True, cap: float = 5e7):
+def _network(delay: int, steps: int, seed: int, on: bool = True):
     """Drive a master (impedance) and a slave (admittance) port with random port signals,
-    each fed the other's input energy ``delay`` ticks late; yield (W_m, W_s, leak_m,
-    leak_s, alpha, beta) per tick."""
+    each fed the other's input energy ``delay`` ticks late; yield (W_m, W_s, alpha, beta)
+    per tick."""
     rng = random.Random(seed)
-    m = Port(True, 1e-6, cap, on)
-    s = Port(False, 1e-3, 1e3, on)
+    m = Port(True, BOUND_M, on)
+    s = Port(False, BOUND_S, on)
     to_s: list[tuple] = [(0.0, 0.0, 0.0)] * delay
     to_m: list[tuple] = [(0.0, 0.0, 0.0)] * delay
     f_m = [0.0, 0.0, 0.0]
@@ -32,47 +36,88 @@ def _network(delay: int, steps: int, seed: int, on: bool = True, cap: float = 5e
     f_s = [0.0, 0.0, 0.0]
     v_s = [0.0, 0.0, 0.0]
     for _ in range(steps):
-        for i in range(3):  # random walks with sign changes, and some exact zeros
+        for i in range(3):  # random walks with sign changes, exact zeros and tiny values
             f_m[i] = 0.98 * f_m[i] + rng.gauss(0.0, 1.0)
             v_m[i] = 0.95 * v_m[i] + rng.gauss(0.0, 0.01)
             f_s[i] = 0.98 * f_s[i] + rng.gauss(0.0, 1.0)
             v_s[i] = 0.95 * v_s[i] + rng.gauss(0.0, 0.01)
             if rng.random() < 0.01:
                 v_m[i] = 0.0
+            if rng.random() < 0.01:
+                v_m[i] *= 1e-9  # below the old velocity floor (1e-6 m/s)
+            if rng.random() < 0.01:
+                f_s[i] *= 1e-6  # below the old force floor (1e-3 N)
         to_s.append(tuple(m.e_in))
         to_m.append(tuple(s.e_in))
         m.step(f_m, v_m, m.peer_energy(to_m.pop(0)), DT)
         s.step(f_s, v_s, s.peer_energy(to_s.pop(0)), DT)
-        yield m.w, s.w, m.leak, s.leak, m.gain, s.gain
+        yield m.w, s.w, m.gain, s.gain
 
 
 @pytest.mark.parametrize("delay", [0, 1, 7, 50, 333])
-def test_observer_never_negative_after_pc(delay):
-    worst = 0.0
-    for w_m, w_s, leak_m, leak_s, _, _ in _network(delay, 4000, seed=delay):
-        for i in range(3):
-            # below the floors the PC may not act: what leaks is counted, and tiny
-            assert w_m[i] >= -leak_m[i] - EPS, (w_m, leak_m)
-            assert w_s[i] >= -leak_s[i] - EPS, (w_s, leak_s)
-            worst = min(worst, w_m[i], w_s[i])
-        assert max(leak_m) < 1e-6 and max(leak_s) < 1e-6
-    assert worst >= -1e-6
+def test_observer_never_negative_after_pc(delay: int) -> None:
+    """W >= 0 exactly, every tick, every axis: no floor lets an outflow through, and the
+    PC leaves no rounding residue (it sets E_out to the peer's E_in)."""
+    acted = 0
+    for w_m, w_s, alpha, beta in _network(delay, 4000, seed=delay):
+        assert min(w_m) >= 0.0 and min(w_s) >= 0.0, (w_m, w_s)
+        acted += sum(a > 0.0 for a in alpha) + sum(b > 0.0 for b in beta)
+    assert acted > 100  # the PC did act, often
 
 
-def test_observer_goes_negative_without_pc():
+def test_observer_goes_negative_without_pc() -> None:
     """The property is not vacuous: the same signals with the PC off make energy."""
     worst = min(min(*w_m, *w_s) for w_m, w_s, *_ in _network(50, 4000, seed=50, on=False))
     assert worst < -0.01
 
 
-def test_damping_never_exceeds_cap():
-    """A cap that binds (so check refuses it) still bounds the damping."""
-    cap = 5.0
-    hit = 0.0
-    for *_, alpha, _ in _network(7, 4000, seed=3, cap=cap):
-        assert max(alpha) <= cap
-        hit = max(hit, max(alpha))
-    assert hit == cap  # it did bind
+@pytest.mark.parametrize(
+    ("peer_j", "f_n", "v_m_per_s"),
+    [(0.0, 1.0, -0.5), (2e-4, 1.0, -0.5), (0.0, -3.0, 0.02), (1e-12, 2.0, -1e-8)],
+)
+def test_impedance_pc_dissipates_exactly_the_deficit(
+    peer_j: float, f_n: float, v_m_per_s: float
+) -> None:
+    """(T4)-(T5): alpha = -W / (dt v^2) on the deficit W this tick's outflow makes,
+    F' = F + alpha v, and W is back at exactly 0; no more damping than that, at a
+    velocity below the old floor too (the last case; the old code left W < 0 there)."""
+    port = Port(True, BOUND_M)
+    deficit = peer_j - (-f_n * v_m_per_s) * DT  # W after the raw outflow
+    assert deficit < 0.0
+    (f_out, _, _) = port.step((f_n, 0.0, 0.0), (v_m_per_s, 0.0, 0.0), (peer_j, 0.0, 0.0), DT)
+    alpha = -deficit / (DT * v_m_per_s**2)
+    assert port.gain[0] == pytest.approx(min(alpha, 1e6), rel=1e-9)
+    assert f_out == pytest.approx(f_n + alpha * v_m_per_s, rel=1e-9, abs=1e-12)
+    assert port.w[0] == 0.0
+    assert abs(f_out) <= abs(f_n) + 1e-12  # it stops the outflow at most, never reverses
+
+
+def test_admittance_pc_dissipates_exactly_the_deficit() -> None:
+    """(T7)-(T8) at the slave: beta = -W / (dt F^2), v' = v - beta F, W back at 0."""
+    port = Port(False, BOUND_S)
+    f_n, v_m_per_s, peer_j = 2.0, 0.1, 5e-5  # -F v = -0.2 W: outflow 2e-4 J, W = -1.5e-4
+    (v_out, _, _) = port.step((f_n, 0.0, 0.0), (v_m_per_s, 0.0, 0.0), (peer_j, 0.0, 0.0), DT)
+    beta = 1.5e-4 / (DT * f_n**2)
+    assert port.gain[0] == pytest.approx(beta, rel=1e-9)
+    assert v_out == pytest.approx(v_m_per_s - beta * f_n, rel=1e-9)
+    assert port.w[0] == 0.0
+
+
+@pytest.mark.parametrize("v_m_per_s", [1e-12, 1e-170, 5e-324, -5e-324, 0.0, math.nan])
+def test_tiny_velocity_keeps_everything_finite(v_m_per_s: float) -> None:
+    """A deficit left over (a restarted peer, here a hand-made one) at a velocity that
+    is tiny, subnormal, zero or NaN: no exception, the force finite and within the port's
+    bound, alpha finite; zero and NaN velocities leave the PC idle."""
+    port = Port(True, BOUND_M)
+    port.e_out[0] = 1.0  # W = -1 J before the tick
+    f, *_ = port.step((2.0, 0.0, 0.0), (v_m_per_s, 0.0, 0.0), (0.0, 0.0, 0.0), DT)
+    assert math.isfinite(f) and abs(f - 2.0) <= BOUND_M
+    assert math.isfinite(port.gain[0]) and math.isfinite(port.e_out[0])
+    if v_m_per_s == 0.0 or math.isnan(v_m_per_s):
+        assert f == 2.0 and port.gain[0] == 0.0
+    else:
+        assert abs(f - 2.0) == pytest.approx(BOUND_M)  # the guard bound, the rest in W
+        assert -1.0 <= port.w[0] < 0.0
 
 
 def _config(td: float, duration: float, **tdpa_fields):
@@ -91,12 +136,9 @@ def _config(td: float, duration: float, **tdpa_fields):
     return cfg
 
 
-def test_check_guards():
-    cfg = _config(0.0, 1.0)
-    assert list(tdpa.check(cfg)) == []
-    assert len(list(tdpa.check(_config(0.0, 1.0, max_damping_n_s_per_m=200.0)))) == 1
-    assert len(list(tdpa.check(_config(0.0, 1.0, max_admittance_m_per_n_s=1.0)))) == 1
-    assert len(list(tdpa.check(_config(0.0, 1.0, velocity_floor_m_per_s=0.0)))) == 1
+def test_check_only_asks_for_the_pc() -> None:
+    """No floors and caps to tune: the PC on is the whole condition."""
+    assert list(tdpa.check(_config(0.0, 1.0))) == []
     assert len(list(tdpa.check(_config(0.0, 1.0, passivity_control=False)))) == 1
 
 
@@ -116,7 +158,7 @@ def _summary(cfg):
     }
 
 
-def test_long_delay_run_bounded_and_observer_nonnegative():
+def test_long_delay_run_bounded_and_observer_nonnegative() -> None:
     td, duration = 0.5, 10.0
     on = _summary(_config(td, duration))
     off = _summary(_config(td, duration, passivity_control=False))  # plain position-force
@@ -135,8 +177,8 @@ def test_long_delay_run_bounded_and_observer_nonnegative():
         pf = None
     if pf is not None:
         assert pf["peak_force"] > 10.0
-    # with it: bounded, and the logged observers stay >= 0 (up to the floors' leak)
+    # with it: bounded, and the logged observers stay >= 0, exactly
     assert on["finite"]
     assert on["peak_force"] < 5.0
-    assert on["observer_min"] >= -1e-6
-    assert on["beta_max"] <= 1e3 and on["alpha_max"] <= 5e7
+    assert on["observer_min"] >= 0.0
+    assert math.isfinite(on["alpha_max"]) and math.isfinite(on["beta_max"])

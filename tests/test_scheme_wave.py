@@ -4,7 +4,8 @@
 is passive for any constant delay under random power input, and an un-normalised
 transform is not; (b) in lockstep it tracks at no delay and stays bounded, with a
 channel energy >= 0, at a long one; (c) the transmitted wave integral corrects the
-drift that lost samples leave.
+drift that lost samples leave; (d) across lost samples the receiver takes in no more
+wave energy than was sent and arrived, for either ``lost_wave`` choice.
 """
 
 from __future__ import annotations
@@ -33,7 +34,12 @@ def _receive(rx, sample: tuple[int, float, float]) -> float:
 
 
 def _channel_energy(
-    m2s: int, s2m: int, seed: int, s2b_master: float | None = None, receivers: bool = False
+    m2s: int,
+    s2m: int,
+    seed: int,
+    s2b_master: float | None = None,
+    receivers: bool = False,
+    lost_wave: str = "zero",
 ) -> np.ndarray:
     """E(t) = sum (F_m xd_m - F_s xd_s) dt of a wave channel with pure delays of ``m2s`` and
     ``s2m`` samples, the master's velocity and the slave's force random (seeded).
@@ -47,7 +53,7 @@ def _channel_energy(
     # each line holds (seq, wave, integral) as sent; a side reads what was sent N ticks ago
     to_s = deque([(-1, 0.0, 0.0)] * m2s)
     to_m = deque([(-1, 0.0, 0.0)] * s2m)
-    rx_m, rx_s = wave._Receiver(20.0, 5.0), wave._Receiver(20.0, 5.0)
+    rx_m, rx_s = wave._Receiver(20.0, 5.0, lost_wave), wave._Receiver(20.0, 5.0, lost_wave)
     last_m = last_s = (-1, 0.0, 0.0)
     u_int = v_int = 0.0
     v_sent = (-1, 0.0, 0.0)  # the slave's sample of the previous tick (s2m = 0 reads it)
@@ -94,10 +100,10 @@ def test_the_wave_channel_is_passive_for_any_constant_delay(m2s: int, s2m: int) 
     way; 0 both ways is an algebraic loop, so 0 goes with 1 the other way), with plain
     waves and through the law's receivers with loss."""
     for seed in (1, 2):
-        for receivers in (False, True):
-            e = _channel_energy(m2s, s2m, seed, receivers=receivers)
+        for receivers, lost in ((False, "zero"), (True, "zero"), (True, "passive-hold")):
+            e = _channel_energy(m2s, s2m, seed, receivers=receivers, lost_wave=lost)
             scale = 1.0 + float(np.max(np.abs(e)))
-            assert e.min() >= -1e-9 * scale, (m2s, s2m, seed, receivers, e.min())
+            assert e.min() >= -1e-9 * scale, (m2s, s2m, seed, receivers, lost, e.min())
 
 
 @pytest.mark.parametrize(("m2s", "s2m"), [(0, 1), (1, 1)])
@@ -110,9 +116,45 @@ def test_an_un_normalised_transform_makes_energy(m2s: int, s2m: int) -> None:
     assert e.min() < -1.0
 
 
+@pytest.mark.parametrize("lost_wave", ["zero", "passive-hold"])
+def test_a_lost_sample_brings_no_energy_the_sender_did_not_deliver(lost_wave: str) -> None:
+    """(W13)-(W14): a receiver fed random waves (with their integrals), 30 % of them lost
+    in bursts of 1-5 ticks (the last good sample stays in force), never takes in more
+    wave energy, sum 1/2 y^2 dt, than the samples that arrived carried, at every tick, and
+    so never more than was sent. With "zero" a lost tick feeds 0 to the filter; with
+    "passive-hold" the held wave."""
+    rng = random.Random(7)
+    rx = wave._Receiver(50.0, 2.0, lost_wave)
+    sent_j = arrived_j = used_j = 0.0
+    integral = 0.0
+    last = (-1, 0.0, 0.0)
+    lost_left = 0
+    for k in range(5000):
+        w = rng.gauss(0.0, 3.0) + 5.0 * math.sin(0.01 * k)
+        integral += w * DT
+        sent_j += 0.5 * w * w * DT
+        if lost_left == 0 and rng.random() < 0.1:
+            lost_left = rng.randint(1, 5)
+        if lost_left:
+            lost_left -= 1
+        else:
+            last = (k, w, integral)
+            arrived_j += 0.5 * w * w * DT
+        y_before = rx.y[0]
+        used = _receive(rx, last)
+        used_j += 0.5 * used * used * DT
+        assert used_j <= arrived_j * (1.0 + 1e-12) + 1e-15, (k, used_j, arrived_j)
+        if last[0] != k:  # a lost tick: what the filter was fed
+            a = wave.filter_coefficient(50.0, DT)
+            fed = last[1] if lost_wave == "passive-hold" else 0.0
+            assert rx.y[0] == pytest.approx(y_before + a * (fed - y_before))
+    assert arrived_j < sent_j and used_j > 0.5 * arrived_j  # lossy, and not just silent
+
+
 def test_check_refuses_a_fast_filter_and_a_mismatched_slave() -> None:
     base = with_overrides(resolve("paper-td0"), scheme="wave")
     assert violations(base) == []
+    assert base.scheme.wave.lost_wave == "zero"  # Hirche & Buss's passive choice
     fast = replace_path(base, "scheme.wave.filter_hz", 600.0)
     assert any("Nyquist" in v for v in violations(fast))
     bad = replace_path(base, "scheme.wave.slave_damping_n_s_per_m", (25.0, 200.0, 25.0))

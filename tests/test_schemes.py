@@ -2,8 +2,9 @@
 
 Each scheme's defining property has its own test file (test_scheme_<name>.py); this one
 checks what the seam promises for all of them: the paper's runs unchanged, the payload
-each scheme declares is what it sends, every command within the safety layer's limits,
-and the same three real-time processes running any scheme.
+each scheme declares is what it sends, every command within the safety layer's limits
+(with laws that ask for more, so that a broken limit fails), and the same three
+real-time processes running any scheme.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import numpy as np
 import pytest
 
 from common import schemes
-from common.config import replace_path
+from common.config import replace_path, to_toml
 from common.messages import SCHEMA_VERSION, SCHEMA_VERSION_AUX, encode
 from common.safety import Mode
 from deploy.lockstep import run_lockstep
@@ -52,17 +53,13 @@ def test_paper_is_the_default_and_its_runs_are_unchanged_by_naming_it() -> None:
 
 
 @pytest.mark.parametrize("name", schemes.NAMES)
-def test_each_scheme_sends_its_payload_and_stays_within_the_limits(name: str) -> None:
+def test_each_scheme_sends_its_payload_and_stays_engaged(name: str) -> None:
     """Both nodes ticked back to back (no channel): the payload is the declared length
-    (the paper's messages stay version 1), every torque is finite and within the guard's
-    limits, and both stations engage and stay engaged."""
+    (the paper's messages stay version 1), and both stations engage and stay engaged.
+    (The torque limits: :func:`test_every_applied_torque_is_within_the_limits`.)"""
     config = _config(name)
     want = schemes.payload(name)
     master, slave = MasterNode(config), SlaveNode(config)
-    limits = {
-        "master": np.array(config.safety.master_torque_limit_nm),
-        "slave": np.array(config.safety.slave_torque_limit_nm),
-    }
     to_slave = to_master = None
     period_ns = round(config.period_s * 1e9)
     for k in range(1500):
@@ -71,9 +68,6 @@ def test_each_scheme_sends_its_payload_and_stays_within_the_limits(name: str) ->
         s_msg = slave.tick(t_ns, to_slave)
         to_slave, to_master = m_msg, s_msg
         assert len(m_msg.aux) == want.m2s and len(s_msg.aux) == want.s2m
-        for role, node in (("master", master), ("slave", slave)):
-            tau = np.array(node.station.guard.last)
-            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= limits[role] + 1e-12)
     assert master.station.mode is Mode.ENGAGED and slave.station.mode is Mode.ENGAGED
     assert all(math.isfinite(v) for v in m_msg.aux + s_msg.aux)
     for msg in (m_msg, s_msg):  # a payload travels as version 2, none (the paper's) as 1
@@ -81,6 +75,77 @@ def test_each_scheme_sends_its_payload_and_stays_within_the_limits(name: str) ->
         assert version == (SCHEMA_VERSION_AUX if msg.aux else SCHEMA_VERSION)
     if name == "paper":
         assert want == schemes.Payload(0, 0)
+
+
+class _Greedy:
+    """A law that asks for ``factor`` times its torques from tick ``start`` on (and for
+    NaN, inf, -inf on one tick): everything else is the wrapped law's."""
+
+    def __init__(self, law: object, factor: float, start: int = 200, bad: int = 150) -> None:
+        self._law, self._factor, self._start, self._bad = law, factor, start, bad
+        self.ticks = 0
+        self.wanted: list[list[float]] = []
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._law, name)
+
+    def step(self, *args: object, **kw: object) -> list[float]:
+        tau = list(self._law.step(*args, **kw))
+        self.ticks += 1
+        if self.ticks == self._bad:
+            tau = [math.nan, math.inf, -math.inf]
+        elif self.ticks >= self._start:
+            tau = [self._factor * t for t in tau]
+        self.wanted.append(tau)
+        return tau
+
+
+def _check_applied(
+    applied: list[list[float]], wanted: list[list[float]], limit: tuple, step: tuple
+) -> None:
+    """Every applied torque finite, within +-limit and within step of the previous one;
+    and the law did ask for more than the limit (else the check proves nothing)."""
+    tau = np.asarray(applied, dtype=float)
+    lim, stp = np.asarray(limit), np.asarray(step)
+    assert np.all(np.isfinite(tau))
+    assert np.all(np.abs(tau) <= lim + 1e-12), np.abs(tau).max(axis=0)
+    assert np.all(np.abs(np.diff(tau, axis=0)) <= stp + 1e-12)
+    asked = np.asarray(wanted, dtype=float)
+    assert np.any(np.where(np.isfinite(asked), np.abs(asked), 0.0) > lim)
+    assert np.any(~np.isfinite(asked))
+
+
+@pytest.mark.parametrize("name", schemes.NAMES)
+def test_every_applied_torque_is_within_the_limits(name: str) -> None:
+    """Each scheme's laws, made to ask for 1000 times their torques (and once for NaN and
+    inf), through both stations: every torque the master's device and the slave's robot
+    are commanded is finite, within the guard's limit and step, whatever the law wanted.
+    The torques are taken where they reach the actuators, not from the guard."""
+    config = _config(name)
+    master, slave = MasterNode(config), SlaveNode(config)
+    laws = (_Greedy(master.station.controller, 1e3), _Greedy(slave.station.controller, 1e3))
+    master.station.controller, slave.station.controller = laws
+    sent_m: list[list[float]] = []
+    sent_s: list[list[float]] = []
+    send, actuate = master.device.send_joint_torques, slave.robot.actuate
+    master.device.send_joint_torques = lambda tau: (sent_m.append(list(tau)), send(tau))[1]
+    slave.robot.actuate = lambda tau, *a, **kw: (sent_s.append(list(tau)), actuate(tau, *a, **kw))[
+        1
+    ]
+    to_slave = to_master = None
+    period_ns = round(config.period_s * 1e9)
+    for k in range(800):
+        t_ns = k * period_ns
+        m_msg = master.tick(t_ns, to_master)
+        s_msg = slave.tick(t_ns, to_slave)
+        to_slave, to_master = m_msg, s_msg
+    safety = config.safety
+    _check_applied(
+        sent_m, laws[0].wanted, safety.master_torque_limit_nm, safety.master_torque_step_nm
+    )
+    _check_applied(
+        sent_s, laws[1].wanted, safety.slave_torque_limit_nm, safety.slave_torque_step_nm
+    )
 
 
 def test_an_unknown_scheme_is_refused_before_anything_runs(tmp_path: Path) -> None:
@@ -104,10 +169,17 @@ def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str
     """``--scheme`` reaches both stations through the launcher: the three processes end
     cleanly, each station ran the scheme (its summary says so), the slave engages on the
     master's samples, nothing FAULTs, and every logged torque is within the guard's
-    limits. How long a scheme stays engaged in real time depends on the scheduler (wave's
+    limits, set tight enough (master 0.01 N m, slave elbow 0.6 N m) that the laws ask for
+    more and the guard must clip. How long a scheme stays engaged in real time depends on the scheduler (wave's
     master chatters when samples come late, and the slave's checks then hold it: README,
     "How the schemes compare"), so it is not asserted here."""
-    procs = launch("paper-td0", tmp_path, td_s=0.01, duration_s=3.0, teleop_id="sch", scheme=name)
+    # limits the laws pass (the master's joints, the slave's elbow under gravity), so that
+    # the guard must act for the check below to hold
+    tight = replace_path(resolve("paper-td0"), "safety.master_torque_limit_nm", (0.01,) * 3)
+    tight = replace_path(tight, "safety.slave_torque_limit_nm", (15.0, 30.0, 0.6))
+    scenario = tmp_path / "tight.toml"
+    scenario.write_text(to_toml(tight))
+    procs = launch(str(scenario), tmp_path, td_s=0.01, duration_s=3.0, teleop_id="sch", scheme=name)
     try:
         deadline = time.monotonic() + 60
         codes = {r: p.wait(max(0.1, deadline - time.monotonic())) for r, p in procs.items()}
@@ -122,15 +194,14 @@ def test_each_scheme_runs_as_three_real_time_processes(tmp_path: Path, name: str
     assert np.any(engaged) and not np.any(slave["mode"] == float(Mode.FAULT))
     assert not np.any(master["mode"] == float(Mode.FAULT))
     assert np.all(slave["rx_seq"][engaged] >= 0)
-    config = _config(name)
-    for table, limit in (
-        (master, config.safety.master_torque_limit_nm),
-        (slave, config.safety.slave_torque_limit_nm),
+    for table, prefix, limit in (
+        (master, "tau_m", tight.safety.master_torque_limit_nm),
+        (slave, "tau", tight.safety.slave_torque_limit_nm),
     ):
-        prefix = "tau_m" if table is master else "tau"
-        for j, lim in enumerate(limit, start=1):
-            tau = table[f"{prefix}_{j}"]
-            assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= lim + 1e-12)
+        tau = np.stack([table[f"{prefix}_{j}"] for j in (1, 2, 3)], axis=1)
+        assert np.all(np.isfinite(tau)) and np.all(np.abs(tau) <= np.asarray(limit) + 1e-12)
+        # the laws asked for more: some joint sat on its limit (the guard clipped it)
+        assert np.any(np.isclose(np.abs(tau), np.asarray(limit), rtol=0.0, atol=1e-12))
         assert np.all(np.isfinite(table["p_port_w"]))
 
 

@@ -26,11 +26,11 @@ T_s the slave-to-master one (T2). The slave's y_m(t - T_m) is the station's refe
 -k_f F_e, as the paper's (12), and F_h = k_f F_e. Before the first slave sample the
 master has no coupling (only its damping); the slave tracks ``x_ref`` (its start pose).
 
-**The stability condition, derived here** (a Lyapunov-Krasovskii argument as the
-tutorial's; it is *sufficient*). Let T̄_m >= T_m(t), T̄_s >= T_s(t) bound the (possibly
-time-varying) delays, K the coupling, e = y_m - x_s, and V_m = (k_p/k_f) E_m, V_s = E_s
-the arms' kinetic energies (so that dV_m/dt = yd_m . (F_m + F_h / k_f), dV_s/dt = xd_s .
-(F_s - F_e)). Writing x_s(t - T_s) = x_s - int_{t-T_s}^t xd_s, the function
+**The stability condition** (a Lyapunov-Krasovskii argument; it is *sufficient*). Let
+T̄_m >= T_m(t), T̄_s >= T_s(t) bound the delays, K the coupling, e = y_m - x_s, and V_m =
+(k_p/k_f) E_m, V_s = E_s the arms' kinetic energies (so that dV_m/dt = yd_m . (F_m + F_h /
+k_f), dV_s/dt = xd_s . (F_s - F_e)). Writing x_s(t - T_s) = x_s - int_{t-T_s}^t xd_s, the
+function
 
     V = (V_m + V_s) / K + |e|^2 / 2
         + sum over (i, j) in {(m, s), (s, m)} of
@@ -41,26 +41,40 @@ has, with Cauchy-Schwarz on |int xd| (|int_{t-T}^t xd|^2 <= T int_{t-T}^t |xd|^2
 
     dV/dt <= -(B_m/K - a_m/2 - T̄_m^2/(2 a_s)) |yd_m|^2 - (B_s/K - a_s/2 - T̄_s^2/(2 a_m)) |xd_s|^2.
 
-Both brackets are positive for some a_m, a_s > 0 if and only if (minimising the product
-of the two right-hand sides over a_m a_s: a_m a_s = T̄_m T̄_s)
+Both brackets are >= 0 for some a_m, a_s > 0 if and only if (minimising the product of
+the two right-hand sides over a_m a_s: a_m a_s = T̄_m T̄_s)
 
-    4 B_m B_s > K^2 (T̄_m + T̄_s)^2                                              (PD-C)
+    4 B_m B_s >= K^2 (T̄_m + T̄_s)^2                                             (PD-C)
 
-per axis. Then V is non-increasing, velocities are square integrable and the positions
-bounded; with F_h = F_e = 0 the velocities and e go to zero (Barbalat), as the papers
-conclude. The tutorial states the P+d condition as 4 B_m B_s > (T̄_m^2 + T̄_s^2) K_m K_s
-(as far as I recall its text, not checked against it here); (PD-C) is the same form, up
-to 2 times more conservative (equal delays: 4 T̄^2 against 2 T̄^2), and is what ``check``
-enforces. The sampled-data effects (the 1 ms zero-order hold, the Levant velocity
-estimate in place of the true one) are not in the argument; they are what the damping
-caps and the margin below are for.
+per axis. This is the dissipation condition of D. Lee and M. W. Spong, "Passive bilateral
+teleoperation with constant time delay", IEEE Trans. Robotics 22(2), 269-281, 2006 (its
+K_dis >= ((T̄_1 + T̄_2)/2) K_P, the same K_dis on both sides, from the same lemma with
+a = T̄): with B_m = B_s, (PD-C) *is* it; with unequal dampings it is that lemma with
+free a_m, a_s. P+d is their law with the velocity coupling K_v and the extra P action
+P_ε left out (the paper was not at hand in this session: the condition is stated from
+its text as recalled, and derived above independently). ``check`` enforces (PD-C) as
+it stands, ``damping_margin`` 1 by default. At equality V is non-increasing (the
+teleoperator passive); with F_h = F_e = 0 the velocities and e go to zero (Barbalat)
+where the brackets are strictly positive, which any B_m, B_s > 0 with a delay bound
+above the true delay gives.
 
-**The delay bound.** T̄_m, T̄_s: ``delay_bound_s`` (0: each direction's own largest
-channel delay: ``delay_s`` for constant, ``range_s[1]`` for unknown, ``delay_s +
-jitter_s`` for varying), plus the age a sample can reach at the law after the channel:
-the playout hold (``playout.max_extra_s``) and the watchdog's timeout
-(``safety.peer_timeout_periods`` periods, through which the last good sample is held).
-A channel whose own delay exceeds a nonzero ``delay_bound_s`` is refused.
+**The delay bound.** T̄_m, T̄_s: the age of the peer's sample when the law uses it, i.e.
+each direction's channel delay (``delay_bound_s`` where set, a stated upper bound;
+otherwise the configured model's own: ``delay_s`` for constant, ``range_s[1]`` for
+unknown, ``delay_s + jitter_s`` for varying), plus the loop's own lag: the playout hold
+(``playout.max_extra_s``) and the one tick between a sample's send and its first use
+(lockstep measures ages of 1-2 ticks at 0 ms, channel + 1 tick above). The watchdog's
+timeout is *not* in the bound: it is a separate safety layer (a held sample past it
+makes the station HOLD, :mod:`common.safety`). A channel whose own delay exceeds a
+nonzero ``delay_bound_s`` is refused.
+
+**The minimum damping.** At 0 ms the channel needs no dissipation, but the condition
+still asks for some: the loop's lag (2 ms each way at 1 kHz) is a delay, and B_m, B_s > 0
+is what makes the velocities converge (the strict brackets above). So (PD-C) evaluated
+with the lag alone is the floor: 4 B_m B_s = K^2 (4 ms)^2, B_m = 0.08, B_s = 4.65 N s/m
+at K = 300 N/m. (It also covers the zero-order hold's own requirement for a sampled
+spring, b > K dt / 2 per side: J. E. Colgate and G. G. Schenkel, "Passivity of a class of
+sampled-data systems: application to haptic interfaces", J. Robotic Systems 14(1), 1997.)
 
 **The tuning rule** (:func:`gains`, per axis). Damping left at 0 is sized from (PD-C):
 the product P = margin K^2 (T̄_m + T̄_s)^2 / 4, split in the ratio of the caps
@@ -69,19 +83,23 @@ each side renders stably at the 1 ms step; the Phantom's tool point has an effec
 mass of about 0.01-0.07 kg, the Catalyst's about 0.3-1.8 kg). Where that would pass the
 caps, the damping is the caps and K is lowered instead, to the largest the condition
 allows with them: K = sqrt(4 B_m B_s / (margin (T̄_m + T̄_s)^2)). This is P+d's price
-for a long delay: a soft coupling (about 27 N/m at 1 s one-way, 101 N/m at 250 ms,
-300 N/m up to about 50 ms) and a slow slave (its lag is about B_s / K). With one
-damping given, the other is sized from it the same way.
-Defaults: K = 300 N/m, caps 5 and 300 N s/m (slave units; the master renders
-k_f k_p B_m on its own velocity), margin 2, ``delay_bound_s`` 0: every scenario gets
-the damping its own delay needs, 1 s one-way included.
+for a long delay: a soft coupling (about 39 N/m at 1 s one-way, 154 N/m at 250 ms, 300
+N/m up to about 125 ms) and a slow slave (its lag is about B_s / K). With one damping
+given, the other is sized from it the same way. Defaults: K = 300 N/m, caps 5 and 300
+N s/m (slave units; the master renders k_f k_p B_m on its own velocity), margin 1,
+``delay_bound_s`` 0: every scenario gets the damping its own delay needs, 1 s one-way
+included.
 
-**Port powers** (:mod:`common.schemes`: into the channel, slave units):
+**Port powers** (:mod:`common.schemes`: into the channel, slave units, the force the
+channel applies to the side's arm dotted with that arm's own velocity, negated):
 
 - master: ``-F_cm . k_p xd_m`` (the channel pulls the master with F_cm);
-- slave: ``-F_cs . xd_ref`` (the coupling spring's end moves with the reference).
+- slave: ``-F_cs . xd_s`` (the channel pulls the slave with F_cs).
 
-With no delay F_cm = -F_cs and xd_ref = k_p xd_m: the two cancel.
+The channel is the delayed spring: with no delay F_cm = -F_cs, and the sum is
+d/dt (K |e|^2 / 2), its stored energy. Under delay its observed energy may go negative:
+the delayed coupling alone is not passive, the damping injection (outside the channel,
+on each arm's own velocity) is what (PD-C) sizes to pay for it.
 
 Telemetry: ``iq`` is the slave's coupling force F_cs (N, PD-4), ``omega`` the position
 error y_m(t - T_m) - x_s (m). The hold is :class:`~common.schemes.cartesian.SlaveHold`
@@ -114,13 +132,19 @@ def link_bound_s(link: LinkConfig) -> float:
     return link.delay_s
 
 
+def loop_lag_s(config: ScenarioConfig) -> float:
+    """The age a sample has at the law beyond the channel's delay: the playout hold and
+    one tick (module docstring, "The delay bound"); not the watchdog's timeout."""
+    return config.playout.max_extra_s + config.period_s
+
+
 def delay_bounds(config: ScenarioConfig) -> tuple[float, float]:
     """(T̄_m, T̄_s): the bounds on the age of the peer's sample at each law (docstring)."""
     table = config.scheme.pd
-    extra = config.playout.max_extra_s + config.safety.peer_timeout_periods * config.period_s
+    lag = loop_lag_s(config)
     if table.delay_bound_s > 0.0:
-        return table.delay_bound_s + extra, table.delay_bound_s + extra
-    return link_bound_s(config.channel.m2s) + extra, link_bound_s(config.channel.s2m) + extra
+        return table.delay_bound_s + lag, table.delay_bound_s + lag
+    return link_bound_s(config.channel.m2s) + lag, link_bound_s(config.channel.s2m) + lag
 
 
 def gains(config: ScenarioConfig) -> tuple[Vec3, Vec3, Vec3]:
@@ -163,8 +187,8 @@ def gains(config: ScenarioConfig) -> tuple[Vec3, Vec3, Vec3]:
 def check(config: ScenarioConfig) -> Iterator[str]:
     """Violations of (PD-C) by the gains :func:`gains` gives, for the delay bound."""
     table = config.scheme.pd
-    if table.damping_margin <= 1.0:
-        yield f"pd.damping_margin {table.damping_margin} must exceed 1"
+    if table.damping_margin < 1.0:
+        yield f"pd.damping_margin {table.damping_margin} must be at least 1"
     if table.delay_bound_s > 0.0:
         for name in ("m2s", "s2m"):
             own = link_bound_s(getattr(config.channel, name))
@@ -177,9 +201,10 @@ def check(config: ScenarioConfig) -> Iterator[str]:
     k, bm, bs = gains(config)
     for i, axis in enumerate("xyz"):
         lhs, rhs = 4.0 * bm[i] * bs[i], k[i] * k[i] * (t_m + t_s) ** 2
-        if not lhs > rhs:  # eq. (PD-C)
+        # eq. (PD-C); the relative 1e-9 forgives the rounding of a product sized to it
+        if not lhs >= rhs * (1.0 - 1e-9):
             yield (
-                f"pd axis {axis}: 4 B_m B_s = {lhs:.4g} <= K^2 (T_m + T_s)^2 = {rhs:.4g} "
+                f"pd axis {axis}: 4 B_m B_s = {lhs:.4g} < K^2 (T_m + T_s)^2 = {rhs:.4g} "
                 f"(K {k[i]:g} N/m, B_m {bm[i]:g}, B_s {bs[i]:g} N s/m, "
                 f"T_m {t_m:g} s, T_s {t_s:g} s)"
             )
@@ -272,9 +297,9 @@ class SlaveLaw(SlaveHold):
             b0, b1, b2 = self.damping
             # eq. (PD-4): F_cs = K (k_p x_m(t - T_m) - x_s)
             c0, c1, c2 = self.iq = (k0 * e0, k1 * e1, k2 * e2)
-            w = xd_ref
-            # port power: -F_cs . xd_ref, into the channel (module docstring)
-            self.port_power_w = -(c0 * w[0] + c1 * w[1] + c2 * w[2])
+            # port power: -F_cs . xd_s, into the channel (module docstring), as the
+            # master's: the coupling force on the arm, the arm's own velocity
+            self.port_power_w = -(c0 * xd_s[0] + c1 * xd_s[1] + c2 * xd_s[2])
             # eq. (PD-5): F_s = F_cs - B_s xd_s
             force = (c0 - b0 * xd_s[0], c1 - b1 * xd_s[1], c2 - b2 * xd_s[2])
         # eq. (PD-6): tau_s = g_s(q) + J_s^T F_s

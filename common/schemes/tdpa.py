@@ -2,13 +2,16 @@
 
 Sources: B. Hannaford and J.-H. Ryu, "Time-domain passivity control of haptic
 interfaces", IEEE Trans. Robotics and Automation 18(1), 2002 (passivity observer and
-controller); J.-H. Ryu, J. Artigas and C. Preusche, "A passive bilateral control scheme
-for a teleoperator with time-varying communication delay", Mechatronics 20(7), 2010 (the
-two-port network split into one observer per port, each fed by the input energy the
-other port sends along with its data); J. Artigas, J.-H. Ryu, C. Preusche and
-G. Hirzinger, "Time domain passivity control for position-position teleoperation
-architectures", Presence 19(5), 2010 (the admittance-type PC modifying the velocity
-command the slave tracks, and the resulting position drift).
+controller); J.-H. Ryu, D.-S. Kwon and B. Hannaford, "Stable teleoperation with
+time-domain passivity control", IEEE Trans. Robotics and Automation 20(2), 365-373, 2004
+(the observer and PC at each port of a teleoperator, the PC dissipating exactly the
+observed deficit: (T4), (T7) below); J.-H. Ryu, J. Artigas and C. Preusche, "A passive
+bilateral control scheme for a teleoperator with time-varying communication delay",
+Mechatronics 20(7), 2010 (the two-port network split into one observer per port, each
+fed by the input energy the other port sends along with its data); J. Artigas, J.-H. Ryu,
+C. Preusche and G. Hirzinger, "Time domain passivity control for position-position
+teleoperation architectures", Presence 19(5), 2010 (the admittance-type PC modifying the
+velocity command the slave tracks, and the resulting position drift).
 
 **Architecture** (position-force, 2-channel, all in the slave's units: the master's
 velocity scaled by k_p, forces in N). The master sends x_m, xd_m (the station's sample)
@@ -19,16 +22,17 @@ channel network (the delay and both passivity controllers) has two ports::
     master port: force F_m' (rendered as -k_f F_m'), velocity v_m = k_p xd_m
     slave port:  force F_e (the slave on the environment), velocity v_s' (commanded)
 
-**Port power, energies** (per axis i; each a running sum, monotone)::
+**Port power, energies** (per axis i; running sums)::
 
-    P_m,i = F_m',i v_m,i        P_s,i = -F_e,i v_s',i                              (T1)
-    E_in,i  += max(P_i, 0) dt   E_out,i += max(-P_i, 0) dt                         (T2)
+    P_i = F_m',i v_m,i (master),  -F_e,i v_s',i (slave)                           (T1)
+    E_in,i  += max(p_i, 0) dt     E_out,i += max(-p_i, 0) dt - D_i                 (T2)
 
-with the powers taken *after* the local PC acted, so that E_out is the energy that
-actually left the network at that port: the energy the PC dissipated is booked in the
-port's balance (its output is the raw outflow less what the PC took). ``port_power_w``
-is sum_i P_i, the interface's definition (:mod:`common.schemes`): the power into the
-channel at this port; at zero delay and no PC action P_m + P_s = 0.
+p_i the raw port power (before the PC), D_i = alpha_i v_m,i^2 dt (beta_i F_e,i^2 dt at
+the slave) the energy the PC dissipated this tick, booked against the port's outflow
+(E_out is the energy that left the network net of what the PC took back). E_in is what
+each side sends its peer. ``port_power_w`` is sum_i P_i *after* the PC, the interface's
+definition (:mod:`common.schemes`): the power into the channel at this port; at zero
+delay and no PC action P_m + P_s = 0.
 
 **Per axis, not total.** The energies are kept per Cartesian axis (3 floats each way),
 as is usual for 3-DOF TDPA: each axis gets its own damper, so that a deficit in one
@@ -39,30 +43,40 @@ transparent, and no axis can spend energy another one stored.
 
     W_m,i = E_in,s,i(t - T2) - E_out,m,i(t)        W_s,i = E_in,m,i(t - T1) - E_out,s,i(t)   (T3)
 
-**Impedance-type PC at the master** (a variable damper on the rendered force), active
-only when this tick's outflow would make W_m,i negative::
+**Impedance-type PC at the master** (a variable damper on the rendered force), Ryu, Kwon
+and Hannaford 2004's PC: it acts whenever the observer is negative, and then dissipates
+exactly the deficit, no more::
 
-    alpha_i = min(-W_m,i / (dt v_m,i^2),  -P_m,i / v_m,i^2,  cap)   if |v_m,i| > floor   (T4)
+    alpha_i = -W_m,i / (dt v_m,i^2)   if W_m,i < 0 and v_m,i != 0,   else 0           (T4)
     F_m',i  = F_m,i + alpha_i v_m,i,   F_m,i = F_e,i^T2 (faded)                           (T5)
+
+so that D_i = alpha_i v_m,i^2 dt = -W_m,i and the observer is back at exactly 0 (the code
+sets E_out := E_in,peer, so that no rounding residue is left for a later tick to act on).
 
 **Admittance-type PC at the slave** (a series admittance on the velocity command)::
 
     v_s,i   = k_p xd_m,i^T1 + k_c (k_p x_m,i^T1 - x_d,i)   (clamped to v_max)          (T6)
-    beta_i  = min(-W_s,i / (dt F_e,i^2),  v_s,i / F_e,i,  cap_beta)  if |F_e,i| > f_floor   (T7)
+    beta_i  = -W_s,i / (dt F_e,i^2)   if W_s,i < 0 and F_e,i != 0,   else 0            (T7)
     v_s',i  = v_s,i - beta_i F_e,i                                                      (T8)
 
-The middle term of (T4)/(T7) keeps the modified power from changing sign: the PC at
-most stops the outflow (F_m',i = 0, v_s',i = 0), it never pushes the port the other
-way. With it and W >= 0 before the tick, one step of (T4) brings W back to exactly 0
-(the raw outflow of a tick is never less than the deficit it creates). The observer
-can go negative only where a guard holds the PC back: below the velocity floor (force
-floor at the slave) by at most |F| floor dt a tick (``leak``, J per axis, counts it),
-or where the cap binds, which :func:`check` refuses: it requires the cap to cover what
-one tick can need at the floor, cap >= max|F| / floor (|F_m,i| <= ``max_force_n`` by
-the master station's check) and cap_beta >= max|v_s,i| / f_floor (|v_s,i| <= 2 v_max,
-v_max = ``max_reference_velocity_m_per_s``: the station bounds k_p xd_m, (T6) clamps
-the drift term). Because of the middle term the force (velocity) change is bounded by
-the force (velocity) itself however large the damping, so a large cap is harmless.
+**No floor, no cap: why the observer stays >= 0.** Suppose W >= 0 before a tick. An
+outflow p < 0 makes W = W_before + p dt >= p dt, so the correction the PC applies,
+|alpha v| = -W / (dt |v|) <= |p| / |v| = |F| (resp. |beta F| <= |v|): one tick never
+needs more than the force (velocity) itself, however small v (F) is: the PC at most stops
+the outflow and never reverses the port. |F_m,i| <= ``safety.max_force_n`` (the master
+station's check on F_e) and |v_s,i| <= 2 v_max (v_max = ``max_reference_velocity_m_per_s``:
+the station bounds k_p xd_m, (T6) clamps the drift term), so W >= 0 at every tick, by
+induction, with no velocity or force floor: a damper forced large at small velocities
+(what a floor with a cap covering it did, 5e7 N s/m) only chatters.
+
+**Numerics.** The correction is computed as c = (-W / dt) / |v| (never v^2, which
+underflows to 0 for |v| < 1e-162: Python would raise on the division), and clipped to
+the bound above (``max_force_n`` at the master, 2 v_max at the slave): an overflow to
+inf, or a NaN, becomes that bound, and F' (v') stays finite. The clip binds only off the
+invariant (a peer that restarted, a hand-made state): the deficit not dissipated then
+stays in W, and the next ticks' PC works it off. What is applied is bounded again by
+the torque guard downstream (:class:`common.safety.TorqueGuard`). alpha, beta are
+telemetry here (c / |v|, clipped to the payload's range ``_AUX_MAX``).
 
 **Slave** (position-force with the PC in the velocity path): the modified command is
 integrated into the slave's own position reference, re-based on ``x_ref`` at
@@ -111,33 +125,11 @@ _AUX_MAX = 1e6  # common.messages.MAX_AUX_VALUE: telemetry items are clipped to 
 
 
 def check(config: ScenarioConfig) -> Iterator[str]:
-    """The guards' conditions for the observer to stay >= 0 (module docstring).
-
-    The floors must be positive (they guard a division). Each cap must cover what one
-    tick can need at its floor, so that it never binds while the observer is >= 0:
-    cap >= max_force_n / velocity_floor, cap_beta >= 2 v_max / force_floor. The PC must
-    be on (``passivity_control``): without it the network has no passivity guarantee.
-    """
-    c = config.scheme.tdpa
-    s = config.safety
-    if not c.velocity_floor_m_per_s > 0.0:
-        yield f"tdpa.velocity_floor_m_per_s must be > 0, got {c.velocity_floor_m_per_s}"
-    elif not c.max_damping_n_s_per_m >= s.max_force_n / c.velocity_floor_m_per_s:
-        need = s.max_force_n / c.velocity_floor_m_per_s
-        yield (
-            f"tdpa.max_damping_n_s_per_m = {c.max_damping_n_s_per_m:g} is below what one tick"
-            f" can need at the velocity floor, max_force_n / velocity_floor = {need:g}"
-        )
-    if not c.force_floor_n > 0.0:
-        yield f"tdpa.force_floor_n must be > 0, got {c.force_floor_n}"
-    else:
-        need = 2.0 * s.max_reference_velocity_m_per_s / c.force_floor_n
-        if not c.max_admittance_m_per_n_s >= need:
-            yield (
-                f"tdpa.max_admittance_m_per_n_s = {c.max_admittance_m_per_n_s:g} is below what"
-                f" one tick can need at the force floor, 2 v_max / force_floor = {need:g}"
-            )
-    if not c.passivity_control:
+    """The scheme's condition for the observers to stay >= 0 (module docstring, "No
+    floor, no cap"): the PC on (``passivity_control``); without it the network has no
+    passivity guarantee. The bounds it relies on, |F_m| <= ``max_force_n`` and |v_s| <=
+    2 v_max, are the stations' own checks, which hold for any gains."""
+    if not config.scheme.tdpa.passivity_control:
         yield "tdpa.passivity_control is off: plain position-force, no passivity guarantee"
 
 
@@ -145,34 +137,33 @@ class Port:
     """One port's energies, observer and PC, per axis (eq. T1-T5, T7-T8).
 
     ``impedance=True``: the master's PC (force modified by a damper on the velocity);
-    ``False``: the slave's (velocity modified by an admittance on the force). Pure
-    bookkeeping on plain floats; :meth:`step` is the whole per-tick law of one port.
+    ``False``: the slave's (velocity modified by an admittance on the force).
+    ``bound``: the largest correction one tick applies, N (impedance) or m/s
+    (admittance): a numeric guard that binds only off the invariant (module docstring,
+    "Numerics"). Pure bookkeeping on plain floats; :meth:`step` is the whole per-tick
+    law of one port.
     """
 
     __slots__ = (
         "impedance",
-        "floor",
-        "cap",
+        "bound",
         "on",
         "e_in",
         "e_out",
         "w",
         "gain",
-        "leak",
         "_peer_last",
         "_peer_offset",
     )
 
-    def __init__(self, impedance: bool, floor: float, cap: float, on: bool = True) -> None:
+    def __init__(self, impedance: bool, bound: float, on: bool = True) -> None:
         self.impedance = impedance
-        self.floor = floor
-        self.cap = cap
+        self.bound = bound
         self.on = on
         self.e_in = [0.0, 0.0, 0.0]
-        self.e_out = [0.0, 0.0, 0.0]
+        self.e_out = [0.0, 0.0, 0.0]  # net of the PC's dissipation (T2)
         self.w = [0.0, 0.0, 0.0]  # the observer after the PC
         self.gain = [0.0, 0.0, 0.0]  # the PC's alpha (impedance) or beta (admittance)
-        self.leak = [0.0, 0.0, 0.0]  # outflow the floor kept the PC from stopping
         self._peer_last = [0.0, 0.0, 0.0]
         self._peer_offset = [0.0, 0.0, 0.0]
 
@@ -202,36 +193,34 @@ class Port:
         command v, returns v' (T8); port power -F_e v'.
         """
         out = [0.0, 0.0, 0.0]
-        imp, floor, cap, on = self.impedance, self.floor, self.cap, self.on
-        e_in, e_out, w_, g_, leak = self.e_in, self.e_out, self.w, self.gain, self.leak
+        imp, bound, on = self.impedance, self.bound, self.on
+        e_in, e_out, w_, g_ = self.e_in, self.e_out, self.w, self.gain
         for i in range(3):
             f = effort[i]
             v = flow[i]
             p = f * v if imp else -f * v  # (T1) raw port power, into the network
-            g = 0.0
             if p >= 0.0:
                 e_in[i] += p * dt  # (T2)
-                w = e_peer[i] - e_out[i]  # (T3)
-            else:
-                eo = e_out[i] - p * dt  # (T2) tentative: this tick's raw outflow
-                w = e_peer[i] - eo  # (T3)
-                if w < 0.0 and on:
-                    # impedance: divide by v^2 (velocity floor); admittance: by F^2
-                    d = v if imp else f
-                    if d > floor or d < -floor:
-                        d2 = d * d
-                        g = min(-w / (dt * d2), -p / d2, cap)  # (T4) / (T7)
-                        eo -= g * d2 * dt  # the PC's dissipation, booked at this port
-                        w = e_peer[i] - eo
-                    else:
-                        leak[i] -= p * dt
-                e_out[i] = eo
+            elif p < 0.0:  # (T2); a NaN power (a NaN input) books nothing
+                e_out[i] -= p * dt
+            w = e_peer[i] - e_out[i]  # (T3)
+            d = v if imp else f  # what the damper (admittance) multiplies
+            g = c = 0.0
+            if w < 0.0 and on and (d > 0.0 or d < 0.0):  # d != 0, and not NaN
+                ad = d if d > 0.0 else -d
+                c = (-w / dt) / ad  # |alpha v| of (T4) / |beta F| of (T7): no v^2
+                if c <= bound:
+                    e_out[i] = e_peer[i]  # D = -W: exactly the deficit, W = 0
+                else:  # also inf and NaN: the guard (module docstring, "Numerics")
+                    c = bound
+                    e_out[i] -= c * ad * dt  # D: what the bounded PC took back
+                w = e_peer[i] - e_out[i]
+                g = min(c / ad, _AUX_MAX)  # alpha (T4) / beta (T7), telemetry
+                if d < 0.0:
+                    c = -c
             w_[i] = w
             g_[i] = g
-            if imp:
-                out[i] = f + g * v  # (T5)
-            else:
-                out[i] = v - g * f  # (T8)
+            out[i] = f + c if imp else v - c  # (T5): F + alpha v; (T8): v - beta F
         return out[0], out[1], out[2]
 
     def power(self, effort: Sequence[float], flow_out: Sequence[float]) -> float:
@@ -248,9 +237,8 @@ class MasterLaw:
         self.arm = arm
         self.kp = config.slave.position_scale
         self.kf = config.master.force_scale
-        self.port = Port(
-            True, c.velocity_floor_m_per_s, c.max_damping_n_s_per_m, c.passivity_control
-        )
+        # |F_m| <= max_force_n: the station's check on F_e (module docstring)
+        self.port = Port(True, config.safety.max_force_n, c.passivity_control)
         self.aux: tuple[float, ...] = (0.0,) * PAYLOAD.m2s
         self.port_power_w = 0.0
         self.iq = ZERO
@@ -301,7 +289,8 @@ class SlaveLaw(SlaveHold):
         self.hold_damping = self.damping
         self.drift_gain = c.drift_gain_per_s
         self.v_max = config.safety.max_reference_velocity_m_per_s
-        self.port = Port(False, c.force_floor_n, c.max_admittance_m_per_n_s, c.passivity_control)
+        # |v_s| <= 2 v_max: the station's bound on xd_ref plus (T6)'s clamp
+        self.port = Port(False, 2.0 * self.v_max, c.passivity_control)
         self.aux: tuple[float, ...] = (0.0,) * PAYLOAD.s2m
         self.port_power_w = 0.0
         self.iq = ZERO

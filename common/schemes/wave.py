@@ -4,7 +4,10 @@ Sources: G. Niemeyer and J.-J. E. Slotine, "Stable adaptive teleoperation", IEEE
 of Oceanic Engineering 16(1), 1991 (the wave transform and its passivity for any
 constant delay); G. Niemeyer and J.-J. E. Slotine, "Telemanipulation with time delays",
 International Journal of Robotics Research 23(9), 2004 (impedance matching, wave
-filtering, and position tracking through the transmitted wave integral).
+filtering, and position tracking through the transmitted wave integral); S. Hirche and
+M. Buss, "Packet loss effects in passive telepresence systems", Proc. 43rd IEEE CDC, 2004
+(lost wave samples: zeroing is passive, holding the last sample is not, an energy-bounded
+hold is; "Lost samples" below).
 
 **Units.** The channel lives in the slave's units (:mod:`common.schemes`, "Port
 power"): the master's port velocity is ``xd_w = k_p xd_m`` (k_p = ``slave.position_scale``)
@@ -77,6 +80,24 @@ receiver counts the energy of the *fresh* samples it got, R += 1/2 x^2 dt (a hel
 sample brings none), and clips the wave it uses so that 1/2 y^2 dt <= R, R -= 1/2 y^2 dt
 (W13), per axis. So the energy a side takes out of the channel never exceeds what
 arrived, and the logged channel energy is >= 0 whatever the delay, loss or jitter.
+
+**Lost samples** (``lost_wave``, W14): what enters the filter on a tick whose sample did
+not come. Hirche & Buss (2004) show that replacing a lost wave by zero ("zeroing") keeps
+the channel passive, and that holding the last received wave (hold-last-sample) does not:
+a held wave can carry more energy out than ever arrived, and they propose passive
+alternatives. Two choices here (their own passive hold is not reproduced):
+
+- ``"zero"`` (default): zeroing, x = 0, Hirche & Buss's passive choice;
+- ``"passive-hold"``: the last wave is held in the filter, x = x_last, and what the side
+  may *use* that tick is bounded by (W13) as always: the energy of the fresh samples not
+  yet used (a held sample adds none). Passive too, but not better: measured in lockstep
+  (paper-td0, random loss both ways, free-motion RMS / stable), 0 s, 5 %: zero 3.5 mm,
+  hold 5.1 mm; 0.1 s, 5 %: zero 5.9 mm stable, hold ends in HOLD. (A hold whose held
+  samples *did* add to the reserve tracked as without loss up to 20 %: that is the
+  hold-last-sample Hirche & Buss show not passive, and it is not offered.)
+
+Either way the receiver takes in, across any run of lost samples, no more wave energy
+than was sent and arrived (tested); at 10 % loss both end in HOLD.
 
 **Holds and (re-)engagement.** When the station says ``hold`` (master lost) the slave
 holds x_ref with :class:`~common.schemes.cartesian.SlaveHold` and its wave state is frozen;
@@ -182,14 +203,15 @@ def check(config: ScenarioConfig) -> Iterator[str]:
 
 
 class _Receiver:
-    """One side's handling of the received wave: hold, filter (W11), correction (W12),
-    energy guard (W13). Plain lists of three floats."""
+    """One side's handling of the received wave: lost samples (W14), filter (W11),
+    correction (W12), energy guard (W13). Plain lists of three floats."""
 
-    __slots__ = ("hz", "lam", "y", "used", "integral", "reserve", "seq", "rebase", "corr")
+    __slots__ = ("hz", "lam", "hold", "y", "used", "integral", "reserve", "seq", "rebase", "corr")
 
-    def __init__(self, filter_hz: float, drift_gain_per_s: float) -> None:
+    def __init__(self, filter_hz: float, drift_gain_per_s: float, lost_wave: str = "zero") -> None:
         self.hz = filter_hz
         self.lam = drift_gain_per_s
+        self.hold = lost_wave == "passive-hold"  # (W14); else "zero"
         self.reset()
 
     def reset(self) -> None:
@@ -216,12 +238,14 @@ class _Receiver:
         y, reserve = self.y, self.reserve
         used = [0.0, 0.0, 0.0]
         corr = [0.0, 0.0, 0.0]
+        hold = self.hold
         for i in (0, 1, 2):
-            x = aux[i] if fresh else 0.0  # a missing sample carries no wave (no energy)
+            # (W14): the held wave or zero; neither adds to the reserve below (W13)
+            x = aux[i] if fresh or hold else 0.0
             yi = y[i] = y[i] + a * (x - y[i])  # (W11)
             c = lam * (aux[3 + i] - integral[i] - yi * dt)  # (W12)
             w = yi + c
-            r = reserve[i] + 0.5 * x * x * dt  # (W13)
+            r = reserve[i] + (0.5 * x * x * dt if fresh else 0.0)  # (W13)
             e = 0.5 * w * w * dt
             if e > r:  # (W13): no more energy out than came in
                 w = _sqrt(2.0 * r / dt) if w > 0.0 else -_sqrt(2.0 * r / dt)
@@ -248,7 +272,7 @@ class MasterLaw:
         self.kf = config.master.force_scale
         self.b = w.impedance_n_s_per_m
         self.s2b = norm(self.b)
-        self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s)
+        self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s, w.lost_wave)
         self.reset()
 
     def reset(self) -> None:
@@ -291,7 +315,7 @@ class SlaveLaw(SlaveHold):
         self.bd = tuple(w.slave_damping_n_s_per_m)
         self.hold_stiffness = self.k
         self.hold_damping = self.bd
-        self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s)
+        self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s, w.lost_wave)
         self.sent = [0.0, 0.0, 0.0]  # V: kept across re-engagements (the master's Û)
         self.reset()
 

@@ -30,7 +30,8 @@ counts the half-cycles of the control error whose size exceeds an acceptable
 amplitude. An oscillation is at least :data:`MIN_CYCLES` events of one sign whose
 intervals are regular, their standard deviation at most a third of their mean (the
 regularity test of Thornhill, Huang and Zhang 2003, r = T / (3 sigma_T) > 1), the last
-one within two periods of the end (sustained: a transient that decays is converged).
+one within two periods of the end and the last third of them no smaller than the third
+before by :data:`GROWTH_RATIO` (sustained: a transient that decays has converged).
 Its frequency is 1 / mean interval and its amplitude the median excursion. It grows
 when the median of its last third of excursions exceeds :data:`GROWTH_RATIO` times
 that of the third before, and a log-linear fit of all of them grows as much.
@@ -178,12 +179,21 @@ def oscillation(
         if period is None or times[-1] < t[-1] - 2.0 * period:
             continue
         peaks = np.abs([p for _, p in mine])
+        if _shrinking(peaks):
+            continue  # a ring that decays has converged
         found = Oscillation(
             name, float(np.median(peaks)), unit, 1.0 / period, len(mine), _growing(times, peaks)
         )
         if best is None or found.amplitude / threshold > best.amplitude / threshold:
             best = found
     return best
+
+
+def _shrinking(peaks: np.ndarray) -> bool:
+    """Whether excursions die out: the median of the last third of them below that of
+    the third before by :data:`GROWTH_RATIO`."""
+    k = max(1, len(peaks) // 3)
+    return bool(GROWTH_RATIO * np.median(peaks[-k:]) < np.median(peaks[-2 * k : -k]))
 
 
 def _growing(times: np.ndarray, peaks: np.ndarray) -> bool:
