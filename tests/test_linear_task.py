@@ -204,6 +204,8 @@ def test_wave_variables_stay_stable_at_half_a_second_each_way():
     row = run_cell(to_toml(task("wave", 1.0, duration_s=20.0)))
     assert row["error"] == ""
     assert row["verdict"] == "stable", row["verdict_reason"]
+    # Passive seen from the terminals: it never gave out more than the hand put in.
+    assert row["energy_min_j"] > -1e-9, row["energy_min_j"]
 
 
 def test_p_plus_d_with_its_condition_met_stays_stable():
@@ -212,3 +214,4 @@ def test_p_plus_d_with_its_condition_met_stays_stable():
     row = run_cell(to_toml(config))
     assert row["error"] == ""
     assert row["verdict"] == "stable", row["verdict_reason"]
+    assert row["energy_min_j"] > -1e-9, row["energy_min_j"]

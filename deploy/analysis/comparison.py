@@ -155,6 +155,38 @@ def _sample_in_force(rx_seq: np.ndarray, n_peer: int) -> tuple[np.ndarray, np.nd
     return ok, index
 
 
+def _tracking(
+    m: Mapping[str, np.ndarray], s: Mapping[str, np.ndarray], config: ScenarioConfig
+) -> tuple[dict[str, Any], np.ndarray]:
+    """The tracking and contact metrics (module docstring) and the tracking error."""
+    n = len(m["t"])
+    k_p, k_f = config.slave.position_scale, config.master.force_scale
+    x_m, x_s = _vec(m, "x_m"), _vec(s, "x_s")
+    f_h, f_e_delayed = _vec(m, "f_h"), _vec(m, "f_e_delayed")
+    f_e_abs = _norm(_vec(s, "f_e"))
+    contact = f_e_abs > CONTACT_THRESHOLD_N
+
+    # Free motion: the slave against the master sample in force at the slave.
+    has_m, m_row = _sample_in_force(s["rx_seq"], n)
+    track_err = np.where(has_m, _norm(x_s - k_p * x_m[m_row]), 0.0)
+
+    # Force in contact: what the operator feels against the slave force it was given.
+    has_s, s_row = _sample_in_force(m["rx_seq"], n)
+    m_contact = has_s & contact[s_row]
+
+    window = max(1, round(DRIFT_WINDOW_S / config.period_s))
+    offset = x_s[-window:, :2] - k_p * x_m[-window:, :2]  # along the plane: x, y
+    metrics = {
+        "free_rmse_m": _rms(track_err[has_m & ~contact]),
+        "force_rmse_n": _rms(_norm(f_h - k_f * f_e_delayed)[m_contact]),
+        "free_force_n": _rms(_norm(f_h)[has_s & ~contact[s_row]]),  # the feel of free motion
+        "drift_m": float(np.mean(np.sqrt(np.sum(offset * offset, axis=1)))) if n else None,
+        "peak_force_n": _max(f_e_abs),
+        "penetration_m": max(0.0, _max(config.environment.plane_z_m - x_s[:, 2])),
+    }
+    return metrics, track_err
+
+
 def cell_metrics(
     master: Mapping[str, np.ndarray],
     slave: Mapping[str, np.ndarray],
@@ -172,55 +204,23 @@ def cell_metrics(
     n = min(len(master["t"]), len(slave["t"]))
     m = {k: np.asarray(v)[:n] for k, v in master.items()}
     s = {k: np.asarray(v)[:n] for k, v in slave.items()}
-    k_p, k_f = config.slave.position_scale, config.master.force_scale
-    x_m, x_s = _vec(m, "x_m"), _vec(s, "x_s")
-    f_e, f_h, f_e_delayed = _vec(s, "f_e"), _vec(m, "f_h"), _vec(m, "f_e_delayed")
-    f_e_abs = _norm(f_e)
-    contact = f_e_abs > CONTACT_THRESHOLD_N
-
-    # Free motion: the slave against the master sample in force at the slave.
-    has_m, m_row = _sample_in_force(s["rx_seq"], n)
-    track_err = _norm(x_s - k_p * x_m[m_row])
-    track_err = np.where(has_m, track_err, 0.0)
-    free_rmse = _rms(track_err[has_m & ~contact])
-
-    # Force in contact: what the operator feels against the slave force it was given.
-    has_s, s_row = _sample_in_force(m["rx_seq"], n)
-    m_contact = has_s & contact[s_row]
-    force_rmse = _rms(_norm(f_h - k_f * f_e_delayed)[m_contact])
-    free_force = _rms(_norm(f_h)[has_s & ~contact[s_row]])  # the feel of free motion
-
-    window = max(1, round(DRIFT_WINDOW_S / config.period_s))
-    offset = x_s[-window:, :2] - k_p * x_m[-window:, :2]  # along the plane: x, y
-    drift = float(np.mean(np.sqrt(np.sum(offset * offset, axis=1)))) if n else None
-
-    peak_force = _max(f_e_abs)
-    penetration = max(0.0, _max(config.environment.plane_z_m - x_s[:, 2]))
+    out, track_err = _tracking(m, s, config)
 
     power = np.asarray(m["p_port_w"], dtype=float) + np.asarray(s["p_port_w"], dtype=float)
     channel = np.cumsum(power) * config.period_s
-    channel_min = min(0.0, float(np.min(channel))) if n else 0.0
-    terminal = terminal_energy(m, s, k_p, k_f)
-
-    finite = all(
-        np.all(np.isfinite(v))
-        for v in (x_m, x_s, f_h, f_e_abs, channel, terminal.energy_j, _vec(s, "xd_true_s"))
-    )
+    terminal = terminal_energy(m, s, config.slave.position_scale, config.master.force_scale)
+    logged = [_vec(m, "x_m"), _vec(s, "x_s"), _vec(m, "f_h"), _vec(s, "f_e")]
+    logged += [_vec(s, "xd_true_s"), channel, terminal.energy_j]
+    finite = all(np.all(np.isfinite(v)) for v in logged)
     verdict = classify(m, s, config, bounds(m, s, config, track_err, stopped), finite=finite)
     osc = verdict.oscillation
-    out: dict[str, Any] = {
-        "free_rmse_m": free_rmse,
-        "force_rmse_n": force_rmse,
-        "free_force_n": free_force,
-        "drift_m": drift,
-        "peak_force_n": peak_force,
-        "penetration_m": penetration,
-        "energy_min_j": terminal.min_j,
-        "energy_min_t_s": terminal.t_min_s,
-        "channel_energy_min_j": channel_min,
-        "osc_amplitude": osc.amplitude if osc else None,
-        "osc_frequency_hz": osc.frequency_hz if osc else None,
-    }
+    out.update(
+        energy_min_j=terminal.min_j,
+        energy_min_t_s=terminal.t_min_s,
+        channel_energy_min_j=min(0.0, float(np.min(channel))) if n else 0.0,
+        osc_amplitude=osc.amplitude if osc else None,
+        osc_frequency_hz=osc.frequency_hz if osc else None,
+    )
     out = {k: (v if v is None or math.isfinite(v) else None) for k, v in out.items()}
     out.update(
         verdict=verdict.kind,
