@@ -33,6 +33,7 @@ import numpy as np
 
 from channel.link import DelayScheduler
 from channel.models import make_delay_model
+from common.bounded import LogHistogram, fold_ring, percentiles
 from common.config import ScenarioConfig
 from common.errors import DecodeError
 from common.runner import process_cpu
@@ -127,7 +128,9 @@ class Direction:
     ring) that :meth:`drain` empties, once the process has declared it.
     """
 
-    def __init__(self, name: str, config: ScenarioConfig, decode: Any, capacity: int) -> None:
+    def __init__(
+        self, name: str, config: ScenarioConfig, decode: Any, capacity: int, ring: bool = False
+    ) -> None:
         link = getattr(config.channel, name)
         self.name = name
         self.period_s = config.period_s
@@ -146,6 +149,11 @@ class Direction:
         self.future = 0
         self.late = 0
         self.log = np.full((capacity, 4), np.nan)
+        # ``ring``: the log is a ring that the log writer drains (real time, any length);
+        # the measured delays are then folded into a histogram as the ring fills.
+        self.ring = ring
+        self.delay_hist = LogHistogram()
+        self._folded = 0
         self.n_log = 0
         self.n_log_cell: np.ndarray | None = None  # shared copy of n_log (live telemetry)
         self.received = 0
@@ -219,17 +227,21 @@ class Direction:
         return self.scheduler.next_release_ns()
 
     def _log(self, seq: int, t_in: int, t_out: int | None, origin: int) -> None:
-        n = self.n_log
-        if n >= self.log.shape[0]:
+        n, cap = self.n_log, self.log.shape[0]
+        if n >= cap and not self.ring:
             self.log_dropped += 1
             return
-        row = self.log[n]
+        row = self.log[n % cap]
         row[0] = seq
         row[1] = (t_in - origin) * 1e-9
         if t_out is not None:
             row[2] = (t_out - origin) * 1e-9
             row[3] = (t_out - t_in) * 1e-9
+        elif self.ring:
+            row[2] = row[3] = np.nan  # the slot held an older row
         self.n_log = n + 1
+        if self.ring and self.n_log - self._folded >= cap // 2:
+            self._fold()
         if self.n_log_cell is not None:
             self.n_log_cell[0] = n + 1
 
@@ -284,11 +296,23 @@ class Direction:
             self.relayed += 1
             self._log(seq, t_in, t_out, origin)
 
+    def _fold(self) -> None:
+        """The delays logged since the last fold, into the histogram (s)."""
+        self._folded = fold_ring(self.delay_hist, self.log[:, 3], self._folded, self.n_log)
+
     def summary(self) -> dict[str, Any]:
         """Measured added delay (ms) against the configured one, plus counters."""
-        d = self.log[: self.n_log, 3]
-        d = d[np.isfinite(d)] * 1e3
         meas: dict[str, Any] = {"p50": None, "p99": None, "max": None, "min": None}
+        if self.ring:
+            self._fold()
+            h = self.delay_hist
+            if h.n:
+                got = percentiles(h, 1e3)
+                meas = {"p50": got["p50"], "p99": got["p99"], "max": got["max"], "min": h.min * 1e3}
+            d = np.zeros(0)
+        else:
+            d = self.log[: self.n_log, 3]
+            d = d[np.isfinite(d)] * 1e3
         if d.size:
             p = np.percentile(d, [50, 99])
             meas = {
@@ -328,7 +352,7 @@ class RelayLoop:
         spin_us: float = 60.0,
         poll_us: float = 250.0,
         housekeeping: Any = None,
-        capacity: int = 4_000_000,
+        capacity: int = 16_384,
     ) -> None:
         if not poll_us > 0:
             raise ValueError(f"poll_us must be > 0, got {poll_us!r}")
@@ -337,7 +361,10 @@ class RelayLoop:
         self.spin_ns = round(spin_us * 1e3)
         self.poll_ns = round(poll_us * 1e3)
         self.housekeeping = housekeeping
+        # A ring of the last passes' durations, folded into a histogram as it fills.
         self._step = np.zeros(capacity, dtype=np.int64)
+        self.step_hist = LogHistogram()
+        self._folded = 0
         self.cycles = 0
         self.wall_s = 0.0
         self.cpu: dict[str, float] | None = None  # the process's CPU over the run
@@ -358,6 +385,8 @@ class RelayLoop:
                 pending = d.service(origin) or pending
             steps[n % cap] = clock() - t0
             n += 1
+            if n - self._folded >= cap // 2:
+                self._folded = fold_ring(self.step_hist, steps, self._folded, n)
             if pending:  # a burst is being admitted a slice at a time: no wait in between
                 continue
             due = [t for t in (d.next_release_ns() for d in dirs) if t is not None]
@@ -369,6 +398,7 @@ class RelayLoop:
                 while clock() < target:
                     pass
         self.cycles = n
+        self._folded = fold_ring(self.step_hist, steps, self._folded, n)
         self.wall_s = time.perf_counter() - t_wall
         self.cpu = process_cpu(cpu0, self.wall_s)
         return n
@@ -376,8 +406,7 @@ class RelayLoop:
     def timing_summary(self) -> dict[str, Any]:
         """Service passes and their duration (us), and whether the channel kept up: a
         sample it dropped as late means it (or the host) could not."""
-        steps = self._step[: min(self.cycles, self._step.shape[0])] * 1e-3
-        p = np.percentile(steps, [50, 99]) if steps.size else [None, None]
+        p = percentiles(self.step_hist, 1e-3)
         late = sum(d.late for d in self.directions)
         said = f"overloaded: {late} samples dropped as late" if late else None
         return {
@@ -386,14 +415,6 @@ class RelayLoop:
             "cpu": self.cpu,
             "mode": "polled",
             "poll_us": self.poll_ns * 1e-3,
-            "step_us": {
-                "p50": _f(p[0]),
-                "p99": _f(p[1]),
-                "max": _f(steps.max()) if steps.size else None,
-            },
+            "step_us": {"p50": p["p50"], "p99": p["p99"], "max": p["max"]},
             "overload": {"overloaded": bool(late), "late": late, "said": said},
         }
-
-
-def _f(x: Any) -> float | None:
-    return None if x is None else float(x)

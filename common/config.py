@@ -83,13 +83,36 @@ class SlavePointMassConfig(PointMassConfig):
 
 
 @dataclass(frozen=True)
+class OpenHapticsConfig:
+    """The OpenHaptics (libHD) driver's keys, ``[master.openhaptics]``
+    (:mod:`master_station.openhaptics`), read only when ``[master] device`` is
+    ``"openhaptics"``.
+
+    ``library``: the libHD to load (empty: ``$TELEOP_LIBHD``, then where OpenHaptics
+    installs it). ``device_name``: the named device of Touch Setup (empty: the default
+    device). ``engage_button``: no force until the stylus' first button is pressed (then
+    latched). ``stall_periods``: station periods in a row with no new servo tick before
+    the device is declared stalled (a FAULT, forces off). ``command_timeout_ticks``:
+    servo ticks with no new command from the station before the servo callback outputs
+    zero. A Touch has no force sensor: the station's F_h is zero with this driver.
+    """
+
+    library: str = ""
+    device_name: str = ""
+    engage_button: bool = False
+    stall_periods: int = positive(20)
+    command_timeout_ticks: int = positive(20)
+
+
+@dataclass(frozen=True)
 class MasterConfig:
     """Master impedance (12), Table 1, and the force scale k_f; the device and its model.
 
     ``device``: the driver (``"simulated"``: the model's rigid-body dynamics, held by the
-    simulated operator; a real driver would be named here). ``model``: the device's
-    kinematic and dynamic model (:mod:`master_station.models`): the Phantom Premium 1.0,
-    or the point mass of ``point_mass``. ``mass_kg`` etc. are the target impedance (12)
+    simulated operator; ``"openhaptics"``: a 3D Systems device through libHD, with the
+    keys of ``openhaptics``). ``model``: the device's kinematic and dynamic model
+    (:mod:`master_station.models`): the Phantom Premium 1.0, the Touch, or the point
+    mass of ``point_mass``. ``mass_kg`` etc. are the target impedance (12)
     of the paper's law, not the device's.
     """
 
@@ -97,9 +120,10 @@ class MasterConfig:
     damping_n_s_per_m: Vec3 = positive((1.0, 1.0, 1.0))
     stiffness_n_per_m: Vec3 = nonnegative((0.0, 0.0, 0.0))
     force_scale: float = positive(1.0)
-    device: Literal["simulated"] = "simulated"
-    model: Literal["phantom-premium-1.0", "point-mass"] = "phantom-premium-1.0"
+    device: Literal["simulated", "openhaptics"] = "simulated"
+    model: Literal["phantom-premium-1.0", "touch", "point-mass"] = "phantom-premium-1.0"
     point_mass: PointMassConfig = field(default_factory=PointMassConfig)
+    openhaptics: OpenHapticsConfig = field(default_factory=OpenHapticsConfig)
     differentiator: DifferentiatorConfig = field(default_factory=DifferentiatorConfig)
 
 

@@ -30,3 +30,10 @@ class DecodeError(TeleopError):
 
 class SingularityError(TeleopError):
     """A Jacobian became (near) singular: the arm left its well-conditioned workspace."""
+
+
+class DeviceError(TeleopError):
+    """A haptic device failed to open or faulted: the driver's own words and what to do.
+
+    A station that cannot open its device exits with status 2, before anything moves.
+    """

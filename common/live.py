@@ -37,10 +37,18 @@ from typing import Any
 
 import numpy as np
 
+from common.bounded import ring_take
+
 PATH_EVERY_S = 1.0
 """How often the growing tool paths are re-sent (as one strip each)."""
 MAX_LAGS = 100_000
 """Lag samples a sender keeps (one per pass: 10 a second, hours of run)."""
+PATH_POINTS = 1800
+"""Points of the live tool path kept and re-sent (a minute at 30 Hz): a trail, bounded
+however long the run (the whole path is in recording.rrd)."""
+RING_MARGIN = 128
+"""Rows behind a ring's newest that a live reader keeps off (the loop may be writing
+them): a reader further behind skips ahead and counts the rows as dropped."""
 
 HEADER_SLOTS = 16
 """int64 slots at the start of a shared block: ``DONE``, one row count per log (slots 1
@@ -134,6 +142,7 @@ class StationFeed:
         self.path: list[np.ndarray] = []
         self.next_path_t = 0.0
         self.started = False
+        self.missed = 0  # rows the ring overwrote before they were sent
 
     def pending(self) -> int:
         """Rows logged but not yet sent."""
@@ -154,11 +163,22 @@ class StationFeed:
             return None
         return float(self.log.column("t", n - 1, n)[0] - self.log.column("t", c - 1, c)[0])
 
+    def _catch_up(self) -> None:
+        """On a ring, skip the rows the loop may have overwritten (counted in ``missed``)."""
+        if not self.log.ring:
+            return
+        oldest = self.log.size - self.log.capacity + RING_MARGIN
+        if self.cursor < oldest:
+            self.missed += oldest - self.cursor
+            self.cursor = oldest
+            self.period_cursor = max(self.period_cursor, oldest)
+
     def poll(self, rec: Any) -> int:
         """Send the rows appended since the last call, in whole buckets (the rest too once
         the loop has ended); returns rows sent."""
         from common import recording as R
 
+        self._catch_up()
         if not self.started:
             self.started = True
             if self.arm is not None:
@@ -179,6 +199,7 @@ class StationFeed:
                     rec, table, self.arm, first_row=a, path=self.path, rates=self.rates
                 )
             t_last = float(table["t"][-1])
+            self.path = _trail(self.path, PATH_POINTS)
             if t_last >= self.next_path_t and self.path:
                 self.next_path_t = t_last + PATH_EVERY_S
                 R.send_path(rec, self.role, t_last, np.concatenate(self.path), self.kp)
@@ -204,6 +225,13 @@ class StationFeed:
         self.period_cursor = b
 
 
+def _trail(chunks: list[np.ndarray], points: int) -> list[np.ndarray]:
+    """The newest ``points`` points of a path kept as chunks (one array when trimmed)."""
+    if sum(len(c) for c in chunks) <= points:
+        return chunks
+    return [np.concatenate(chunks)[-points:]]
+
+
 @dataclass
 class DirectionLog:
     """What :class:`ChannelFeed` reads of a channel direction: name, log rows, row count."""
@@ -211,6 +239,7 @@ class DirectionLog:
     name: str
     log: np.ndarray
     n_log: int = 0
+    ring: bool = False  # row i at i % len(log), overwritten as the loop goes on
 
 
 class ChannelFeed:
@@ -225,11 +254,12 @@ class ChannelFeed:
         self.configured_s = configured_s or {}
         self.bucket = bucket
         self.final = False
+        self.missed = 0  # rows the rings overwrote before they were sent
 
     def lag_s(self) -> float | None:
         """The newest arrival's time minus the newest sent one's, over both directions."""
         lags = [
-            float(d.log[d.n_log - 1, 1] - d.log[c - 1, 1])
+            float(d.log[(d.n_log - 1) % len(d.log), 1] - d.log[(c - 1) % len(d.log), 1])
             for d, c in zip(self.dirs, self.cursors, strict=True)
             if c > 0
         ]
@@ -252,10 +282,15 @@ class ChannelFeed:
         sent = 0
         for i, d in enumerate(self.dirs):
             a = self.cursors[i]
+            oldest = d.n_log - len(d.log) + RING_MARGIN  # a ring: what the loop may overwrite
+            if d.ring and a < oldest:
+                self.missed += oldest - a
+                a = oldest
             n = d.n_log if self.final else a + (d.n_log - a) // self.bucket * self.bucket
             if n <= a:
+                self.cursors[i] = a
                 continue
-            rows = d.log[a:n].copy()
+            rows = ring_take(d.log, a, n)
             self.cursors[i] = n
             keep = np.isfinite(rows[:, 3])
             if keep.any():
@@ -334,6 +369,8 @@ class LiveTelemetry:
         try:
             self.unconfirmed += self.feed.poll(self.rec)
             self.batches += 1
+            missed, self.feed.missed = getattr(self.feed, "missed", 0), 0
+            self.dropped += missed
         except Exception as exc:
             self._error(repr(exc))
             self.dropped += self.feed.skip()

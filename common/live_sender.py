@@ -31,7 +31,7 @@ def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[
     rates = LiveRates(**f.get("rates", {}))
     if f["kind"] == "station":
         rows = block.arrays["rows"]
-        log = CycleLog(f["columns"], rows.shape[0], buffer=rows)
+        log = CycleLog(f["columns"], rows.shape[0], buffer=rows, ring=bool(f.get("ring")))
         arm = ArmParameters.from_dict(f["arm"]) if f.get("arm") else None
         feed = StationFeed(
             cfg["role"],
@@ -47,7 +47,8 @@ def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[
             log.size = int(hdr[1])
 
         return feed, refresh
-    dirs = [DirectionLog(name, block.arrays[f"log_{name}"]) for name in f["directions"]]
+    ring = bool(f.get("ring"))
+    dirs = [DirectionLog(name, block.arrays[f"log_{name}"], ring=ring) for name in f["directions"]]
 
     def refresh_dirs() -> None:
         for i, d in enumerate(dirs):

@@ -22,6 +22,10 @@ TIMELINE = "sim_time"
 MASTER_SERIES = ("x_m", "xd_hat_m", "xd_true_m", "xdd_hat_m", "f_h", "f_e_delayed", "x_d")
 SLAVE_SERIES = ("x_s", "x_ref", "xd_hat_s", "xd_true_s", "xdd_hat_s", "f_e", "iq", "omega")
 SCENE_STRIDE = 20  # 3D scene every 20 cycles (50 Hz) keeps the recording small
+RECORDING_ROWS = 600_000
+"""Rows of a station a recording.rrd holds at most (10 min at 1 kHz): a longer run's
+series are sent as min/max pairs of buckets (:func:`decimate`: every spike stays
+visible) and its scene at a stride as long; every cycle stays in the Parquet tables."""
 LIVE_MASTER_SERIES = ("f_h", "f_e_delayed")
 LIVE_SLAVE_SERIES = ("x_s", "x_ref", "xd_hat_s", "xd_true_s", "f_e", "iq", "omega")
 """What the live stream carries: what the layout shows (recording.rrd keeps everything).
@@ -178,9 +182,11 @@ def send_scene(
     slave: Mapping[str, np.ndarray],
     slave_params: ArmParameters,
     position_scale: float,
+    stride: int = SCENE_STRIDE,
 ) -> None:
-    """3D scene: slave arm, both tool paths (master scaled by k_p) and the contact force."""
-    s = slice(None, None, SCENE_STRIDE)
+    """3D scene: slave arm, both tool paths (master scaled by k_p) and the contact force,
+    every ``stride`` cycles."""
+    s = slice(None, None, stride)
     t_s = slave["t"][s]
     idx = [rr.TimeColumn(TIMELINE, duration=t_s)]
     pts = arm_points(slave_params, _joints(slave, "q_s")[s])
@@ -221,13 +227,19 @@ def write_recording(
     slave_params: ArmParameters,
     position_scale: float,
     plane_z_m: float,
+    most_rows: int = RECORDING_ROWS,
 ) -> None:
     """A whole run into one .rrd: /master, /slave, /channel series and the /world scene.
 
     Each group is flushed to the file before the next is sent, so that a long run does
-    not hold the whole recording in rerun's buffers (it would add ~1 kB per cycle).
+    not hold the whole recording in rerun's buffers (it would add ~1 kB per cycle). A
+    run of more than ``most_rows`` rows is sent decimated (a one-hour run in
+    a sixth of the time, and a sixth of the file).
     """
     rec = open_recording(path)
+    bucket = recording_bucket(len(slave["t"]), most_rows)
+    whole = (master, slave)  # the scene: rows at a stride, not min/max pairs
+    master, slave = decimate(master, bucket), decimate(slave, bucket)
     steps = [
         lambda: log_static_scene(rec, plane_z_m),
         *(lambda g=g: send_series(rec, "/master", master, (g,)) for g in MASTER_SERIES),
@@ -241,12 +253,17 @@ def write_recording(
             for p, t in (("/master", master), ("/slave", slave))
         ),
         *(lambda d=d: _send_channel(rec, channel, d) for d in ("m2s", "s2m")),
-        lambda: send_scene(rec, master, slave, slave_params, position_scale),
+        lambda: send_scene(rec, *whole, slave_params, position_scale, SCENE_STRIDE * bucket),
     ]
     for step in steps:
         step()
         rec.flush()
     rec.disconnect()
+
+
+def recording_bucket(rows: int, most: int = RECORDING_ROWS) -> int:
+    """Rows per min/max pair that keep a run of ``rows`` rows within ``most`` (1: all)."""
+    return 1 if rows <= most else -(-2 * rows // most)
 
 
 def _send_channel(

@@ -24,10 +24,15 @@ from typing import Any
 
 import numpy as np
 
+from common.bounded import LogHistogram, percentiles
 from common.messages import StartAnnouncement
 
 PR_SET_TIMERSLACK = 29
-DEFAULT_CAPACITY = 600_000  # 10 min at 1 kHz of timing samples; older ones are overwritten
+DEFAULT_CAPACITY = 16_384
+"""Ring of the last periods and steps (16 s at 1 kHz); the run's figures are folded
+into fixed-size histograms a window at a time, so nothing grows with the run."""
+FOLD_EVERY = 1000
+"""Ticks between two folds of the ring into the histograms (one numpy pass, ~30 us)."""
 LATE_PERIODS = 2
 """A period longer than this many nominal periods is counted as late (``late``)."""
 DEFAULT_SPIN_US = 50.0
@@ -42,18 +47,6 @@ OVERLOAD_FRACTION = 0.01
 """A window with more than this fraction of its ticks slow, or late, is overloaded."""
 
 StopCondition = threading.Event | Callable[[], bool] | None
-
-
-def _percentiles(values: np.ndarray, scale: float) -> dict[str, float | None]:
-    if values.size == 0:
-        return {"p50": None, "p99": None, "p999": None, "max": None}
-    p = np.percentile(values, [50.0, 99.0, 99.9]) * scale
-    return {
-        "p50": float(p[0]),
-        "p99": float(p[1]),
-        "p999": float(p[2]),
-        "max": float(values.max() * scale),
-    }
 
 
 IO_THREAD_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")
@@ -210,6 +203,21 @@ class OverloadMonitor:
         return figures
 
 
+def _never() -> bool:
+    """A stop condition that never holds."""
+    return False
+
+
+def _stop_predicate(stop: StopCondition) -> Callable[[], bool]:
+    """``stop`` as the function the loop polls each cycle: an Event's ``is_set``,
+    :func:`_never` for ``None``, or ``stop`` itself."""
+    if isinstance(stop, threading.Event):
+        return stop.is_set
+    if stop is None:
+        return _never
+    return stop
+
+
 class RealtimeRunner:
     """Calls ``tick(t_ns)`` on an absolute grid of ``period_s`` deadlines.
 
@@ -258,7 +266,12 @@ class RealtimeRunner:
             if period_ns_buffer is None
             else period_ns_buffer
         )
-        self._step = np.full(max(1, capacity), 0, dtype=np.int64)
+        self._step = np.full(self._period.shape[0], 0, dtype=np.int64)
+        self.fold_every = max(1, min(FOLD_EVERY, self._period.shape[0] // 2))
+        self.period_hist = LogHistogram()
+        self.step_hist = LogHistogram()
+        self.late = 0
+        self._folded = 0  # cycles already in the histograms
         self.cycles = 0
         self.overruns = 0
         self.skipped = 0
@@ -289,26 +302,15 @@ class RealtimeRunner:
         ``start_ns`` is the absolute ``perf_counter_ns`` of grid point 0 (default: now).
         A start in the past joins the grid at its next point. Returns cycles run.
         """
-        if isinstance(stop, threading.Event):
-            should_stop: Callable[[], bool] = stop.is_set
-        elif stop is None:
-
-            def should_stop() -> bool:
-                return False
-        else:
-            should_stop = stop
+        should_stop = _stop_predicate(stop)
         limit = max_cycles if max_cycles is not None else 2**62
         period, spin = self.period_ns, self.spin_ns
         clock, sleep, tick = self.clock, self.sleep, self.tick
         observe, on_overload = self.overload.observe, self.on_overload
         per_buf, step_buf = self._period, self._step
-        cap = per_buf.shape[0]
+        cap, fold_every = per_buf.shape[0], self.fold_every
 
-        now = clock()
-        origin = now if start_ns is None else start_ns
-        self.origin_ns = origin
-        k = 0 if now <= origin else -(-(now - origin) // period)
-        self.first_index = k
+        origin, k = self._join_grid(start_ns)
         deadline = origin + k * period
         prev_start = 0
         n = 0
@@ -342,33 +344,56 @@ class RealtimeRunner:
             figures = observe(t1 - t0, this_period, behind, deadline - origin)
             if figures is not None and on_overload is not None:
                 on_overload(figures)
-        self.wall_s = (clock() - t_wall) * 1e-9
-        self.cpu_used = process_cpu(cpu0, self.wall_s)
-        self.cycles = n
+            if n % fold_every == 0:
+                self._fold(n)
+        self._finish(n, t_wall, cpu0)
         return n
 
+    def _join_grid(self, start_ns: int | None) -> tuple[int, int]:
+        """Grid point 0 (``origin_ns``: ``start_ns``, or now) and the first index to run
+        (``first_index``: the first grid point not before now)."""
+        now = self.clock()
+        origin = now if start_ns is None else start_ns
+        self.origin_ns = origin
+        k = 0 if now <= origin else -(-(now - origin) // self.period_ns)
+        self.first_index = k
+        return origin, k
+
+    def _finish(self, n: int, t_wall: int, cpu0: resource.struct_rusage) -> None:
+        """The run's end: the last cycles folded, wall and CPU time, ``cycles`` = ``n``."""
+        self._fold(n)
+        self.wall_s = (self.clock() - t_wall) * 1e-9
+        self.cpu_used = process_cpu(cpu0, self.wall_s)
+        self.cycles = n
+
+    def _fold(self, n: int) -> None:
+        """Fold cycles ``folded:n`` of the rings into the histograms (late counted exactly)."""
+        a = max(self._folded, n - self._period.shape[0])
+        if n <= a:
+            return
+        idx = np.arange(a, n) % self._period.shape[0]
+        steps = self._step[idx]
+        per = self._period[idx[1:] if a == 0 else idx]  # cycle 0 has no period
+        self.step_hist.fold(steps)
+        self.period_hist.fold(per)
+        self.late += int(np.count_nonzero(per > LATE_PERIODS * self.period_ns))
+        self._folded = n
+
     def timing_summary(self) -> dict[str, Any]:
-        """Measured periods (ms), tick durations (us), overruns, from the recorded cycles.
+        """Measured periods (ms), tick durations (us), overruns, over every cycle run.
 
         ``late``: periods longer than :data:`LATE_PERIODS` nominal periods.
         """
-        n = min(self.cycles, self._period.shape[0])
-        # The first period is a placeholder (no previous cycle).
-        per = self._period[1:n] if n > 1 else self._period[:0]
-        step = self._step[:n]
-        late = int(np.count_nonzero(per > LATE_PERIODS * self.period_ns))
-        step_p99_us = float(np.percentile(step, 99) / 1e3) if n else None
+        per, step, late = self.period_hist, self.step_hist, self.late
+        step_us = percentiles(step, 1e-3)
+        mean_ns = per.mean()
         return {
             "cycles": int(self.cycles),
-            "period_ms": _percentiles(per, 1e-6),
-            "mean_rate_hz": float(1e9 / per.mean()) if per.size else None,
+            "period_ms": percentiles(per, 1e-6),
+            "mean_rate_hz": float(1e9 / mean_ns) if mean_ns else None,
             "late": late,
-            "late_fraction": late / per.size if per.size else 0.0,
-            "step_us": {
-                "p50": float(np.percentile(step, 50) / 1e3) if n else None,
-                "p99": step_p99_us,
-                "max": float(step.max() / 1e3) if n else None,
-            },
+            "late_fraction": late / per.n if per.n else 0.0,
+            "step_us": {k: step_us[k] for k in ("p50", "p99", "max")},
             "overruns": int(self.overruns),
             "skipped": int(self.skipped),
             "first_index": int(self.first_index),
@@ -376,7 +401,7 @@ class RealtimeRunner:
             "origin_ns": self.origin_ns,  # grid point 0 on perf_counter_ns (CLOCK_MONOTONIC)
             "cpu": self.cpu_used,
             "os": self.obtained,
-            "overload": self.overload_summary(step_p99_us, late),
+            "overload": self.overload_summary(step_us["p99"], late),
         }
 
     def overload_summary(self, step_p99_us: float | None, late: int) -> dict[str, Any]:
@@ -405,12 +430,14 @@ class RealtimeRunner:
     def period_column_ms(self, n_rows: int) -> np.ndarray:
         """Per-row loop period (ms) for a table of ``n_rows`` rows (row j = cycle j).
 
-        Row 0 has no previous cycle: NaN. Rows beyond the recorded periods are NaN too.
+        Row 0 has no previous cycle: NaN. Rows beyond the recorded periods (past the
+        run, or older than the ring) are NaN too.
         """
         out = np.full(n_rows, np.nan)
-        n = min(n_rows, self.cycles, self._period.shape[0])
-        if n > 1:
-            out[1:n] = self._period[1:n] * 1e-6
+        cap = self._period.shape[0]
+        a, b = max(1, self.cycles - cap), min(n_rows, self.cycles)
+        if b > a:
+            out[a:b] = self._period[np.arange(a, b) % cap] * 1e-6
         return out
 
 

@@ -90,12 +90,15 @@ class Side:
         committed_cell: np.ndarray | None = None,
         audit: bool = False,
         audit_buffer: np.ndarray | None = None,
+        ring: bool = False,
     ) -> None:
         self.node = node
         self.inbound = inbound
         self.outbound = outbound
         self.playout = playout
-        self.log = CycleLog(columns, n_cycles, buffer=log_buffer)
+        # ``ring``: the log and the audit are rings of ``n_cycles`` rows that a reader
+        # drains (real time, any length); else the run's whole log (lockstep, replay).
+        self.log = CycleLog(columns, n_cycles, buffer=log_buffer, ring=ring)
         self.committed_cell = committed_cell
         # Per tick (rows as the log's): newest seq accepted, count accepted, hold (ns).
         # Preallocated and faulted in now, not in the loop; only where asked for.
@@ -115,8 +118,10 @@ class Side:
             push(arrival_ns, msg)
         log = self.log
         audit = self._audit
-        if audit is not None and log.size < audit.shape[0]:
-            audit[log.size] = (playout.newest_seq, playout.accepted, playout.hold_ns)
+        if audit is not None:
+            i = log.size % audit.shape[0] if log.ring else log.size
+            if i < audit.shape[0]:
+                audit[i] = (playout.newest_seq, playout.accepted, playout.hold_ns)
         node = self.node
         out = node.tick(t_ns, playout.pop(t_ns))
         self.outbound.send(t_ns, out)

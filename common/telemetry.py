@@ -46,9 +46,17 @@ class CycleLog:
     """
 
     def __init__(
-        self, columns: Sequence[str], capacity: int, buffer: np.ndarray | None = None
+        self,
+        columns: Sequence[str],
+        capacity: int,
+        buffer: np.ndarray | None = None,
+        ring: bool = False,
     ) -> None:
-        """``buffer``: optional float64 (capacity, ncols) array to log into (e.g. shared)."""
+        """``buffer``: optional float64 (capacity, ncols) array to log into (e.g. shared).
+
+        ``ring``: row ``i`` goes to slot ``i % capacity`` and nothing is ever refused: a
+        reader drains the ring as it fills (the log writer) and counts what it missed.
+        """
         if len(set(columns)) != len(columns):
             raise ValueError("duplicate telemetry column names")
         self.columns = tuple(columns)
@@ -70,7 +78,8 @@ class CycleLog:
         self._stage = np.frombuffer(self._stage_bytes).reshape(STAGE_ROWS, len(self.columns))
         self._pack = struct.Struct(f"={len(self.columns)}d").pack_into
         self._row_bytes = len(self.columns) * 8
-        self._capacity = shape[0]
+        self.ring = ring
+        self._capacity = 2**62 if ring else shape[0]
         self._staged = 0
         self.committed = 0
         self.size = 0
@@ -102,16 +111,35 @@ class CycleLog:
         """Move the staged rows into the log (``committed`` becomes ``size``)."""
         n = self._staged
         if n:
-            self._rows[self.committed : self.committed + n] = self._stage[:n]
-            self.committed += n
+            c = self.committed
+            if self.ring:
+                self._ring_store(c, n)
+            else:
+                self._rows[c : c + n] = self._stage[:n]
+            self.committed = c + n
             self._staged = 0
 
+    def _ring_store(self, c: int, n: int) -> None:
+        """Staged rows to slots ``c % cap`` on (two copies where they wrap)."""
+        cap = self._rows.shape[0]
+        a = c % cap
+        first = min(n, cap - a)
+        self._rows[a : a + first] = self._stage[:first]
+        if first < n:
+            self._rows[: n - first] = self._stage[first:n]
+
     def rows(self, start: int, stop: int) -> np.ndarray:
-        """A copy of rows ``start:stop``, below ``committed``."""
+        """A copy of rows ``start:stop``, below ``committed`` (a ring: still in it)."""
+        if self.ring:
+            from common.bounded import ring_take
+
+            return ring_take(self._rows, start, stop)
         return self._rows[start:stop].copy()
 
     def column(self, name: str, start: int, stop: int) -> np.ndarray:
         """A copy of one column over rows ``start:stop``, below ``committed``."""
+        if self.ring:
+            return self.rows(start, stop)[:, self.index[name]]
         return self._rows[start:stop, self.index[name]].copy()
 
     def table(self) -> dict[str, np.ndarray]:

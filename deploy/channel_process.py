@@ -13,6 +13,7 @@ at the end of the duration (plus the longest delay and a second) or on SIGINT/SI
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
 import time
@@ -20,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from channel.relay import LOG_COLUMNS, RING_DEPTH, Direction, RelayLoop
+from common.bounded import ring_rows
 from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, encode_start
@@ -33,6 +35,7 @@ from deploy.process import (
     EXIT_BAD_INPUT,
     EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
+    LOG_BYTES_PER_S,
     START_LEAD_S,
     Children,
     add_process_args,
@@ -43,14 +46,15 @@ from deploy.process import (
     open_block,
     positive,
     process_config,
+    run_length_s,
     say_crashed,
     start_live,
     start_writer,
     stop_event_on_signals,
     wait_until,
-    zenoh_security,
+    zenoh_overrides,
 )
-from deploy.tables import write_json, write_table
+from deploy.tables import write_json
 
 DECODERS = {"m2s": decode_master_state, "s2m": decode_slave_force}
 """What each direction validates before it relays (bad samples are counted, not sent)."""
@@ -97,12 +101,18 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = process_config(args, td_s=args.td)
         zcfg = session_config(
-            args.zenoh_config, args.listen, args.connect, overrides=zenoh_security(args, "channel")
+            args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, "channel")
         )
         topo = topology.load()
-        check_out_dir(args.out)
-        capacity = round(config.duration_s / config.period_s) + 10_000
-        dirs = tuple(Direction(d.name, config, DECODERS[d.name], capacity) for d in topo.directions)
+        length_s = run_length_s(args, config)
+        check_out_dir(args.out, "channel", length_s, LOG_BYTES_PER_S["channel"])
+        # A ring of a few seconds per direction (about one row a period each), however
+        # long the run: the log writer drains it.
+        capacity = ring_rows(config.period_s)
+        dirs = tuple(
+            Direction(d.name, config, DECODERS[d.name], capacity, ring=True)
+            for d in topo.directions
+        )
         children = _start_children(args, dirs, capacity)
     except TeleopError as exc:
         print(f"[channel] error: {exc}", file=sys.stderr)
@@ -119,12 +129,13 @@ def main(argv: list[str] | None = None) -> int:
             d.pub = control_publisher(session, sink)
         start_pub = session.declare_publisher(topo.start_key(args.id))
         requests = LatestSubscriber(session, topo.start_request_key(args.id), depth=8)
-        children.wait_ready("channel", args.quiet)  # the stations' senders start meanwhile
+        children.wait_ready("channel", args.quiet, stop)  # the stations' senders start meanwhile
         code = _wait_for_stations(args, dirs, stop)
         if code is not None:
             children.discard()
             return code
-        loop, crashed = _relay(config, args, dirs, Announcer(start_pub, requests), stop)
+        announcer = Announcer(start_pub, requests)
+        loop, crashed = _relay(config, length_s, args, dirs, announcer, stop)
         live_summary = children.finish()
         requests.close()
         for s in subs:
@@ -148,9 +159,16 @@ def _start_children(
     for i, d in enumerate(dirs):
         d.share_log(block.arrays[f"log_{d.name}"], block.count_cell(i))
     names = [d.name for d in dirs]
-    writer_feed = {"kind": "channel", "directions": names, "columns": list(LOG_COLUMNS)}
+    writer_feed = {
+        "kind": "channel",
+        "directions": names,
+        "columns": list(LOG_COLUMNS),
+        "ring": True,
+        "period_s": dirs[0].period_s,
+    }
     live_feed = {
         "kind": "channel",
+        "ring": True,
         "directions": names,
         "period_s": dirs[0].period_s,
         "configured_delay_s": {d.name: d.model.nominal_delay_s for d in dirs},
@@ -224,18 +242,19 @@ def _wait_for_stations(
 
 def _relay(
     config: ScenarioConfig,
+    length_s: float,
     args: argparse.Namespace,
     dirs: tuple[Direction, ...],
     announcer: Announcer,
     stop: threading.Event,
 ) -> tuple[RelayLoop, dict[str, Any] | None]:
-    """Announce the grid and relay until the run's end or ``stop``; the loop and, if it
-    raised, the ``crashed`` record."""
+    """Announce the grid and relay until the run's end (``length_s``, inf: none) or
+    ``stop``; the loop and, if it raised, the ``crashed`` record."""
     origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
     period_ns = round(config.period_s * 1e9)
     announcer.set_grid(origin, period_ns)
     longest_s = max(d.model.max_delay_s for d in dirs)
-    end_ns = origin + round((config.duration_s + longest_s + 1.0) * 1e9)
+    end_ns = 2**63 if math.isinf(length_s) else origin + round((length_s + longest_s + 1.0) * 1e9)
     notice = LateNotice(args.quiet)
 
     def housekeeping() -> None:
@@ -288,16 +307,10 @@ def _report(
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
     if summary["timing"]["overload"]["said"]:
         log(args.quiet, "channel", summary["timing"]["overload"]["said"])
+    # The logs are rings: only the writer child could write them; what it could not is
+    # said in ``log``.
     summary["log"] = writer = children.close()
-    if not args.out:
-        return summary
-    out = Path(args.out)
-    if writer is None or not writer["ok"]:
-        for d in dirs:
-            rows = d.log[: d.n_log]
-            write_table(
-                out / f"channel_{d.name}.parquet",
-                {c: rows[:, i] for i, c in enumerate(LOG_COLUMNS)},
-            )
-    write_json(out / "channel.json", summary)
+    summary["log_dropped"] = writer.get("dropped_rows", 0) if writer else 0
+    if args.out:
+        write_json(Path(args.out) / "channel.json", summary)
     return summary

@@ -36,7 +36,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -185,14 +185,18 @@ class Child:
         return got, errors
 
 
-def wait_ready(children: Sequence[Child], timeout_s: float) -> list[Child]:
-    """Wait, until one deadline, for every child to be ready or to have exited; the
-    children not ready (called before the loop starts: their start-up, seconds of CPU on
-    a 2-core host, then never competes with the loops)."""
+def wait_ready(
+    children: Sequence[Child], timeout_s: float, stop: Callable[[], bool] | None = None
+) -> list[Child]:
+    """Wait, until one deadline or ``stop()``, for every child to be ready or to have
+    exited; the children not ready (called before the loop starts: their start-up,
+    seconds of CPU on a 2-core host, then never competes with the loops)."""
     deadline = time.monotonic() + timeout_s
     while True:
         late = [c for c in children if not c.ready()]
         if not late or all(c.exited() for c in late) or time.monotonic() > deadline:
+            return late
+        if stop is not None and stop():
             return late
         time.sleep(0.01)
 

@@ -57,6 +57,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from deploy.rundir import write_run_dir
 
     config = scenario_from_args(args)
+    if config.master.device != "simulated":  # before anything opens a real device
+        raise ConfigError(
+            config.name,
+            "master.device",
+            f"{config.master.device!r} is a real device; lockstep runs on a simulated clock "
+            "and needs the simulated one (a real device runs in real time: teleop demo, "
+            "teleop master)",
+        )
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"{config.name}-{stamp}"
     print(
@@ -151,7 +159,9 @@ def cmd_report(args: argparse.Namespace) -> int:
     from deploy.analysis.report import make_figures
 
     run_dir = Path(args.run_dir)
-    if not (run_dir / "slave.parquet").is_file():
+    from deploy.parts import log_files
+
+    if not log_files(run_dir, "slave.parquet"):
         raise ConfigError(
             str(run_dir), "<run directory>", "no slave.parquet here: not a run directory"
         )
@@ -181,15 +191,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
     from deploy.analysis.replay import compare, replay
-    from deploy.tables import read_table
+    from deploy.parts import log_files, read_log
 
     run_dir = Path(args.run_dir)
-    paths = [run_dir / n for n in ("config.toml", "master.parquet", "slave.parquet")]
-    for path in paths:
-        if not path.is_file():
-            raise ConfigError(str(run_dir), "<run directory>", f"no {path.name} here")
-    config = load_toml(paths[0])
-    recorded = [read_table(p) for p in paths[1:]]
+    if not (run_dir / "config.toml").is_file():
+        raise ConfigError(str(run_dir), "<run directory>", "no config.toml here")
+    for name in ("master.parquet", "slave.parquet"):
+        if not log_files(run_dir, name):
+            raise ConfigError(str(run_dir), "<run directory>", f"no {name} here")
+    config = load_toml(run_dir / "config.toml")
+    recorded = [read_log(run_dir, n) for n in ("master.parquet", "slave.parquet")]
     try:
         replayed = replay(config, *recorded)
     except ValueError as exc:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import ipaddress
+import math
 import os
 import shutil
 import signal
@@ -23,6 +24,7 @@ from typing import Any
 from common.config import ScenarioConfig
 from common.errors import ConfigError
 from deploy import keys
+from deploy.parts import LOG_PART_S
 from deploy.scenarios import resolve, scheme_args, with_overrides
 
 DEFAULT_FIFO_PRIORITY = 50
@@ -35,9 +37,14 @@ START_LEAD_S = 0.3
 EXIT_CRASHED = 1
 EXIT_BAD_INPUT = 2
 EXIT_PEER_TIMEOUT = 3
-MIN_FREE_OUT_BYTES = 64 * 2**20
-"""Space ``--out`` must have at start: a 10 min run's logs with room to spare."""
-
+MIN_FREE_OUT_BYTES = 2**20
+"""Space ``--out`` must have at start: a few seconds of logs and the summaries. Less
+than the run needs is said, not refused: the log stops when the disk is full, the loop
+goes on (:class:`deploy.log_writer.Writer`)."""
+LOG_BYTES_PER_S = {"master": 300_000, "slave": 380_000, "channel": 70_000}
+"""What each process's Parquet logs take on disk, bytes a second of run (measured on
+paper-td0, zstd: 230, 290 and 53 kB/s; a margin of about 1.3x): the start-up check's
+expected log rate."""
 
 PEER_TIMEOUT_S = 30.0
 """How long a process waits for its peers at start (``--peer-timeout``): a slow, busy
@@ -74,12 +81,24 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="Zenoh JSON5 config file; the flags above and --keys apply over it",
     )
-    a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    a(
+        "--duration",
+        type=duration,
+        default=None,
+        help="run length, s; inf: until SIGINT or SIGTERM (default: the scenario's)",
+    )
     scheme_args(parser)
     a(
         "--out",
         default=None,
         help="directory for this process's table and summary (default: nothing written)",
+    )
+    a(
+        "--log-part-s",
+        type=positive,
+        default=LOG_PART_S,
+        help="roll the Parquet logs into a new part every this many seconds of rows "
+        "(default: %(default)s)",
     )
     a(
         "--peer-timeout",
@@ -174,21 +193,55 @@ def zenoh_security(args: argparse.Namespace, role: str) -> dict[str, Any] | None
     return None
 
 
+def duration(text: str) -> float:
+    """An argparse type: a run length in s, > 0, or ``inf`` (until stopped)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"expected a number > 0 or inf, got {text!r}")
+    return value
+
+
+def run_length_s(args: argparse.Namespace, config: ScenarioConfig) -> float:
+    """How long this process runs: ``--duration`` (inf: until stopped) or the scenario's."""
+    return config.duration_s if args.duration is None else float(args.duration)
+
+
+NO_ZENOH_SHM = {"transport/shared_memory/enabled": False}
+"""Zenoh's shared-memory transport off: the control samples are far under its 3 kB
+threshold, and each session left a ``/dev/shm/<n>.zenoh`` file behind at its exit."""
+
+
+def zenoh_overrides(args: argparse.Namespace, role: str) -> dict[str, Any]:
+    """What every process sets on its Zenoh config: :func:`zenoh_security`, and no SHM."""
+    return {**NO_ZENOH_SHM, **(zenoh_security(args, role) or {})}
+
+
 def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:
-    """The scenario of ``--scenario`` with ``--duration`` (and the channel's ``--td``)."""
+    """The scenario of ``--scenario`` with ``--duration`` (and the channel's ``--td``);
+    ``--duration inf`` keeps the scenario's (finite) duration in the config: the run's
+    length is :func:`run_length_s`."""
+    finite = args.duration is not None and math.isfinite(args.duration)
     return with_overrides(
         resolve(args.scenario),
         td_s=td_s,
-        duration_s=args.duration,
+        duration_s=args.duration if finite else None,
         scheme=args.scheme,
         unsafe_gains=args.unsafe_gains,
+        device=getattr(args, "device", None),
     )
 
 
-def check_out_dir(out: str | None) -> None:
-    """Refuse an ``--out`` that cannot be written or is nearly full, before the loop."""
+def check_out_dir(
+    out: str | None, role: str = "", length_s: float = 0.0, bytes_per_s: float = 0.0
+) -> str | None:
+    """Before the loop: refuse an ``--out`` that cannot be written or has under
+    :data:`MIN_FREE_OUT_BYTES`; say (stderr, and returned) where the run's logs, at
+    ``bytes_per_s`` for ``length_s`` (inf: until stopped), need more than is free."""
     if out is None:
-        return
+        return None
     path = Path(out)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -198,7 +251,31 @@ def check_out_dir(out: str | None) -> None:
         raise ConfigError(out, "--out", "the directory is not writable")
     free = shutil.disk_usage(path).free
     if free < MIN_FREE_OUT_BYTES:
-        raise ConfigError(out, "--out", f"only {free / 2**20:.0f} MiB free (need 64 MiB)")
+        raise ConfigError(out, "--out", f"only {free / 2**20:.1f} MiB free (need 1 MiB)")
+    said = space_note(free, length_s, bytes_per_s, str(path))
+    if said and role:
+        log(False, role, said)
+    return said
+
+
+def space_note(free_b: float, length_s: float, bytes_per_s: float, where: str) -> str | None:
+    """What the logs need against what ``where`` has free; None where it is plenty."""
+    if bytes_per_s <= 0:
+        return None
+    lasts_s = free_b / bytes_per_s
+    if math.isinf(length_s):
+        return (
+            f"the logs take about {bytes_per_s * 3600 / 2**20:.0f} MiB an hour; "
+            f"{free_b / 2**20:.0f} MiB free in {where}: about {lasts_s / 3600:.1f} h of run"
+        )
+    need_b = length_s * bytes_per_s
+    if need_b <= free_b:
+        return None
+    return (
+        f"warning: the logs need about {need_b / 2**20:.1f} MiB for {length_s:g} s, "
+        f"{free_b / 2**20:.1f} MiB free in {where}: the log will stop when the disk is full "
+        f"(about {lasts_s:.0f} s in); the loops go on"
+    )
 
 
 def stop_event_on_signals() -> threading.Event:
@@ -265,8 +342,7 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
         raise ConfigError(
             str(shm),
             "shared memory",
-            f"{free / 2**20:.0f} MiB free, the run's "
-            f"logs need {need / 2**20:.0f} MiB (shorter --duration?)",
+            f"{free / 2**20:.0f} MiB free, the run's log rings need {need / 2**20:.0f} MiB",
         )
     return SharedBlock(arrays)
 
@@ -314,7 +390,9 @@ def start_writer(args: argparse.Namespace, role: str, feed: dict[str, Any], bloc
         return None
     from deploy.log_writer import LogWriter
 
-    return LogWriter(role, args.out, block, feed).start()
+    period_s = float(feed.get("period_s", 1e-3))
+    part_rows = max(1, round(args.log_part_s / period_s))
+    return LogWriter(role, args.out, block, feed, part_rows=part_rows).start()
 
 
 def crash_record(exc: BaseException, cycle: int, t_s: float | None) -> dict[str, Any]:
@@ -357,18 +435,20 @@ class Children:
             self.live.stop()
         self._release()
 
-    def wait_ready(self, role: str, quiet: bool) -> None:
+    def wait_ready(self, role: str, quiet: bool, stop: threading.Event | None = None) -> None:
         """Before the loop: wait, bounded, for the writer to have mapped the block and the
         live sender's stream to be open. A child not ready by then is said on stderr and
         the loop starts without it (the writer still maps the block when it gets there;
-        a sender streams late)."""
+        a sender streams late). ``stop`` set (SIGINT, SIGTERM) ends the wait at once."""
         from common.live import READY_TIMEOUT_S
         from deploy.child import wait_ready
 
         names = {"writer": "log writer", "sender": "live telemetry"}
-        for c in wait_ready(
-            [c for c in (self.writer, self.live) if c is not None], READY_TIMEOUT_S
-        ):
+        children = [c for c in (self.writer, self.live) if c is not None]
+        late = wait_ready(children, READY_TIMEOUT_S, stop.is_set if stop else None)
+        if stop is not None and stop.is_set():
+            return
+        for c in late:
             why = "exited" if c.exited() else f"not ready after {READY_TIMEOUT_S:g} s"
             log(quiet, role, f"{names[c.what]} {why}; the loop starts without waiting")
 

@@ -15,14 +15,15 @@ from __future__ import annotations
 
 import argparse
 import ctypes
+import dataclasses
 import functools
 import json
+import math
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -38,11 +39,18 @@ from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.summary import add_json_arg, emit
 from deploy.log_writer import STOP_TIMEOUT_S
 from deploy.overload import HINT, overloaded_processes
-from deploy.process import PEER_TIMEOUT_S, positive
+from deploy.parts import LOG_PART_S, read_log
+from deploy.process import (
+    LOG_BYTES_PER_S,
+    PEER_TIMEOUT_S,
+    check_out_dir,
+    duration,
+    positive,
+    space_note,
+)
 from deploy.progress import Progress
 from deploy.rundir import write_run_dir
-from deploy.scenarios import resolve, scheme_args, with_overrides
-from deploy.tables import read_table
+from deploy.scenarios import device_arg, resolve, scheme_args, with_overrides
 
 ROLES = topology.ROLES
 
@@ -93,6 +101,9 @@ def spawn(
         stderr=subprocess.STDOUT,
         cwd=root,
         preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+        # Its own process group: a terminal's Ctrl-C reaches the launcher alone, which
+        # then stops every process in order (SIGTERM: quiet even during its imports).
+        process_group=0,
     )
 
 
@@ -274,13 +285,15 @@ def _serve_web(bind: str) -> tuple[str, subprocess.Popen]:
 def terminate(
     procs: dict[str, subprocess.Popen], timeout_s: float = STOP_TIMEOUT_S + 10.0
 ) -> dict[str, int]:
-    """SIGINT every live process, wait, SIGKILL what is left; returns exit codes.
+    """SIGTERM every live process, wait, SIGKILL what is left; returns exit codes.
 
-    The default wait is longer than a process may take to finish its log on SIGINT
+    SIGTERM, not SIGINT: a process stops on either once its handler is set, but one still
+    importing dies of SIGTERM quietly (no KeyboardInterrupt traceback, nothing made yet).
+    The default wait is longer than a process may take to finish its log
     (:data:`deploy.log_writer.STOP_TIMEOUT_S`), so a run is never cut short of its record."""
     for p in procs.values():
         if p.poll() is None:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(signal.SIGTERM)
     codes = {}
     deadline = time.monotonic() + timeout_s
     for role, p in procs.items():
@@ -298,14 +311,18 @@ def effective_config(
     duration_s: float | None,
     scheme: str | None = None,
     unsafe_gains: bool = False,
+    device: str | None = None,
 ) -> ScenarioConfig:
-    """The scenario with the demo's overrides, as the processes apply them."""
+    """The scenario with the demo's overrides, as the processes apply them (``inf``: the
+    scenario's duration stays in the config, the run has no end)."""
+    finite = duration_s is not None and math.isfinite(duration_s)
     return with_overrides(
         resolve(scenario),
         td_s=td_s,
-        duration_s=duration_s,
+        duration_s=duration_s if finite else None,
         scheme=scheme,
         unsafe_gains=unsafe_gains,
+        device=device,
     )
 
 
@@ -322,12 +339,13 @@ def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) ->
     """Read every process's output: tables and the real-time metrics block (the delivery
     audit with the stations' ``[safety] max_lateness_s``)."""
     info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
-    master = read_table(work_dir / "master.parquet")
-    slave = read_table(work_dir / "slave.parquet")
+    master = read_log(work_dir, "master.parquet")
+    slave = read_log(work_dir, "slave.parquet")
     topo = topology.load()
-    chan = {d.name: read_table(work_dir / f"channel_{d.name}.parquet") for d in topo.directions}
+    chan = {d.name: read_log(work_dir, f"channel_{d.name}.parquet") for d in topo.directions}
     link = {}
     tables = {"master": master, "slave": slave}
+    logs = log_record(info)
     for d, (sender, receiver) in ((d.name, topo.ends(d)) for d in topo.directions):
         table = tables[receiver]
         block = dict(info["channel"]["link"][d])
@@ -346,8 +364,11 @@ def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) ->
         # The playout rule, audited tick by tick.
         period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
         floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
-        block["delivery"] = audit_delivery(
-            tables[sender], table, chan[d], period_ns, floor_s, max_late_s
+        # The audit matches every row of both ends and the channel: not on partial logs.
+        block["delivery"] = (
+            audit_delivery(tables[sender], table, chan[d], period_ns, floor_s, max_late_s)
+            if logs["complete"]
+            else None
         )
         link[d] = block
     channel_table = {}
@@ -370,17 +391,36 @@ def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) ->
             "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ROLES},
             "live": {r: info[r]["live"] for r in ROLES},
             "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
+            "log": logs,
         },
     }
 
 
-def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -> Path:
-    """Gather ``work_dir`` into the run directory ``out`` (processes' raw files kept)."""
+def log_record(info: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """What each process's log kept: rows dropped (the writer fell behind its ring) or
+    lost (after the log stopped: disk full), where it stopped; ``complete`` if nothing."""
+    per = {}
+    for role, got in info.items():
+        log = got.get("log") or {}
+        per[role] = {"dropped_rows": log.get("dropped_rows", 0), "stopped": log.get("stopped", {})}
+    complete = all(not b["dropped_rows"] and not b["stopped"] for b in per.values())
+    return {"complete": complete, **per}
+
+
+def write_outputs(
+    out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, interrupted: bool = False
+) -> Path:
+    """Gather ``work_dir`` into the run directory ``out``; the processes' own files are
+    then moved (same disk: renamed, not copied) to ``out/processes``."""
     got = gather(work_dir, config.safety.max_lateness_s)
+    ran_s = _ran_s(got["master"], config.period_s)
+    if ran_s is not None:  # the config of the run directory says how long it ran
+        config = dataclasses.replace(config, duration_s=ran_s)
     run_metrics = {
         "scenario": config.name,
         "td_s": {"m2s": config.channel.m2s.delay_s, "s2m": config.channel.s2m.delay_s},
         "duration_s": config.duration_s,
+        "interrupted": interrupted,
         **got["metrics"],
     }
     write_run_dir(
@@ -392,8 +432,14 @@ def write_outputs(out: Path, config: ScenarioConfig, work_dir: Path, figures: bo
         channel=got["channel"],
         figures=figures,
     )
-    copy_raw(out, work_dir)
+    os.replace(work_dir, out / "processes")
     return out
+
+
+def _ran_s(master: dict[str, np.ndarray], period_s: float) -> float | None:
+    """How long the master's log spans (s), one period per row included."""
+    t = master.get("t")
+    return float(t[-1] - t[0] + period_s) if t is not None and t.size else None
 
 
 def copy_raw(out: Path, work_dir: Path) -> Path:
@@ -408,15 +454,15 @@ def copy_raw(out: Path, work_dir: Path) -> Path:
     return raw
 
 
-def save_run(out: Path, config: ScenarioConfig, work_dir: Path, figures: bool) -> str | None:
-    """:func:`write_outputs`; where the processes left too little to gather (one was
-    killed, say), their raw files alone are copied. None, or why it could not gather.
-    """
+def save_run(
+    out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, interrupted: bool = False
+) -> str | None:
+    """:func:`write_outputs`; None, or why it could not gather (the processes' files
+    then stay where they are, in ``work_dir``: nothing is copied onto a full disk)."""
     try:
-        write_outputs(out, config, work_dir, figures)
+        write_outputs(out, config, work_dir, figures, interrupted)
         return None
-    except (TeleopError, OSError, KeyError, ValueError) as exc:
-        copy_raw(out, work_dir)
+    except (TeleopError, OSError, KeyError, ValueError, IndexError) as exc:
         return f"{type(exc).__name__}: {exc}"
 
 
@@ -435,9 +481,29 @@ def demo_parser() -> argparse.ArgumentParser:
         default=None,
         help="constant one-way delay in both directions, s (default: the scenario's)",
     )
-    a("--duration", type=float, default=None, help="run length, s (default: the scenario's)")
+    a(
+        "--duration",
+        type=duration,
+        default=None,
+        help="run length, s; inf: until Ctrl-C or SIGTERM (default: the scenario's)",
+    )
     scheme_args(parser)
+    device_arg(parser)
     a("--out", default=None, help="run directory (default: runs/demo-<time>)")
+    a(
+        "--fifo",
+        type=int,
+        default=None,
+        help="SCHED_FIFO priority of the loops (0: off, for a shared host; default: each "
+        "process's own)",
+    )
+    a(
+        "--log-part-s",
+        type=positive,
+        default=LOG_PART_S,
+        help="roll the Parquet logs into a new part every this many seconds of rows "
+        "(default: %(default)s)",
+    )
     a("--id", default="demo", help="teleop id: the key prefix of this pair (default: %(default)s)")
     a(
         "--viewer",
@@ -533,19 +599,21 @@ def _live_sink(args: argparse.Namespace, recording_id: str) -> tuple[str | None,
         return None, None
 
 
-def _supervise(procs: dict[str, subprocess.Popen], duration_s: float, slack_s: float) -> bool:
-    """Show progress until both stations exit; stop everything; True if interrupted."""
+def _supervise(procs: dict[str, subprocess.Popen], length_s: float, slack_s: float) -> bool:
+    """Show progress until both stations exit (``length_s`` inf: until stopped); stop
+    everything; True if interrupted."""
     try:
         t0 = time.monotonic()
         progress = Progress("demo", unit="run")
         while any(procs[r].poll() is None for r in ("master", "slave")):
             elapsed = time.monotonic() - t0
-            if elapsed > duration_s + slack_s:
+            if elapsed > length_s + slack_s:
                 print("teleop demo: stations did not stop in time", file=sys.stderr)
                 break
-            progress(min(elapsed, duration_s), duration_s)
+            progress(min(elapsed, length_s), length_s)
             time.sleep(0.25)
-        progress(duration_s, duration_s)
+        if math.isfinite(length_s):
+            progress(length_s, length_s)
         return False
     except KeyboardInterrupt:
         return True
@@ -565,28 +633,56 @@ def _linger(seconds: float) -> None:
         pass
 
 
-def _interrupt(_signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt
+class _Interrupt:
+    """A SIGINT/SIGTERM handler that raises KeyboardInterrupt once: the signals that
+    follow (``timeout`` signals the process and then its group; a second Ctrl-C) are
+    ignored, so the stop and the record are never cut short by a traceback."""
+
+    def __init__(self) -> None:
+        self.raised = False
+
+    def __call__(self, _signum: int, _frame: object) -> None:
+        if not self.raised:
+            self.raised = True
+            raise KeyboardInterrupt
 
 
 def main_demo(argv: list[str] | None = None) -> int:
     """``teleop demo``: run the three processes locally, write one run directory."""
     args = demo_parser().parse_args(argv)
     try:
+        return _main_demo(args)
+    except KeyboardInterrupt:  # before the processes started: nothing made yet
+        print("teleop demo: stopped before the run began; nothing written", file=sys.stderr)
+        return EXIT_STOPPED
+
+
+def _main_demo(args: argparse.Namespace) -> int:
+    """Config, disk check, keys and viewer, then :func:`_run_demo`."""
+    try:
         config = effective_config(
-            args.scenario, args.td, args.duration, args.scheme, args.unsafe_gains
+            args.scenario, args.td, args.duration, args.scheme, args.unsafe_gains, args.device
         )
+        length_s = config.duration_s if args.duration is None else args.duration
+        out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
+        # The processes write next to the run directory, on its disk: the run directory
+        # is then made by renaming, never by copying onto another disk.
+        work = out.parent / f"{out.name}.processes"
+        check_out_dir(str(out.parent))
     except TeleopError as exc:
         print(f"teleop demo: error: {exc}", file=sys.stderr)
         return 2
-    out = Path(args.out or f"runs/demo-{time.strftime('%Y%m%d-%H%M%S')}")
-    work = Path(tempfile.mkdtemp(prefix="teleop-demo-"))
+    length = "until Ctrl-C or SIGTERM" if math.isinf(length_s) else f"{length_s:g} s real time"
     print(
-        f"teleop demo: {config.name}, {config.duration_s:g} s real time, Td m2s "
+        f"teleop demo: {config.name}, {length}, Td m2s "
         f"{config.channel.m2s.delay_s:g} s / s2m {config.channel.s2m.delay_s:g} s, "
         f"out {out}",
         file=sys.stderr,
     )
+    rate = sum(LOG_BYTES_PER_S.values()) * RUN_DIR_FACTOR
+    said = space_note(shutil.disk_usage(out.parent).free, length_s, rate, str(out.parent))
+    if said:
+        print(f"teleop demo: {said}", file=sys.stderr)
     recording_id = new_recording_id()
     try:
         keys_dir = _demo_keys(args)
@@ -597,74 +693,143 @@ def main_demo(argv: list[str] | None = None) -> int:
     except ViewerError as exc:
         print(f"teleop demo: error: --viewer {args.viewer}: {exc}", file=sys.stderr)
         return 1
+    run = DemoRun(args, config, length_s, out, work, recording_id)
     try:
-        return _run_demo(args, config, out, work, recording_id, rerun_url, keys_dir, viewer_handle)
+        return _run_demo(run, rerun_url, keys_dir, viewer_handle)
     finally:
         if isinstance(viewer_handle, subprocess.Popen):  # the web viewer's process group
             os.killpg(viewer_handle.pid, signal.SIGTERM)
             viewer_handle.wait(5)
 
 
-def _run_demo(
-    args: argparse.Namespace,
-    config: ScenarioConfig,
-    out: Path,
-    work: Path,
-    recording_id: str,
-    rerun_url: str | None,
-    keys_dir: Path | None,
-    viewer: object,
-) -> int:
-    """Launch, supervise, gather the run into ``out``, print the summary."""
-    # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
-    # SIGINT too, set here: a demo started in the background of a script inherits it
-    # ignored, and would otherwise run on.
-    signal.signal(signal.SIGTERM, _interrupt)
-    signal.signal(signal.SIGINT, _interrupt)
-    live = [
+EXIT_STOPPED = 130
+"""``teleop demo`` stopped (SIGINT, SIGTERM) before the run began: nothing written."""
+RUN_DIR_FACTOR = 3.5
+"""Disk a demo needs per byte of process logs: the logs, the run directory's tables
+and recording.rrd."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoRun:
+    """One demo: its arguments, config, length (s, inf: none) and directories."""
+
+    args: argparse.Namespace
+    config: ScenarioConfig
+    length_s: float
+    out: Path
+    work: Path
+    recording_id: str
+
+
+def _launch_demo(run: DemoRun, rerun_url: str | None, keys_dir: Path | None) -> dict:
+    """The three processes of ``run``, writing into ``run.work``."""
+    args = run.args
+    extra = [
         "--live-hz",
         f"{args.live_hz:g}",
         "--live-scene-hz",
         f"{args.live_scene_hz:g}",
         "--live-interval",
         f"{args.live_interval:g}",
+        "--log-part-s",
+        f"{args.log_part_s:g}",
     ]
-    procs = launch(
+    if args.fifo is not None:
+        extra += ["--fifo", str(args.fifo)]
+    device = ["--device", args.device] if args.device else []
+    return launch(
         args.scenario,
-        work,
+        run.work,
         td_s=args.td,
-        duration_s=config.duration_s,
+        duration_s=run.length_s,
         teleop_id=args.id,
         peer_timeout_s=args.peer_timeout,
         rerun_url=rerun_url,
-        recording_id=recording_id,
+        recording_id=run.recording_id,
         keys_dir=keys_dir,
-        extra={r: live for r in ROLES},
+        extra={r: extra + (device if r == "master" else []) for r in ROLES},
         scheme=args.scheme,
         unsafe_gains=args.unsafe_gains,
     )
+
+
+def _run_demo(run: DemoRun, rerun_url: str | None, keys_dir: Path | None, viewer: object) -> int:
+    """Launch, supervise, gather the run into ``out``, print the summary."""
+    # SIGTERM stops the demo as Ctrl-C does: the processes are stopped, the run written.
+    # SIGINT too, set here: a demo started in the background of a script inherits it
+    # ignored, and would otherwise run on.
+    handler = _Interrupt()
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    procs: dict[str, subprocess.Popen] = {}
+    interrupted = True
     try:
+        procs = _launch_demo(run, rerun_url, keys_dir)
         # Start-up slack: the handshake, and each child's start (the log writer's always,
         # the live sender's with a sink: waited for, bounded, against one deadline).
-        slack_s = args.peer_timeout + READY_TIMEOUT_S + 10.0
-        interrupted = _supervise(procs, config.duration_s, slack_s)
+        slack_s = run.args.peer_timeout + READY_TIMEOUT_S + 10.0
+        interrupted = _supervise(procs, run.length_s, slack_s)
+    except KeyboardInterrupt:
+        pass
     finally:
         codes = terminate(procs)
-    bad = {r: c for r, c in codes.items() if c != 0}
-    problem = save_run(out, config, work, figures=not args.no_figures)
-    if bad or problem:
+    # Written from here on, whatever comes: a second Ctrl-C must not cut the record short.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    return _conclude(run, codes, interrupted, viewer)
+
+
+def _started(work: Path) -> bool:
+    """Whether a station ran its loop (it leaves its summary only then)."""
+    return any((work / f"{r}.json").is_file() for r in ("master", "slave"))
+
+
+def _conclude(run: DemoRun, codes: dict[str, int], interrupted: bool, viewer: object) -> int:
+    """After the processes: the run directory, the summary, one line on what happened."""
+    args, work, out = run.args, run.work, run.out
+    if interrupted and not _started(work):
+        shutil.rmtree(work, ignore_errors=True)
         print(
-            f"teleop demo: processes failed {bad}; logs in {work / 'logs'}; what they left "
-            f"is in {out}" + (f" (not gathered: {problem})" if problem else ""),
+            "teleop demo: stopped during start-up, before the loops began: nothing was "
+            "logged; no process and no shared memory left",
             file=sys.stderr,
         )
+        return EXIT_STOPPED
+    bad = {r: c for r, c in codes.items() if c != 0}
+    problem = save_run(out, run.config, work, not args.no_figures, interrupted)
+    where = work if problem else out / "processes"
+    stopped = _log_stops(where)
+    if bad or problem or stopped:
+        what = f"processes failed {bad}; " if bad else ""
+        what += f"{stopped}; " if stopped else ""
+        if problem:
+            what += f"the run directory was not written ({problem}); the processes' data "
+            what += f"and logs are in {work}"
+        else:
+            what += f"the run is in {out} (the processes' logs in {where / 'logs'})"
+        print(f"teleop demo: {what}", file=sys.stderr)
         return 1
-    shutil.rmtree(work, ignore_errors=True)
     emit("demo", json.loads((out / "metrics.json").read_text()), out, as_json=args.json)
     print(f"teleop demo: wrote {out}{' (interrupted)' if interrupted else ''}", file=sys.stderr)
     if viewer is not None and args.linger:
         _linger(args.linger)
     return 0
+
+
+def _log_stops(where: Path) -> str:
+    """What the processes' summaries say of logs that stopped early ('' if none)."""
+    said = []
+    for role in ROLES:
+        try:
+            log = json.loads((where / f"{role}.json").read_text()).get("log") or {}
+        except (OSError, ValueError):
+            continue
+        for name, stop in (log.get("stopped") or {}).items():
+            at = "before its first row" if stop["t_s"] is None else f"at t = {stop['t_s']:.1f} s"
+            said.append(f"{name} stopped {at} ({stop['reason']})")
+    if not said:
+        return ""
+    return "the log stopped early, the loops ran on: " + "; ".join(said)
 
 
 if __name__ == "__main__":

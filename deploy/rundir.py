@@ -22,7 +22,7 @@ from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
 from deploy.analysis.metrics import compute_metrics, slave_impedance
 from deploy.analysis.report import FigureJob, start_figures
-from deploy.tables import write_table
+from deploy.parts import LOG_PART_S, write_log
 from slave_station.catalyst import CATALYST_5
 
 # pyarrow and rerun (common.recording) are imported where used: ~0.4 s that a forked
@@ -108,8 +108,10 @@ def _write_data(
     with _timed(timings, "tables"):
         import pyarrow as pa
 
-        write_table(partial / "master.parquet", master)
-        write_table(partial / "slave.parquet", slave)
+        # A long run's tables in parts of LOG_PART_S each: no file grows with the run.
+        part_rows = max(1, round(LOG_PART_S / config.period_s))
+        write_log(partial / "master.parquet", master, part_rows)
+        write_log(partial / "slave.parquet", slave, part_rows)
         pa.default_memory_pool().release_unused()  # the encoder's buffers, ~70 MB on 180 s
     with _timed(timings, "metrics"):
         metrics = dict(run_metrics)

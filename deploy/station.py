@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import threading
 import time
@@ -23,11 +24,12 @@ from pathlib import Path
 from typing import Any
 
 from common.arm import ArmParameters
+from common.bounded import ring_rows
 from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, decode_start
 from common.playout import station_playout
-from common.runner import DEFAULT_CAPACITY, DEFAULT_SPIN_US, RealtimeRunner, start_origin_ns
+from common.runner import DEFAULT_SPIN_US, RealtimeRunner, start_origin_ns
 from common.side import Side
 from common.transport import (
     INBOX_DEPTH,
@@ -44,6 +46,7 @@ from deploy.process import (
     EXIT_BAD_INPUT,
     EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
+    LOG_BYTES_PER_S,
     Children,
     add_process_args,
     check_out_dir,
@@ -52,14 +55,16 @@ from deploy.process import (
     nonnegative,
     open_block,
     process_config,
+    run_length_s,
     say_crashed,
     start_live,
     start_writer,
     stop_event_on_signals,
     wait_until,
-    zenoh_security,
+    zenoh_overrides,
 )
-from deploy.tables import write_json, write_table
+from deploy.scenarios import device_arg
+from deploy.tables import write_json
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.catalyst import CATALYST_5
@@ -90,6 +95,8 @@ def build_parser(role: str) -> argparse.ArgumentParser:
     """The arguments of ``teleop <role>``: those of every process, and ``--json``."""
     parser = argparse.ArgumentParser(prog=f"teleop {role}", description=__doc__.splitlines()[0])
     add_process_args(parser)
+    if role == "master":
+        device_arg(parser)
     parser.add_argument(
         "--spin-us",
         type=nonnegative,
@@ -108,25 +115,37 @@ def main(role: str, argv: list[str] | None = None) -> int:
     try:
         config = process_config(args)
         zcfg = session_config(
-            args.zenoh_config, args.listen, args.connect, overrides=zenoh_security(args, role)
+            args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
         )
         out_key, in_key = topology.load().station_keys(args.id, role)
-        check_out_dir(args.out)
+        length_s = run_length_s(args, config)
+        check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
         node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
-        n_cycles = max(1, round(config.duration_s / config.period_s))
-        block = open_block(args, _shared_arrays(kind, n_cycles))
+        # None: until SIGINT/SIGTERM. The logs are rings of a few seconds either way.
+        n_cycles = None if math.isinf(length_s) else max(1, round(length_s / config.period_s))
+        ring = ring_rows(config.period_s)
+        block = open_block(args, _shared_arrays(kind, ring))
     except TeleopError as exc:
         print(f"[{role}] error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     # The children start now, before the channel can see us: their start-up must not
     # compete with the loops (the log writer's is short; the live sender is waited for).
-    writer_feed = {"kind": "station", "columns": list(kind.columns)}
+    writer_feed = {
+        "kind": "station",
+        "columns": list(kind.columns),
+        "ring": True,
+        "period_s": config.period_s,
+    }
     children = Children(
         start_writer(args, role, writer_feed, block),
         start_live(args, role, _live_feed(config, kind), block),
         block,
     )
-    children.wait_ready(role, args.quiet)
+    children.wait_ready(role, args.quiet, stop)
+    if stop.is_set():  # stopped during start-up: no run, nothing written, nothing left
+        children.discard()
+        log(args.quiet, role, "stopped before the run began")
+        return 0
     import zenoh
 
     with zenoh.open(zcfg) as session:
@@ -135,12 +154,15 @@ def main(role: str, argv: list[str] | None = None) -> int:
         outcome, origin_ns, heard = _await_start(session, args, role, pub, stop)
         if outcome != "ready":
             children.discard()
+            if outcome == "stopped":
+                log(args.quiet, role, "stopped before the run began")
             return 0 if outcome == "stopped" else _no_channel(args, role, out_key, pub, heard)
         inbound = ZenohInbound(sub, kind.decode, round(config.period_s * 1e9))
         inbound.origin_ns = origin_ns
         outbound = ZenohOutbound(pub)
-        side = _side(node, kind, config, n_cycles, inbound, outbound, block)
-        runner, crashed = _run(config, args, role, side, block, origin_ns, stop)
+        side = _side(node, kind, config, ring, inbound, outbound, block)
+        runner, crashed = _run(config, args, role, side, block, origin_ns, stop, n_cycles)
+        _close_device(node)
         live_summary = children.finish()
         # The channel may still be relaying in real time: do the rest at a lower priority
         # so that this burst of work does not delay its releases.
@@ -159,16 +181,17 @@ def _side(
     node: Any,
     kind: StationKind,
     config: ScenarioConfig,
-    n_cycles: int,
+    ring: int,
     inbound: ZenohInbound,
     outbound: ZenohOutbound,
     block: Any,
 ) -> Side:
-    """The station's side, logging into the shared block where there is one."""
+    """The station's side, logging into rings of ``ring`` rows (the shared block's, where
+    there is one: the writer drains them; else its own, overwritten as they fill)."""
     return Side(
         node,
         kind.columns,
-        n_cycles,
+        ring,
         inbound,
         outbound,
         station_playout(config.playout.max_extra_s, config.safety.max_lateness_s),
@@ -176,6 +199,7 @@ def _side(
         committed_cell=block.count_cell(0) if block else None,
         audit=True,
         audit_buffer=block.arrays["audit"] if block else None,
+        ring=True,
     )
 
 
@@ -247,9 +271,11 @@ def _run(
     block: Any,
     origin_ns: int,
     stop: threading.Event,
+    n_cycles: int | None,
 ) -> tuple[RealtimeRunner, dict[str, Any] | None]:
-    """Step ``side`` on the runner's grid from ``origin_ns`` until the end or ``stop``;
-    returns the runner and, if the loop raised, the ``crashed`` record (safe torque set).
+    """Step ``side`` on the runner's grid from ``origin_ns`` until grid index ``n_cycles``
+    (None: no end) or ``stop``; returns the runner and, if the loop raised, the
+    ``crashed`` record (safe torque set).
     """
     runner = RealtimeRunner(
         config.period_s,
@@ -264,9 +290,9 @@ def _run(
     got = runner.setup_os()
     now = time.perf_counter_ns()
     wait_ms = (origin_ns - now) / 1e6
-    n_cycles = side.log.capacity
     joining = "" if wait_ms >= 0 else f", joining the running grid at t = {-wait_ms / 1e3:.3f} s"
-    log(args.quiet, role, f"start in {wait_ms:.0f} ms{joining}, {n_cycles} cycles, os={got}")
+    length = "until stopped" if n_cycles is None else f"{n_cycles} cycles"
+    log(args.quiet, role, f"start in {wait_ms:.0f} ms{joining}, {length}, os={got}")
     crashed = None
     try:
         runner.run(stop, n_cycles, start_ns=origin_ns)
@@ -282,11 +308,19 @@ def _run(
     return runner, crashed
 
 
+def _close_device(node: Any) -> None:
+    """A real device released as the loop ends (forces off), before the slower work."""
+    close = getattr(node, "close", None)
+    if close is not None:
+        close()
+
+
 def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
     arm = dataclasses.asdict(kind.drawn_arm) if kind.drawn_arm is not None else None
     return {
         "kind": "station",
         "columns": list(kind.columns),
+        "ring": True,
         "period_s": config.period_s,
         "kp": float(config.slave.position_scale),
         "plane_z_m": float(config.environment.plane_z_m),
@@ -294,12 +328,13 @@ def _live_feed(config: ScenarioConfig, kind: StationKind) -> dict[str, Any]:
     }
 
 
-def _shared_arrays(kind: StationKind, n_cycles: int) -> dict[str, Any]:
-    """The loop's logs in the shared block: cycle rows, delivery audit, loop periods."""
+def _shared_arrays(kind: StationKind, ring: int) -> dict[str, Any]:
+    """The loop's logs in the shared block, rings of ``ring`` rows (a few seconds, however
+    long the run): cycle rows, delivery audit, loop periods (row ``i`` at ``i % ring``)."""
     return {
-        "rows": {"shape": [n_cycles, len(kind.columns)], "dtype": "float64", "order": "F"},
-        "audit": {"shape": [n_cycles, 3], "dtype": "int64", "fill": -1},
-        "period_ns": {"shape": [DEFAULT_CAPACITY], "dtype": "int64"},
+        "rows": {"shape": [ring, len(kind.columns)], "dtype": "float64", "order": "F"},
+        "audit": {"shape": [ring, 3], "dtype": "int64", "fill": -1},
+        "period_ns": {"shape": [ring], "dtype": "int64"},
     }
 
 
@@ -317,7 +352,8 @@ def _report(
     """The closing status line, and ``<role>.parquet`` + ``<role>.json`` under ``--out``;
     returns that summary (built with or without ``--out``).
 
-    The log writer child has written the table; only where it failed is it written here.
+    The log writer child has written the table (the loop's logs are rings: nothing here
+    could write it again); what it could not write is said in ``log``.
     """
     timing = runner.timing_summary()
     if crashed is None:
@@ -331,12 +367,6 @@ def _report(
     if timing["overload"]["said"]:
         log(args.quiet, role, timing["overload"]["said"])
     writer_summary = children.close()
-    if args.out and (writer_summary is None or not writer_summary["ok"]):  # the child failed
-        period_ms = runner.period_column_ms(side.log.size)
-        write_table(
-            Path(args.out) / f"{role}.parquet",
-            {**side.table(), "period_ms": period_ms, **side.delivery_table()},
-        )
     playout = side.playout
     link = {
         "received": inbound.received,
@@ -349,19 +379,25 @@ def _report(
         "playout_hold_ms": playout.hold_ns / 1e6,
         "reject_reasons": inbound.reasons,
     }
-    dropped = side.log.dropped + (live_summary["dropped_rows"] if live_summary else 0)
+    log_dropped = writer_summary.get("dropped_rows", 0) if writer_summary else 0
+    dropped = log_dropped + (live_summary["dropped_rows"] if live_summary else 0)
     summary = {
         "role": role,
         "scheme": side.node.config.scheme.name,
         "timing": timing,
         "link": link,
         "telemetry_dropped": dropped,
+        "log_dropped": log_dropped,
         "live": live_summary,
         "cycles": runner.cycles,
         "log": writer_summary,
     }
     if crashed is not None:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
+    device = getattr(side.node, "device_summary", lambda: None)()
+    if device is not None:
+        summary["device"] = device
+        log(args.quiet, role, f"device: {device}")
     if args.out:
         write_json(Path(args.out) / f"{role}.json", summary)
     return summary

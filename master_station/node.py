@@ -1,10 +1,16 @@
-"""The master side as one unit a driver ticks: station cycle + simulated device + operator.
+"""The master side as one unit a driver ticks: station cycle + device + operator.
 
 A tick is what one 1 ms period of the real system does: the operator's hand pushes on
 the device, the station senses and computes, the device moves under the torque. The
 same ``tick`` runs under the lockstep clock and under the real-time runner. The device
 is the one ``[master] device`` and ``model`` name (:mod:`master_station.models`), the
 operator the one ``[operator] kind`` names (:func:`~master_station.operator.make_operator`).
+
+A real device (``[master] device = "openhaptics"``) moves by itself, held by a real
+hand: the node only reads it and commands it (:meth:`MasterNode._tick_hardware`); its
+row has no intended point nor phase (NaN), and ``xd_true_m`` is the device's own
+velocity. Its forces are enabled at the first cycle, off in FAULT, at :meth:`halt`
+and at :meth:`close`.
 """
 
 from __future__ import annotations
@@ -14,16 +20,19 @@ import numpy as np
 from common.config import ScenarioConfig
 from common.interval import SampleInterval, substeps
 from common.messages import MasterState, SlaveForce
+from common.safety import Mode
 from common.telemetry import vector_columns
 from master_station import station
 from master_station.models import make_device
 from master_station.operator import make_operator
+from master_station.simulated import SimulatedDevice
 
 COLUMNS = list(station.COLUMNS) + vector_columns("x_d") + vector_columns("xd_true_m") + ["phase"]
+_NAN = float("nan")
 
 
 class MasterNode:
-    """Master station driving a simulated device held by a simulated operator."""
+    """Master station driving its device: simulated (held by a simulated operator) or real."""
 
     def __init__(self, config: ScenarioConfig) -> None:
         self.config = config
@@ -31,6 +40,7 @@ class MasterNode:
         self.operator = make_operator(config.operator)
         q0 = self.station.arm.inverse_kinematics(np.array(config.operator.start_m))
         self.device = make_device(config, self.station.model, q0)
+        self.simulated = isinstance(self.device, SimulatedDevice)
         self.record: tuple[float, ...] = (0.0,) * len(COLUMNS)
         self._interval = SampleInterval(config.period_s)
         self._ticked = False  # the device holds the previous tick's command from then on
@@ -44,6 +54,8 @@ class MasterNode:
         plant's time, the hand pushing) acts on it through ``advance`` and
         ``set_hand_force``.
         """
+        if not self.simulated:
+            return self._tick_hardware(t_ns, inbox)
         dt = self._interval(t_ns)
         device, operator = self.device, self.operator
         if self._ticked:
@@ -69,7 +81,39 @@ class MasterNode:
         self.record = (*self.station.record, *operator.x_hand, *xd_true, float(operator.phase))
         return msg
 
+    def _tick_hardware(self, t_ns: int, inbox: SlaveForce | None) -> MasterState:
+        """One period on a real device: read it, run the cycle, command it.
+
+        A stalled device (no new servo tick for ``stall_periods`` periods) or one that
+        reported an error is a FAULT: zero torque, and the forces off.
+        """
+        device, station = self.device, self.station
+        q = device.joint_angles()
+        if device.stalled or device.error():
+            station.fault()
+        tau, msg = station.cycle(t_ns, q, device.hand_force(), inbox)
+        device.send_joint_torques(tau)
+        if station.mode is Mode.FAULT:
+            device.disable_forces()
+        elif not self._ticked:
+            device.enable_forces()  # the station runs: its first command is in the slot
+        self._ticked = True
+        xd = device.velocity().tolist()
+        self.record = (*station.record, _NAN, _NAN, _NAN, *xd, _NAN)
+        return msg
+
     def halt(self) -> None:
         """Command the safe torque: zero, held on the device from now on (the hand is the
-        operator's, not commanded)."""
+        operator's, not commanded); a real device's forces off."""
         self.device.send_joint_torques([0.0, 0.0, 0.0])
+        if not self.simulated:
+            self.device.disable_forces()
+
+    def close(self) -> None:
+        """Release the device (a real one: forces off, servo loop stopped); idempotent."""
+        if not self.simulated:
+            self.device.close()
+
+    def device_summary(self) -> dict | None:
+        """A real device's own summary (library, calibration, buttons, faults, latency)."""
+        return None if self.simulated else self.device.summary()

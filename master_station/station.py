@@ -107,6 +107,11 @@ class MasterStation:
         self.seq = 0
         self.interval.reset()
 
+    def fault(self) -> None:
+        """Latch FAULT from outside the cycle (the device stalled or reported an error):
+        no torque from the next cycle on."""
+        self.mode = _FAULT
+
     def valid(self, msg: SlaveForce) -> bool:
         """Whether a slave force may be rendered: every axis within ``max_force_n``."""
         b = self.safety.max_force_n

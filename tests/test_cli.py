@@ -37,6 +37,17 @@ def test_sim_rejects_unknown_scenario_and_negative_delay(tmp_path):
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_sim_refuses_a_real_device_before_it_opens(tmp_path):
+    """Lockstep needs the simulated device: a real one is named and refused (exit 2)."""
+    scenario = tmp_path / "touch.toml"
+    scenario.write_text('[master]\ndevice = "openhaptics"\n')
+    out = tmp_path / "run"
+    proc = run_cli("sim", "--scenario", str(scenario), "--duration", "0.5", "--out", str(out))
+    assert proc.returncode == 2, proc.stderr
+    assert "master.device" in proc.stderr and "real time" in proc.stderr
+    assert not out.exists() and not out.with_name("run.partial").exists()
+
+
 def test_sim_short_run_writes_the_run_directory(tmp_path):
     out = tmp_path / "short"
     proc = run_cli(

@@ -135,7 +135,8 @@ def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypa
 
     monkeypatch.setattr(realtime, "launch", launch)
     monkeypatch.setattr(realtime.signal, "signal", lambda *_a: None)  # pytest's handlers stay
-    with pytest.raises(KeyboardInterrupt):
+    # Stopped before any process started: a clean stop, said in one line (issue 25).
+    assert (
         realtime.main_demo(
             [
                 "--duration",
@@ -151,7 +152,10 @@ def test_the_demo_hands_its_live_rates_to_every_process(tmp_path: Path, monkeypa
                 "0.5",
             ]
         )
+        == realtime.EXIT_STOPPED
+    )
     want = ["--live-hz", "50", "--live-scene-hz", "10", "--live-interval", "0.5"]
+    want += ["--log-part-s", "600"]
     assert seen == {"master": want, "slave": want, "channel": want}
 
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from common.errors import TeleopError
 from common.telemetry import joint_columns, stack_columns, vector_columns
-from deploy.tables import read_table
+from deploy.parts import read_log
 
 CHATTER_WINDOW_S = 0.021
 """Length of the centred moving average whose residual is the torque "chatter"."""
@@ -71,8 +71,8 @@ def load_tables(
     when a file is absent or unreadable or a required column is missing.
     """
     run_dir = Path(run_dir)
-    master = read_table(run_dir / "master.parquet", master_columns)
-    slave = read_table(run_dir / "slave.parquet", slave_columns)
+    master = read_log(run_dir, "master.parquet", master_columns)
+    slave = read_log(run_dir, "slave.parquet", slave_columns)
     return master, slave
 
 

@@ -613,6 +613,21 @@ def _impedance(path, slave, head, gains, from_s: float = 1.0):
     )
 
 
+PLOT_ROWS = 200_000
+"""Rows a figure draws at most: a longer run is drawn from every k-th row (a one-hour
+run's 3.6 M rows as 200 k: far past a figure's pixels, and under a minute to draw)."""
+
+
+def thin_for_plots(table: dict[str, np.ndarray], rows: int = PLOT_ROWS) -> dict[str, np.ndarray]:
+    """``table`` with every k-th row where it has more than ``rows`` (views, no copy);
+    rows stay whole (a path's x, y and z from one cycle), so a figure relates columns."""
+    n = len(next(iter(table.values()), ()))
+    if n <= rows:
+        return table
+    k = -(-n // rows)
+    return {c: v[::k] for c, v in table.items()}
+
+
 def _report_tables(
     run_dir: Path, tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None
 ) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
@@ -937,7 +952,7 @@ def start_figures(
     directory); the caller itself draws only where it cannot fork (see FigureJob).
     """
     run_dir = Path(run_dir)
-    master, slave = _report_tables(run_dir, tables)
+    master, slave = (thin_for_plots(t) for t in _report_tables(run_dir, tables))
     info = run_info(run_dir)
     head = heading(run_dir, title, info)
     plane = _first(plane_z_m, info["plane_z_m"])

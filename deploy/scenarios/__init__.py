@@ -44,6 +44,7 @@ def with_overrides(
     seed: int | None = None,
     scheme: str | None = None,
     unsafe_gains: bool = False,
+    device: str | None = None,
     source: str = "<command line>",
 ) -> ScenarioConfig:
     """``config`` with the command line's overrides, checked like a scenario file.
@@ -51,7 +52,8 @@ def with_overrides(
     ``td_s``: a constant one-way delay in both directions (``--td``); ``seed``: the seed
     of every random source (``--seed``); ``scheme``: the control scheme (``--scheme``,
     :mod:`common.schemes`); ``unsafe_gains``: run gains that violate the scheme's
-    stability condition (``--unsafe-gains``). The scheme's gains are checked against
+    stability condition (``--unsafe-gains``); ``device``: the master's device driver
+    (``--device``, :func:`with_device`). The scheme's gains are checked against
     that condition here (:func:`common.schemes.check_gains`), and again by the stations.
     """
     if td_s is not None:
@@ -69,9 +71,34 @@ def with_overrides(
         config = replace_path(config, "scheme.name", scheme, "--scheme")
     if unsafe_gains:
         config = replace_path(config, "scheme.unsafe_gains", True, "--unsafe-gains")
+    if device is not None:
+        config = with_device(config, device)
     validate(config, source)
     check_gains(config, config.name)
     return config
+
+
+def with_device(config: ScenarioConfig, device: str) -> ScenarioConfig:
+    """``config`` with ``[master] device = device`` (``--device``); a hardware driver
+    brings the model of its hardware where the scenario names the simulated default
+    (``openhaptics``: the Touch, :data:`master_station.models.DRIVES`)."""
+    from master_station.models import DRIVES
+
+    config = replace_path(config, "master.device", device, "--device")
+    default_model = type(config.master)().model
+    if device in DRIVES and config.master.model == default_model:
+        config = replace_path(config, "master.model", DRIVES[device][0], "--device")
+    return config
+
+
+def device_arg(parser: argparse.ArgumentParser) -> None:
+    """``--device`` (:func:`with_device`)."""
+    parser.add_argument(
+        "--device",
+        default=None,
+        help="the master's haptic device driver: simulated or openhaptics (a Touch "
+        "through libHD; $TELEOP_LIBHD names the library) (default: the scenario's)",
+    )
 
 
 def scheme_args(parser: argparse.ArgumentParser) -> None:
