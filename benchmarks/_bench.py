@@ -1,4 +1,4 @@
-"""What every benchmark shares: the project on ``sys.path``, and running ``teleop``.
+"""What every benchmark shares: the project on ``sys.path``, running ``teleop``, metrics.
 
 A benchmark is a script (``.venv/bin/python benchmarks/NAME.py``): its own directory is
 on ``sys.path``, so ``import _bench`` finds this module, which puts the project root
@@ -11,6 +11,7 @@ import json
 import subprocess
 import sys
 import time
+from argparse import ArgumentParser
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +49,25 @@ def teleop_run(
     return read_json(out / "metrics.json"), proc, wall_s
 
 
+def add_fifo_option(parser: ArgumentParser, flag: str, default: int | None, whose: str) -> None:
+    """The option ``flag``: the SCHED_FIFO priority of ``whose`` (its help text)."""
+    parser.add_argument(flag, type=int, default=default, help=f"SCHED_FIFO priority of {whose}")
+
+
 def read_json(path: Path) -> dict[str, Any]:
     """A JSON file a run wrote."""
     return json.loads(Path(path).read_text())
+
+
+def run_metrics(config: Any, master: dict, slave: dict, **options: Any) -> dict[str, Any]:
+    """The metrics of a pair of tables (:func:`deploy.analysis.metrics.compute_metrics`)
+    with ``config``'s force scale and contact plane; ``options``: its other arguments."""
+    from deploy.analysis.metrics import compute_metrics
+
+    return compute_metrics(
+        master,
+        slave,
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        **options,
+    )

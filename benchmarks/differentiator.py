@@ -13,8 +13,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+from _bench import run_metrics
 from common.config import DifferentiatorConfig, ScenarioConfig, replace_path
-from deploy.analysis.metrics import compute_metrics
 from deploy.lockstep import run_lockstep
 from deploy.scenarios import resolve
 
@@ -55,12 +55,7 @@ def main() -> None:
     for label, (gains, method) in VARIANTS.items():
         config = with_differentiator(base, gains, method)
         r = run_lockstep(config)
-        m = compute_metrics(
-            r.master,
-            r.slave,
-            force_scale=config.master.force_scale,
-            plane_z_m=config.environment.plane_z_m,
-        )
+        m = run_metrics(config, r.master, r.slave)
         d, c = m["differentiator"], m["chatter"]
         print(
             f"{label:<32} {d['master_vel_rmse_mps']:>9.4f} {d['slave_vel_rmse_mps']:>9.4f} "

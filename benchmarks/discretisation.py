@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-import _bench  # noqa: F401, E402 - the project on sys.path
+from _bench import run_metrics  # the project on sys.path
 from common.config import DifferentiatorConfig, replace_path  # noqa: E402
 from common.differentiator import LevantDifferentiator  # noqa: E402
-from deploy.analysis.metrics import compute_metrics, slave_impedance, stack, vec  # noqa: E402
+from deploy.analysis.metrics import slave_impedance, stack, vec  # noqa: E402
 from deploy.analysis.replay import replay  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.rundir import with_joint_reference  # noqa: E402
@@ -64,13 +64,7 @@ def move_deliveries(table: dict, share: float, rng: np.random.Generator) -> dict
 
 def tracking(config, master: dict, slave: dict) -> float:
     """Free-motion tracking RMS of a pair of tables (m)."""
-    m = compute_metrics(
-        master,
-        slave,
-        force_scale=config.master.force_scale,
-        plane_z_m=config.environment.plane_z_m,
-        period_s=config.period_s,
-    )
+    m = run_metrics(config, master, slave, period_s=config.period_s)
     return m["tracking"]["rmse_free_m"]
 
 
@@ -88,13 +82,8 @@ def cost_us(method: str, substeps: int, n: int = 20000) -> float:
 def row(config) -> dict:
     """Every column for one scenario and method."""
     r = run_lockstep(config, split=False)
-    m = compute_metrics(
-        r.master,
-        r.slave,
-        force_scale=config.master.force_scale,
-        plane_z_m=config.environment.plane_z_m,
-        period_s=config.period_s,
-        impedance=slave_impedance(config),
+    m = run_metrics(
+        config, r.master, r.slave, period_s=config.period_s, impedance=slave_impedance(config)
     )
     slave = with_joint_reference(r.slave)
     circle = np.asarray(r.master["phase"])[: len(slave["t"])] == Phase.CIRCLE

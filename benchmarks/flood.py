@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-import _bench  # noqa: F401, E402 - the project on sys.path
+from _bench import add_fifo_option  # the project on sys.path
 from common.messages import SlaveForce, encode  # noqa: E402
 from common.transport import control_publisher, key, session_config  # noqa: E402
 from deploy import keys, topology  # noqa: E402
@@ -62,12 +62,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=8.0)
     parser.add_argument("--flood-s", type=float, default=3.0)
-    parser.add_argument(
-        "--flooder-fifo",
-        type=int,
-        default=0,
-        help="SCHED_FIFO priority of the flooder (0: a normal process)",
-    )
+    add_fifo_option(parser, "--flooder-fifo", 0, "the flooder (0: a normal process)")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         work, key_dir = Path(tmp) / "run", keys.init(Path(tmp) / "keys")

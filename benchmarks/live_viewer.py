@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,10 +32,10 @@ from pathlib import Path
 
 import numpy as np
 
-import _bench  # noqa: F401, E402 - the project on sys.path
+from _bench import teleop  # the project on sys.path
+from benchmarks._browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
 from common.recording import view_names  # noqa: E402
 from deploy.realtime import serve_web  # noqa: E402
-from tests.tools.browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
 
 COUNT_FRAMES = (
     "window.__frames = 0; (function f() { window.__frames++; requestAnimationFrame(f); })(); 0"
@@ -79,52 +78,35 @@ def _cpu_line(cpu: dict[str, float]) -> str:
     return ", ".join(f"{kind} {share:.2f}" for kind, share in top)
 
 
-def main() -> int:
-    """The three measurements, then the table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--duration", type=float, default=60.0, help="demo length, s")
-    parser.add_argument(
-        "--repaint-s",
-        type=float,
-        default=5.0,
-        help="how long the empty viewer is made to repaint, s",
-    )
-    parser.add_argument("--screenshot", default=None, help="save the live view here (PNG)")
-    args = parser.parse_args()
-    cost = repaint_cost(args.repaint_s)
+def run_demos(duration_s: float, screenshot: Path | None) -> tuple[dict, dict, dict]:
+    """Measurements 2 and 3: the demo watched (what :func:`watch_demo` saw), and the
+    processes' summaries of the watched run and of the plain one."""
     with tempfile.TemporaryDirectory() as tmp:
         viewed, plain = Path(tmp) / "viewed", Path(tmp) / "plain"
-        shot = Path(args.screenshot) if args.screenshot else None
         got = watch_demo(
-            viewed, args.duration, screenshot=shot, extra=["--insecure"], catch_up_s=0.0, fps=True
+            viewed,
+            duration_s,
+            screenshot=screenshot,
+            extra=["--insecure"],
+            catch_up_s=0.0,
+            fps=True,
         )
-        subprocess.run(
-            [
-                sys.executable,
-                "-m",
-                "deploy.cli",
-                "demo",
-                "--duration",
-                f"{args.duration:g}",
-                "--no-figures",
-                "--insecure",
-                "--out",
-                str(plain),
-            ],
-            check=True,
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
+        teleop(
+            "demo",
+            "--duration",
+            f"{duration_s:g}",
+            "--no-figures",
+            "--insecure",
+            "--out",
+            str(plain),
         )
-        with_viewer, without = _processes(viewed), _processes(plain)
+        return got, _processes(viewed), _processes(plain)
 
-    per_frame = sum(cost["cpu"].values()) / max(cost["fps"], 1e-9) * 1e3
-    print(
-        f"empty viewer, repainting: {cost['fps']:.1f} frames/s, Chromium CPU "
-        f"{sum(cost['cpu'].values()):.2f} cores ({_cpu_line(cost['cpu'])}): "
-        f"{per_frame:.0f} ms of CPU a frame"
-    )
+
+def print_viewer(got: dict, with_viewer: dict, duration_s: float) -> None:
+    """The viewer's lag, when its curated layout first showed, its frames and CPU."""
     origin = with_viewer["slave"]["timing"]["origin_ns"]
-    in_run = [s for s in got["samples"] if (s[0] - origin) * 1e-9 <= args.duration]
+    in_run = [s for s in got["samples"] if (s[0] - origin) * 1e-9 <= duration_s]
     lags = np.array(lags_s(in_run, origin))
     p50, p99 = np.percentile(lags, [50, 99])
     print(
@@ -148,6 +130,11 @@ def main() -> int:
     print(
         f"Chromium during the run: {sum(got['cpu'].values()):.2f} cores ({_cpu_line(got['cpu'])})"
     )
+
+
+def print_processes(with_viewer: dict, without: dict) -> None:
+    """Each telemetry sender's cost and lag, and each loop's CPU and period, with the
+    viewer and without."""
     for role, info in with_viewer.items():
         live, lag = info["live"], info["live"]["lag_s"]
         print(
@@ -167,6 +154,31 @@ def main() -> int:
                 f"{b['period_ms']['p99']:.3f} ms without"
             )
         print(line)
+
+
+def main() -> int:
+    """The three measurements, then the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=60.0, help="demo length, s")
+    parser.add_argument(
+        "--repaint-s",
+        type=float,
+        default=5.0,
+        help="how long the empty viewer is made to repaint, s",
+    )
+    parser.add_argument("--screenshot", default=None, help="save the live view here (PNG)")
+    args = parser.parse_args()
+    cost = repaint_cost(args.repaint_s)
+    shot = Path(args.screenshot) if args.screenshot else None
+    got, with_viewer, without = run_demos(args.duration, shot)
+    per_frame = sum(cost["cpu"].values()) / max(cost["fps"], 1e-9) * 1e3
+    print(
+        f"empty viewer, repainting: {cost['fps']:.1f} frames/s, Chromium CPU "
+        f"{sum(cost['cpu'].values()):.2f} cores ({_cpu_line(cost['cpu'])}): "
+        f"{per_frame:.0f} ms of CPU a frame"
+    )
+    print_viewer(got, with_viewer, args.duration)
+    print_processes(with_viewer, without)
     return 0
 
 

@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from _bench import ROOT, read_json
@@ -109,6 +110,15 @@ def pinocchio_floor_us(n: int = 20_000) -> dict[str, float]:
     from its Coriolis pass. No Python arithmetic and no conversions are timed: the
     floor under any implementation that keeps the stations in Python on these bindings.
     """
+    groups = _floor_calls()
+    out = {name: _per_tick_us(fn, n) for name, fn in groups.items()}
+    out["floor"] = out["slave"] + out["master"]
+    return out
+
+
+def _floor_setup() -> tuple:
+    """Pinocchio, the slave's and the master's ``(model, data, tool frame)`` and a joint
+    state ``(q, qd, tau)`` for :func:`pinocchio_floor_us`."""
     import numpy as np
     import pinocchio as pin
 
@@ -116,10 +126,15 @@ def pinocchio_floor_us(n: int = 20_000) -> dict[str, float]:
     from master_station.phantom import PHANTOM_PREMIUM_1_0
     from slave_station.catalyst import CATALYST_5
 
-    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-    q, qd, tau = np.array([0.2, -0.8, 1.8]), np.array([0.1, -0.2, 0.3]), np.ones(3)
     s, m = ArmWorkspace(CATALYST_5), ArmWorkspace(PHANTOM_PREMIUM_1_0)
-    (sm, sd, st), (mm, md, mt) = (s.model, s.data, s.tool), (m.model, m.data, m.tool)
+    state = np.array([0.2, -0.8, 1.8]), np.array([0.1, -0.2, 0.3]), np.ones(3)
+    return pin, (s.model, s.data, s.tool), (m.model, m.data, m.tool), state
+
+
+def _floor_calls() -> dict[str, Callable[[], None]]:
+    """The call groups of :func:`pinocchio_floor_us`, each a function of no argument."""
+    pin, (sm, sd, st), (mm, md, mt), (q, qd, tau) = _floor_setup()
+    lwa = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
     fj, fp = pin.computeFrameJacobian, pin.updateFramePlacement
     jtv, fjtv = pin.computeJointJacobiansTimeVariation, pin.getFrameJacobianTimeVariation
     crba, cor, grav, rnea, aba = (
@@ -169,40 +184,26 @@ def pinocchio_floor_us(n: int = 20_000) -> dict[str, float]:
         fjtv(mm, md, mt, lwa)
         rnea(mm, md, q, qd, tau)
 
-    groups = (("slave", slave), ("master", master), ("plants_fk", plants_fk), ("tick", tick))
-    out = {name: _per_tick_us(fn, n) for name, fn in groups}
-    out["floor"] = out["slave"] + out["master"]
-    return out
+    return {"slave": slave, "master": master, "plants_fk": plants_fk, "tick": tick}
 
 
-def main() -> None:
-    """Measure and print."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
-    parser.add_argument("--repeat", type=int, default=3)
-    parser.add_argument(
-        "--one-process", action="store_true", help="one-process runs only (`sim --one-process`)"
-    )
-    parser.add_argument(
-        "--split", action="store_true", help="split runs only (two processes, where allowed)"
-    )
-    args = parser.parse_args()
-    modes = [m for m, on in (("one", not args.split), ("split", not args.one_process)) if on]
+def run_table(
+    scenarios: list[str], modes: list[str], repeat: int, floors: list[dict[str, float]]
+) -> dict[tuple[str, str], float]:
+    """The runs' table, a row per scenario and mode (the runs' medians); the best tick
+    of each (us). A floor timing is added to ``floors`` after each row's runs."""
     print(
         f"{'scenario':<12} {'mode':<6} {'sim s':>6} {'RT factor (median, min-max)':>30} "
         f"{'us/tick':>8} {'start-up s':>10} {'total s':>8} {'peak PSS MB':>11} {'RSS main':>8} "
         f"{'processes':>9}"
     )
     ticks: dict[tuple[str, str], float] = {}
-    # The floor is timed before the runs and after each group of them, and the best of
-    # these kept: on a shared machine either figure only ever grows with the load.
-    floors = [pinocchio_floor_us()]
     with tempfile.TemporaryDirectory() as tmp:
-        for scenario in args.scenario:
+        for scenario in scenarios:
             for mode in modes:
                 runs = [
                     run_once(scenario, Path(tmp) / f"{scenario}-{mode}-{i}", mode == "one")
-                    for i in range(args.repeat)
+                    for i in range(repeat)
                 ]
                 rtf = [r["realtime_factor"] for r in runs]
                 ticks[scenario, mode] = min(r["cycle_us"] for r in runs)
@@ -223,6 +224,11 @@ def main() -> None:
         "= loop wall time per tick (median); total includes start-up, Parquet, recording, "
         "figures. Peak PSS: all processes of the run, shared pages split between them."
     )
+    return ticks
+
+
+def print_floor(floors: list[dict[str, float]]) -> dict[str, float]:
+    """The Pinocchio floor, the best of its timings per group; returned too."""
     f = {key: min(fl[key] for fl in floors) for key in floors[0]}
     f["floor"] = f["slave"] + f["master"]
     print(
@@ -233,6 +239,13 @@ def main() -> None:
         f"calls a tick makes today {f['tick']:.1f} (at most {1000.0 / f['floor']:.0f}x real "
         f"time with every line of Python around the floor free)."
     )
+    return f
+
+
+def print_against_floor(
+    scenarios: list[str], ticks: dict[tuple[str, str], float], f: dict[str, float]
+) -> None:
+    """Each scenario's best ticks, one process and split, against the floor ``f``."""
     print(
         "Ticks against the floor, each the best of its runs (as the floor is the best of its "
         "timings; a shared machine only ever adds):"
@@ -241,7 +254,7 @@ def main() -> None:
         f"{'scenario':<12} {'one us':>8} {'one/floor':>10} {'split us':>9} {'split/floor':>12} "
         f"{'split/one':>10}"
     )
-    for scenario in args.scenario:
+    for scenario in scenarios:
         one, split = ticks.get((scenario, "one")), ticks.get((scenario, "split"))
         cells = [
             f"{one:>8.1f} {one / f['floor']:>9.1f}x" if one else f"{'-':>8} {'-':>10}",
@@ -249,6 +262,26 @@ def main() -> None:
             f"{split / one:>10.2f}" if one and split else f"{'-':>10}",
         ]
         print(f"{scenario:<12} " + " ".join(cells))
+
+
+def main() -> None:
+    """Measure and print."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", nargs="*", default=["paper-td0", "paper-td1"])
+    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument(
+        "--one-process", action="store_true", help="one-process runs only (`sim --one-process`)"
+    )
+    parser.add_argument(
+        "--split", action="store_true", help="split runs only (two processes, where allowed)"
+    )
+    args = parser.parse_args()
+    modes = [m for m, on in (("one", not args.split), ("split", not args.one_process)) if on]
+    # The floor is timed before the runs and after each group of them, and the best of
+    # these kept: on a shared machine either figure only ever grows with the load.
+    floors = [pinocchio_floor_us()]
+    ticks = run_table(args.scenario, modes, args.repeat, floors)
+    print_against_floor(args.scenario, ticks, print_floor(floors))
 
 
 if __name__ == "__main__":

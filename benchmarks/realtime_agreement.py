@@ -25,9 +25,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import _bench  # noqa: F401, E402 - the project on sys.path
+from _bench import run_metrics  # the project on sys.path
 from deploy.analysis.delivery_audit import position_lag_s  # noqa: E402
-from deploy.analysis.metrics import compute_metrics  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
 from deploy.realtime import gather, launch, terminate  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
@@ -65,13 +64,7 @@ def delivery(work: Path, td_s: float) -> dict:
 def agreement(work: Path, ls_metrics: dict, config) -> dict:
     """One real-time run of ``rt-vs-lockstep`` against the lockstep metrics."""
     got = _run("rt-vs-lockstep", work, teleop_id="ba")
-    rt = compute_metrics(
-        got["master"],
-        got["slave"],
-        force_scale=config.master.force_scale,
-        plane_z_m=config.environment.plane_z_m,
-        period_s=config.period_s,
-    )
+    rt = run_metrics(config, got["master"], got["slave"], period_s=config.period_s)
     out = {}
     for name in (
         "tracking.rmse_free_m",
@@ -113,35 +106,25 @@ def _pct(values: list[float]) -> str:
     return " ".join(f"{100 * v:6.2f}%" for v in values)
 
 
-def main() -> int:
-    """Run every measurement ``--repeat`` times; print the table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=3, help="runs of each (default 3)")
-    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
-    args = parser.parse_args()
-    base = Path(tempfile.mkdtemp(prefix="teleop-agree-"))
+def measure(repeat: int, base: Path) -> dict:
+    """Every measurement ``repeat`` times, in runs under ``base``."""
     config = resolve("rt-vs-lockstep")
     ls = run_lockstep(config)
-    ls_metrics = compute_metrics(
-        ls.master,
-        ls.slave,
-        force_scale=config.master.force_scale,
-        plane_z_m=config.environment.plane_z_m,
-        period_s=config.period_s,
-    )
+    ls_metrics = run_metrics(config, ls.master, ls.slave, period_s=config.period_s)
     result: dict = {"delivery": {}, "agreement": [], "unknown": [], "sigint_exit_s": []}
-    for i in range(args.repeat):
+    for i in range(repeat):
         for td in (0.0, 0.2):
             result["delivery"].setdefault(str(td), []).append(delivery(base / f"d{td}-{i}", td))
         result["agreement"].append(agreement(base / f"a{i}", ls_metrics, config))
         result["unknown"].append(unknown_delay(base / f"u{i}"))
         result["sigint_exit_s"].append(sigint_exit(base / f"s{i}"))
-        print(f"run {i + 1}/{args.repeat} done", file=sys.stderr)
+        print(f"run {i + 1}/{repeat} done", file=sys.stderr)
+    return result
 
-    print(f"\n{args.repeat} runs of each, on {base}")
-    print(
-        "\ndelivery (4 s runs)          " + "  ".join(f"run {i + 1:<3}" for i in range(args.repeat))
-    )
+
+def print_delivery(result: dict, repeat: int) -> None:
+    """The delivery rows: per Td and direction, one column per run."""
+    print("\ndelivery (4 s runs)          " + "  ".join(f"run {i + 1:<3}" for i in range(repeat)))
     for td, runs in result["delivery"].items():
         for d in ("m2s", "s2m"):
             rows = [r[d] for r in runs]
@@ -160,6 +143,18 @@ def main() -> int:
             print(
                 f"Td {td} s {d} rule violations  " + " ".join(f"{r['violations']:7d}" for r in rows)
             )
+
+
+def main() -> int:
+    """Run every measurement ``--repeat`` times; print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeat", type=int, default=3, help="runs of each (default 3)")
+    parser.add_argument("--json", type=Path, default=None, help="write the numbers here")
+    args = parser.parse_args()
+    base = Path(tempfile.mkdtemp(prefix="teleop-agree-"))
+    result = measure(args.repeat, base)
+    print(f"\n{args.repeat} runs of each, on {base}")
+    print_delivery(result, args.repeat)
     print("\nreal time / lockstep - 1 (rt-vs-lockstep, 8 s)")
     for name in result["agreement"][0]:
         print(f"  {name:28s} {_pct([r[name]['rel'] for r in result['agreement']])}")

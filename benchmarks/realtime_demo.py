@@ -47,9 +47,22 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
-import _bench  # noqa: F401, E402 - the project on sys.path
+from _bench import add_fifo_option  # the project on sys.path
 from deploy.realtime import launch, terminate  # noqa: E402
+
+ROLES = ("master", "slave", "channel")
+TIMING_HEAD = (
+    f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
+    f" {'late %':>7} {'step p99 us':>11} {'overruns':>8}"
+)
+"""The column heads of :func:`print_table`'s stations."""
+CPU_HEAD = (
+    f"{'station':8} {'summary us/tick':>15} {'steady us/tick':>14} {'core %':>6} "
+    f"{'lockstep us/tick (before, after)':>32} {'ratio':>6} {'range':>11}  target"
+)
+"""The column heads of :func:`print_cpu`'s stations."""
 
 
 def print_table(info: dict, duration_s: float, td_s: float, url: str | None) -> None:
@@ -58,10 +71,7 @@ def print_table(info: dict, duration_s: float, td_s: float, url: str | None) -> 
         f"{duration_s:g} s, Td {td_s * 1e3:g} ms, live telemetry "
         f"{'off' if url is None else 'on -> ' + url}"
     )
-    print(
-        f"{'station':8} {'rate Hz':>9} {'p50 ms':>7} {'p99 ms':>7} {'p999 ms':>8} {'max ms':>7}"
-        f" {'late %':>7} {'step p99 us':>11} {'overruns':>8}"
-    )
+    print(TIMING_HEAD)
     for r in ("master", "slave"):
         t = info[r]["timing"]
         p = t["period_ms"]
@@ -78,7 +88,7 @@ def print_table(info: dict, duration_s: float, td_s: float, url: str | None) -> 
             f"{m['p50']:.3f} p99 {m['p99']:.3f} max {m['max']:.3f} ms "
             f"(excess p99 {m['p99'] - link['configured_delay_ms']:.3f} ms), lost {link['lost']}"
         )
-    for r in ("master", "slave", "channel"):
+    for r in ROLES:
         live = info[r].get("live")
         if live:
             print(
@@ -213,19 +223,16 @@ def print_cpu(info: dict, probe: ProcCpu, before: tuple, after: tuple) -> None:
     """
     lockstep = {k: (before[0][k] + after[0][k]) / 2 for k in before[0]}
     codec = {k: (before[1][k] + after[1][k]) / 2 for k in before[1]}
+    print(
+        f"\nCPU (user + system, every thread of the process) against lockstep, issue 19; "
+        f"lockstep: Side.step timed alone, clock pair {lockstep['clock_us']:.2f} us included"
+    )
     # The steady window: the stations' grid, less half a second at each end.
     origin = info["master"]["timing"]["origin_ns"]
     ticks = min(info[r]["timing"]["cycles"] for r in ("master", "slave"))
     t0, t1 = origin + 500_000_000, origin + (ticks - 500) * 1_000_000
     steady_ms = (t1 - t0) * 1e-6
-    print(
-        f"\nCPU (user + system, every thread of the process) against lockstep, issue 19; "
-        f"lockstep: Side.step timed alone, clock pair {lockstep['clock_us']:.2f} us included"
-    )
-    print(
-        f"{'station':8} {'summary us/tick':>15} {'steady us/tick':>14} {'core %':>6} "
-        f"{'lockstep us/tick (before, after)':>32} {'ratio':>6} {'range':>11}  target"
-    )
+    print(CPU_HEAD)
     for r in ("master", "slave"):
         t = info[r]["timing"]
         cpu = t["cpu"]["user_s"] + t["cpu"]["system_s"]
@@ -259,18 +266,53 @@ def print_cpu(info: dict, probe: ProcCpu, before: tuple, after: tuple) -> None:
     )
 
 
+def serve_live() -> tuple[Any, str, str]:
+    """The demo's ``--viewer web`` setup, a rerun gRPC server in this process:
+    ``(the server, its URL, the recording id)``."""
+    import rerun as rr
+
+    from deploy.realtime import _free_port, new_recording_id
+
+    rid = new_recording_id()
+    server = rr.RecordingStream("teleop", recording_id=rid)
+    return server, server.serve_grpc(grpc_port=_free_port()), rid
+
+
+def run_demo(
+    args: argparse.Namespace, work: Path, url: str | None, rid: str | None
+) -> tuple[dict | None, ProcCpu]:
+    """The three processes for ``--duration`` s in ``work``, their CPU sampled here:
+    ``(their summaries, None where one failed; the sampler)``."""
+    fifo = ["--fifo", str(args.fifo)] if args.fifo is not None else []
+    procs = launch(
+        args.scenario,
+        work,
+        td_s=args.td,
+        duration_s=args.duration,
+        teleop_id="bench",
+        rerun_url=url,
+        recording_id=rid,
+        extra={r: fifo for r in ROLES},
+    )
+    probe = ProcCpu({r: p.pid for r, p in procs.items()})
+    try:
+        codes = {r: p.wait(args.duration + 30) for r, p in procs.items()}
+    finally:
+        probe.stop()
+        codes = terminate(procs) if any(p.poll() is None for p in procs.values()) else codes
+    if any(codes.values()):
+        print(f"process failed: {codes}; logs in {work / 'logs'}")
+        return None, probe
+    return {r: json.loads((work / f"{r}.json").read_text()) for r in ROLES}, probe
+
+
 def main() -> int:
     """Run one demo and print its timing table."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=60.0)
     parser.add_argument("--td", type=float, default=0.0)
     parser.add_argument("--scenario", default="paper-td0")
-    parser.add_argument(
-        "--fifo",
-        type=int,
-        default=None,
-        help="SCHED_FIFO priority of the three loops (default: theirs, 50; 0: off)",
-    )
+    add_fifo_option(parser, "--fifo", None, "the three loops (default: theirs, 50; 0: off)")
     parser.add_argument(
         "--no-live",
         action="store_true",
@@ -284,40 +326,14 @@ def main() -> int:
     )
     args = parser.parse_args()
     work = Path(tempfile.mkdtemp(prefix="teleop-bench-"))
-    url, server = None, None
-    if not args.no_live:
-        # The demo's --viewer web setup: a rerun gRPC server in this process.
-        import rerun as rr
-
-        from deploy.realtime import _free_port, new_recording_id
-
-        rid = new_recording_id()
-        server = rr.RecordingStream("teleop", recording_id=rid)
-        url = server.serve_grpc(grpc_port=_free_port())
-    fifo = ["--fifo", str(args.fifo)] if args.fifo is not None else []
+    # ``server`` is held until main returns: it takes the live telemetry.
+    server, url, rid = serve_live() if not args.no_live else (None, None, None)
     # The references are timed before the demo and after it: a shared machine's speed
     # drifts, and the ratios use their mean (both are printed).
     before = lockstep_side_cpu_us(args.scenario, args.td, args.lockstep_s), codec_us()
-    procs = launch(
-        args.scenario,
-        work,
-        td_s=args.td,
-        duration_s=args.duration,
-        teleop_id="bench",
-        rerun_url=url,
-        recording_id=rid if url else None,
-        extra={r: fifo for r in ("master", "slave", "channel")},
-    )
-    probe = ProcCpu({r: p.pid for r, p in procs.items()})
-    try:
-        codes = {r: p.wait(args.duration + 30) for r, p in procs.items()}
-    finally:
-        probe.stop()
-        codes = terminate(procs) if any(p.poll() is None for p in procs.values()) else codes
-    if any(codes.values()):
-        print(f"process failed: {codes}; logs in {work / 'logs'}")
+    info, probe = run_demo(args, work, url, rid)
+    if info is None:
         return 1
-    info = {r: json.loads((work / f"{r}.json").read_text()) for r in ("master", "slave", "channel")}
     print_table(info, args.duration, args.td, url)
     after = lockstep_side_cpu_us(args.scenario, args.td, args.lockstep_s), codec_us()
     print_cpu(info, probe, before, after)

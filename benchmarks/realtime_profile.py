@@ -52,6 +52,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 
 from _bench import ROOT
@@ -361,26 +362,27 @@ def _wait_started(work: Path, procs: dict, timeout_s: float = 30.0) -> None:
     raise SystemExit(f"the stations did not start; logs in {work / 'logs'}")
 
 
-def main() -> int:
-    """Run the demo, measure and print."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--scenario", default="paper-td0")
-    parser.add_argument("--td", type=float, default=0.0)
-    parser.add_argument("--window", type=float, default=5.0, help="s per measurement window")
-    parser.add_argument("--rate", type=int, default=1000, help="py-spy samples a second")
-    parser.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority (0: off)")
-    parser.add_argument("--native", action="store_true", help="py-spy --native (pauses)")
-    parser.add_argument("--keep", action="store_true", help="keep the raw profiles")
-    args = parser.parse_args()
+@dataclass
+class Windows:
+    """What the measurement windows of :func:`measure` got."""
+
+    wall_s: float  # the unprofiled window's length
+    cpu0: dict[str, dict[str, float]]  # each process's CPU by thread group, at its start
+    cpu1: dict[str, dict[str, float]]  # ... and at its end
+    stat: dict[str, dict[str, float]]  # perf stat over it
+    records: dict[str, Path]  # perf record, per process
+    spied: dict[tuple[str, bool], Counter]  # py-spy stacks per (process, --idle)
+
+
+def measure(args: argparse.Namespace, tmp: Path) -> tuple[Windows | None, dict]:
+    """The demo's three processes in ``tmp``, measured once both stations tick, then
+    stopped: ``(the windows, None where a process failed; their summaries)``."""
     w = args.window
-    print(f"sum(range(10**7)): {scale_s() * 1e3:.0f} ms wall on this machine (for scale)")
-    tmp = Path(tempfile.mkdtemp(prefix="teleop-profile-"))
-    duration = 8 * w + 60.0  # stopped (SIGINT) once measured
     procs = launch(
         args.scenario,
         tmp,
         td_s=args.td,
-        duration_s=duration,
+        duration_s=8 * w + 60.0,  # stopped (SIGINT) once measured
         teleop_id="profile",
         extra={r: ["--fifo", str(args.fifo)] for r in ROLES},
     )
@@ -394,7 +396,6 @@ def main() -> int:
         wall = time.perf_counter() - t0
         cpu1 = {r: thread_cpu(pid) for r, pid in pids.items()}
         records = perf_record(pids, w, tmp)
-        cls = Classifier()
         spied = {
             (r, idle): py_spy(pid, w, args, tmp / f"{r}-{'idle' if idle else 'active'}.txt", idle)
             for r, pid in pids.items()
@@ -404,12 +405,14 @@ def main() -> int:
         codes = terminate(procs)
     if any(codes.values()):
         print(f"process failed: {codes}; logs in {tmp / 'logs'}")
-        return 1
+        return None, {}
     info = {r: json.loads((tmp / f"{r}.json").read_text()) for r in ROLES}
-    relayed = sum(info["channel"]["link"][d]["relayed"] for d in ("m2s", "s2m"))
-    ch_wall = info["channel"]["timing"]["wall_s"]
-    per_sample_ms = ch_wall * 1e3 / relayed if relayed else float("nan")  # wall ms a sample
+    return Windows(wall, cpu0, cpu1, stat, records, spied), info
 
+
+def print_threads(args: argparse.Namespace, m: Windows) -> None:
+    """Table 1: each process's CPU by thread, unprofiled, and perf stat's counters."""
+    w, wall = args.window, m.wall_s
     print(
         f"\n{args.scenario}, Td {args.td * 1e3:g} ms, --fifo {args.fifo}; windows of {w:g} s. "
         f"1. CPU by thread, unprofiled ({wall:.2f} s), us per ms of the run "
@@ -420,8 +423,8 @@ def main() -> int:
         f" {'perf task-clock':>15} {'ctx switches/ms':>15} {'migrations/s':>12}"
     )
     for r in ROLES:
-        d = {k: (cpu1[r][k] - cpu0[r][k]) / wall * 1e3 for k in cpu0[r]}  # ms/s = us/ms
-        s = stat.get(r, {})
+        d = {k: (m.cpu1[r][k] - m.cpu0[r][k]) / wall * 1e3 for k in m.cpu0[r]}  # us/ms
+        s = m.stat.get(r, {})
         tc = s.get("task-clock", float("nan")) / (w * 1e3)  # msec / ms -> us/ms
         print(
             f"{r:8} {d['loop']:11.0f} {d['zenoh']:13.0f} {d['other']:6.0f}"
@@ -430,6 +433,9 @@ def main() -> int:
             f" {s.get('cpu-migrations', float('nan')) / w:12.0f}"
         )
 
+
+def print_perf(records: dict[str, Path]) -> None:
+    """Table 2: perf record's shares of each process's CPU, by thread and binary."""
     print("\n2. perf record -e cpu-clock: share of each process's CPU, by thread and binary")
     for r, f in records.items():
         rec = perf_shares(f)
@@ -444,6 +450,10 @@ def main() -> int:
         print(f"{r:8} {top}; GIL take/drop {rec['gil_share']:.1f}%")
         print(f"{'':8} other: " + ", ".join(f"{k} {v:.1f}%" for k, v in other.most_common(4)))
 
+
+def print_parts(args: argparse.Namespace, spied: dict, per_sample_ms: float) -> None:
+    """Table 3: py-spy's samples of each loop thread by part, in us a tick (a sample)."""
+    w, cls = args.window, Classifier()
     print(
         f"\n3. py-spy --{'native' if args.native else 'nonblocking'} -r {args.rate}, the loop "
         f"thread's samples by part, {w:g} s with --idle (wall), then {w:g} s without (on a CPU "
@@ -469,6 +479,30 @@ def main() -> int:
             f"  {'(all but the sleep)':46} {busy:6.1%} {busy * unit:8.1f}"
             f" {cpu_n / (rate * w) * unit:7.1f}"
         )
+
+
+def main() -> int:
+    """Run the demo, measure and print."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="paper-td0")
+    parser.add_argument("--td", type=float, default=0.0)
+    parser.add_argument("--window", type=float, default=5.0, help="s per measurement window")
+    parser.add_argument("--rate", type=int, default=1000, help="py-spy samples a second")
+    parser.add_argument("--fifo", type=int, default=0, help="SCHED_FIFO priority (0: off)")
+    parser.add_argument("--native", action="store_true", help="py-spy --native (pauses)")
+    parser.add_argument("--keep", action="store_true", help="keep the raw profiles")
+    args = parser.parse_args()
+    print(f"sum(range(10**7)): {scale_s() * 1e3:.0f} ms wall on this machine (for scale)")
+    tmp = Path(tempfile.mkdtemp(prefix="teleop-profile-"))
+    windows, info = measure(args, tmp)
+    if windows is None:
+        return 1
+    relayed = sum(info["channel"]["link"][d]["relayed"] for d in ("m2s", "s2m"))
+    ch_wall = info["channel"]["timing"]["wall_s"]
+    per_sample_ms = ch_wall * 1e3 / relayed if relayed else float("nan")  # wall ms a sample
+    print_threads(args, windows)
+    print_perf(windows.records)
+    print_parts(args, windows.spied, per_sample_ms)
     if args.keep:
         print(f"raw profiles kept in {tmp}")
         return 0

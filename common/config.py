@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from common import schemes as scheme_names
 from common.errors import ConfigError
 
 Vec3 = tuple[float, float, float]
@@ -37,6 +38,11 @@ def positive(default: Any) -> Any:
 def nonnegative(default: Any) -> Any:
     """Declare a field whose value (each component for a vector) must be >= 0."""
     return field(default=default, metadata={"check": _NONNEGATIVE})
+
+
+def one_of(choices: tuple[str, ...], default: str) -> Any:
+    """Declare a name field whose value must be one of ``choices`` (a registry's names)."""
+    return field(default=default, metadata={"check": choices})
 
 
 def unit_interval(default: Any) -> Any:
@@ -411,7 +417,7 @@ class SchemeConfig:
     (``--unsafe-gains``); refused otherwise, naming the condition.
     """
 
-    name: Literal["paper", "pf", "pd", "wave", "tdpa", "lawrence"] = "paper"
+    name: str = one_of(scheme_names.NAMES, scheme_names.DEFAULT)
     unsafe_gains: bool = False
     pf: PositionForceConfig = field(default_factory=PositionForceConfig)
     pd: PdConfig = field(default_factory=PdConfig)
@@ -583,6 +589,10 @@ def _coerce(hint: Any, raw: Any, source: str, key: str) -> Any:
 def _check(f: dataclasses.Field, value: Any, source: str, key: str) -> None:
     check = f.metadata.get("check")
     if check is None:
+        return
+    if isinstance(check, tuple):  # one_of: a registry's names
+        if value not in check:
+            raise ConfigError(source, key, f"must be one of {list(check)}, got {value!r}")
         return
     components = value if isinstance(value, tuple) else (value,)
     for component in components:

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import TypeVar
+
+T = TypeVar("T")
+
 
 class TeleopError(Exception):
     """Base of every error this project raises on purpose."""
@@ -37,3 +42,10 @@ class DeviceError(TeleopError):
 
     A station that cannot open its device exits with status 2, before anything moves.
     """
+
+
+def lookup(registry: Mapping[str, T], name: str, source: str, key: str) -> T:
+    """``registry[name]``, or a :class:`ConfigError` naming ``key`` and the choices."""
+    if name not in registry:
+        raise ConfigError(source, key, f"must be one of {sorted(registry)}, got {name!r}")
+    return registry[name]

@@ -190,14 +190,11 @@ class StationFeed:
             rows = self.log.rows(a, n)
             table = {c: rows[:, i] for i, c in enumerate(self.log.columns)}
             self.cursor = n
+            chunk = (table, a, self.path)
             if self.arm is None:
-                R.send_master_rows(
-                    rec, table, self.kp, first_row=a, path=self.path, rates=self.rates
-                )
+                R.send_master_rows(rec, chunk, self.rates, self.kp)
             else:
-                R.send_slave_rows(
-                    rec, table, self.arm, first_row=a, path=self.path, rates=self.rates
-                )
+                R.send_slave_rows(rec, chunk, self.rates, self.arm)
             t_last = float(table["t"][-1])
             self.path = _trail(self.path, PATH_POINTS)
             if t_last >= self.next_path_t and self.path:

@@ -98,16 +98,24 @@ class SlaveForce:
     aux: tuple[float, ...] = ()
 
 
-def to_row(msg: MasterState | SlaveForce) -> list:
-    """The message as one flat row ``[seq, t_send_ns, v0, v1, ..., a0, ...]`` (floats as float).
+_HEADS: Final = {
+    MasterState: (SCHEMA_VERSION, KIND_MASTER_STATE),
+    SlaveForce: (SCHEMA_VERSION, KIND_SLAVE_FORCE),
+}
+"""The first two items of each message's wire array (the version of a message with no
+``aux``)."""
 
-    The wire array after its two header items, and the slot layout of the split lockstep
-    run's shared rings (:func:`from_row` is the inverse). Components go through
-    ``float()`` so that ints or numpy scalars become float64.
+
+def _fields(msg: MasterState | SlaveForce, head: tuple[int, ...]) -> list:
+    """``[*head, seq, t_send_ns, v0, v1, ...]``, one list: the message after ``head``,
+    its ``aux`` left out; ``TypeError`` for anything but the two messages.
+
+    Components go through ``float()`` so that ints or numpy scalars become float64.
     """
     if type(msg) is MasterState:
         x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
-        row = [
+        return [
+            *head,
             msg.seq,
             msg.t_send_ns,
             float(x[0]),
@@ -120,11 +128,20 @@ def to_row(msg: MasterState | SlaveForce) -> list:
             float(xdd[1]),
             float(xdd[2]),
         ]
-    elif type(msg) is SlaveForce:
+    if type(msg) is SlaveForce:
         f = msg.f_e
-        row = [msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
-    else:
-        raise TypeError(f"cannot encode {type(msg).__name__}")
+        return [*head, msg.seq, msg.t_send_ns, float(f[0]), float(f[1]), float(f[2])]
+    raise TypeError(f"cannot encode {type(msg).__name__}")
+
+
+def to_row(msg: MasterState | SlaveForce) -> list:
+    """The message as one flat row ``[seq, t_send_ns, v0, v1, ..., a0, ...]`` (floats as float).
+
+    The wire array after its two header items, and the slot layout of the split lockstep
+    run's shared rings (:func:`from_row` is the inverse). Components go through
+    ``float()`` so that ints or numpy scalars become float64.
+    """
+    row = _fields(msg, ())
     if msg.aux:
         row.extend(float(a) for a in msg.aux)
     return row
@@ -162,36 +179,7 @@ def encode(msg: MasterState | SlaveForce) -> bytes:
     The bytes of ``msgpack.packb([SCHEMA_VERSION, kind, *to_row(msg)])``, from one
     ``Packer`` per thread (``packb`` builds one a call) and one list.
     """
-    if type(msg) is MasterState:
-        x, xd, xdd = msg.x_m, msg.xd_m, msg.xdd_m
-        arr = [
-            SCHEMA_VERSION,
-            KIND_MASTER_STATE,
-            msg.seq,
-            msg.t_send_ns,
-            float(x[0]),
-            float(x[1]),
-            float(x[2]),
-            float(xd[0]),
-            float(xd[1]),
-            float(xd[2]),
-            float(xdd[0]),
-            float(xdd[1]),
-            float(xdd[2]),
-        ]
-    elif type(msg) is SlaveForce:
-        f = msg.f_e
-        arr = [
-            SCHEMA_VERSION,
-            KIND_SLAVE_FORCE,
-            msg.seq,
-            msg.t_send_ns,
-            float(f[0]),
-            float(f[1]),
-            float(f[2]),
-        ]
-    else:
-        raise TypeError(f"cannot encode {type(msg).__name__}")
+    arr = _fields(msg, _HEADS.get(type(msg), ()))
     aux = msg.aux
     if aux:
         if len(aux) > MAX_AUX:

@@ -76,19 +76,10 @@ _BISECTION_STEPS = 80
 
 
 def hybrid_matrix_s(
-    s: np.ndarray,
-    mm_kg: float,
-    bm_n_s_per_m: float,
-    km_n_per_m: float,
-    ms_kg: float,
-    bs_n_s_per_m: float,
-    ks_n_per_m: float,
-    kf: float,
-    kp: float,
-    td_s: float,
-    td_s2m_s: float | None = None,
+    s: np.ndarray, p: AxisParameters, td_s: float, td_s2m_s: float | None = None
 ) -> np.ndarray:
-    """Hybrid matrix H(s) of one axis at complex frequencies ``s``, shape (n, 2, 2).
+    """Hybrid matrix H(s) of one axis with parameters ``p`` at complex frequencies ``s``,
+    shape (n, 2, 2).
 
     The paper's unnumbered Y_x(s) = H_x(s) U_x(s) between (33) and (34), from (12) and (16).
 
@@ -99,41 +90,19 @@ def hybrid_matrix_s(
     t_back = td_s if td_s2m_s is None else td_s2m_s
     h = np.empty(s.shape + (2, 2), dtype=complex)
     with np.errstate(divide="ignore", invalid="ignore"):
-        h[..., 0, 0] = mm_kg * s + bm_n_s_per_m + km_n_per_m / s
-        h[..., 0, 1] = -kf * np.exp(-t_back * s)
-        h[..., 1, 0] = kp * np.exp(-td_s * s)
-        h[..., 1, 1] = s / (ms_kg * s**2 + bs_n_s_per_m * s + ks_n_per_m)
+        h[..., 0, 0] = p.mm_kg * s + p.bm_n_s_per_m + p.km_n_per_m / s
+        h[..., 0, 1] = -p.kf * np.exp(-t_back * s)
+        h[..., 1, 0] = p.kp * np.exp(-td_s * s)
+        h[..., 1, 1] = s / (p.ms_kg * s**2 + p.bs_n_s_per_m * s + p.ks_n_per_m)
     return h
 
 
 def hybrid_matrix(
-    omega_rad_s: np.ndarray,
-    mm_kg: float,
-    bm_n_s_per_m: float,
-    km_n_per_m: float,
-    ms_kg: float,
-    bs_n_s_per_m: float,
-    ks_n_per_m: float,
-    kf: float,
-    kp: float,
-    td_s: float,
-    td_s2m_s: float | None = None,
+    omega_rad_s: np.ndarray, p: AxisParameters, td_s: float, td_s2m_s: float | None = None
 ) -> np.ndarray:
     """Hybrid matrix of one axis on the imaginary axis, s = j omega, shape (n, 2, 2)."""
     omega = np.atleast_1d(np.asarray(omega_rad_s, dtype=float))
-    return hybrid_matrix_s(
-        1j * omega,
-        mm_kg,
-        bm_n_s_per_m,
-        km_n_per_m,
-        ms_kg,
-        bs_n_s_per_m,
-        ks_n_per_m,
-        kf,
-        kp,
-        td_s,
-        td_s2m_s,
-    )
+    return hybrid_matrix_s(1j * omega, p, td_s, td_s2m_s)
 
 
 def hermitian_minors(h: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -358,19 +327,7 @@ def analyse_axis(
         )
 
     def direct(w: np.ndarray) -> np.ndarray:
-        h = hybrid_matrix(
-            w,
-            p.mm_kg,
-            p.bm_n_s_per_m,
-            p.km_n_per_m,
-            p.ms_kg,
-            p.bs_n_s_per_m,
-            p.ks_n_per_m,
-            p.kf,
-            p.kp,
-            td_s,
-        )
-        return hermitian_minors(h)[2]
+        return hermitian_minors(hybrid_matrix(w, p, td_s))[2]
 
     return AxisPassivity(
         axis=axis,

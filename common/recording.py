@@ -9,13 +9,26 @@ both tool paths, contact force) lives under ``/world``.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Protocol
 
 import numpy as np
 import rerun as rr
 
 from common.arm import ArmParameters, build_model
-from common.live import LiveRates
 from common.telemetry import joint_columns, stack_columns, vector_columns
+
+
+class Rates(Protocol):
+    """How finely rows are sent live (:class:`common.live.LiveRates`): rows per min/max
+    pair of the series, rows per frame of the scene."""
+
+    bucket: int
+    scene_stride: int
+
+
+LiveChunk = tuple[Mapping[str, np.ndarray], int, list | None]
+"""Rows sent live: the table, the index of its first row in the run, the tool path the
+chunk's points are appended to (None: no path kept)."""
 
 TIMELINE = "sim_time"
 
@@ -296,15 +309,10 @@ def _stride_rows(first_row: int, n: int, stride: int = SCENE_STRIDE) -> np.ndarr
 
 
 def send_master_rows(
-    rec: rr.RecordingStream,
-    table: Mapping[str, np.ndarray],
-    position_scale: float,
-    first_row: int = 0,
-    path: list | None = None,
-    rates: LiveRates | None = None,
+    rec: rr.RecordingStream, chunk: LiveChunk, rates: Rates, position_scale: float
 ) -> None:
     """A chunk of master rows: the shown /master series (decimated), the tool in /world."""
-    rates = rates or LiveRates()
+    table, first_row, path = chunk
     series = decimate(table, rates.bucket)
     send_series(rec, "/master", series, LIVE_MASTER_SERIES)
     _send_optional(rec, "/master", series, ("mode",))
@@ -321,16 +329,11 @@ def send_master_rows(
 
 
 def send_slave_rows(
-    rec: rr.RecordingStream,
-    table: Mapping[str, np.ndarray],
-    slave_params: ArmParameters,
-    first_row: int = 0,
-    path: list | None = None,
-    rates: LiveRates | None = None,
+    rec: rr.RecordingStream, chunk: LiveChunk, rates: Rates, slave_params: ArmParameters
 ) -> None:
     """A chunk of slave rows: the shown /slave series (decimated); arm, tool, force in
     /world."""
-    rates = rates or LiveRates()
+    table, first_row, path = chunk
     series = decimate(table, rates.bucket)
     send_series(rec, "/slave", series, LIVE_SLAVE_SERIES)
     send_joint_series(rec, "/slave/tau", series, "tau")

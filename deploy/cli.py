@@ -50,14 +50,10 @@ def scenario_from_args(args: argparse.Namespace) -> ScenarioConfig:
     )
 
 
-def cmd_sim(args: argparse.Namespace) -> int:
-    """Lockstep run of a scenario into a run directory."""
-    t_setup = time.perf_counter()
-    from deploy.lockstep import run_lockstep
-    from deploy.rundir import write_run_dir
-
-    config = scenario_from_args(args)
-    if config.master.device != "simulated":  # before anything opens a real device
+def simulated_only(config: ScenarioConfig) -> ScenarioConfig:
+    """``config``, if its master is the simulated device: lockstep runs on a simulated
+    clock; a real device is refused before anything opens it."""
+    if config.master.device != "simulated":
         raise ConfigError(
             config.name,
             "master.device",
@@ -65,6 +61,16 @@ def cmd_sim(args: argparse.Namespace) -> int:
             "and needs the simulated one (a real device runs in real time: teleop demo, "
             "teleop master)",
         )
+    return config
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    """Lockstep run of a scenario into a run directory."""
+    t_setup = time.perf_counter()
+    from deploy.lockstep import run_lockstep
+    from deploy.rundir import write_run_dir
+
+    config = simulated_only(scenario_from_args(args))
     stamp = time.strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"{config.name}-{stamp}"
     print(

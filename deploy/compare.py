@@ -455,6 +455,71 @@ def _dask_client(address: str) -> Any:
     return distributed.Client(address, timeout="20s")
 
 
+def _from_cache(cells: Sequence[Cell], cache: Path) -> dict[str, dict[str, Any]]:
+    """The results of the cells that ``cache`` already holds, by key."""
+    results: dict[str, dict[str, Any]] = {}
+    for cell in cells:
+        hit = _cached(cache / f"{cell.key}.json", cell.key)
+        if hit is not None:
+            results[cell.key] = hit
+    return results
+
+
+def _failed(exc: BaseException) -> dict[str, Any]:
+    """The row of a cell whose worker raised ``exc``."""
+    result = _empty_metrics()
+    result.update(unstable_reason="error", verdict="error", stopped=False)
+    result.update(simulated_s=0.0, wall_s=0.0)
+    result["error"] = f"{type(exc).__name__}: {exc}"
+    return result
+
+
+Finish = Callable[[Cell, dict[str, Any]], None]
+"""What :func:`run_cells` does with each cell's result as it comes."""
+
+
+def _collect(futures: dict[Any, Cell], as_completed: Callable, finish: Finish) -> None:
+    """Each cell's result as its future completes (``as_completed``: the executor's)."""
+    for future in as_completed(futures):
+        try:
+            result = future.result()
+        except Exception as exc:  # noqa: BLE001 - a lost or crashed worker, not the grid
+            result = _failed(exc)
+        finish(futures[future], result)
+
+
+def _run_on_dask(
+    address: str, pending: Sequence[Cell], tables: Callable[[Cell], str | None], finish: Finish
+) -> None:
+    """The ``pending`` cells on the Dask scheduler at ``address``."""
+    import distributed
+
+    client = _dask_client(address)
+    try:
+        futures = {
+            client.submit(run_cell, c.toml, tables(c), key=f"cell-{c.key}", pure=False): c
+            for c in pending
+        }
+        _collect(futures, distributed.as_completed, finish)
+    finally:
+        client.close()
+
+
+def _run_here(
+    workers: int | None,
+    pending: Sequence[Cell],
+    tables: Callable[[Cell], str | None],
+    finish: Finish,
+) -> None:
+    """The ``pending`` cells in a pool of ``workers`` processes here (default: a core each)."""
+    from concurrent.futures import as_completed
+
+    n = max(1, min(workers or os.cpu_count() or 1, len(pending)))
+    with _local_pool(n) as pool:
+        futures = {pool.submit(run_cell, c.toml, tables(c)): c for c in pending}
+        _collect(futures, as_completed, finish)
+
+
 def run_cells(
     cells: Sequence[Cell],
     out: Path,
@@ -467,11 +532,7 @@ def run_cells(
     """Run (or read from the cache) every cell; ``(rows in cells' order, cells cached)``."""
     cache = out / "cells"
     cache.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict[str, Any]] = {}
-    for cell in cells:
-        hit = _cached(cache / f"{cell.key}.json", cell.key)
-        if hit is not None:
-            results[cell.key] = hit
+    results = _from_cache(cells, cache)
     n_cached = len(results)
     pending = list({c.key: c for c in cells if c.key not in results}.values())
     done = n_cached
@@ -490,42 +551,10 @@ def run_cells(
     def tables(cell: Cell) -> str | None:
         return str((cache / cell.key).resolve()) if keep_tables else None
 
-    def failed(exc: BaseException) -> dict[str, Any]:
-        result = _empty_metrics()
-        result.update(unstable_reason="error", verdict="error", stopped=False)
-        result.update(simulated_s=0.0, wall_s=0.0)
-        result["error"] = f"{type(exc).__name__}: {exc}"
-        return result
-
     if pending and dask:
-        import distributed
-
-        client = _dask_client(dask)
-        try:
-            futures = {
-                client.submit(run_cell, c.toml, tables(c), key=f"cell-{c.key}", pure=False): c
-                for c in pending
-            }
-            for future in distributed.as_completed(futures):
-                try:
-                    result = future.result()
-                except Exception as exc:  # noqa: BLE001 - a lost worker, not the grid
-                    result = failed(exc)
-                finish(futures[future], result)
-        finally:
-            client.close()
+        _run_on_dask(dask, pending, tables, finish)
     elif pending:
-        from concurrent.futures import as_completed
-
-        n = max(1, min(workers or os.cpu_count() or 1, len(pending)))
-        with _local_pool(n) as pool:
-            futures = {pool.submit(run_cell, c.toml, tables(c)): c for c in pending}
-            for future in as_completed(futures):
-                try:
-                    result = future.result()
-                except Exception as exc:  # noqa: BLE001 - a crashed worker, not the grid
-                    result = failed(exc)
-                finish(futures[future], result)
+        _run_here(workers, pending, tables, finish)
     return [_row(c, results[c.key]) for c in cells], n_cached
 
 

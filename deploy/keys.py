@@ -62,6 +62,56 @@ def _san(hosts: list[str]) -> str:
     return ", ".join(out)
 
 
+def _new_key(key: Path, out: Path, subject: str, *, ca_days: int | None = None) -> None:
+    """An EC P-256 key (no passphrase) in ``key`` and, in ``out``, its signing request or,
+    with ``ca_days``, a self-signed CA certificate valid that many days."""
+    ca: tuple[str, ...] = ()
+    if ca_days is not None:
+        ca = ("-x509", "-days", str(ca_days))
+        ca += ("-addext", "basicConstraints=critical,CA:TRUE")
+        ca += ("-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    _openssl(
+        "req",
+        "-newkey",
+        "ec",
+        "-pkeyopt",
+        "ec_paramgen_curve:P-256",
+        "-nodes",
+        "-keyout",
+        str(key),
+        "-out",
+        str(out),
+        "-subj",
+        subject,
+        *ca,
+    )
+
+
+def _sign_leaf(csr: Path, ca: Path, ca_key: Path, cert: Path, ext: Path, days: int) -> None:
+    """The certificate ``cert`` for the request ``csr``, signed by the CA, with the
+    ``[leaf]`` extensions of ``ext`` and a random serial."""
+    _openssl(
+        "x509",
+        "-req",
+        "-in",
+        str(csr),
+        "-CA",
+        str(ca),
+        "-CAkey",
+        str(ca_key),
+        "-set_serial",
+        str(int.from_bytes(os.urandom(8), "big")),
+        "-out",
+        str(cert),
+        "-days",
+        str(days),
+        "-extfile",
+        str(ext),
+        "-extensions",
+        "leaf",
+    )
+
+
 def init(directory: Path, hosts: list[str] = (), days: int = 825) -> Path:
     """Make the CA and the three role key pairs in ``directory`` (refuses to overwrite)."""
     directory = Path(directory)
@@ -70,66 +120,14 @@ def init(directory: Path, hosts: list[str] = (), days: int = 825) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
     ca_key, ca = directory / "ca.key", directory / "ca.pem"
-    _openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "ec",
-        "-pkeyopt",
-        "ec_paramgen_curve:P-256",
-        "-nodes",
-        "-keyout",
-        str(ca_key),
-        "-out",
-        str(ca),
-        "-days",
-        "3650",
-        "-subj",
-        f"/CN=teleop-ca-{os.urandom(4).hex()}",
-        "-addext",
-        "basicConstraints=critical,CA:TRUE",
-        "-addext",
-        "keyUsage=critical,keyCertSign,cRLSign",
-    )
+    _new_key(ca_key, ca, f"/CN=teleop-ca-{os.urandom(4).hex()}", ca_days=3650)
     with tempfile.TemporaryDirectory() as tmp:
         ext = Path(tmp) / "leaf.cnf"
         ext.write_text(_LEAF.format(sans=_san(list(hosts))))
         for role in ROLES:
-            key, csr = directory / f"{role}.key", Path(tmp) / f"{role}.csr"
-            _openssl(
-                "req",
-                "-newkey",
-                "ec",
-                "-pkeyopt",
-                "ec_paramgen_curve:P-256",
-                "-nodes",
-                "-keyout",
-                str(key),
-                "-out",
-                str(csr),
-                "-subj",
-                f"/CN={role}",
-            )
-            _openssl(
-                "x509",
-                "-req",
-                "-in",
-                str(csr),
-                "-CA",
-                str(ca),
-                "-CAkey",
-                str(ca_key),
-                "-set_serial",
-                str(int.from_bytes(os.urandom(8), "big")),
-                "-out",
-                str(directory / f"{role}.pem"),
-                "-days",
-                str(days),
-                "-extfile",
-                str(ext),
-                "-extensions",
-                "leaf",
-            )
+            csr = Path(tmp) / f"{role}.csr"
+            _new_key(directory / f"{role}.key", csr, f"/CN={role}")
+            _sign_leaf(csr, ca, ca_key, directory / f"{role}.pem", ext, days)
     for key in directory.glob("*.key"):
         os.chmod(key, 0o600)
     return directory

@@ -153,16 +153,32 @@ def _run_single(
         on_stop = lambda _k: stop(m_node.record, s_node.record)  # noqa: E731
     t_loop = time.perf_counter()
     ran = drive((master, slave), n_cycles, period_ns, _on_ticks(progress, config), on_stop)
-    t_end = time.perf_counter()
+    stamps = (t_start, t_loop, time.perf_counter())
+    return _result(master.table(), slave, (m2s, s2m), ran, stamps, stopped=ran < n_cycles)
+
+
+def _result(
+    master: dict,
+    slave: Side,
+    links: tuple[Link, Link],
+    cycles: int,
+    stamps: tuple[float, float, float],
+    **extra: Any,
+) -> LockstepResult:
+    """A run's result: the master's table, the slave side's, the ``(m2s, s2m)`` links,
+    and the start-up and loop times from the ``perf_counter`` stamps ``(start, loop
+    start, loop end)``; ``extra``: the other :class:`LockstepResult` fields."""
+    t_start, t_loop, t_end = stamps
+    m2s, s2m = links
     return LockstepResult(
-        master=master.table(),
+        master=master,
         slave=slave.table(),
         m2s=m2s,
         s2m=s2m,
-        cycles=ran,
+        cycles=cycles,
         startup_s=t_loop - t_start,
         wall_s=t_end - t_loop,
-        stopped=ran < n_cycles,
+        **extra,
     )
 
 
@@ -292,18 +308,58 @@ def _master_side(
         conn.close()
 
 
-def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepResult:
-    t_start = time.perf_counter()
-    period_ns, n_cycles = _grid(config)
+def _split_buffers(
+    config: ScenarioConfig, n_cycles: int
+) -> tuple[np.ndarray, dict[int, np.ndarray], np.ndarray]:
+    """The memory the two processes share: the master's log rows (column-major), a ring
+    per message kind (a slot holds a row and the scheme's payload) and the progress
+    counters (``_MASTER``, ``_SLAVE``: last tick handed over, -1 none; ``_FAILED``)."""
     master_rows = _shared((n_cycles, len(MASTER_COLUMNS)), order="F")
     master_rows.fill(0.0)  # faulted in now, in both processes' page tables as needed
-    aux = schemes.payload(config.scheme.name)  # a ring slot holds a row and the scheme's payload
+    aux = schemes.payload(config.scheme.name)
     rings = {
         KIND_MASTER_STATE: _shared((_RING, ROW_LENGTH[KIND_MASTER_STATE] + aux.m2s)),
         KIND_SLAVE_FORCE: _shared((_RING, ROW_LENGTH[KIND_SLAVE_FORCE] + aux.s2m)),
     }
     done = _shared((3,), dtype=np.int64)
     done[:2] = -1
+    return master_rows, rings, done
+
+
+def _slave_side(
+    config: ScenarioConfig,
+    rings: dict[int, np.ndarray],
+    done: np.ndarray,
+    child_alive: Callable[[], bool],
+) -> tuple[Side, _RingIn]:
+    """The slave's side, here, with its copy of the master-to-slave link (``inbound``)."""
+    period_ns, n_cycles = _grid(config)
+    m2s, _ = _links(config, n_cycles)
+    inbound = _RingIn(
+        m2s,
+        rings[KIND_MASTER_STATE],
+        done,
+        _MASTER,
+        KIND_MASTER_STATE,
+        period_ns,
+        child_alive,
+        release_at_send=True,
+    )
+    slave = Side(
+        SlaveNode(config),
+        SLAVE_COLUMNS,
+        n_cycles,
+        inbound,
+        _RingOut(rings[KIND_SLAVE_FORCE], done, _SLAVE),
+        _playout(config),
+    )
+    return slave, inbound
+
+
+def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepResult:
+    t_start = time.perf_counter()
+    period_ns, n_cycles = _grid(config)
+    master_rows, rings, done = _split_buffers(config, n_cycles)
     ctx = multiprocessing.get_context("fork")
     here, there = ctx.Pipe(duplex=False)
     child = ctx.Process(
@@ -315,25 +371,7 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
     child.start()
     there.close()
     try:
-        m2s, _ = _links(config, n_cycles)
-        inbound = _RingIn(
-            m2s,
-            rings[KIND_MASTER_STATE],
-            done,
-            _MASTER,
-            KIND_MASTER_STATE,
-            period_ns,
-            child.is_alive,
-            release_at_send=True,
-        )
-        slave = Side(
-            SlaveNode(config),
-            SLAVE_COLUMNS,
-            n_cycles,
-            inbound,
-            _RingOut(rings[KIND_SLAVE_FORCE], done, _SLAVE),
-            _playout(config),
-        )
+        slave, inbound = _slave_side(config, rings, done, child.is_alive)
         status, payload = here.recv()  # the child built its node: the loop starts now
         if status != "ready":
             raise payload
@@ -352,16 +390,10 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
         if child.is_alive():
             child.kill()
         here.close()
-    return LockstepResult(
-        master={name: master_rows[:, i] for i, name in enumerate(MASTER_COLUMNS)},
-        slave=slave.table(),
-        m2s=m2s,
-        s2m=s2m,
-        cycles=n_cycles,
-        startup_s=t_loop - t_start,
-        wall_s=t_end - t_loop,
-        split_peak_rss_mb=child_rss_mb,
-    )
+    master = {name: master_rows[:, i] for i, name in enumerate(MASTER_COLUMNS)}
+    links = (inbound.link, s2m)
+    stamps = (t_start, t_loop, t_end)
+    return _result(master, slave, links, n_cycles, stamps, split_peak_rss_mb=child_rss_mb)
 
 
 def _raise_first_failure(exc: BaseException, done: np.ndarray, here: Any, child: Any) -> None:

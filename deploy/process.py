@@ -53,46 +53,51 @@ host takes seconds to import and open a session, and a second host is started by
 
 def add_process_args(parser: argparse.ArgumentParser) -> None:
     """Arguments every real-time process takes."""
+    _run_args(parser)
+    for group in (_network_args, _loop_args, _live_args, _security_args):
+        group(parser.add_argument)
+
+
+def _run_args(parser: argparse.ArgumentParser) -> None:
+    """The scenario, the pair's id, the run's length and scheme, the logs."""
     a = parser.add_argument
-    a(
-        "--scenario",
-        default="paper-td0",
-        help="shipped scenario name or a scenario TOML path (default: %(default)s)",
-    )
+    scenario_arg(a)
     a(
         "--id",
         default="default",
         help="teleop id: the key prefix shared by one pair (default: %(default)s)",
     )
-    a(
-        "--listen",
-        action="append",
-        default=[],
-        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    a(
-        "--connect",
-        action="append",
-        default=[],
-        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
-    )
-    a(
-        "--zenoh-config",
-        default=None,
-        help="Zenoh JSON5 config file; the flags above and --keys apply over it",
-    )
-    a(
-        "--duration",
-        type=duration,
-        default=None,
-        help="run length, s; inf: until SIGINT or SIGTERM (default: the scenario's)",
-    )
+    duration_arg(a)
     scheme_args(parser)
     a(
         "--out",
         default=None,
         help="directory for this process's table and summary (default: nothing written)",
     )
+    log_part_arg(a)
+
+
+def scenario_arg(a: Callable[..., Any]) -> None:
+    """``--scenario``: a shipped scenario's name or a TOML path."""
+    a(
+        "--scenario",
+        default="paper-td0",
+        help="shipped scenario name or a scenario TOML path (default: %(default)s)",
+    )
+
+
+def duration_arg(a: Callable[..., Any]) -> None:
+    """``--duration``: seconds, or inf (until stopped)."""
+    a(
+        "--duration",
+        type=duration,
+        default=None,
+        help="run length, s; inf: until SIGINT (Ctrl-C) or SIGTERM (default: the scenario's)",
+    )
+
+
+def log_part_arg(a: Callable[..., Any]) -> None:
+    """``--log-part-s``: how often the Parquet logs roll into a new part."""
     a(
         "--log-part-s",
         type=positive,
@@ -100,31 +105,20 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
         help="roll the Parquet logs into a new part every this many seconds of rows "
         "(default: %(default)s)",
     )
+
+
+def peer_timeout_arg(a: Callable[..., Any]) -> None:
+    """``--peer-timeout``: how long a process waits for its peers at start."""
     a(
         "--peer-timeout",
         type=float,
         default=PEER_TIMEOUT_S,
         help="give up waiting for peers after this many seconds (default: %(default)s)",
     )
-    a(
-        "--fifo",
-        type=int,
-        default=DEFAULT_FIFO_PRIORITY,
-        help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off; "
-        "default: %(default)s)",
-    )
-    a("--cpu", type=int, default=None, help="pin the loop to this CPU (default: not pinned)")
-    a("--quiet", action="store_true", help="no status lines on stderr")
-    a(
-        "--rerun-url",
-        default=None,
-        help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)",
-    )
-    a(
-        "--recording-id",
-        default=None,
-        help="rerun recording id shared by the three processes (default: teleop-<id>)",
-    )
+
+
+def live_rate_args(a: Callable[..., Any]) -> None:
+    """How often and how finely the live telemetry is sent."""
     a(
         "--live-interval",
         type=positive,
@@ -144,7 +138,61 @@ def add_process_args(parser: argparse.ArgumentParser) -> None:
         default=30.0,
         help="frame rate of the live 3D scene (default: %(default)s Hz)",
     )
+
+
+def _network_args(a: Callable[..., Any]) -> None:
+    """Where the Zenoh session listens and connects."""
+    a(
+        "--listen",
+        action="append",
+        default=[],
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    a(
+        "--connect",
+        action="append",
+        default=[],
+        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)",
+    )
+    a(
+        "--zenoh-config",
+        default=None,
+        help="Zenoh JSON5 config file; the flags above and --keys apply over it",
+    )
+
+
+def _loop_args(a: Callable[..., Any]) -> None:
+    """The loop: how long it waits for peers, its priority and CPU, its voice."""
+    peer_timeout_arg(a)
+    a(
+        "--fifo",
+        type=int,
+        default=DEFAULT_FIFO_PRIORITY,
+        help="SCHED_FIFO priority of the loop, requested and skipped where refused (0: off; "
+        "default: %(default)s)",
+    )
+    a("--cpu", type=int, default=None, help="pin the loop to this CPU (default: not pinned)")
+    a("--quiet", action="store_true", help="no status lines on stderr")
     a("--debug", action="store_true", help="print the traceback of a crash, not one line")
+
+
+def _live_args(a: Callable[..., Any]) -> None:
+    """Live telemetry to rerun."""
+    a(
+        "--rerun-url",
+        default=None,
+        help="stream live telemetry to this rerun gRPC URL or .rrd file (default: none)",
+    )
+    a(
+        "--recording-id",
+        default=None,
+        help="rerun recording id shared by the three processes (default: teleop-<id>)",
+    )
+    live_rate_args(a)
+
+
+def _security_args(a: Callable[..., Any]) -> None:
+    """Mutual TLS and access rules, or plain TCP."""
     a(
         "--keys",
         default=None,

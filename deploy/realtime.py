@@ -39,13 +39,16 @@ from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.summary import add_json_arg, emit
 from deploy.log_writer import STOP_TIMEOUT_S
 from deploy.overload import HINT, overloaded_processes
-from deploy.parts import LOG_PART_S, read_log
+from deploy.parts import read_log
 from deploy.process import (
     LOG_BYTES_PER_S,
     PEER_TIMEOUT_S,
     check_out_dir,
-    duration,
-    positive,
+    duration_arg,
+    live_rate_args,
+    log_part_arg,
+    peer_timeout_arg,
+    scenario_arg,
     space_note,
 )
 from deploy.progress import Progress
@@ -134,30 +137,21 @@ def launch(
     every link is mutual TLS under the access rules, on a ``tls/localhost`` endpoint
     unless ``endpoint`` says otherwise.
     """
-    if endpoint is None:
-        endpoint = free_tcp_endpoint()
-        if keys_dir is not None:
-            endpoint = "tls/localhost:" + endpoint.rsplit(":", 1)[1]
-    common = [
-        "--scenario",
-        scenario,
-        "--id",
-        teleop_id,
-        "--out",
-        str(work_dir),
-        "--peer-timeout",
-        str(peer_timeout_s),
-    ]
-    if keys_dir is not None:
-        common += ["--keys", str(keys_dir)]
+    endpoint = endpoint or _local_endpoint(keys_dir is not None)
+    given = {
+        "--scenario": scenario,
+        "--id": teleop_id,
+        "--out": work_dir,
+        "--peer-timeout": peer_timeout_s,
+        "--keys": keys_dir,
+        "--duration": duration_s,
+        "--scheme": scheme,
+    }
     if rerun_url:
-        common += ["--rerun-url", rerun_url, "--recording-id", recording_id or new_recording_id()]
-    if duration_s is not None:
-        common += ["--duration", str(duration_s)]
-    if scheme is not None:
-        common += ["--scheme", scheme]
-    if unsafe_gains:
-        common += ["--unsafe-gains"]
+        given["--rerun-url"] = rerun_url
+        given["--recording-id"] = recording_id or new_recording_id()
+    common = [x for k, v in given.items() if v is not None for x in (k, str(v))]
+    common += ["--unsafe-gains"] if unsafe_gains else []
     listener = topology.load().listener
     per_role = {r: ["--listen" if r == listener else "--connect", endpoint] for r in ROLES}
     if td_s is not None:
@@ -175,6 +169,13 @@ def launch(
         terminate(procs)
         raise
     return procs
+
+
+def _local_endpoint(tls: bool) -> str:
+    """A free loopback endpoint for the channel: TCP, or TLS on ``localhost`` (its
+    certificate's name)."""
+    endpoint = free_tcp_endpoint()
+    return "tls/localhost:" + endpoint.rsplit(":", 1)[1] if tls else endpoint
 
 
 def new_recording_id() -> str:
@@ -470,23 +471,14 @@ def demo_parser() -> argparse.ArgumentParser:
     """The arguments of ``teleop demo``."""
     parser = argparse.ArgumentParser(prog="teleop demo", description=__doc__.splitlines()[0])
     a = parser.add_argument
-    a(
-        "--scenario",
-        default="paper-td0",
-        help="shipped scenario name or a scenario TOML path (default: %(default)s)",
-    )
+    scenario_arg(a)
     a(
         "--td",
         type=float,
         default=None,
         help="constant one-way delay in both directions, s (default: the scenario's)",
     )
-    a(
-        "--duration",
-        type=duration,
-        default=None,
-        help="run length, s; inf: until Ctrl-C or SIGTERM (default: the scenario's)",
-    )
+    duration_arg(a)
     scheme_args(parser)
     device_arg(parser)
     a("--out", default=None, help="run directory (default: runs/demo-<time>)")
@@ -497,31 +489,34 @@ def demo_parser() -> argparse.ArgumentParser:
         help="SCHED_FIFO priority of the loops (0: off, for a shared host; default: each "
         "process's own)",
     )
-    a(
-        "--log-part-s",
-        type=positive,
-        default=LOG_PART_S,
-        help="roll the Parquet logs into a new part every this many seconds of rows "
-        "(default: %(default)s)",
-    )
+    log_part_arg(a)
     a("--id", default="demo", help="teleop id: the key prefix of this pair (default: %(default)s)")
+    a(
+        "--no-figures",
+        action="store_true",
+        help="skip drawing the figures (the tables, metrics and recording are written)",
+    )
+    peer_timeout_arg(a)
+    a(
+        "--keys",
+        default=None,
+        help="key directory (`teleop keys init`); default: made on first use in "
+        "~/.local/share/teleop/keys",
+    )
+    a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
+    _viewer_args(a)
+    add_json_arg(parser)
+    return parser
+
+
+def _viewer_args(a: Any) -> None:
+    """The live view: which viewer, where it listens, how long it stays."""
     a(
         "--viewer",
         choices=("none", "web", "native"),
         default="none",
         help="live view: none, the web viewer (prints its URL) or the desktop viewer "
         "(default: %(default)s)",
-    )
-    a(
-        "--no-figures",
-        action="store_true",
-        help="skip drawing the figures (the tables, metrics and recording are written)",
-    )
-    a(
-        "--peer-timeout",
-        type=float,
-        default=PEER_TIMEOUT_S,
-        help="give up waiting for peers after this many seconds (default: %(default)s)",
     )
     a(
         "--rerun-url",
@@ -540,33 +535,7 @@ def demo_parser() -> argparse.ArgumentParser:
         default="127.0.0.1",
         help="address the web viewer listens on (default: %(default)s, loopback only)",
     )
-    a(
-        "--keys",
-        default=None,
-        help="key directory (`teleop keys init`); default: made on first use in "
-        "~/.local/share/teleop/keys",
-    )
-    a("--insecure", action="store_true", help="plain TCP on loopback, no keys")
-    a(
-        "--live-hz",
-        type=positive,
-        default=100.0,
-        help="rate of the live time series, as min/max pairs (default: %(default)s Hz)",
-    )
-    a(
-        "--live-scene-hz",
-        type=positive,
-        default=30.0,
-        help="frame rate of the live 3D scene (default: %(default)s Hz)",
-    )
-    a(
-        "--live-interval",
-        type=positive,
-        default=0.25,
-        help="seconds between live telemetry batches (default: %(default)s)",
-    )
-    add_json_arg(parser)
-    return parser
+    live_rate_args(a)
 
 
 def _demo_keys(args: argparse.Namespace) -> Path | None:
@@ -620,6 +589,9 @@ def _supervise(procs: dict[str, subprocess.Popen], length_s: float, slack_s: flo
 
 
 def _linger(seconds: float) -> None:
+    """Keep serving the web viewer (the run is written): SIGINT or SIGTERM end it."""
+    for sig in (signal.SIGINT, signal.SIGTERM):  # ignored while the run was written
+        signal.signal(sig, _Interrupt())
     print(
         "teleop demo: still serving the web viewer"
         + (" (Ctrl-C to stop)" if seconds < 0 else f" for {seconds:g} s"),

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from common import schemes
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
 from deploy.analysis.metrics import compute_metrics, slave_impedance
@@ -123,7 +124,7 @@ def _write_data(
                 plane_z_m=config.environment.plane_z_m,
                 period_s=config.period_s,
                 # the target impedance (16) is the paper's law's; other schemes have none
-                impedance=slave_impedance(config) if config.scheme.name == "paper" else None,
+                impedance=slave_impedance(config) if _target_impedance(config) else None,
             )
         )
         metrics["scheme"] = config.scheme.name
@@ -143,3 +144,8 @@ def _write_data(
             config.slave.position_scale,
             config.environment.plane_z_m,
         )
+
+
+def _target_impedance(config: ScenarioConfig) -> bool:
+    """Whether the run's slave realises the target impedance (16) (its scheme says so)."""
+    return schemes.traits(config.scheme.name).target_impedance

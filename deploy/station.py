@@ -111,70 +111,116 @@ def main(role: str, argv: list[str] | None = None) -> int:
     """Run one station process (``role``: master or slave); returns its exit status."""
     args = build_parser(role).parse_args(argv)
     stop = stop_event_on_signals()
-    kind = STATIONS[role]
     try:
-        config = process_config(args)
-        zcfg = session_config(
-            args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
-        )
-        out_key, in_key = topology.load().station_keys(args.id, role)
-        length_s = run_length_s(args, config)
-        check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
-        node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
-        # None: until SIGINT/SIGTERM. The logs are rings of a few seconds either way.
-        n_cycles = None if math.isinf(length_s) else max(1, round(length_s / config.period_s))
-        ring = ring_rows(config.period_s)
-        block = open_block(args, _shared_arrays(kind, ring))
+        setup = _setup(args, role)
     except TeleopError as exc:
         print(f"[{role}] error: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    # The children start now, before the channel can see us: their start-up must not
-    # compete with the loops (the log writer's is short; the live sender is waited for).
-    writer_feed = {
-        "kind": "station",
-        "columns": list(kind.columns),
-        "ring": True,
-        "period_s": config.period_s,
-    }
+    children = _start_children(args, role, setup, stop)
+    if children is None:  # stopped during start-up: no run, nothing written, nothing left
+        return 0
+    import zenoh
+
+    with zenoh.open(setup.zcfg) as session:
+        got = _session(session, args, role, setup, children, stop)
+    if isinstance(got, int):
+        return got
+    info = _report(args, role, *got)
+    emit(role, info, args.out, as_json=args.json)
+    crashed = got[-1]
+    if crashed is not None:
+        say_crashed(role, crashed.pop("exception"), args.debug)
+        return EXIT_CRASHED
+    return 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What a station has made before anything starts: its config, Zenoh config and
+    keys, its node, its run length (cycles, None: until stopped), its log rings."""
+
+    kind: StationKind
+    config: ScenarioConfig
+    zcfg: Any
+    out_key: str
+    in_key: str
+    node: Any
+    n_cycles: int | None
+    ring: int
+    block: Any
+
+
+def _setup(args: argparse.Namespace, role: str) -> Setup:
+    """Check everything that can be refused (:class:`TeleopError`) before anything runs."""
+    kind = STATIONS[role]
+    config = process_config(args)
+    zcfg = session_config(
+        args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
+    )
+    out_key, in_key = topology.load().station_keys(args.id, role)
+    length_s = run_length_s(args, config)
+    check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
+    node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
+    # None: until SIGINT/SIGTERM. The logs are rings of a few seconds either way.
+    n_cycles = None if math.isinf(length_s) else max(1, round(length_s / config.period_s))
+    ring = ring_rows(config.period_s)
+    block = open_block(args, _shared_arrays(kind, ring))
+    return Setup(kind, config, zcfg, out_key, in_key, node, n_cycles, ring, block)
+
+
+def _start_children(
+    args: argparse.Namespace, role: str, setup: Setup, stop: threading.Event
+) -> Children | None:
+    """The log writer and the live sender, started before the channel can see us (their
+    start-up must not compete with the loops) and waited for, bounded; None if stopped."""
+    kind, config, block = setup.kind, setup.config, setup.block
+    writer_feed = {"kind": "station", "columns": list(kind.columns), "ring": True}
+    writer_feed["period_s"] = config.period_s
     children = Children(
         start_writer(args, role, writer_feed, block),
         start_live(args, role, _live_feed(config, kind), block),
         block,
     )
     children.wait_ready(role, args.quiet, stop)
-    if stop.is_set():  # stopped during start-up: no run, nothing written, nothing left
-        children.discard()
-        log(args.quiet, role, "stopped before the run began")
-        return 0
-    import zenoh
+    if not stop.is_set():
+        return children
+    children.discard()
+    log(args.quiet, role, "stopped before the run began")
+    return None
 
-    with zenoh.open(zcfg) as session:
-        pub = control_publisher(session, out_key)
-        sub = LatestSubscriber(session, in_key, depth=INBOX_DEPTH)
-        outcome, origin_ns, heard = _await_start(session, args, role, pub, stop)
-        if outcome != "ready":
-            children.discard()
-            if outcome == "stopped":
-                log(args.quiet, role, "stopped before the run began")
-            return 0 if outcome == "stopped" else _no_channel(args, role, out_key, pub, heard)
-        inbound = ZenohInbound(sub, kind.decode, round(config.period_s * 1e9))
-        inbound.origin_ns = origin_ns
-        outbound = ZenohOutbound(pub)
-        side = _side(node, kind, config, ring, inbound, outbound, block)
-        runner, crashed = _run(config, args, role, side, block, origin_ns, stop, n_cycles)
-        _close_device(node)
-        live_summary = children.finish()
-        # The channel may still be relaying in real time: do the rest at a lower priority
-        # so that this burst of work does not delay its releases.
-        runner.release_os()
-        sub.close()
-        pub.undeclare()
-    info = _report(args, role, side, runner, inbound, outbound, children, live_summary, crashed)
-    emit(role, info, args.out, as_json=args.json)
-    if crashed is not None:
-        say_crashed(role, crashed.pop("exception"), args.debug)
-        return EXIT_CRASHED
-    return 0
+
+def _session(
+    session: Any,
+    args: argparse.Namespace,
+    role: str,
+    setup: Setup,
+    children: Children,
+    stop: threading.Event,
+) -> int | tuple[Any, ...]:
+    """Wait for the channel's grid, run the loop; what :func:`_report` needs, or the exit
+    status where no run happened."""
+    kind, config = setup.kind, setup.config
+    pub = control_publisher(session, setup.out_key)
+    sub = LatestSubscriber(session, setup.in_key, depth=INBOX_DEPTH)
+    outcome, origin_ns, heard = _await_start(session, args, role, pub, stop)
+    if outcome != "ready":
+        children.discard()
+        if outcome == "stopped":
+            log(args.quiet, role, "stopped before the run began")
+        return 0 if outcome == "stopped" else _no_channel(args, role, setup.out_key, pub, heard)
+    inbound = ZenohInbound(sub, kind.decode, round(config.period_s * 1e9))
+    inbound.origin_ns = origin_ns
+    outbound = ZenohOutbound(pub)
+    side = _side(setup.node, kind, config, setup.ring, inbound, outbound, setup.block)
+    runner, crashed = _run(config, args, role, side, setup.block, origin_ns, stop, setup.n_cycles)
+    _close_device(setup.node)
+    live_summary = children.finish()
+    # The channel may still be relaying in real time: do the rest at a lower priority
+    # so that this burst of work does not delay its releases.
+    runner.release_os()
+    sub.close()
+    pub.undeclare()
+    return side, runner, inbound, outbound, children, live_summary, crashed
 
 
 def _side(
@@ -367,18 +413,7 @@ def _report(
     if timing["overload"]["said"]:
         log(args.quiet, role, timing["overload"]["said"])
     writer_summary = children.close()
-    playout = side.playout
-    link = {
-        "received": inbound.received,
-        "accepted": side.playout.accepted,
-        "rejected": inbound.rejected,
-        "published": outbound.published,
-        "stale": playout.stale,
-        "superseded": playout.superseded,
-        "late": playout.late,
-        "playout_hold_ms": playout.hold_ns / 1e6,
-        "reject_reasons": inbound.reasons,
-    }
+    link = _link_summary(side, inbound, outbound)
     log_dropped = writer_summary.get("dropped_rows", 0) if writer_summary else 0
     dropped = log_dropped + (live_summary["dropped_rows"] if live_summary else 0)
     summary = {
@@ -401,3 +436,19 @@ def _report(
     if args.out:
         write_json(Path(args.out) / f"{role}.json", summary)
     return summary
+
+
+def _link_summary(side: Side, inbound: ZenohInbound, outbound: ZenohOutbound) -> dict[str, Any]:
+    """What the station's link ends and playout buffer counted over the run."""
+    playout = side.playout
+    return {
+        "received": inbound.received,
+        "accepted": playout.accepted,
+        "rejected": inbound.rejected,
+        "published": outbound.published,
+        "stale": playout.stale,
+        "superseded": playout.superseded,
+        "late": playout.late,
+        "playout_hold_ms": playout.hold_ns / 1e6,
+        "reject_reasons": inbound.reasons,
+    }

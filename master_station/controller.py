@@ -84,6 +84,31 @@ class MasterImpedanceController:
         a1 = im1 * ((h1 - kf * e1) - (b1 * v1 + k1 * x1))
         a2 = im2 * ((h2 - kf * e2) - (b2 * v2 + k2 * x2))
         j = jac.tolist() if isinstance(jac, np.ndarray) else jac
+        t0, t1, t2 = self._computed_torque(q, j, a0, a1, a2, v0, v1, v2)
+        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
+        # the -F_h of (13)-(14), through (15): - J^T F_h
+        return [
+            t0 - (j00 * h0 + j10 * h1 + j20 * h2),
+            t1 - (j01 * h0 + j11 * h1 + j21 * h2),
+            t2 - (j02 * h0 + j12 * h1 + j22 * h2),
+        ]
+
+    def _computed_torque(
+        self,
+        q: np.ndarray,
+        j: Sequence[Sequence[float]],
+        a0: float,
+        a1: float,
+        a2: float,
+        v0: float,
+        v1: float,
+        v2: float,
+    ) -> list[float]:
+        """Eq. (14)-(15) via (5): J^T (H_m a_d + C_m xd_hat_m + G_m), one RNEA call.
+
+        ``j``: the Jacobian's rows; ``a0..a2``: the desired Cartesian acceleration a_d of
+        (12); ``v0..v2``: xd_hat_m. Returns rnea(q, qd_hat, J^-1 (a_d - Jd qd_hat)).
+        """
         (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = v.inv(j, self.arm.min_abs_det)
         # eq. (5) folded in: Cartesian acceleration to joints, no Cartesian H_m, C_m formed
         u0 = i00 * v0 + i01 * v1 + i02 * v2  # qd_hat = J^-1 xd_hat
@@ -103,12 +128,4 @@ class MasterImpedanceController:
             i10 * a0 + i11 * a1 + i12 * a2,
             i20 * a0 + i21 * a1 + i22 * a2,
         )
-        # eq. (14)-(15) via (5): J^T (H_m a_d + C_m xd_hat_m + G_m), one RNEA call
-        t0, t1, t2 = self.arm.inverse_dynamics_list(q, qd_hat, qdd_d)
-        (j00, j01, j02), (j10, j11, j12), (j20, j21, j22) = j
-        # the -F_h of (13)-(14), through (15): - J^T F_h
-        return [
-            t0 - (j00 * h0 + j10 * h1 + j20 * h2),
-            t1 - (j01 * h0 + j11 * h1 + j21 * h2),
-            t2 - (j02 * h0 + j12 * h1 + j22 * h2),
-        ]
+        return self.arm.inverse_dynamics_list(q, qd_hat, qdd_d)

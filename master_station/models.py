@@ -17,7 +17,7 @@ from collections.abc import Callable
 import numpy as np
 
 from common.config import MasterConfig, PointMassConfig, ScenarioConfig
-from common.errors import ConfigError
+from common.errors import ConfigError, lookup
 from common.point_mass import PointMassParameters
 from master_station.device import DeviceModel, DeviceSpec, HapticDevice
 from master_station.openhaptics import OpenHapticsDevice
@@ -62,11 +62,8 @@ model ``--device`` selects when the scenario names the simulated default."""
 
 def device_model(master: MasterConfig, source: str = "<config>") -> DeviceModel:
     """The model ``[master] model`` names; :class:`ConfigError` for an unknown name."""
-    build = MODELS.get(master.model)
-    if build is None:  # the config's own check refuses it first; a config built in code
-        problem = f"must be one of {sorted(MODELS)}, got {master.model!r}"
-        raise ConfigError(source, "master.model", problem)
-    return build(master)
+    # The config's own check refuses an unknown name first; this, a config built in code.
+    return lookup(MODELS, master.model, source, "master.model")(master)
 
 
 def make_device(config: ScenarioConfig, model: DeviceModel, q0: np.ndarray) -> HapticDevice:

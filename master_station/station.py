@@ -35,8 +35,7 @@ from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.safety import Mode, PeerWatchdog, TorqueGuard
-from common.schemes import check_gains
-from common.schemes import module as scheme_module
+from common.schemes import check_gains, station_law
 from common.telemetry import joint_columns, vector_columns
 from master_station.controller import MasterImpedanceController
 from master_station.device import DeviceModel
@@ -61,10 +60,10 @@ _ENGAGED, _HOLD, _FAULT = Mode.ENGAGED, Mode.HOLD, Mode.FAULT
 
 def master_law(config: ScenarioConfig, arm: ArmWorkspace) -> MasterImpedanceController:
     """The configured scheme's master law (:mod:`common.schemes`); the paper's by default."""
-    name = config.scheme.name
-    if name == "paper":
-        return MasterImpedanceController(config.master, arm, config.slave.position_scale)
-    return scheme_module(name).MasterLaw(config, arm)
+    k_p = config.slave.position_scale
+    return station_law(
+        config, arm, "MasterLaw", lambda: MasterImpedanceController(config.master, arm, k_p)
+    )
 
 
 class MasterStation:

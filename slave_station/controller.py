@@ -138,40 +138,20 @@ class SosmImpedanceController:
         interface (:mod:`common.schemes`), unused: the references carry the master.
         Port power: -F_e . xd_ref, into the channel.
         """
-        (ms0, ms1, ms2), (bs0, bs1, bs2), (ks0, ks1, ks2) = self.ms, self.bs, self.ks
+        bs0, bs1, bs2 = self.bs
         (ki0, ki1, ki2), (im0, im1, im2) = self.ki, self.inv_ms
-        if self.engaged and not hold:  # the integrals of (18)-(19): explicit Euler
-            i_f, i1, i2, lf, ls = (
-                self.int_f,
-                self.int_sign,
-                self.int2_sign,
-                self._last_f,
-                self._last_sign,
-            )
-            self.int_f = (i_f[0] + dt * lf[0], i_f[1] + dt * lf[1], i_f[2] + dt * lf[2])
-            self.int2_sign = (i2[0] + dt * i1[0], i2[1] + dt * i1[1], i2[2] + dt * i1[2])
-            self.int_sign = (i1[0] + dt * ls[0], i1[1] + dt * ls[1], i1[2] + dt * ls[2])
+        if self.engaged and not hold:
+            self._advance_integrals(dt)
         # tracking errors x~, x~', x~'' of (16)
         e0, e1, e2 = x_s[0] - x_ref[0], x_s[1] - x_ref[1], x_s[2] - x_ref[2]
         ed0, ed1, ed2 = xd_s[0] - xd_ref[0], xd_s[1] - xd_ref[1], xd_s[2] - xd_ref[2]
         edd0, edd1, edd2 = xdd_s[0] - xdd_ref[0], xdd_s[1] - xdd_ref[1], xdd_s[2] - xdd_ref[2]
         if not self.engaged:
             self.engage(t_s, (e0, e1, e2), (ed0, ed1, ed2), (edd0, edd1, edd2))
-        # vanishing term of (18)-(19), I_ep(t0) e^(-kappa t) with t counted from t0
-        w = math.exp(-self.kappa * (t_s - self.t0_s))
-        p = self.i_ep0
-        van0, van1, van2 = w * p[0], w * p[1], w * p[2]
-        kse0, kse1, kse2 = ks0 * e0, ks1 * e1, ks2 * e2
         fe0, fe1, fe2 = f_e
         self.port_power_w = -(fe0 * xd_ref[0] + fe1 * xd_ref[1] + fe2 * xd_ref[2])
-        # I_q (under (19)): (17) - vanishing, (17) = Ms x~'' + Bs x~' + Ks x~ + F_e
-        self.iq = iq = (
-            ((ms0 * edd0 + bs0 * ed0 + kse0) + fe0) - van0,
-            ((ms1 * edd1 + bs1 * ed1 + kse1) + fe1) - van1,
-            ((ms2 * edd2 + bs2 * ed2 + kse2) + fe2) - van2,
-        )
-        # F(t), defined under (18)
-        ft0, ft1, ft2 = (kse0 + fe0) - van0, (kse1 + fe1) - van1, (kse2 + fe2) - van2
+        f_t = self._sliding_terms(t_s, e0, e1, e2, ed0, ed1, ed2, edd0, edd1, edd2, fe0, fe1, fe2)
+        ft0, ft1, ft2 = f_t
         i_f, i1, i2 = self.int_f, self.int_sign, self.int2_sign
         # eq. (18): nominal reference velocity xd_r
         xdr0 = xd_ref[0] - im0 * ((bs0 * e0 + i_f[0]) + ki0 * i2[0])
@@ -189,9 +169,59 @@ class SosmImpedanceController:
         self.omega = (xd_s[0] - xdr0, xd_s[1] - xdr1, xd_s[2] - xdr2)
 
         tau = self._joint_torques(q, jac, xd_s, (xdr0, xdr1, xdr2), (xddr0, xddr1, xddr2), f_e)
-        self._last_f = (ft0, ft1, ft2)
-        self._last_sign = self._sign(iq, dt)
+        self._last_f = f_t
+        self._last_sign = self._sign(self.iq, dt)
         return tau
+
+    def _advance_integrals(self, dt: float) -> None:
+        """The integrals of (18)-(19) over the ``dt`` since the last step: explicit Euler,
+        with that step's integrands F and sign(I_q)."""
+        i_f, i1, i2, lf, ls = (
+            self.int_f,
+            self.int_sign,
+            self.int2_sign,
+            self._last_f,
+            self._last_sign,
+        )
+        self.int_f = (i_f[0] + dt * lf[0], i_f[1] + dt * lf[1], i_f[2] + dt * lf[2])
+        self.int2_sign = (i2[0] + dt * i1[0], i2[1] + dt * i1[1], i2[2] + dt * i1[2])
+        self.int_sign = (i1[0] + dt * ls[0], i1[1] + dt * ls[1], i1[2] + dt * ls[2])
+
+    def _sliding_terms(
+        self,
+        t_s: float,
+        e0: float,
+        e1: float,
+        e2: float,
+        ed0: float,
+        ed1: float,
+        ed2: float,
+        edd0: float,
+        edd1: float,
+        edd2: float,
+        fe0: float,
+        fe1: float,
+        fe2: float,
+    ) -> tuple[float, float, float]:
+        """I_q (defined under (19), set as ``iq``) and F(t) (under (18), returned), both
+        net of the vanishing term D(t) = I_ep(t0) e^(-kappa (t - t0)).
+
+        ``e*``, ``ed*``, ``edd*``: the errors x~, x~', x~'' of (16); ``fe*``: F_e.
+        """
+        (ms0, ms1, ms2), (bs0, bs1, bs2), (ks0, ks1, ks2) = self.ms, self.bs, self.ks
+        # vanishing term of (18)-(19), I_ep(t0) e^(-kappa t) with t counted from t0
+        w = math.exp(-self.kappa * (t_s - self.t0_s))
+        p = self.i_ep0
+        van0, van1, van2 = w * p[0], w * p[1], w * p[2]
+        kse0, kse1, kse2 = ks0 * e0, ks1 * e1, ks2 * e2
+        # I_q (under (19)): (17) - vanishing, (17) = Ms x~'' + Bs x~' + Ks x~ + F_e
+        self.iq = (
+            ((ms0 * edd0 + bs0 * ed0 + kse0) + fe0) - van0,
+            ((ms1 * edd1 + bs1 * ed1 + kse1) + fe1) - van1,
+            ((ms2 * edd2 + bs2 * ed2 + kse2) + fe2) - van2,
+        )
+        # F(t), defined under (18)
+        return (kse0 + fe0) - van0, (kse1 + fe1) - van1, (kse2 + fe2) - van2
 
     def _joint_torques(
         self,

@@ -21,7 +21,7 @@ import numpy as np
 
 from common.arm import KinematicModel
 from common.config import ScenarioConfig, SlaveConfig
-from common.errors import ConfigError
+from common.errors import ConfigError, lookup
 from common.point_mass import PointMassParameters
 from slave_station.catalyst import CATALYST_5
 from slave_station.environment import VirtualPlane
@@ -65,11 +65,8 @@ ROBOTS = ("simulated",)
 
 def robot_model(slave: SlaveConfig, source: str = "<config>") -> KinematicModel:
     """The model ``[slave] model`` names; :class:`ConfigError` for an unknown name."""
-    build = MODELS.get(slave.model)
-    if build is None:  # the config's own check refuses it first; a config built in code
-        problem = f"must be one of {sorted(MODELS)}, got {slave.model!r}"
-        raise ConfigError(source, "slave.model", problem)
-    return build(slave)
+    # The config's own check refuses an unknown name first; this, a config built in code.
+    return lookup(MODELS, slave.model, source, "slave.model")(slave)
 
 
 def initial_joints(slave: SlaveConfig, kinematics: KinematicModel) -> np.ndarray:

@@ -40,8 +40,7 @@ from common.errors import SingularityError
 from common.interval import SampleInterval
 from common.messages import MasterState, SlaveForce
 from common.safety import Mode, PeerWatchdog, TorqueGuard, finite3
-from common.schemes import check_gains
-from common.schemes import module as scheme_module
+from common.schemes import check_gains, station_law
 from common.telemetry import joint_columns, vector_columns
 from slave_station.controller import SosmImpedanceController
 from slave_station.robot import robot_model
@@ -93,10 +92,7 @@ def _blend(
 
 def slave_law(config: ScenarioConfig, arm: ArmWorkspace) -> SosmImpedanceController:
     """The configured scheme's slave law (:mod:`common.schemes`); the paper's by default."""
-    name = config.scheme.name
-    if name == "paper":
-        return SosmImpedanceController(config.slave, arm)
-    return scheme_module(name).SlaveLaw(config, arm)
+    return station_law(config, arm, "SlaveLaw", lambda: SosmImpedanceController(config.slave, arm))
 
 
 class SlaveStation:

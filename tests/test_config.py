@@ -8,6 +8,7 @@ import pytest
 
 from common.config import (
     ScenarioConfig,
+    SchemeConfig,
     from_mapping,
     load_toml,
     replace_path,
@@ -98,3 +99,21 @@ def test_unknown_scenario_name_lists_shipped_ones():
 def test_from_mapping_keeps_defaults_for_unset_fields():
     c = from_mapping(ScenarioConfig, {"slave": {"kappa_per_s": 3.0}}, "<test>")
     assert c.slave.kappa_per_s == 3.0 and c.slave.ki == ScenarioConfig().slave.ki
+
+
+def test_scheme_names_come_from_the_registry(tmp_path):
+    """``[scheme] name`` is checked against common.schemes.NAMES, the one list: every
+    registered scheme loads, anything else is refused with the registry's names."""
+    from common import schemes
+
+    for name in schemes.NAMES:
+        path = tmp_path / f"{name}.toml"
+        path.write_text(f'[scheme]\nname = "{name}"\n')
+        assert load_toml(path).scheme.name == name
+    path = tmp_path / "bad.toml"
+    path.write_text('[scheme]\nname = "no-such-scheme"\n')
+    with pytest.raises(ConfigError) as err:
+        load_toml(path)
+    assert err.value.key == "scheme.name" and str(list(schemes.NAMES)) in err.value.problem
+    with pytest.raises(ConfigError):
+        validate(dataclasses.replace(ScenarioConfig(), scheme=SchemeConfig(name="nope")))

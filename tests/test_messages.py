@@ -47,29 +47,21 @@ def _force(rng: np.random.Generator, seq: int = 0) -> SlaveForce:
     return SlaveForce(seq=seq, t_send_ns=t_send_ns, f_e=f)  # type: ignore[arg-type]
 
 
-def _raw_master(**changes: object) -> list:
-    """A valid master-state wire array, by hand, with some items replaced."""
-    items = {
-        "version": SCHEMA_VERSION,
-        "kind": KIND_MASTER_STATE,
-        "seq": 7,
-        "t": 1_000_000,
-        "floats": [0.1, 0.2, 0.3, 1.0, -1.0, 0.5, 10.0, -20.0, 30.0],
-    }
+def _raw(kind: int, seq: int, t: int, floats: list, changes: dict) -> list:
+    """A valid wire array, by hand, with the items named in ``changes`` replaced."""
+    items = {"version": SCHEMA_VERSION, "kind": kind, "seq": seq, "t": t, "floats": floats}
     items.update(changes)
     return [items["version"], items["kind"], items["seq"], items["t"], *items["floats"]]
+
+
+def _raw_master(**changes: object) -> list:
+    """A valid master-state wire array, by hand, with some items replaced."""
+    floats = [0.1, 0.2, 0.3, 1.0, -1.0, 0.5, 10.0, -20.0, 30.0]
+    return _raw(KIND_MASTER_STATE, 7, 1_000_000, floats, changes)
 
 
 def _raw_force(**changes: object) -> list:
-    items = {
-        "version": SCHEMA_VERSION,
-        "kind": KIND_SLAVE_FORCE,
-        "seq": 3,
-        "t": 5,
-        "floats": [1.0, -2.0, 3.5],
-    }
-    items.update(changes)
-    return [items["version"], items["kind"], items["seq"], items["t"], *items["floats"]]
+    return _raw(KIND_SLAVE_FORCE, 3, 5, [1.0, -2.0, 3.5], changes)
 
 
 def _pack(arr: object) -> bytes:

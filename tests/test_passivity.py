@@ -132,27 +132,27 @@ def test_hybrid_matrix_entries_equal_the_formulas():
     w = np.array([0.3, 2.0, 17.0])
     s = 1j * w
     mm, bm, km, t1, t2 = 0.02, 3.0, 40.0, 0.2, 0.7
-    h = P.hybrid_matrix(w, mm, bm, km, MS, BS, KS, KF, KP, t1, t2)
+    h = P.hybrid_matrix(w, P.AxisParameters(mm, bm, km, MS, BS, KS, KF, KP), t1, t2)
     assert h.shape == (3, 2, 2) and h.dtype == complex
     np.testing.assert_allclose(h[:, 0, 0], mm * s + bm + km / s, rtol=1e-13)
     np.testing.assert_allclose(h[:, 0, 1], -KF * np.exp(-t2 * s), rtol=1e-13)
     np.testing.assert_allclose(h[:, 1, 0], KP * np.exp(-t1 * s), rtol=1e-13)
     np.testing.assert_allclose(h[:, 1, 1], s / (MS * s**2 + BS * s + KS), rtol=1e-13)
-    sym = P.hybrid_matrix(w, mm, bm, km, MS, BS, KS, KF, KP, t1)
+    sym = P.hybrid_matrix(w, P.AxisParameters(mm, bm, km, MS, BS, KS, KF, KP), t1)
     np.testing.assert_allclose(sym[:, 0, 1], -KF * np.exp(-t1 * s), rtol=1e-13)
 
 
 def test_direct_hermitian_check_equals_36_on_the_axis_whatever_km_and_mm():
     w = np.logspace(-2, 3, 2000)
     for mm, km, td in [(0.01, 0.0, 0.0), (0.5, 200.0, 0.0), (0.01, 50.0, 0.4), (2.0, 1e3, 1.0)]:
-        h = P.hybrid_matrix(w, mm, BM, km, MS, BS, KS, KF, KP, td)
+        h = P.hybrid_matrix(w, P.AxisParameters(mm, BM, km, MS, BS, KS, KF, KP), td)
         re11, re22, margin = P.hermitian_minors(h)
         np.testing.assert_allclose(re11, BM, rtol=1e-12)  # Km/s and Mm s are imaginary on s=jw
         np.testing.assert_allclose(re22, P.condition_35(w, MS, BS, KS), rtol=1e-10, atol=1e-15)
         printed = P.condition_36(w, BM, MS, BS, KS, KF, KP, td)
         np.testing.assert_allclose(margin, printed, rtol=1e-10, atol=1e-9)
     # Zero delay: the cross term is (kp - kf)^2, i.e. the sign of h12 is -kf as printed.
-    h0 = P.hybrid_matrix(w, MM, BM, KM, MS, BS, KS, KF, KP, 0.0)
+    h0 = P.hybrid_matrix(w, P.AxisParameters(MM, BM, KM, MS, BS, KS, KF, KP), 0.0)
     np.testing.assert_allclose(
         P.hermitian_minors(h0)[2], lhs_by_hand(w, BM, MS, BS, KS) - (KP - KF) ** 2, atol=1e-9
     )
@@ -160,7 +160,7 @@ def test_direct_hermitian_check_equals_36_on_the_axis_whatever_km_and_mm():
 
 def test_asymmetric_delays_give_36_with_the_mean_delay():
     w = np.logspace(-2, 2, 500)
-    h = P.hybrid_matrix(w, MM, BM, KM, MS, BS, KS, KF, KP, 0.1, 0.5)
+    h = P.hybrid_matrix(w, P.AxisParameters(MM, BM, KM, MS, BS, KS, KF, KP), 0.1, 0.5)
     np.testing.assert_allclose(
         P.hermitian_minors(h)[2], P.condition_36(w, BM, MS, BS, KS, KF, KP, 0.3), atol=1e-9
     )
@@ -174,7 +174,7 @@ def test_off_axis_re_h11_includes_km_and_mm_and_exceeds_bm():
     sigma, w = 0.5, np.array([0.5, 3.0])
     s = sigma + 1j * w
     mm, km = 0.02, 40.0
-    h = P.hybrid_matrix_s(s, mm, BM, km, MS, BS, KS, KF, KP, 0.2)
+    h = P.hybrid_matrix_s(s, P.AxisParameters(mm, BM, km, MS, BS, KS, KF, KP), 0.2)
     expected = BM + sigma * (mm + km / np.abs(s) ** 2)
     np.testing.assert_allclose(h[:, 0, 0].real, expected, rtol=1e-12)
     assert np.all(np.abs(h[:, 0, 1]) < KF)  # |e^{-Td s}| < 1 in the open RHS

@@ -52,6 +52,19 @@ def test_paper_is_the_default_and_its_runs_are_unchanged_by_naming_it() -> None:
             assert np.array_equal(ta[name], tb[name], equal_nan=True), (side, name)
 
 
+def _back_to_back(master: MasterNode, slave: SlaveNode, period_s: float, ticks: int):
+    """Both nodes ticked back to back (no channel): each tick's two messages, each node
+    given the other's message of the tick before."""
+    to_slave = to_master = None
+    period_ns = round(period_s * 1e9)
+    for k in range(ticks):
+        t_ns = k * period_ns
+        m_msg = master.tick(t_ns, to_master)
+        s_msg = slave.tick(t_ns, to_slave)
+        to_slave, to_master = m_msg, s_msg
+        yield m_msg, s_msg
+
+
 @pytest.mark.parametrize("name", schemes.NAMES)
 def test_each_scheme_sends_its_payload_and_stays_engaged(name: str) -> None:
     """Both nodes ticked back to back (no channel): the payload is the declared length
@@ -60,13 +73,7 @@ def test_each_scheme_sends_its_payload_and_stays_engaged(name: str) -> None:
     config = _config(name)
     want = schemes.payload(name)
     master, slave = MasterNode(config), SlaveNode(config)
-    to_slave = to_master = None
-    period_ns = round(config.period_s * 1e9)
-    for k in range(1500):
-        t_ns = k * period_ns
-        m_msg = master.tick(t_ns, to_master)
-        s_msg = slave.tick(t_ns, to_slave)
-        to_slave, to_master = m_msg, s_msg
+    for m_msg, s_msg in _back_to_back(master, slave, config.period_s, 1500):
         assert len(m_msg.aux) == want.m2s and len(s_msg.aux) == want.s2m
     assert master.station.mode is Mode.ENGAGED and slave.station.mode is Mode.ENGAGED
     assert all(math.isfinite(v) for v in m_msg.aux + s_msg.aux)
@@ -132,13 +139,8 @@ def test_every_applied_torque_is_within_the_limits(name: str) -> None:
     slave.robot.actuate = lambda tau, *a, **kw: (sent_s.append(list(tau)), actuate(tau, *a, **kw))[
         1
     ]
-    to_slave = to_master = None
-    period_ns = round(config.period_s * 1e9)
-    for k in range(800):
-        t_ns = k * period_ns
-        m_msg = master.tick(t_ns, to_master)
-        s_msg = slave.tick(t_ns, to_slave)
-        to_slave, to_master = m_msg, s_msg
+    for _ in _back_to_back(master, slave, config.period_s, 800):
+        pass
     safety = config.safety
     _check_applied(
         sent_m, laws[0].wanted, safety.master_torque_limit_nm, safety.master_torque_step_nm

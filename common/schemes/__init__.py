@@ -50,14 +50,46 @@ means the channel made energy (``channel_energy_min_j`` of ``teleop compare``).
 from __future__ import annotations
 
 import importlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import ModuleType
+from typing import Any, Protocol
 
-from common.config import ScenarioConfig
 from common.errors import ConfigError
 
+
+class ScenarioConfig(Protocol):
+    """What this module reads of a :class:`common.config.ScenarioConfig`: its
+    ``[scheme]`` table (``name``, ``unsafe_gains``). A protocol, not an import:
+    :mod:`common.config` validates ``[scheme] name`` against :data:`NAMES`, so this
+    package imports nothing of it."""
+
+    @property
+    def scheme(self) -> Any:
+        """The ``[scheme]`` table (:class:`common.config.SchemeConfig`)."""
+
+
 NAMES = ("paper", "pf", "pd", "wave", "tdpa", "lawrence")
-"""Every scheme, in the order tables list them."""
+"""Every scheme, in the order tables list them: the one list of the names
+(``[scheme] name`` is checked against it); the first is the default."""
+DEFAULT = NAMES[0]
+
+
+@dataclass(frozen=True)
+class Traits:
+    """What the rest of the code may need to know of a scheme, declared by its module
+    (``TRAITS``), so that nothing outside this package tests a scheme's name.
+
+    ``station_laws``: its laws are the stations' own controllers (``MasterLaw`` and
+    ``SlaveLaw`` are not in its module). ``target_impedance``: its slave realises the
+    target impedance (16), so a run's impedance-tracking metrics and the I_q line of
+    its summary apply. ``replayable``: its messages carry no payload, so a run replays
+    from its tables alone (``teleop replay``).
+    """
+
+    station_laws: bool = False
+    target_impedance: bool = False
+    replayable: bool = False
 
 
 @dataclass(frozen=True)
@@ -73,6 +105,21 @@ def module(name: str) -> ModuleType:
     if name not in NAMES:
         raise ValueError(f"unknown scheme {name!r} (known: {', '.join(NAMES)})")
     return importlib.import_module(f"common.schemes.{name}")
+
+
+def traits(name: str) -> Traits:
+    """The :class:`Traits` scheme ``name`` declares (none declared: all False)."""
+    return getattr(module(name), "TRAITS", Traits())
+
+
+def station_law(config: ScenarioConfig, arm: Any, law: str, own: Callable[[], Any]) -> Any:
+    """The configured scheme's ``law`` (``"MasterLaw"`` or ``"SlaveLaw"``) on ``arm``:
+    ``own()``, the station's own controller, for a scheme whose laws are the stations'
+    (:attr:`Traits.station_laws`: the paper's), else the one its module holds."""
+    name = config.scheme.name
+    if traits(name).station_laws:
+        return own()
+    return getattr(module(name), law)(config, arm)
 
 
 def payload(name: str) -> Payload:

@@ -106,14 +106,12 @@ tracks ``x_ref`` with (L-1) alone.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-
-import numpy as np
+from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import SlaveHold, force_torques
+from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=3, s2m=6)
 
@@ -147,14 +145,12 @@ def check(config: ScenarioConfig) -> Iterator[str]:
         )
 
 
-class MasterLaw:
+class MasterLaw(CartesianMaster):
     """L-4..L-6: the PD on the delayed slave position, the force feedback, gravity."""
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
-        self.arm = arm
+        super().__init__(config, arm)
         t = config.scheme.lawrence
-        self.kf = config.master.force_scale
-        self.kp = config.slave.position_scale
         self.stiffness = tuple(t.master_stiffness_n_per_m)
         self.damping = tuple(t.master_damping_n_s_per_m)
         self.c2 = t.force_feedback_c2
@@ -166,19 +162,10 @@ class MasterLaw:
         self.aux: tuple[float, ...] = (0.0, 0.0, 0.0)
         self.port_power_w = 0.0
 
-    def step(
-        self,
-        q: np.ndarray,
-        x: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd: Sequence[float],
-        f_h: Sequence[float],
-        f_e: Sequence[float],
-        peer: object,
-        gain: float,
-        dt: float,
-    ) -> list[float]:
-        """Joint torques of the master; F_h goes out as this tick's payload."""
+    def force(
+        self, x: Vec, xd: Vec, f_h: Vec, f_e: Vec, peer: object, gain: float, dt: float
+    ) -> Vec:
+        """F_m (L-4, L-5; L-6 is the step's); F_h goes out as this tick's payload."""
         kp, kf, c2 = self.kp, self.kf, self.c2
         h0, h1, h2 = float(f_h[0]), float(f_h[1]), float(f_h[2])
         self.aux = (h0, h1, h2)  # F_h for the slave's (L-2)
@@ -203,75 +190,52 @@ class MasterLaw:
             c0 = c1 = cz = 0.0
             self.port_power_w = c2 * (e0 * v0 + e1 * v1 + e2 * v2)
         # eq. (L-5): F_m = k_f (gain F_cm - C2 F_e(t - T2))
-        force = (kf * (c0 - c2 * e0), kf * (c1 - c2 * e1), kf * (cz - c2 * e2))
-        # eq. (L-6): tau_m = g_m(q) + J_m^T F_m
-        return force_torques(self.arm, q, jac, force)
+        return (kf * (c0 - c2 * e0), kf * (c1 - c2 * e1), kf * (cz - c2 * e2))
 
 
 class SlaveLaw(SlaveHold):
     """L-1..L-3: PD on k_p x_m(t - T1), F_h fed forward, local force feedback, gravity."""
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
-        self.arm = arm
         t = config.scheme.lawrence
+        self.own_hold(arm, t.slave_stiffness_n_per_m, t.slave_damping_n_s_per_m)
         self.kf = config.master.force_scale
-        self.stiffness = tuple(t.slave_stiffness_n_per_m)
-        self.damping = tuple(t.slave_damping_n_s_per_m)
-        self.hold_stiffness = self.stiffness
-        self.hold_damping = self.damping
         self.c2 = t.force_feedback_c2
         self.c3 = t.force_feedforward_c3
         self.c6 = t.slave_force_feedback
         self.aux = (0.0,) * 6
         self.reset()
 
-    def step(
-        self,
-        t_s: float,
-        q: np.ndarray,
-        x_s: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd_s: Sequence[float],
-        xdd_s: Sequence[float],
-        x_ref: Sequence[float],
-        xd_ref: Sequence[float],
-        xdd_ref: Sequence[float],
-        f_e: Sequence[float],
-        dt: float,
-        hold: bool,
-        peer: object,
-    ) -> list[float]:
-        """Joint torques of the slave (the 4-channel law, or the hold)."""
-        p0, p1, p2 = x_s[0], x_s[1], x_s[2]
+    def held(self, x_ref: Vec, x_s: Vec, xd_s: Vec) -> Vec:
+        """The hold's force, with x_s, xd_s still sent for the master's (L-4)."""
+        self.aux = (x_s[0], x_s[1], x_s[2], xd_s[0], xd_s[1], xd_s[2])
+        return super().held(x_ref, x_s, xd_s)
+
+    def force(
+        self, x_s: Vec, xd_s: Vec, x_ref: Vec, xd_ref: Vec, f_e: Vec, dt: float, peer: object
+    ) -> Vec:
+        """F_s (L-1, L-2; L-3 is the step's); x_s, xd_s go out as this tick's payload."""
         u0, u1, u2 = xd_s[0], xd_s[1], xd_s[2]
-        self.aux = (p0, p1, p2, u0, u1, u2)  # x_s, xd_s for the master's (L-4)
-        r0, r1, r2 = x_ref
-        e0, e1, e2 = r0 - p0, r1 - p1, r2 - p2
-        self.omega = (e0, e1, e2)
-        if hold:
-            force = self.hold_force(x_ref, x_s, xd_s)
-            self.port_power_w = 0.0
+        self.aux = (x_s[0], x_s[1], x_s[2], u0, u1, u2)  # x_s, xd_s for the master's (L-4)
+        e0, e1, e2 = self.omega = difference(x_ref, x_s)
+        k0, k1, k2 = self.stiffness
+        b0, b1, b2 = self.damping
+        w0, w1, w2 = xd_ref
+        # eq. (L-1): F_cs = K_s (k_p x_m(t - T1) - x_s) + B_s (k_p xd_m(t - T1) - xd_s)
+        c0 = k0 * e0 + b0 * (w0 - u0)
+        c1 = k1 * e1 + b1 * (w1 - u1)
+        cz = k2 * e2 + b2 * (w2 - u2)
+        f0, f1, f2 = f_e
+        c2 = self.c2
+        aux = peer.aux if peer is not None else ()
+        if len(aux) >= 3:
+            g3 = self.c3 / self.kf
+            h0, h1, h2 = g3 * aux[0], g3 * aux[1], g3 * aux[2]  # C3 F_h(t - T1) / k_f
         else:
-            k0, k1, k2 = self.stiffness
-            b0, b1, b2 = self.damping
-            w0, w1, w2 = xd_ref
-            # eq. (L-1): F_cs = K_s (k_p x_m(t - T1) - x_s) + B_s (k_p xd_m(t - T1) - xd_s)
-            c0 = k0 * e0 + b0 * (w0 - u0)
-            c1 = k1 * e1 + b1 * (w1 - u1)
-            cz = k2 * e2 + b2 * (w2 - u2)
-            f0, f1, f2 = f_e
-            c2 = self.c2
-            aux = peer.aux if peer is not None else ()
-            if len(aux) >= 3:
-                g3 = self.c3 / self.kf
-                h0, h1, h2 = g3 * aux[0], g3 * aux[1], g3 * aux[2]  # C3 F_h(t - T1) / k_f
-            else:
-                h0 = h1 = h2 = 0.0  # no master yet: track x_ref with (L-1) alone
-            c6 = self.c6
-            # eq. (L-2): F_s = F_cs + C3 F_h(t - T1) / k_f + c6 F_e
-            force = (c0 + h0 + c6 * f0, c1 + h1 + c6 * f1, cz + h2 + c6 * f2)
-            # port power: -C2 F_e . xd_ref - C3 F_h(t - T1) / k_f . xd_s
-            self.port_power_w = -c2 * (f0 * w0 + f1 * w1 + f2 * w2) - (h0 * u0 + h1 * u1 + h2 * u2)
-        self.iq = force
-        # eq. (L-3): tau_s = g_s(q) + J_s^T F_s
-        return force_torques(self.arm, q, jac, force)
+            h0 = h1 = h2 = 0.0  # no master yet: track x_ref with (L-1) alone
+        c6 = self.c6
+        # eq. (L-2): F_s = F_cs + C3 F_h(t - T1) / k_f + c6 F_e
+        self.iq = force = (c0 + h0 + c6 * f0, c1 + h1 + c6 * f1, cz + h2 + c6 * f2)
+        # port power: -C2 F_e . xd_ref - C3 F_h(t - T1) / k_f . xd_s
+        self.port_power_w = -c2 * (f0 * w0 + f1 * w1 + f2 * w2) - (h0 * u0 + h1 * u1 + h2 * u2)
+        return force

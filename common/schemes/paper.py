@@ -14,9 +14,10 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from common.config import ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Traits
 
 PAYLOAD = Payload(m2s=0, s2m=0)
+TRAITS = Traits(station_laws=True, target_impedance=True, replayable=True)
 
 
 def check(config: ScenarioConfig) -> Iterator[str]:

@@ -109,14 +109,12 @@ with its own (stiff) gains: the soft coupling of a long delay would let the arm 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
-
-import numpy as np
+from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import LinkConfig, ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import SlaveHold, force_torques
+from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=0, s2m=3)
 
@@ -210,35 +208,17 @@ def check(config: ScenarioConfig) -> Iterator[str]:
             )
 
 
-class MasterLaw:
+class MasterLaw(CartesianMaster):
     """PD-1..PD-3: the P coupling to the delayed slave position, damping, gravity."""
 
-    aux: tuple[float, ...] = ()
-
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
-        self.arm = arm
-        self.kf = config.master.force_scale
-        self.kp = config.slave.position_scale
+        super().__init__(config, arm)
         self.stiffness, self.damping, _ = gains(config)
-        self.port_power_w = 0.0
 
-    def reset(self) -> None:
-        """The law is static: nothing to forget."""
-        self.port_power_w = 0.0
-
-    def step(
-        self,
-        q: np.ndarray,
-        x: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd: Sequence[float],
-        f_h: Sequence[float],
-        f_e: Sequence[float],
-        peer: object,
-        gain: float,
-        dt: float,
-    ) -> list[float]:
-        """Joint torques of the master; the coupling fades with ``gain``."""
+    def force(
+        self, x: Vec, xd: Vec, f_h: Vec, f_e: Vec, peer: object, gain: float, dt: float
+    ) -> Vec:
+        """k_f F_m (PD-1, PD-2; PD-3 is the step's); the coupling fades with ``gain``."""
         kp, kf = self.kp, self.kf
         b0, b1, b2 = self.damping
         v0, v1, v2 = kp * xd[0], kp * xd[1], kp * xd[2]  # yd_m = k_p xd_m
@@ -255,8 +235,7 @@ class MasterLaw:
         # port power: -F_cm . k_p xd_m, into the channel (module docstring)
         self.port_power_w = -(c0 * v0 + c1 * v1 + c2 * v2)
         # eq. (PD-2), (PD-3): k_f (F_cm - B_m yd_m)
-        force = (kf * (c0 - b0 * v0), kf * (c1 - b1 * v1), kf * (c2 - b2 * v2))
-        return force_torques(self.arm, q, jac, force)
+        return (kf * (c0 - b0 * v0), kf * (c1 - b1 * v1), kf * (c2 - b2 * v2))
 
 
 class SlaveLaw(SlaveHold):
@@ -268,39 +247,23 @@ class SlaveLaw(SlaveHold):
         self.aux = (0.0, 0.0, 0.0)
         self.reset()
 
-    def step(
-        self,
-        t_s: float,
-        q: np.ndarray,
-        x_s: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd_s: Sequence[float],
-        xdd_s: Sequence[float],
-        x_ref: Sequence[float],
-        xd_ref: Sequence[float],
-        xdd_ref: Sequence[float],
-        f_e: Sequence[float],
-        dt: float,
-        hold: bool,
-        peer: object,
-    ) -> list[float]:
-        """Joint torques of the slave (the coupling, or the hold)."""
-        p0, p1, p2 = x_s[0], x_s[1], x_s[2]
-        self.aux = (p0, p1, p2)  # x_s for the master's (PD-1)
-        e0, e1, e2 = x_ref[0] - p0, x_ref[1] - p1, x_ref[2] - p2
-        self.omega = (e0, e1, e2)
-        if hold:
-            force = self.iq = self.hold_force(x_ref, x_s, xd_s)
-            self.port_power_w = 0.0
-        else:
-            k0, k1, k2 = self.stiffness
-            b0, b1, b2 = self.damping
-            # eq. (PD-4): F_cs = K (k_p x_m(t - T_m) - x_s)
-            c0, c1, c2 = self.iq = (k0 * e0, k1 * e1, k2 * e2)
-            # port power: -F_cs . xd_s, into the channel (module docstring), as the
-            # master's: the coupling force on the arm, the arm's own velocity
-            self.port_power_w = -(c0 * xd_s[0] + c1 * xd_s[1] + c2 * xd_s[2])
-            # eq. (PD-5): F_s = F_cs - B_s xd_s
-            force = (c0 - b0 * xd_s[0], c1 - b1 * xd_s[1], c2 - b2 * xd_s[2])
-        # eq. (PD-6): tau_s = g_s(q) + J_s^T F_s
-        return force_torques(self.arm, q, jac, force)
+    def held(self, x_ref: Vec, x_s: Vec, xd_s: Vec) -> Vec:
+        """The hold's force, with x_s still sent for the master's (PD-1)."""
+        self.aux = (x_s[0], x_s[1], x_s[2])
+        return super().held(x_ref, x_s, xd_s)
+
+    def force(
+        self, x_s: Vec, xd_s: Vec, x_ref: Vec, xd_ref: Vec, f_e: Vec, dt: float, peer: object
+    ) -> Vec:
+        """F_s (PD-4, PD-5; PD-6 is the step's); x_s goes out as this tick's payload."""
+        self.aux = (x_s[0], x_s[1], x_s[2])  # x_s for the master's (PD-1)
+        e0, e1, e2 = self.omega = difference(x_ref, x_s)
+        k0, k1, k2 = self.stiffness
+        b0, b1, b2 = self.damping
+        # eq. (PD-4): F_cs = K (k_p x_m(t - T_m) - x_s)
+        c0, c1, c2 = self.iq = (k0 * e0, k1 * e1, k2 * e2)
+        # port power: -F_cs . xd_s, into the channel (module docstring), as the
+        # master's: the coupling force on the arm, the arm's own velocity
+        self.port_power_w = -(c0 * xd_s[0] + c1 * xd_s[1] + c2 * xd_s[2])
+        # eq. (PD-5): F_s = F_cs - B_s xd_s
+        return (c0 - b0 * xd_s[0], c1 - b1 * xd_s[1], c2 - b2 * xd_s[2])

@@ -47,14 +47,12 @@ this scheme's own PD gains.
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-
-import numpy as np
+from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import SlaveHold, force_torques
+from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=0, s2m=0)
 
@@ -64,35 +62,17 @@ def check(config: ScenarioConfig) -> Iterator[str]:
     return iter(())
 
 
-class MasterLaw:
+class MasterLaw(CartesianMaster):
     """PF-3, PF-4: render k_f F_e(t - T2) with gravity compensation and optional damping."""
 
-    aux: tuple[float, ...] = ()
-
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
-        self.arm = arm
-        self.kf = config.master.force_scale
-        self.kp = config.slave.position_scale
+        super().__init__(config, arm)
         self.damping = tuple(config.scheme.pf.master_damping_n_s_per_m)
-        self.port_power_w = 0.0
 
-    def reset(self) -> None:
-        """The law is static: nothing to forget."""
-        self.port_power_w = 0.0
-
-    def step(
-        self,
-        q: np.ndarray,
-        x: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd: Sequence[float],
-        f_h: Sequence[float],
-        f_e: Sequence[float],
-        peer: object,
-        gain: float,
-        dt: float,
-    ) -> list[float]:
-        """Joint torques of the master; ``f_e`` is already faded by ``gain``."""
+    def force(
+        self, x: Vec, xd: Vec, f_h: Vec, f_e: Vec, peer: object, gain: float, dt: float
+    ) -> Vec:
+        """F_m (PF-3; PF-4 is the step's); ``f_e`` is already faded by ``gain``."""
         kf = self.kf
         b0, b1, b2 = self.damping
         e0, e1, e2 = f_e
@@ -100,58 +80,31 @@ class MasterLaw:
         # port power: F_e(t - T2) . k_p xd_m, into the channel (module docstring)
         self.port_power_w = self.kp * (e0 * v0 + e1 * v1 + e2 * v2)
         # eq. (PF-3): F_m = -k_f F_e(t - T2) - B_m xd_m
-        force = (-kf * e0 - b0 * v0, -kf * e1 - b1 * v1, -kf * e2 - b2 * v2)
-        # eq. (PF-4): tau_m = g_m(q) + J_m^T F_m
-        return force_torques(self.arm, q, jac, force)
+        return (-kf * e0 - b0 * v0, -kf * e1 - b1 * v1, -kf * e2 - b2 * v2)
 
 
 class SlaveLaw(SlaveHold):
     """PF-1, PF-2: task-space PD on k_p x_m(t - T1) with gravity compensation."""
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
-        self.arm = arm
         table = config.scheme.pf
-        self.stiffness = tuple(table.slave_stiffness_n_per_m)
-        self.damping = tuple(table.slave_damping_n_s_per_m)
-        self.hold_stiffness = self.stiffness
-        self.hold_damping = self.damping
+        self.own_hold(arm, table.slave_stiffness_n_per_m, table.slave_damping_n_s_per_m)
         self.reset()
 
-    def step(
-        self,
-        t_s: float,
-        q: np.ndarray,
-        x_s: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd_s: Sequence[float],
-        xdd_s: Sequence[float],
-        x_ref: Sequence[float],
-        xd_ref: Sequence[float],
-        xdd_ref: Sequence[float],
-        f_e: Sequence[float],
-        dt: float,
-        hold: bool,
-        peer: object,
-    ) -> list[float]:
-        """Joint torques of the slave (PD on the station's references, or the hold)."""
-        r0, r1, r2 = x_ref
-        e0, e1, e2 = r0 - x_s[0], r1 - x_s[1], r2 - x_s[2]
-        self.omega = (e0, e1, e2)
-        if hold:
-            force = self.hold_force(x_ref, x_s, xd_s)
-            self.port_power_w = 0.0
-        else:
-            k0, k1, k2 = self.stiffness
-            b0, b1, b2 = self.damping
-            w0, w1, w2 = xd_ref
-            # eq. (PF-1): F_s = K_s (k_p x_m(t - T1) - x_s) + B_s (k_p xd_m(t - T1) - xd_s)
-            force = (
-                k0 * e0 + b0 * (w0 - xd_s[0]),
-                k1 * e1 + b1 * (w1 - xd_s[1]),
-                k2 * e2 + b2 * (w2 - xd_s[2]),
-            )
-            # port power: -F_e . xd_ref, into the channel (module docstring)
-            self.port_power_w = -(f_e[0] * w0 + f_e[1] * w1 + f_e[2] * w2)
-        self.iq = force
-        # eq. (PF-2): tau_s = g_s(q) + J_s^T F_s
-        return force_torques(self.arm, q, jac, force)
+    def force(
+        self, x_s: Vec, xd_s: Vec, x_ref: Vec, xd_ref: Vec, f_e: Vec, dt: float, peer: object
+    ) -> Vec:
+        """F_s (PF-1; PF-2 is the step's): PD on the station's references."""
+        e0, e1, e2 = self.omega = difference(x_ref, x_s)
+        k0, k1, k2 = self.stiffness
+        b0, b1, b2 = self.damping
+        w0, w1, w2 = xd_ref
+        # eq. (PF-1): F_s = K_s (k_p x_m(t - T1) - x_s) + B_s (k_p xd_m(t - T1) - xd_s)
+        self.iq = force = (
+            k0 * e0 + b0 * (w0 - xd_s[0]),
+            k1 * e1 + b1 * (w1 - xd_s[1]),
+            k2 * e2 + b2 * (w2 - xd_s[2]),
+        )
+        # port power: -F_e . xd_ref, into the channel (module docstring)
+        self.port_power_w = -(f_e[0] * w0 + f_e[1] * w1 + f_e[2] * w2)
+        return force

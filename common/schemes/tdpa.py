@@ -113,12 +113,10 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 
-import numpy as np
-
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import ZERO, SlaveHold, force_torques
+from common.schemes.cartesian import ZERO, CartesianMaster, SlaveHold, Vec
 
 PAYLOAD = Payload(m2s=5, s2m=3)
 _AUX_MAX = 1e6  # common.messages.MAX_AUX_VALUE: telemetry items are clipped to it
@@ -229,18 +227,15 @@ class Port:
         return s if self.impedance else -s
 
 
-class MasterLaw:
+class MasterLaw(CartesianMaster):
     """The master: renders k_f F_e^T2 through the impedance-type PC, gravity compensated."""
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
+        super().__init__(config, arm)
         c = config.scheme.tdpa
-        self.arm = arm
-        self.kp = config.slave.position_scale
-        self.kf = config.master.force_scale
         # |F_m| <= max_force_n: the station's check on F_e (module docstring)
         self.port = Port(True, config.safety.max_force_n, c.passivity_control)
         self.aux: tuple[float, ...] = (0.0,) * PAYLOAD.m2s
-        self.port_power_w = 0.0
         self.iq = ZERO
         self.omega = ZERO
 
@@ -248,19 +243,10 @@ class MasterLaw:
         """Energies are running sums shared with the peer: they persist (a loss does not
         break them; a restarted peer is stitched, :meth:`Port.peer_energy`)."""
 
-    def step(
-        self,
-        q: np.ndarray,
-        x: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd: Sequence[float],
-        f_h: Sequence[float],
-        f_e: Sequence[float],
-        peer: object = None,
-        gain: float = 1.0,
-        dt: float = 0.001,
-    ) -> list[float]:
-        """Joint torques (T11); ``aux`` and ``port_power_w`` of this tick."""
+    def force(
+        self, x: Vec, xd: Vec, f_h: Vec, f_e: Vec, peer: object, gain: float, dt: float
+    ) -> Vec:
+        """-k_f F_m' (T11, rendered by the step); ``aux`` and ``port_power_w`` of this tick."""
         kp = self.kp
         port = self.port
         v = (kp * xd[0], kp * xd[1], kp * xd[2])  # v_m = k_p xd_m, slave units
@@ -273,7 +259,7 @@ class MasterLaw:
         e, w, a = port.e_in, port.w, port.gain
         self.aux = (e[0], e[1], e[2], max(min(w[0], w[1], w[2]), -_AUX_MAX), min(max(a), _AUX_MAX))
         kf = self.kf
-        return force_torques(self.arm, q, jac, (-kf * f[0], -kf * f[1], -kf * f[2]))  # (T11)
+        return (-kf * f[0], -kf * f[1], -kf * f[2])  # (T11)
 
 
 class SlaveLaw(SlaveHold):
@@ -282,11 +268,7 @@ class SlaveLaw(SlaveHold):
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
         c = config.scheme.tdpa
-        self.arm = arm
-        self.stiffness = tuple(c.slave_stiffness_n_per_m)
-        self.damping = tuple(c.slave_damping_n_s_per_m)
-        self.hold_stiffness = self.stiffness
-        self.hold_damping = self.damping
+        self.own_hold(arm, c.slave_stiffness_n_per_m, c.slave_damping_n_s_per_m)
         self.drift_gain = c.drift_gain_per_s
         self.v_max = config.safety.max_reference_velocity_m_per_s
         # |v_s| <= 2 v_max: the station's bound on xd_ref plus (T6)'s clamp
@@ -301,27 +283,16 @@ class SlaveLaw(SlaveHold):
         """Re-base the integrated reference on the next step's ``x_ref`` (no jump)."""
         self.x_d = None
 
-    def step(
-        self,
-        t_s: float,
-        q: np.ndarray,
-        x_s: Sequence[float],
-        jac: Sequence[Sequence[float]],
-        xd_s: Sequence[float],
-        xdd_s: Sequence[float],
-        x_ref: Sequence[float],
-        xd_ref: Sequence[float],
-        xdd_ref: Sequence[float],
-        f_e: Sequence[float],
-        dt: float,
-        hold: bool,
-        peer: object = None,
-    ) -> tuple[float, float, float]:
-        """Joint torques (T10), or the hold's; ``aux``, ``port_power_w``, ``iq``, ``omega``."""
-        if hold:  # energies and x_d frozen, no flow through the port
-            self.port_power_w = 0.0
-            self.omega = (self.omega[0], self.omega[1], 0.0)
-            return tuple(force_torques(self.arm, q, jac, self.hold_force(x_ref, x_s, xd_s)))
+    def held(self, x_ref: Vec, x_s: Vec, xd_s: Vec) -> Vec:
+        """The hold's force: energies and x_d frozen, no flow through the port."""
+        self.port_power_w = 0.0
+        self.omega = (self.omega[0], self.omega[1], 0.0)
+        return self.hold_force(x_ref, x_s, xd_s)
+
+    def force(
+        self, x_s: Vec, xd_s: Vec, x_ref: Vec, xd_ref: Vec, f_e: Vec, dt: float, peer: object
+    ) -> Vec:
+        """F_s (T6)-(T10); ``aux``, ``port_power_w``, ``iq``, ``omega`` of this tick."""
         x_d = self.x_d
         if x_d is None:  # re-based at reset: start on the station's reference
             x_d = (x_ref[0], x_ref[1], x_ref[2])
@@ -354,4 +325,4 @@ class SlaveLaw(SlaveHold):
             self.omega = (pa[3], pa[4], max(g))
         else:
             self.omega = (0.0, 0.0, max(g))
-        return tuple(force_torques(self.arm, q, jac, force))  # (T10)
+        return force  # (T10) through the step's g(q) + J^T F_s

@@ -122,7 +122,7 @@ from collections.abc import Iterator
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
 from common.schemes import Payload
-from common.schemes.cartesian import ZERO, SlaveHold, force_torques, pd_force
+from common.schemes.cartesian import ZERO, CartesianMaster, SlaveHold, Vec, pd_force
 
 PAYLOAD = Payload(m2s=6, s2m=6)
 MATCH_REFLECTION_MAX = 1.0 / 3.0
@@ -262,14 +262,12 @@ class _Receiver:
 # ------------------------------------------------------------------ the laws
 
 
-class MasterLaw:
+class MasterLaw(CartesianMaster):
     """(W4)-(W5): the master's wave port and the force it renders (module docstring)."""
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
+        super().__init__(config, arm)
         w = config.scheme.wave
-        self.arm = arm
-        self.kp = config.slave.position_scale
-        self.kf = config.master.force_scale
         self.b = w.impedance_n_s_per_m
         self.s2b = norm(self.b)
         self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s, w.lost_wave)
@@ -282,7 +280,9 @@ class MasterLaw:
         self.aux: tuple[float, ...] = (0.0,) * 6
         self.port_power_w = 0.0
 
-    def step(self, q, x, jac, xd, f_h, f_e, peer, gain, dt) -> list[float]:
+    def force(
+        self, x: Vec, xd: Vec, f_h: Vec, f_e: Vec, peer: object, gain: float, dt: float
+    ) -> Vec:
         """One tick: (W4)-(W5) on the received v; ``aux`` = (u, U)."""
         b, s2b, kp = self.b, self.s2b, self.kp
         if peer is None or len(peer.aux) < 6:
@@ -300,7 +300,7 @@ class MasterLaw:
         # into the channel: F_m . xd_w = 1/2 sum(u^2 - v^2)  (W2)
         self.port_power_w = power_in(u0, v[0]) + power_in(u1, v[1]) + power_in(u2, v[2])
         s = -gain * self.kf
-        return force_torques(self.arm, q, jac, (s * f0, s * f1, s * f2))  # (W5)
+        return (s * f0, s * f1, s * f2)  # (W5)
 
 
 class SlaveLaw(SlaveHold):
@@ -308,13 +308,9 @@ class SlaveLaw(SlaveHold):
 
     def __init__(self, config: ScenarioConfig, arm: ArmWorkspace) -> None:
         w = config.scheme.wave
-        self.arm = arm
+        self.own_hold(arm, w.slave_stiffness_n_per_m, w.slave_damping_n_s_per_m)
         self.b = w.impedance_n_s_per_m
         self.s2b = norm(self.b)
-        self.k = tuple(w.slave_stiffness_n_per_m)
-        self.bd = tuple(w.slave_damping_n_s_per_m)
-        self.hold_stiffness = self.k
-        self.hold_damping = self.bd
         self.rx = _Receiver(w.filter_hz, w.drift_gain_per_s, w.lost_wave)
         self.sent = [0.0, 0.0, 0.0]  # V: kept across re-engagements (the master's Û)
         self.reset()
@@ -334,21 +330,29 @@ class SlaveLaw(SlaveHold):
         self.aux = (0.0, 0.0, 0.0, s[0], s[1], s[2])
         self.port_power_w = 0.0
 
-    def step(
-        self, t_s, q, x_s, jac, xd_s, xdd_s, x_ref, xd_ref, xdd_ref, f_e, dt, hold, peer
-    ) -> list[float]:
-        """One tick: hold, track x_ref (no master yet), or (W6)-(W10); ``aux`` = (v, V)."""
-        if hold:  # master lost: hold x_ref, the wave state frozen
-            self._idle()
-            return force_torques(self.arm, q, jac, self.hold_force(x_ref, x_s, xd_s))
+    def held(self, x_ref: Vec, x_s: Vec, xd_s: Vec) -> Vec:
+        """Master lost: hold x_ref, the wave state frozen."""
+        self._idle()
+        return self.hold_force(x_ref, x_s, xd_s)
+
+    def force(
+        self, x_s: Vec, xd_s: Vec, x_ref: Vec, xd_ref: Vec, f_e: Vec, dt: float, peer: object
+    ) -> Vec:
+        """One tick: track x_ref (no master yet), or (W6)-(W10); ``aux`` = (v, V)."""
         if peer is None or len(peer.aux) < 6:  # no master yet: track x_ref
             self._idle()
-            force = pd_force(self.k, self.bd, x_ref, x_s, xd_ref, xd_s)
-            return force_torques(self.arm, q, jac, force)
+            return pd_force(self.stiffness, self.damping, x_ref, x_s, xd_ref, xd_s)
         if self.x_sd is None:
             self.x_sd = [x_s[0], x_s[1], x_s[2]]  # re-based: no jump on engagement
         u = self.rx.step(peer.aux, peer.seq, dt)
-        b, s2b, k, bd, x_sd, sent = self.b, self.s2b, self.k, self.bd, self.x_sd, self.sent
+        b, s2b, k, bd, x_sd, sent = (
+            self.b,
+            self.s2b,
+            self.stiffness,
+            self.damping,
+            self.x_sd,
+            self.sent,
+        )
         force = [0.0, 0.0, 0.0]
         v = [0.0, 0.0, 0.0]
         power = 0.0
@@ -366,4 +370,4 @@ class SlaveLaw(SlaveHold):
         self.port_power_w = power
         self.iq = u
         self.omega = self.rx.corr
-        return force_torques(self.arm, q, jac, force)  # (W8)
+        return force  # (W8) through the step's g(q) + J^T F_s

@@ -113,7 +113,38 @@ def audit_delivery(
     """
     rx = np.asarray(receiver["rx_seq"]).astype(np.int64)
     newest = np.asarray(receiver["rx_newest_seq"]).astype(np.int64)
+    first_use = arrival_rows(rx)
+    delay_at_first_use = np.asarray(receiver["rx_delay_s"])[first_use]
+    log = channel_log if isinstance(channel_log, Mapping) else {"seq": channel_log}
+    relayed = relayed_seqs(channel_log)
+    expected = expected_rx_seq(sender, receiver, relayed, period_ns, max_late_s)
+    due = due_seq(sender, receiver, relayed, period_ns)
     hold_ms = np.asarray(receiver["playout_hold_ms"])
+    violations = _violations(rx, newest, hold_ms, first_use, delay_at_first_use, td_s, expected)
+    advance = np.diff(rx[rx >= 0])
+    return {
+        "violations": violations,
+        "ticks": int(rx.size),
+        "one_sample_share": float(np.mean(advance == 1)) if advance.size else 0.0,
+        "no_sample_ticks": int(np.count_nonzero(advance == 0)),
+        "late_arrival_ticks": int(np.count_nonzero(newest < due)),
+        "not_relayed": int(len(sender["t"]) - len(relayed)),
+        "lost_by_channel": int(len(log["seq"]) - len(relayed)),
+        "delay_at_first_use_ms": _spread_ms(delay_at_first_use),
+    }
+
+
+def _violations(
+    rx: np.ndarray,
+    newest: np.ndarray,
+    hold_ms: np.ndarray,
+    first_use: np.ndarray,
+    delay_at_first_use: np.ndarray,
+    td_s: float,
+    expected: np.ndarray,
+) -> list[str]:
+    """The guarantees of :func:`audit_delivery` that the receiver's log breaks, in order:
+    never backwards, never ahead of arrivals, never early, the sample the rule names."""
     violations: list[str] = []
 
     def check(ok: bool, what: str) -> None:
@@ -122,8 +153,6 @@ def audit_delivery(
 
     check(bool(np.all(np.diff(rx) >= 0)), "the sample in force went backwards")
     check(bool(np.all(rx <= newest)), "a sample in force before it arrived")
-    first_use = arrival_rows(rx)
-    delay_at_first_use = np.asarray(receiver["rx_delay_s"])[first_use]
     check(
         bool(np.all(delay_at_first_use >= hold_ms[first_use] * 1e-3 - 1e-9)),
         "a sample used before its hold",
@@ -134,10 +163,6 @@ def audit_delivery(
         bool(settled.size) and bool(np.all(np.diff(settled) <= 0)),
         "the hold rose: it is the smallest delay seen plus the extra",
     )
-    log = channel_log if isinstance(channel_log, Mapping) else {"seq": channel_log}
-    relayed = relayed_seqs(channel_log)
-    expected = expected_rx_seq(sender, receiver, relayed, period_ns, max_late_s)
-    due = due_seq(sender, receiver, relayed, period_ns)
     check(bool(np.all(rx <= expected)), "a sample in force before the rule allows")
     wrong = np.flatnonzero(rx != expected)
     if wrong.size:
@@ -146,20 +171,17 @@ def audit_delivery(
             f"{wrong.size} ticks broke the playout rule, first at row {k}: "
             f"rx_seq {rx[k]}, rule says {expected[k]}"
         )
-    advance = np.diff(rx[rx >= 0])
+    return violations
+
+
+def _spread_ms(delay_s: np.ndarray) -> dict[str, float | None]:
+    """Min, median and max of some delays (s), in ms; None each where there are none."""
+    if not delay_s.size:
+        return {"min": None, "p50": None, "max": None}
     return {
-        "violations": violations,
-        "ticks": int(rx.size),
-        "one_sample_share": float(np.mean(advance == 1)) if advance.size else 0.0,
-        "no_sample_ticks": int(np.count_nonzero(advance == 0)),
-        "late_arrival_ticks": int(np.count_nonzero(newest < due)),
-        "not_relayed": int(len(sender["t"]) - len(relayed)),
-        "lost_by_channel": int(len(log["seq"]) - len(relayed)),
-        "delay_at_first_use_ms": {
-            "min": float(delay_at_first_use.min() * 1e3) if first_use.size else None,
-            "p50": float(np.median(delay_at_first_use) * 1e3) if first_use.size else None,
-            "max": float(delay_at_first_use.max() * 1e3) if first_use.size else None,
-        },
+        "min": float(delay_s.min() * 1e3),
+        "p50": float(np.median(delay_s) * 1e3),
+        "max": float(delay_s.max() * 1e3),
     }
 
 

@@ -18,6 +18,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from common import schemes
 from common.config import ScenarioConfig
 from common.messages import MasterState, SlaveForce
 from common.playout import PassThrough
@@ -116,7 +117,7 @@ def replay(config: ScenarioConfig, master: Table, slave: Table) -> tuple[Table, 
     each holding every cycle from the first. Returns the replayed tables, with the
     columns of a lockstep run.
     """
-    if config.scheme.name != "paper":
+    if not schemes.traits(config.scheme.name).replayable:
         raise ValueError(
             f"a {config.scheme.name} run cannot be replayed: its messages carry a scheme "
             "payload the tables do not log (replay knows the paper's messages only)"

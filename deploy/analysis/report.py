@@ -654,50 +654,30 @@ def _report_tables(
 
 def _sliding(path: Path, slave: dict[str, np.ndarray], head: str) -> Path:
     """The slave's sliding variable I_q (top row) and extended error Omega_r, per axis."""
-    return _grid_2x3(
-        path,
-        [
-            (
-                slave,
-                [("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})],
-                "$I_{{q,{a}}}$ (N)",
-                "sliding variable $I_q$, {a}",
-            ),
-            (
-                slave,
-                [("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})],
-                "$\\Omega_{{r,{a}}}$ (m/s)",
-                "extended error $\\Omega_r$, {a}",
-            ),
-        ],
-        head,
-        "Sliding surfaces, slave",
-    )
+    iq = ("iq_{a}", "$I_{{q,{a}}}$", {"color": "tab:blue", "lw": 0.9})
+    omega = ("omega_{a}", "$\\Omega_{{r,{a}}}$", {"color": "tab:red", "lw": 0.9})
+    top = (slave, [iq], "$I_{{q,{a}}}$ (N)", "sliding variable $I_q$, {a}")
+    bottom = (slave, [omega], "$\\Omega_{{r,{a}}}$ (m/s)", "extended error $\\Omega_r$, {a}")
+    return _grid_2x3(path, [top, bottom], head, "Sliding surfaces, slave")
 
 
 def _torques(
     path: Path, master: dict[str, np.ndarray], slave: dict[str, np.ndarray], head: str
 ) -> Path:
     """Joint torques of the slave (top row) and the master, per joint."""
-    return _grid_2x3(
-        path,
-        [
-            (
-                slave,
-                [("tau_{j}", "slave $\\tau_{{{j}}}$", {"color": "tab:red", "lw": 0.7})],
-                "$\\tau_{{{j}}}$ (N m)",
-                "slave joint {j} torque",
-            ),
-            (
-                master,
-                [("tau_m_{j}", "master $\\tau_{{m,{j}}}$", {"color": "tab:blue", "lw": 0.7})],
-                "$\\tau_{{m,{j}}}$ (N m)",
-                "master joint {j} torque",
-            ),
-        ],
-        head,
-        "Joint torques (min/max envelope when decimated)",
-    )
+    rows = [
+        (
+            table,
+            [(f"{column}_{{j}}", f"{role} {tau}", {"color": color, "lw": 0.7})],
+            f"{tau} (N m)",
+            f"{role} joint {{j}} torque",
+        )
+        for role, table, column, tau, color in (
+            ("slave", slave, "tau", "$\\tau_{{{j}}}$", "tab:red"),
+            ("master", master, "tau_m", "$\\tau_{{m,{j}}}$", "tab:blue"),
+        )
+    ]
+    return _grid_2x3(path, rows, head, "Joint torques (min/max envelope when decimated)")
 
 
 def _cartesian_tracking(

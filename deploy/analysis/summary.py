@@ -18,6 +18,8 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from common import schemes
+
 MISSING = "-"
 """What a value the metrics lack prints as."""
 MAX_LINES = 15
@@ -129,7 +131,12 @@ def control_rows(metrics: Any) -> Rows:
             "transparency",
             "RMS |f_h - k_f f_e| " + num(get(metrics, "transparency.rmse_fh_minus_kf_fe_n"), "N"),
         ),
-    ] + ([("I_q RMS settled", iq_text)] if get(metrics, "scheme") in (None, "paper") else [])
+    ] + ([("I_q RMS settled", iq_text)] if _sliding(get(metrics, "scheme")) else [])
+
+
+def _sliding(scheme: Any) -> bool:
+    """Whether a run of ``scheme`` has the slave's I_q to report (the default's does)."""
+    return scheme is None or (scheme in schemes.NAMES and schemes.traits(scheme).target_impedance)
 
 
 def crash_rows(metrics: Any) -> Rows:
@@ -142,7 +149,7 @@ def crash_rows(metrics: Any) -> Rows:
 
 def _title(command: str, metrics: Any, what: str) -> str:
     scheme = get(metrics, "scheme")
-    named = f" ({text(scheme)} scheme)" if scheme not in (None, "paper") else ""
+    named = f" ({text(scheme)} scheme)" if scheme not in (None, schemes.DEFAULT) else ""
     return f"teleop {command}: {text(get(metrics, 'scenario'))}{named}, {what}"
 
 

@@ -1,2 +1,3 @@
-"""Tools only the tests and the benchmarks use: the headless browser driver, the
-lockstep fault matrix, the reference delay line. Not part of the product packages."""
+"""Tools only the tests use: the headless browser driver (``browser``, which names the
+benchmarks' own, ``benchmarks/_browser.py``), the lockstep fault matrix, the reference
+delay line. Not part of the product packages."""
