@@ -107,6 +107,25 @@ def module(name: str) -> ModuleType:
     return importlib.import_module(f"common.schemes.{name}")
 
 
+TUNE_FACTORS = (0.5, 1.0, 2.0, 4.0)
+"""The scale factors of a scheme's gains that ``teleop compare --tune`` tries (1: as
+published)."""
+
+
+@dataclass(frozen=True)
+class Tuning:
+    """What ``teleop compare --tune`` searches for a scheme (``TUNING`` in its module):
+    the dotted config paths of the gains scaled together, and the factors tried."""
+
+    gains: tuple[str, ...]
+    factors: tuple[float, ...] = TUNE_FACTORS
+
+
+def tuning(name: str) -> Tuning:
+    """The :class:`Tuning` scheme ``name`` declares."""
+    return module(name).TUNING
+
+
 def traits(name: str) -> Traits:
     """The :class:`Traits` scheme ``name`` declares (none declared: all False)."""
     return getattr(module(name), "TRAITS", Traits())

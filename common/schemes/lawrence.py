@@ -110,10 +110,19 @@ from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Tuning
 from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=3, s2m=6)
+# Both position PDs of the 4-channel architecture, Cs and Cm.
+TUNING = Tuning(
+    (
+        "scheme.lawrence.slave_stiffness_n_per_m",
+        "scheme.lawrence.slave_damping_n_s_per_m",
+        "scheme.lawrence.master_stiffness_n_per_m",
+        "scheme.lawrence.master_damping_n_s_per_m",
+    )
+)
 
 TRANSPARENCY_TOLERANCE = 1e-9
 """How far C2 C3 may be from 1 - c6 in (L-T)."""

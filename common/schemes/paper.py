@@ -14,10 +14,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 from common.config import ScenarioConfig
-from common.schemes import Payload, Traits
+from common.schemes import Payload, Traits, Tuning
 
 PAYLOAD = Payload(m2s=0, s2m=0)
 TRAITS = Traits(station_laws=True, target_impedance=True, replayable=True)
+# The slave impedance (16) stiffness: how hard the slave pulls to k_p x_m.
+TUNING = Tuning(("slave.stiffness_n_per_m",))
 
 
 def check(config: ScenarioConfig) -> Iterator[str]:

@@ -113,10 +113,12 @@ from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import LinkConfig, ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Tuning
 from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=0, s2m=3)
+# The coupling K; its damping is sized from Lee & Spong's condition for K.
+TUNING = Tuning(("scheme.pd.coupling_stiffness_n_per_m",))
 
 Vec3 = tuple[float, float, float]
 

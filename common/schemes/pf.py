@@ -51,10 +51,12 @@ from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Tuning
 from common.schemes.cartesian import CartesianMaster, SlaveHold, Vec, difference
 
 PAYLOAD = Payload(m2s=0, s2m=0)
+# The slave's task-space PD on k_p x_m^T1, stiffness and damping together.
+TUNING = Tuning(("scheme.pf.slave_stiffness_n_per_m", "scheme.pf.slave_damping_n_s_per_m"))
 
 
 def check(config: ScenarioConfig) -> Iterator[str]:

@@ -115,10 +115,12 @@ from collections.abc import Iterator, Sequence
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Tuning
 from common.schemes.cartesian import ZERO, CartesianMaster, SlaveHold, Vec
 
 PAYLOAD = Payload(m2s=5, s2m=3)
+# The slave's position loop under the passivity controllers.
+TUNING = Tuning(("scheme.tdpa.slave_stiffness_n_per_m", "scheme.tdpa.slave_damping_n_s_per_m"))
 _AUX_MAX = 1e6  # common.messages.MAX_AUX_VALUE: telemetry items are clipped to it
 
 

@@ -121,10 +121,13 @@ from collections.abc import Iterator
 
 from common.arm import ArmWorkspace
 from common.config import ScenarioConfig
-from common.schemes import Payload
+from common.schemes import Payload, Tuning
 from common.schemes.cartesian import ZERO, CartesianMaster, SlaveHold, Vec, pd_force
 
 PAYLOAD = Payload(m2s=6, s2m=6)
+# The wave impedance b (the Phantom renders k_f k_p b at rest: above ~30 it is
+# unstable at 1 ms, so the factors stay below 1.2).
+TUNING = Tuning(("scheme.wave.impedance_n_s_per_m",), (0.4, 0.7, 1.0, 1.2))
 MATCH_REFLECTION_MAX = 1.0 / 3.0
 """Largest |(B - b)/(B + b)| :func:`check` accepts at the slave (b/2 <= B <= 2b)."""
 

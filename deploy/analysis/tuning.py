@@ -22,40 +22,16 @@ import functools
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+from common import schemes
 from common.config import ScenarioConfig, replace_path
 from common.errors import ConfigError
 from common.schemes import check_gains
 
-FACTORS = (0.5, 1.0, 2.0, 4.0)
-"""The scale factors of a scheme's gains tried (1: as published)."""
-
 SPACES: dict[str, tuple[tuple[str, ...], tuple[float, ...]]] = {
-    # The paper's slave impedance (16) stiffness: how hard the slave pulls to k_p x_m.
-    "paper": (("slave.stiffness_n_per_m",), FACTORS),
-    # The slave's task-space PD on k_p x_m^T1, stiffness and damping together.
-    "pf": (("scheme.pf.slave_stiffness_n_per_m", "scheme.pf.slave_damping_n_s_per_m"), FACTORS),
-    # P+d's coupling K; its damping is sized from Lee & Spong's condition for K.
-    "pd": (("scheme.pd.coupling_stiffness_n_per_m",), FACTORS),
-    # The wave impedance b (the Phantom renders k_f k_p b at rest: above ~30 it is
-    # unstable at 1 ms, so the factors stay below 1.2).
-    "wave": (("scheme.wave.impedance_n_s_per_m",), (0.4, 0.7, 1.0, 1.2)),
-    # The slave's position loop under the passivity controllers.
-    "tdpa": (
-        ("scheme.tdpa.slave_stiffness_n_per_m", "scheme.tdpa.slave_damping_n_s_per_m"),
-        FACTORS,
-    ),
-    # Both position PDs of the 4-channel architecture, Cs and Cm.
-    "lawrence": (
-        (
-            "scheme.lawrence.slave_stiffness_n_per_m",
-            "scheme.lawrence.slave_damping_n_s_per_m",
-            "scheme.lawrence.master_stiffness_n_per_m",
-            "scheme.lawrence.master_damping_n_s_per_m",
-        ),
-        FACTORS,
-    ),
+    name: (schemes.tuning(name).gains, schemes.tuning(name).factors) for name in schemes.NAMES
 }
-"""Per scheme: the gains scaled together and the factors tried (module docstring)."""
+"""Per scheme: the gains scaled together and the factors tried, as each scheme declares
+them (``TUNING`` in its module, :class:`common.schemes.Tuning`)."""
 
 
 def _scaled(value: Any, factor: float) -> Any:
