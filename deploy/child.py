@@ -1,4 +1,15 @@
-"""The helper children of a real-time process: one protocol for the log writer and the sender.
+"""Children: one protocol, and one answer to "the parent died", for every child.
+
+Every child this project starts -- the three real-time processes of ``teleop demo``
+(:func:`deploy.realtime.spawn`), the master side of a split lockstep run
+(:mod:`deploy.lockstep`) and the helper children below -- names its parent by pid and
+start time (:class:`Parent`, read by the parent before the child starts) and ends when
+that parent is gone: a child that stops cleanly on SIGTERM gets it from the kernel
+(:func:`die_with_parent`); one that must finish its work polls :meth:`Parent.alive`.
+Their tests are in ``tests/test_children.py`` (the writer's kill tests in
+``tests/test_crash_safety.py``).
+
+The helper children of a real-time process (the log writer and the live sender):
 
 A process logs into a :class:`common.live.SharedBlock`; its helpers -- the disk log
 writer (job ``log_writer``: :class:`deploy.log_writer.WriterJob`) and the live sender
@@ -30,9 +41,11 @@ purpose (``tests/test_crash_safety.py``); nothing else reads it.
 
 from __future__ import annotations
 
+import ctypes
 import importlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -99,6 +112,31 @@ class Parent:
             return os.getppid() == self.pid
         got = _stat(self.pid)
         return got is not None and got[0] not in ("Z", "X", "x") and got[1] == self.start
+
+
+PR_SET_PDEATHSIG = 1
+
+
+def _libc() -> Any:
+    try:
+        return ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
+    except OSError:
+        return None
+
+
+_LIBC = _libc()  # loaded before any fork: a preexec function does only simple work
+
+
+def die_with_parent(parent: Parent, sig: int = signal.SIGTERM) -> None:
+    """In a child just forked (a ``preexec_fn``, before exec): the kernel sends ``sig``
+    when ``parent`` dies, kill -9 too (``PR_SET_PDEATHSIG``); a parent already gone ends
+    the child at once. For a child whose ``sig`` handler stops it cleanly (the real-time
+    processes: SIGTERM ends their loop and writes their outputs); a helper child, which
+    must finish its job when its parent dies, polls :meth:`Parent.alive` instead."""
+    if _LIBC is not None:
+        _LIBC.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+    if os.getppid() != parent.pid:
+        os._exit(1)
 
 
 class Child:

@@ -38,6 +38,7 @@ from common.config import ScenarioConfig
 from common.messages import KIND_MASTER_STATE, KIND_SLAVE_FORCE, ROW_LENGTH, from_row, to_row
 from common.playout import PlayoutBuffer, station_playout
 from common.side import Side, drive
+from deploy.child import Parent
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
@@ -267,9 +268,10 @@ def _master_side(
     s2m_ring: np.ndarray,
     done: np.ndarray,
     conn: Any,
+    parent: Parent,
 ) -> None:
-    """Child process: the master's side, with its copy of the slave-to-master link."""
-    parent = os.getppid()
+    """Child process: the master's side, with its copy of the slave-to-master link; it
+    stops when ``parent`` (named before the fork, :class:`deploy.child.Parent`) dies."""
     try:
         period_ns, n_cycles = _grid(config)
         _, s2m = _links(config, n_cycles)
@@ -280,7 +282,7 @@ def _master_side(
             _SLAVE,
             KIND_SLAVE_FORCE,
             period_ns,
-            lambda: os.getppid() == parent,
+            parent.alive,
             release_at_send=False,
         )
         side = Side(
@@ -364,7 +366,8 @@ def _run_split(config: ScenarioConfig, progress: ProgressFn | None) -> LockstepR
     here, there = ctx.Pipe(duplex=False)
     child = ctx.Process(
         target=_master_side,
-        args=(config, master_rows, rings[KIND_MASTER_STATE], rings[KIND_SLAVE_FORCE], done, there),
+        args=(config, master_rows, rings[KIND_MASTER_STATE], rings[KIND_SLAVE_FORCE])
+        + (done, there, Parent.me()),
         name="lockstep-master",
         daemon=True,
     )

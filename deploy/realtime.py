@@ -14,7 +14,6 @@ the run from what they left.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import dataclasses
 import functools
 import json
@@ -37,6 +36,7 @@ from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.summary import add_json_arg, emit
+from deploy.child import Parent, die_with_parent
 from deploy.log_writer import STOP_TIMEOUT_S
 from deploy.overload import HINT, overloaded_processes
 from deploy.parts import read_log
@@ -63,32 +63,6 @@ def process_command(role: str, *args: str) -> list[str]:
     return [sys.executable, "-m", "deploy.cli", role, *args]
 
 
-PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent(parent_pid: int) -> None:
-    """In the forked child, before exec: SIGTERM when the launcher dies (kill -9 too).
-
-    SIGTERM, not SIGKILL: the process then stops its loop and writes its outputs. A
-    launcher that died before the call is caught by the parent pid check. Only simple
-    work here (the libc handle is loaded before the fork).
-    """
-    if _LIBC is not None:
-        _LIBC.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if os.getppid() != parent_pid:
-        os._exit(1)
-
-
-def _libc() -> Any:
-    try:
-        return ctypes.CDLL(None, use_errno=True) if sys.platform.startswith("linux") else None
-    except OSError:
-        return None
-
-
-_LIBC = _libc()
-
-
 def spawn(
     role: str, args: list[str], log_dir: Path, prefix: list[str] | None = None
 ) -> subprocess.Popen:
@@ -103,7 +77,7 @@ def spawn(
         stdout=log,
         stderr=subprocess.STDOUT,
         cwd=root,
-        preexec_fn=functools.partial(_die_with_parent, os.getpid()),
+        preexec_fn=functools.partial(die_with_parent, Parent.me()),
         # Its own process group: a terminal's Ctrl-C reaches the launcher alone, which
         # then stops every process in order (SIGTERM: quiet even during its imports).
         process_group=0,

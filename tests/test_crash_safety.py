@@ -281,24 +281,6 @@ def test_a_writer_that_starts_after_its_parent_died_writes_every_row(
     assert not list(tmp_path.glob(".*partial"))
 
 
-def test_a_dead_or_recycled_parent_is_seen_as_gone() -> None:
-    from deploy.child import Parent
-
-    me = Parent.me()
-    assert me.alive() and not Parent(me.pid, (me.start or 0) + 1).alive()  # a recycled pid
-    child = subprocess.Popen([sys.executable, "-c", "pass"])
-    stat = _stat(child.pid)
-    assert stat is not None
-    deadline = time.monotonic() + 30.0
-    while _stat(child.pid)[1] != "Z" and time.monotonic() < deadline:  # exited, not reaped
-        time.sleep(0.01)
-    try:
-        assert not Parent(child.pid, stat[2]).alive()  # a zombie has ended
-    finally:
-        child.wait()
-    assert not Parent(child.pid, stat[2]).alive()
-
-
 def test_the_parent_waits_for_its_writer_to_attach_but_not_forever(
     tmp_path: Path, monkeypatch, capsys
 ) -> None:
