@@ -31,7 +31,7 @@ from common.differentiator import LevantDifferentiator  # noqa: E402
 from deploy.analysis.metrics import slave_impedance, stack, vec  # noqa: E402
 from deploy.analysis.replay import replay  # noqa: E402
 from deploy.lockstep import run_lockstep  # noqa: E402
-from deploy.rundir import with_joint_reference  # noqa: E402
+from deploy.run.rundir import with_joint_reference  # noqa: E402
 from deploy.scenarios import resolve  # noqa: E402
 from master_station.operator import Phase  # noqa: E402
 

@@ -23,9 +23,10 @@ import numpy as np
 from _bench import add_fifo_option  # the project on sys.path
 from common.messages import SlaveForce, encode  # noqa: E402
 from common.transport import control_publisher, key, session_config  # noqa: E402
-from deploy import keys, topology  # noqa: E402
+from deploy import topology  # noqa: E402
 from deploy.realtime import launch, terminate  # noqa: E402
-from deploy.tables import read_table  # noqa: E402
+from deploy.run.tables import read_table  # noqa: E402
+from deploy.security import keys  # noqa: E402
 
 FLOOD_SEQ0 = 1 << 40
 """The flood's first seq: far from the real slave's, so the two can be told apart in the
@@ -43,7 +44,7 @@ def flood(
     """
     import zenoh
 
-    from common.runner import acquire_realtime
+    from deploy.run.realtime_os import acquire_realtime
 
     cfg = session_config(None, [], [endpoint], overrides=keys.zenoh_overrides(key_dir, "slave"))
     with zenoh.open(cfg) as session:

@@ -34,7 +34,7 @@ import numpy as np
 
 from _bench import teleop  # the project on sys.path
 from benchmarks._browser import Browser, ChromiumCpu, lags_s, watch_demo  # noqa: E402
-from common.recording import view_names  # noqa: E402
+from deploy.live.recording import view_names  # noqa: E402
 from deploy.realtime import serve_web  # noqa: E402
 
 COUNT_FRAMES = (

@@ -2,7 +2,7 @@
 
 Takes a real-time run directory (``teleop demo --out RUN``), repeats its master and
 slave tables end to end (``t`` shifted) to ``--minutes`` of rows, and times
-:func:`deploy.rundir.write_run_dir` on them, stage by stage (tables, metrics,
+:func:`deploy.run.rundir.write_run_dir` on them, stage by stage (tables, metrics,
 recording.rrd, figures). The delivery audit of the demo's gather is not included (it
 needs the channel's logs to match the tiled rows). E.g.::
 
@@ -20,8 +20,8 @@ from pathlib import Path
 import numpy as np
 
 from common.config import load_toml
-from deploy.parts import read_log
-from deploy.rundir import write_run_dir
+from deploy.run.parts import read_log
+from deploy.run.rundir import write_run_dir
 
 
 def tiled(table: dict[str, np.ndarray], rows: int, period_s: float) -> dict[str, np.ndarray]:

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from common.transport import control_publisher, free_tcp_endpoint, session_config  # noqa: E402
-from deploy import keys  # noqa: E402
+from deploy.security import keys  # noqa: E402
 
 PING, PONG = "teleop/bench/master/state", "teleop/bench/master/slave_force"
 

@@ -53,14 +53,14 @@ def lockstep(out: Path, duration_s: float) -> dict:
 
 def peak_force_n(run_dir: Path) -> float:
     """The largest contact force of the slave's log."""
-    from deploy.tables import read_table
+    from deploy.run.tables import read_table
 
     return float(np.abs(read_table(run_dir / "slave.parquet")["f_e_z"]).max())
 
 
 def age_quarters_ms(run_dir: Path) -> tuple[float, float]:
     """Sample age p99 (ms) on the slave's ENGAGED ticks, first and last quarter."""
-    from deploy.tables import read_table
+    from deploy.run.tables import read_table
 
     s = read_table(run_dir / "slave.parquet")
     engaged, age = np.asarray(s["mode"]) == 0, np.asarray(s["rx_delay_s"]) * 1e3

@@ -59,7 +59,7 @@ from _bench import ROOT
 from deploy.realtime import launch, terminate
 
 ROLES = ("master", "slave", "channel")
-IO_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")  # common.runner.IO_THREAD_PREFIXES
+IO_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")  # deploy.run.realtime_os.IO_THREAD_PREFIXES
 PY_SPY = Path(sys.executable).parent / "py-spy"
 
 
@@ -273,7 +273,10 @@ class Classifier:
             if re.search(r"try_recv|try_take|to_bytes|take\(\)", text):
                 return "Zenoh recv (on the loop thread)"
         for ends, name in (
-            (("common/runner.py", "deploy/overload.py"), "runner bookkeeping (buffers, overload)"),
+            (
+                ("common/runner.py", "deploy/run/overload.py"),
+                "runner bookkeeping (buffers, overload)",
+            ),
             (("common/messages.py",), "encode/decode (messages, msgpack)"),
             (("common/differentiator.py",), "differentiator"),
             (("common/safety.py",), "safety checks"),

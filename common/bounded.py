@@ -1,7 +1,7 @@
 """Bounded state for runs of any length: fixed-size histograms and ring reads.
 
 A real-time process keeps nothing that grows with the run (issue 25): its logs are
-rings in shared memory that a writer drains (:mod:`deploy.log_writer`), and its timing
+rings in shared memory that a writer drains (:mod:`deploy.run.log_writer`), and its timing
 figures come from :class:`LogHistogram`, filled a window at a time (one vectorised fold
 per second, not an array per tick).
 """

@@ -12,9 +12,7 @@ the period and keeps the master's and the slave's clocks on the same grid, so th
 
 from __future__ import annotations
 
-import ctypes
 import functools
-import os
 import resource
 import threading
 import time
@@ -27,7 +25,6 @@ import numpy as np
 from common.bounded import LogHistogram, percentiles
 from common.messages import StartAnnouncement
 
-PR_SET_TIMERSLACK = 29
 DEFAULT_CAPACITY = 16_384
 """Ring of the last periods and steps (16 s at 1 kHz); the run's figures are folded
 into fixed-size histograms a window at a time, so nothing grows with the run."""
@@ -47,98 +44,6 @@ OVERLOAD_FRACTION = 0.01
 """A window with more than this fraction of its ticks slow, or late, is overloaded."""
 
 StopCondition = threading.Event | Callable[[], bool] | None
-
-
-IO_THREAD_PREFIXES = ("app-", "net-", "acc-", "rx-", "tx-")
-"""Name prefixes of Zenoh's runtime threads (``/proc/self/task/*/comm``)."""
-IO_PRIORITY_BELOW = 10
-"""How far below the loop's SCHED_FIFO priority the I/O threads run."""
-
-
-def acquire_realtime(fifo_priority: int | None, cpu: int | None) -> dict[str, Any]:
-    """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity for the calling thread.
-
-    Where SCHED_FIFO is granted, the process's Zenoh threads get it too, at
-    :data:`IO_PRIORITY_BELOW` below the loop (:func:`raise_io_threads`). Each is skipped
-    quietly where the OS refuses; the returned dict says what was granted (an int, or
-    the I/O threads raised) or refused (a string), for the start-up report.
-    """
-    got: dict[str, Any] = {"timerslack_ns": None, "sched_fifo": None, "cpu": None, "io_threads": []}
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(PR_SET_TIMERSLACK, ctypes.c_ulong(1), 0, 0, 0) == 0:
-            got["timerslack_ns"] = 1
-    except (OSError, AttributeError):
-        pass
-    if fifo_priority is not None:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
-            got["sched_fifo"] = fifo_priority
-        except (OSError, AttributeError) as exc:
-            got["sched_fifo"] = f"refused: {exc.__class__.__name__}"
-        else:
-            got["io_threads"] = raise_io_threads(max(1, fifo_priority - IO_PRIORITY_BELOW))
-    if cpu is not None:
-        try:
-            os.sched_setaffinity(0, {cpu})
-            got["cpu"] = cpu
-        except (OSError, AttributeError, ValueError) as exc:
-            got["cpu"] = f"refused: {exc.__class__.__name__}"
-    return got
-
-
-def raise_io_threads(priority: int) -> list[int]:
-    """SCHED_FIFO at ``priority`` for this process's Zenoh threads; their thread ids.
-
-    Why: a Zenoh callback runs Python, so its thread holds the GIL. Left best-effort, it
-    can be preempted by any CPU hog while it holds it, and the real-time loop then waits
-    for the GIL behind the hog: a priority inversion of several ms. Below the loop's
-    priority, the I/O threads still yield to it, but no best-effort work can stall them.
-    Threads Zenoh starts later are left as they are.
-    """
-    raised = []
-    for tid in _io_thread_ids():
-        try:
-            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
-            raised.append(tid)
-        except OSError:
-            pass  # the thread ended meanwhile, or the OS refused: it stays as it was
-    return raised
-
-
-def _io_thread_ids() -> list[int]:
-    try:
-        tids = [int(t) for t in os.listdir("/proc/self/task")]
-    except OSError:
-        return []
-    found = []
-    for tid in tids:
-        try:
-            name = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
-        except OSError:
-            continue
-        if name.startswith(IO_THREAD_PREFIXES):
-            found.append(tid)
-    return found
-
-
-def release_realtime(obtained: dict[str, Any]) -> None:
-    """Undo SCHED_FIFO (if granted, the I/O threads' too) and lower the priority, for the
-    work after a loop.
-
-    A process that keeps SCHED_FIFO while it writes its output would starve the other
-    processes' threads on a small machine (the channel relaying its last samples).
-    """
-    if isinstance(obtained.get("sched_fifo"), int):
-        for tid in (0, *obtained.get("io_threads", ())):
-            try:
-                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                pass
-    try:
-        os.nice(10)
-    except OSError:
-        pass
 
 
 class OverloadMonitor:
@@ -222,9 +127,9 @@ class RealtimeRunner:
     """Calls ``tick(t_ns)`` on an absolute grid of ``period_s`` deadlines.
 
     ``t_ns`` is the scheduled time relative to the grid origin (0, 1e6, 2e6, ... at
-    1 kHz, as in lockstep). ``fifo_priority`` and ``cpu`` are requested at
-    :meth:`setup_os` and quietly skipped where the OS refuses; :attr:`obtained` says
-    what was granted. ``clock`` (ns) and ``sleep`` (s) are the only sources of time:
+    1 kHz, as in lockstep). The runner asks the OS for nothing: its caller does
+    (:mod:`deploy.run.realtime_os`: SCHED_FIFO, affinity, timer slack) and records what
+    was granted in :attr:`obtained`. ``clock`` (ns) and ``sleep`` (s) are the only sources of time:
     injected, a fake pair drives the loop deterministically (tests/test_runner.py).
     Whether the loop keeps its period is judged every second (:class:`OverloadMonitor`);
     ``on_overload(figures)``, when given, is called at the end of each overloaded second,
@@ -237,8 +142,6 @@ class RealtimeRunner:
         tick: Callable[[int], None],
         *,
         spin_us: float = DEFAULT_SPIN_US,
-        fifo_priority: int | None = None,
-        cpu: int | None = None,
         capacity: int = DEFAULT_CAPACITY,
         name: str = "loop",
         period_ns_buffer: np.ndarray | None = None,
@@ -253,9 +156,6 @@ class RealtimeRunner:
         self.clock = clock
         self.sleep = sleep
         self.spin_ns = round(spin_us * 1e3)
-        # What to ask the OS for (settings), kept apart from what was measured.
-        self.fifo_priority = fifo_priority
-        self.cpu_affinity = cpu
         self.name = name
         self.on_overload = on_overload
         self.overload = OverloadMonitor(self.period_ns, round(1e9 / self.period_ns))
@@ -281,15 +181,6 @@ class RealtimeRunner:
         self.wall_s = 0.0
         self.cpu_used: dict[str, float] | None = None  # the process's CPU over the run
         self.origin_ns: int | None = None
-
-    def setup_os(self) -> dict[str, Any]:
-        """Ask for 1 ns timer slack, SCHED_FIFO and CPU affinity; return what was granted."""
-        self.obtained = acquire_realtime(self.fifo_priority, self.cpu_affinity)
-        return self.obtained
-
-    def release_os(self) -> None:
-        """Leave SCHED_FIFO and lower the priority: for the work after the loop."""
-        release_realtime(self.obtained)
 
     def run(
         self,

@@ -58,7 +58,7 @@ def session_config(
     random port on every interface) unless the file says where; an empty ``connect``
     and ``None`` for ``mode``/``multicast_scouting`` leave the file's (or Zenoh's
     default) value alone. ``overrides``: further config paths and values (the TLS and
-    access control of :func:`deploy.keys.zenoh_overrides`). Raises ``ConfigError`` for
+    access control of :func:`deploy.security.keys.zenoh_overrides`). Raises ``ConfigError`` for
     an unreadable file or a value Zenoh refuses (bad endpoint, unknown mode).
     """
     source = config_file or "<zenoh overrides>"

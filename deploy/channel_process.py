@@ -25,36 +25,14 @@ from common.bounded import ring_rows
 from common.config import ScenarioConfig
 from common.errors import TeleopError
 from common.messages import decode_master_state, decode_slave_force, encode_start
-from common.runner import acquire_realtime, host_clock_id, release_realtime
-from common.transport import LatestSubscriber, control_publisher, session_config
+from common.runner import host_clock_id
+from common.transport import LatestSubscriber, control_publisher
 from deploy import topology
 from deploy.analysis.summary import add_json_arg, emit
-from deploy.overload import LateNotice
-from deploy.process import (
-    DEFAULT_FIFO_PRIORITY,
-    EXIT_BAD_INPUT,
-    EXIT_CRASHED,
-    EXIT_PEER_TIMEOUT,
-    LOG_BYTES_PER_S,
-    START_LEAD_S,
-    Children,
-    add_process_args,
-    check_out_dir,
-    crash_record,
-    log,
-    nonnegative,
-    open_block,
-    positive,
-    process_config,
-    run_length_s,
-    say_crashed,
-    start_live,
-    start_writer,
-    stop_event_on_signals,
-    wait_until,
-    zenoh_overrides,
-)
-from deploy.tables import write_json
+from deploy.run import process as proc
+from deploy.run.overload import LateNotice
+from deploy.run.realtime_os import acquire_realtime, release_realtime
+from deploy.run.tables import write_json
 
 DECODERS = {"m2s": decode_master_state, "s2m": decode_slave_force}
 """What each direction validates before it relays (bad samples are counted, not sent)."""
@@ -62,7 +40,7 @@ ANNOUNCE_FOR_S = 1.0
 ANNOUNCE_EVERY_NS = 5_000_000
 
 
-CHANNEL_FIFO_PRIORITY = DEFAULT_FIFO_PRIORITY + 5
+CHANNEL_FIFO_PRIORITY = proc.DEFAULT_FIFO_PRIORITY + 5
 """Above the stations' loops: the channel is the network, whose few microseconds a sample
 should not wait behind a station's step."""
 
@@ -70,7 +48,7 @@ should not wait behind a station's step."""
 def build_parser() -> argparse.ArgumentParser:
     """The arguments of ``teleop channel``: those of every process, its own, ``--json``."""
     parser = argparse.ArgumentParser(prog="teleop channel", description=__doc__.splitlines()[0])
-    add_process_args(parser)
+    proc.add_process_args(parser)
     parser.add_argument(
         "--td",
         type=float,
@@ -79,13 +57,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--spin-us",
-        type=nonnegative,
+        type=proc.nonnegative,
         default=60.0,
         help="spin this long before a due release instead of sleeping, us (default: %(default)s)",
     )
     parser.add_argument(
         "--poll-us",
-        type=positive,
+        type=proc.positive,
         default=500.0,
         help="drain the stations' samples at least this often, us (default: %(default)s)",
     )
@@ -97,15 +75,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Run the channel process; returns its exit status."""
     args = build_parser().parse_args(argv)
-    stop = stop_event_on_signals()
+    stop = proc.stop_event_on_signals()
     try:
-        config = process_config(args, td_s=args.td)
-        zcfg = session_config(
-            args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, "channel")
-        )
+        config, zcfg, length_s = proc.prepare(args, "channel", td_s=args.td)
         topo = topology.load()
-        length_s = run_length_s(args, config)
-        check_out_dir(args.out, "channel", length_s, LOG_BYTES_PER_S["channel"])
         # A ring of a few seconds per direction (about one row a period each), however
         # long the run: the log writer drains it.
         capacity = ring_rows(config.period_s)
@@ -116,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         children = _start_children(args, dirs, capacity)
     except TeleopError as exc:
         print(f"[channel] error: {exc}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        return proc.EXIT_BAD_INPUT
     import zenoh
 
     with zenoh.open(zcfg) as session:
@@ -143,19 +116,19 @@ def main(argv: list[str] | None = None) -> int:
     info = _report(args, dirs, loop, children, live_summary, crashed)
     emit("channel", info, args.out, as_json=args.json)
     if crashed is not None:
-        say_crashed("channel", crashed.pop("exception"), args.debug)
-        return EXIT_CRASHED
+        proc.say_crashed("channel", crashed.pop("exception"), args.debug)
+        return proc.EXIT_CRASHED
     return 0
 
 
 def _start_children(
     args: argparse.Namespace, dirs: tuple[Direction, ...], capacity: int
-) -> Children:
+) -> proc.Children:
     """The log writer and live sender, reading each direction's delay log from shared memory."""
     spec = {"shape": [capacity, len(LOG_COLUMNS)], "dtype": "float64", "fill": float("nan")}
-    block = open_block(args, {f"log_{d.name}": spec for d in dirs})
+    block = proc.open_block(args, {f"log_{d.name}": spec for d in dirs})
     if block is None:
-        return Children(None, None, None)
+        return proc.Children(None, None, None)
     for i, d in enumerate(dirs):
         d.share_log(block.arrays[f"log_{d.name}"], block.count_cell(i))
     names = [d.name for d in dirs]
@@ -173,11 +146,7 @@ def _start_children(
         "period_s": dirs[0].period_s,
         "configured_delay_s": {d.name: d.model.nominal_delay_s for d in dirs},
     }
-    return Children(
-        start_writer(args, "channel", writer_feed, block),
-        start_live(args, "channel", live_feed, block),
-        block,
-    )
+    return proc.start_children(args, "channel", block, writer_feed, live_feed)
 
 
 class Announcer:
@@ -219,8 +188,8 @@ def _wait_for_stations(
     args: argparse.Namespace, dirs: tuple[Direction, ...], stop: threading.Event
 ) -> int | None:
     """None once both stations subscribe; else the exit status (stopped, timed out)."""
-    log(args.quiet, "channel", f"waiting for both stations (id {args.id!r})")
-    outcome = wait_until(
+    proc.log(args.quiet, "channel", f"waiting for both stations (id {args.id!r})")
+    outcome = proc.wait_until(
         lambda: all(d.pub.matching_status.matching for d in dirs),
         args.peer_timeout,
         stop,
@@ -237,7 +206,7 @@ def _wait_for_stations(
         f"[channel] error: no {' and no '.join(missing)} station within {args.peer_timeout:g} s",
         file=sys.stderr,
     )
-    return EXIT_PEER_TIMEOUT
+    return proc.EXIT_PEER_TIMEOUT
 
 
 def _relay(
@@ -250,7 +219,7 @@ def _relay(
 ) -> tuple[RelayLoop, dict[str, Any] | None]:
     """Announce the grid and relay until the run's end (``length_s``, inf: none) or
     ``stop``; the loop and, if it raised, the ``crashed`` record."""
-    origin = time.perf_counter_ns() + round(START_LEAD_S * 1e9)
+    origin = time.perf_counter_ns() + round(proc.START_LEAD_S * 1e9)
     period_ns = round(config.period_s * 1e9)
     announcer.set_grid(origin, period_ns)
     longest_s = max(d.model.max_delay_s for d in dirs)
@@ -267,13 +236,13 @@ def _relay(
     )
     got = acquire_realtime(args.fifo or None, args.cpu)
     delays = ", ".join(f"{d.name} {d.model.nominal_delay_s * 1e3:g} ms" for d in dirs)
-    log(args.quiet, "channel", f"stations present; {delays}, os={got}")
+    proc.log(args.quiet, "channel", f"stations present; {delays}, os={got}")
     crashed = None
     try:
         loop.run(lambda: stop.is_set() or time.perf_counter_ns() > end_ns)
     except Exception as exc:
         k = (time.perf_counter_ns() - origin) // period_ns
-        crashed = {**crash_record(exc, loop.cycles, k * period_ns * 1e-9), "exception": exc}
+        crashed = {**proc.crash_record(exc, loop.cycles, k * period_ns * 1e-9), "exception": exc}
     release_realtime(got)
     return loop, crashed
 
@@ -282,7 +251,7 @@ def _report(
     args: argparse.Namespace,
     dirs: tuple[Direction, ...],
     loop: RelayLoop,
-    children: Children,
+    children: proc.Children,
     live: dict | None,
     crashed: dict[str, Any] | None,
 ) -> dict[str, Any]:
@@ -297,7 +266,7 @@ def _report(
         "telemetry_dropped": live["dropped_rows"] if live else 0,
     }
     if crashed is None:
-        log(
+        proc.log(
             args.quiet,
             "channel",
             "stopped: "
@@ -306,7 +275,7 @@ def _report(
     else:
         summary["crashed"] = {k: v for k, v in crashed.items() if k != "exception"}
     if summary["timing"]["overload"]["said"]:
-        log(args.quiet, "channel", summary["timing"]["overload"]["said"])
+        proc.log(args.quiet, "channel", summary["timing"]["overload"]["said"])
     # The logs are rings: only the writer child could write them; what it could not is
     # said in ``log``.
     summary["log"] = writer = children.close()

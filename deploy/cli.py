@@ -6,7 +6,8 @@ Subcommands:
 - ``teleop report DIR``: redraw a run directory's figures;
 - ``teleop passivity``: conditions (34)-(37) per axis over frequency;
 - ``teleop replay DIR``: re-run a run directory on its own recorded schedule, compare;
-- ``teleop compare``: every scheme over a grid of delay, jitter and loss (:mod:`deploy.compare`);
+- ``teleop compare``: every scheme over a grid of delay, jitter and loss
+  (:mod:`deploy.analysis.compare`);
 - ``teleop master|slave|channel|demo``: the distributed real-time runtime;
 - ``teleop keys init DIR``: the keys of a pair (mutual TLS and access rules).
 
@@ -30,7 +31,7 @@ from pathlib import Path
 from common.config import ScenarioConfig
 from common.errors import ConfigError, TeleopError
 from deploy.analysis.summary import add_json_arg, emit
-from deploy.progress import Progress
+from deploy.run.progress import Progress
 from deploy.scenarios import scheme_args
 
 EXIT_OK, EXIT_FAILED, EXIT_BAD_INPUT = 0, 1, 2
@@ -68,7 +69,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     """Lockstep run of a scenario into a run directory."""
     t_setup = time.perf_counter()
     from deploy.lockstep import run_lockstep
-    from deploy.rundir import write_run_dir
+    from deploy.run.rundir import write_run_dir
 
     config = simulated_only(scenario_from_args(args))
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -125,8 +126,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
-    """The scheme comparison grid (:mod:`deploy.compare`)."""
-    from deploy.compare import run
+    """The scheme comparison grid (:mod:`deploy.analysis.compare`)."""
+    from deploy.analysis.compare import run
 
     return run(args)
 
@@ -165,7 +166,7 @@ def cmd_report(args: argparse.Namespace) -> int:
     from deploy.analysis.report import make_figures
 
     run_dir = Path(args.run_dir)
-    from deploy.parts import log_files
+    from deploy.run.parts import log_files
 
     if not log_files(run_dir, "slave.parquet"):
         raise ConfigError(
@@ -197,7 +198,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     """Replay a run directory on its recorded tick times and deliveries; report the gap."""
     from common.config import load_toml
     from deploy.analysis.replay import compare, replay
-    from deploy.parts import log_files, read_log
+    from deploy.run.parts import log_files, read_log
 
     run_dir = Path(args.run_dir)
     if not (run_dir / "config.toml").is_file():
@@ -236,7 +237,7 @@ def run_realtime(command: str, argv: list[str]) -> int:
 
         return station_main(command, argv)
     if command == "keys":
-        from deploy.keys import main as keys_main
+        from deploy.security.keys import main as keys_main
 
         return keys_main(argv)
     if command == "channel":
@@ -308,7 +309,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_json_arg(p)
     p.set_defaults(func=cmd_replay)
 
-    from deploy.compare import add_arguments as compare_arguments
+    from deploy.analysis.compare import add_arguments as compare_arguments
 
     p = sub.add_parser("compare", help="every scheme over a grid of delay, jitter and loss")
     compare_arguments(p)
@@ -328,8 +329,8 @@ def subcommand_parsers() -> dict[str, argparse.ArgumentParser]:
     """Every subcommand's own parser: those of :func:`build_parser`, and for the real-time
     processes (which parse their own arguments) the parser each builds."""
     from deploy.channel_process import build_parser as channel_parser
-    from deploy.keys import build_parser as keys_parser
     from deploy.realtime import demo_parser
+    from deploy.security.keys import build_parser as keys_parser
     from deploy.station import build_parser as station_parser
 
     sub = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
@@ -364,6 +365,6 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    from deploy.process import exit_ignoring_late_signals
+    from deploy.run.process import exit_ignoring_late_signals
 
     exit_ignoring_late_signals(main())

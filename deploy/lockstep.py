@@ -38,7 +38,7 @@ from common.config import ScenarioConfig
 from common.messages import KIND_MASTER_STATE, KIND_SLAVE_FORCE, ROW_LENGTH, from_row, to_row
 from common.playout import PlayoutBuffer, station_playout
 from common.side import Side, drive
-from deploy.child import Parent
+from deploy.run.child import Parent
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
@@ -271,7 +271,7 @@ def _master_side(
     parent: Parent,
 ) -> None:
     """Child process: the master's side, with its copy of the slave-to-master link; it
-    stops when ``parent`` (named before the fork, :class:`deploy.child.Parent`) dies."""
+    stops when ``parent`` (named before the fork, :class:`deploy.run.child.Parent`) dies."""
     try:
         period_ns, n_cycles = _grid(config)
         _, s2m = _links(config, n_cycles)

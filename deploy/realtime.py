@@ -2,7 +2,7 @@
 
 The channel listens on a free loopback TCP port, the stations connect to it; each
 process runs its own real-time loop, streams its log to disk as it runs (a child process,
-:mod:`deploy.log_writer`) and writes its summary at exit. This module then gathers those
+:mod:`deploy.run.log_writer`) and writes its summary at exit. This module then gathers those
 outputs into one run directory (see DESIGN.md, "Run output") and adds the real-time facts
 to ``metrics.json``: ``mode: "realtime"``, per-station ``timing``, per direction ``link``
 (measured one-way delay vs configured, lost, reordered, rejected) and
@@ -31,16 +31,16 @@ import numpy as np
 
 from common.config import SafetyConfig, ScenarioConfig
 from common.errors import TeleopError
-from common.live import READY_TIMEOUT_S
 from common.transport import free_tcp_endpoint
 from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.summary import add_json_arg, emit
-from deploy.child import Parent, die_with_parent
-from deploy.log_writer import STOP_TIMEOUT_S
-from deploy.overload import HINT, overloaded_processes
-from deploy.parts import read_log
-from deploy.process import (
+from deploy.live.stream import READY_TIMEOUT_S
+from deploy.run.child import Parent, die_with_parent
+from deploy.run.log_writer import STOP_TIMEOUT_S
+from deploy.run.overload import HINT, overloaded_processes
+from deploy.run.parts import read_log
+from deploy.run.process import (
     LOG_BYTES_PER_S,
     PEER_TIMEOUT_S,
     check_out_dir,
@@ -51,8 +51,8 @@ from deploy.process import (
     scenario_arg,
     space_note,
 )
-from deploy.progress import Progress
-from deploy.rundir import write_run_dir
+from deploy.run.progress import Progress
+from deploy.run.rundir import write_run_dir
 from deploy.scenarios import device_arg, resolve, scheme_args, with_overrides
 
 ROLES = topology.ROLES
@@ -265,7 +265,7 @@ def terminate(
     SIGTERM, not SIGINT: a process stops on either once its handler is set, but one still
     importing dies of SIGTERM quietly (no KeyboardInterrupt traceback, nothing made yet).
     The default wait is longer than a process may take to finish its log
-    (:data:`deploy.log_writer.STOP_TIMEOUT_S`), so a run is never cut short of its record."""
+    (:data:`deploy.run.log_writer.STOP_TIMEOUT_S`), so a run is never cut short of its record."""
     for p in procs.values():
         if p.poll() is None:
             p.send_signal(signal.SIGTERM)
@@ -518,7 +518,7 @@ def _demo_keys(args: argparse.Namespace) -> Path | None:
         return None
     if args.keys:
         return Path(args.keys)
-    from deploy import keys
+    from deploy.security import keys
 
     d = keys.default_dir()
     if not (d / "ca.pem").exists():

@@ -7,7 +7,7 @@ until the duration ends or SIGINT/SIGTERM comes. Exit 0 then, 1 when the loop ra
 2 on bad input, 3 when the channel does not show up within ``--peer-timeout``. A station
 asks for the grid until the channel answers, so one started or restarted mid-run joins
 the running grid. With ``--out`` a child writes the log to disk every second
-(:mod:`deploy.log_writer`): a kill -9 loses at most the last second.
+(:mod:`deploy.run.log_writer`): a kill -9 loses at most the last second.
 """
 
 from __future__ import annotations
@@ -37,34 +37,29 @@ from common.transport import (
     ZenohInbound,
     ZenohOutbound,
     control_publisher,
-    session_config,
 )
 from deploy import topology
 from deploy.analysis.summary import add_json_arg, emit
-from deploy.overload import OverloadNotice
-from deploy.process import (
+from deploy.run.overload import OverloadNotice
+from deploy.run.process import (
     EXIT_BAD_INPUT,
     EXIT_CRASHED,
     EXIT_PEER_TIMEOUT,
-    LOG_BYTES_PER_S,
     Children,
     add_process_args,
-    check_out_dir,
     crash_record,
     log,
     nonnegative,
     open_block,
-    process_config,
-    run_length_s,
+    prepare,
     say_crashed,
-    start_live,
-    start_writer,
+    start_children,
     stop_event_on_signals,
     wait_until,
-    zenoh_overrides,
 )
+from deploy.run.realtime_os import acquire_realtime, release_realtime
+from deploy.run.tables import write_json
 from deploy.scenarios import device_arg
-from deploy.tables import write_json
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from master_station.node import MasterNode
 from slave_station.catalyst import CATALYST_5
@@ -153,13 +148,8 @@ class Setup:
 def _setup(args: argparse.Namespace, role: str) -> Setup:
     """Check everything that can be refused (:class:`TeleopError`) before anything runs."""
     kind = STATIONS[role]
-    config = process_config(args)
-    zcfg = session_config(
-        args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
-    )
+    config, zcfg, length_s = prepare(args, role)
     out_key, in_key = topology.load().station_keys(args.id, role)
-    length_s = run_length_s(args, config)
-    check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
     node = kind.make_node(config)  # a scenario the node refuses fails here, not in the loop
     # None: until SIGINT/SIGTERM. The logs are rings of a few seconds either way.
     n_cycles = None if math.isinf(length_s) else max(1, round(length_s / config.period_s))
@@ -176,11 +166,7 @@ def _start_children(
     kind, config, block = setup.kind, setup.config, setup.block
     writer_feed = {"kind": "station", "columns": list(kind.columns), "ring": True}
     writer_feed["period_s"] = config.period_s
-    children = Children(
-        start_writer(args, role, writer_feed, block),
-        start_live(args, role, _live_feed(config, kind), block),
-        block,
-    )
+    children = start_children(args, role, block, writer_feed, _live_feed(config, kind))
     children.wait_ready(role, args.quiet, stop)
     if not stop.is_set():
         return children
@@ -217,7 +203,7 @@ def _session(
     live_summary = children.finish()
     # The channel may still be relaying in real time: do the rest at a lower priority
     # so that this burst of work does not delay its releases.
-    runner.release_os()
+    release_realtime(runner.obtained)
     sub.close()
     pub.undeclare()
     return side, runner, inbound, outbound, children, live_summary, crashed
@@ -327,13 +313,11 @@ def _run(
         config.period_s,
         side.step,
         spin_us=args.spin_us,
-        fifo_priority=args.fifo or None,
-        cpu=args.cpu,
         name=role,
         period_ns_buffer=block.arrays["period_ns"] if block else None,
         on_overload=OverloadNotice(role, config.period_s, args.quiet),
     )
-    got = runner.setup_os()
+    runner.obtained = got = acquire_realtime(args.fifo or None, args.cpu)
     now = time.perf_counter_ns()
     wait_ms = (origin_ns - now) / 1e6
     joining = "" if wait_ms >= 0 else f", joining the running grid at t = {-wait_ms / 1e3:.3f} s"

@@ -60,7 +60,7 @@ def check_station_run(
     overruns and those before a late join add up to the run, whatever stalls the VM had.
     Returns the station's json.
     """
-    from deploy.tables import read_table
+    from deploy.run.tables import read_table
 
     info = json.loads(station_json(work, role).read_text())
     t = np.asarray(read_table(work / f"{role}.parquet")["t"])

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from common.recording import view_names
+from deploy.live.recording import view_names
 from tests.tools.browser import find_chromium, lags_s, watch_demo
 
 pytestmark = [

@@ -1,6 +1,6 @@
-"""The one answer to "the parent died" (:mod:`deploy.child`), for every kind of child.
+"""The one answer to "the parent died" (:mod:`deploy.run.child`), for every kind of child.
 
-A child names its parent by pid *and* start time (:class:`deploy.child.Parent`, read by
+A child names its parent by pid *and* start time (:class:`deploy.run.child.Parent`, read by
 the parent before it starts the child), so a recycled pid is never taken for it; then
 
 * a helper child (the log writer, the live sender) polls :meth:`Parent.alive` and
@@ -8,7 +8,7 @@ the parent before it starts the child), so a recycled pid is never taken for it;
 * the master side of a split lockstep run polls the same :meth:`Parent.alive` while it
   waits for the slave's samples, and stops;
 * a real-time process started by the launcher gets SIGTERM from the kernel when the
-  launcher dies (:func:`deploy.child.die_with_parent`, ``PR_SET_PDEATHSIG``), which
+  launcher dies (:func:`deploy.run.child.die_with_parent`, ``PR_SET_PDEATHSIG``), which
   stops its loop as Ctrl-C does.
 
 Real processes: each test kills a real parent with SIGKILL and watches its child end.
@@ -23,7 +23,7 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.child import Parent
+from deploy.run.child import Parent
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -83,7 +83,7 @@ def test_a_dead_or_recycled_parent_is_seen_as_gone() -> None:
 
 SPAWNING_PARENT = """
 import functools, subprocess, sys, time
-from deploy.child import Parent, die_with_parent
+from deploy.run.child import Parent, die_with_parent
 p = subprocess.Popen(["sleep", "120"], preexec_fn=functools.partial(die_with_parent, Parent.me()))
 print(p.pid, flush=True)
 time.sleep(120)

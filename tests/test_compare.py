@@ -17,7 +17,8 @@ import pytest
 from common.config import ScenarioConfig, replace_path
 from common.schemes import NAMES
 from common.telemetry import vector_columns
-from deploy import cli, compare
+from deploy import cli
+from deploy.analysis import compare
 from deploy.analysis.comparison import METRICS, TRACKING_BOUND_M, cell_metrics
 from tests.conftest import ROOT, run_cli
 
@@ -39,22 +40,18 @@ ISSUE_COLUMNS = (
 
 
 def available_schemes() -> list[str]:
-    out = []
+    """Every registered scheme, each imported: a module that fails to import raises here
+    and fails the test that asked, never drops out of the grid."""
     for name in NAMES:
-        try:
-            importlib.import_module(f"common.schemes.{name}")
-        except ModuleNotFoundError:
-            continue
-        out.append(name)
-    return out
+        importlib.import_module(f"common.schemes.{name}")
+    return list(NAMES)
 
 
 def grid_2x2() -> list[str]:
-    """2 schemes x 2 delays where two schemes exist, else paper with 2 delays x 2 losses."""
+    """The first 2 registered schemes x 2 delays."""
     schemes = available_schemes()
-    if len(schemes) >= 2:
-        return ["--schemes", ",".join(schemes[:2]), "--delays", "0,0.05", "--loss", "0"]
-    return ["--schemes", "paper", "--delays", "0,0.05", "--loss", "0,0.05"]
+    assert len(schemes) >= 2, f"the registry names fewer than 2 schemes: {schemes}"
+    return ["--schemes", ",".join(schemes[:2]), "--delays", "0,0.05", "--loss", "0"]
 
 
 def read_rows(out: Path) -> list[dict]:

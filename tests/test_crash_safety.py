@@ -23,15 +23,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.live import WRITER_READY, SharedBlock
 from common.messages import decode_start
 from common.runner import start_origin_ns
 from common.transport import LatestSubscriber, free_tcp_endpoint, session_config
 from deploy import topology
-from deploy.child import START_DELAY_ENV
-from deploy.log_writer import DISCARD, FINISH, LogWriter
+from deploy.live.stream import WRITER_READY, SharedBlock
 from deploy.realtime import launch, terminate
-from deploy.tables import read_table
+from deploy.run.child import START_DELAY_ENV
+from deploy.run.log_writer import DISCARD, FINISH, LogWriter
+from deploy.run.tables import read_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from tests.conftest import check_station_run
@@ -129,7 +129,9 @@ def _writer_of(proc: subprocess.Popen, timeout_s: float = 60.0) -> dict:
             except OSError:
                 continue
             got = _stat(pid)
-            if got is not None and any(a in (b"log_writer", b"deploy.log_writer") for a in argv):
+            if got is not None and any(
+                a in (b"log_writer", b"deploy.run.log_writer") for a in argv
+            ):
                 return {"pid": pid, "start": got[2], "shm": json.loads(argv[-1])["shm"]}
         time.sleep(0.02)
     raise AssertionError(f"no log writer under pid {proc.pid} within {timeout_s} s")
@@ -239,8 +241,8 @@ def test_kill_9_while_its_log_writer_starts_leaves_the_record_and_no_process(
 
 
 PARENT = """import json, os, signal, sys
-from common.live import SharedBlock
-from deploy.log_writer import LogWriter
+from deploy.live.stream import SharedBlock
+from deploy.run.log_writer import LogWriter
 from master_station.node import COLUMNS
 
 n, cols = int(sys.argv[2]), list(COLUMNS)
@@ -284,8 +286,8 @@ def test_a_writer_that_starts_after_its_parent_died_writes_every_row(
 def test_the_parent_waits_for_its_writer_to_attach_but_not_forever(
     tmp_path: Path, monkeypatch, capsys
 ) -> None:
-    from deploy.child import wait_ready
-    from deploy.process import Children
+    from deploy.run.child import wait_ready
+    from deploy.run.process import Children
 
     spec = {"log_m2s": {"shape": [10, 4], "dtype": "float64"}}
     feed = {"kind": "channel", "directions": ["m2s"], "columns": ["a", "b", "c", "d"]}
@@ -407,7 +409,7 @@ def test_halt_holds_zero_torque() -> None:
 
 
 def test_a_crash_says_one_line_and_the_traceback_only_with_debug(capsys) -> None:
-    from deploy.process import say_crashed
+    from deploy.run.process import say_crashed
 
     try:
         raise RuntimeError("boom\nsecond line")
@@ -718,7 +720,7 @@ class _Rec:
 
 
 def test_live_rows_count_as_sent_only_once_a_flush_confirms_them() -> None:
-    from common.live import LiveTelemetry
+    from deploy.live.stream import LiveTelemetry
 
     feed, rec = _Feed(), _Rec()
     live = LiveTelemetry("master", "rerun+http://x/proxy", "rid", feed)

@@ -23,7 +23,7 @@ times it (the channel realises a delay on the 1 ms grid, rounding up). For these
 linear laws only T1 + T2 matters: an uneven split gives the same verdicts.
 
 The verdicts are those of ``teleop compare`` (deploy/analysis/comparison.py), through
-:func:`deploy.compare.run_cell`.
+:func:`deploy.analysis.compare.run_cell`.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ from common.arm import ArmWorkspace
 from common.config import ScenarioConfig, from_mapping, replace_path, to_toml
 from common.errors import ConfigError
 from common.schemes import violations
-from deploy.compare import run_cell
+from deploy.analysis.compare import run_cell
 from deploy.lockstep import run_lockstep
 from deploy.scenarios import resolve, with_overrides
 from master_station.models import device_model

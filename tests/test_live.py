@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.live import (
+from common.telemetry import CycleLog
+from deploy.live.recording import decimate
+from deploy.live.stream import (
     LIVE_READY,
     ChannelFeed,
     DirectionLog,
@@ -21,9 +23,7 @@ from common.live import (
     LiveTelemetry,
     StationFeed,
 )
-from common.recording import decimate
-from common.telemetry import CycleLog
-from deploy.child import LiveSender
+from deploy.run.child import LiveSender
 
 
 def test_decimation_keeps_every_bucket_s_extremes_in_the_order_they_came() -> None:

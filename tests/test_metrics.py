@@ -18,7 +18,7 @@ from deploy.analysis.metrics import (
     load_tables,
     torque_chatter,
 )
-from deploy.tables import RunTableError
+from deploy.run.tables import RunTableError
 
 PERIOD = 1e-3
 PLANE_Z = 0.1

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -31,8 +32,10 @@ from conftest import check_station_run
 
 from common.config import SafetyConfig, SlaveConfig
 from common.safety import Mode
-from deploy.realtime import launch, terminate
-from deploy.tables import read_table
+from deploy.realtime import gather, launch, terminate
+from deploy.run.overload import HINT
+from deploy.run.tables import read_table
+from tests.test_realtime import check_relayed_count
 
 pytestmark = pytest.mark.slow
 
@@ -49,6 +52,14 @@ STOP_TIME_S = max(m / b for m, b in zip(_SLAVE.mass_kg, _SLAVE.damping_n_s_per_m
 """The slowest axis's time constant Ms / Bs of the held impedance (16): an arm that
 enters HOLD at speed v comes to rest within about v Ms / Bs (67 ms on y)."""
 TWO_CPUS = len(os.sched_getaffinity(0)) >= 2 and {0, 1} <= os.sched_getaffinity(0)
+OWN_CPU = 0 if 0 in os.sched_getaffinity(0) else min(os.sched_getaffinity(0))
+"""The CPU the overload tests load: CPU 0 where this process may run on it (the other is
+left to whatever else the host runs), else the first this process may use."""
+IS_ROOT = os.geteuid() == 0
+STALL_S, STALL_EVERY_S = 0.03, 0.2
+"""The SCHED_FIFO hog on the stations' CPU: 30 ms of every 200 off their loops. Each
+stall skips 30 grid points, three times the 1 % of a second that makes it overloaded
+(common.runner.OVERLOAD_FRACTION), so every second of the run is."""
 
 _HOG = """
 import os, sys, time
@@ -225,45 +236,77 @@ def check_safe_and_complete(work: Path) -> dict[str, dict]:
     # A HOLD brings the arm to rest as its impedance does, and never drives it on.
     assert hold_overshoot_m(read_table(work / "slave.parquet")) <= HOLD_MARGIN_M
     chan = json.loads((work / "channel.json").read_text())
-    for d in ("m2s", "s2m"):
-        assert len(read_table(work / f"channel_{d}.parquet")["seq"]) > 0
-        assert chan["link"][d]["relayed"] > 0
+    for d, sender in (("m2s", "master"), ("s2m", "slave")):
+        log = read_table(work / f"channel_{d}.parquet")
+        check_relayed_count(chan["link"][d], infos[sender]["link"]["published"], log)
     infos["channel"] = chan
     return infos
 
 
 def test_all_three_processes_on_one_core_stay_safe(tmp_path: Path) -> None:
-    pin = ["taskset", "-c", "0"]
+    pin = ["taskset", "-c", str(OWN_CPU)]
     codes = run(tmp_path, {r: pin for r in ("master", "slave", "channel")})
     assert codes == {"channel": 0, "master": 0, "slave": 0}
     check_safe_and_complete(tmp_path)
 
 
-def test_two_busy_loops_beside_the_processes_keep_them_safe(tmp_path: Path) -> None:
-    with hogs(sorted(os.sched_getaffinity(0))[:2]):
-        codes = run(tmp_path)
+FIRST_NOTICE = r"\[{role}\] overloaded at t = ([0-9.]+) s: \d+ of 1000 ticks over 0.8 ms"
+
+
+@pytest.mark.skipif(not IS_ROOT, reason="needs root: a SCHED_FIFO hog above the stations' loops")
+def test_a_hog_on_the_stations_cpu_overloads_them_they_say_so_and_stay_safe(
+    tmp_path: Path,
+) -> None:
+    """The three processes pinned to one CPU, with a SCHED_FIFO hog pinned there too,
+    above their loops: each station is kept off the CPU for :data:`STALL_S` in every
+    :data:`STALL_EVERY_S`, whatever else the host does. Both must be overloaded, say so
+    on stderr in their first overloaded second, name it in their summaries and in the
+    run's metrics, and stay safe."""
+    pin = ["taskset", "-c", str(OWN_CPU)]
+    with hogs([OWN_CPU], burst_s=STALL_S, every_s=STALL_EVERY_S, fifo=90):
+        codes = run(tmp_path, {r: pin for r in ("master", "slave", "channel")})
     assert codes == {"channel": 0, "master": 0, "slave": 0}
-    check_safe_and_complete(tmp_path)
+    infos = check_safe_and_complete(tmp_path)
+    for role in ("master", "slave"):
+        overload = infos[role]["timing"]["overload"]
+        assert overload["overloaded"] and overload["said"], (role, overload)
+        assert overload["seconds"] == overload["of_seconds"] >= 3, (role, overload)
+        log = (tmp_path / "logs" / f"{role}.log").read_text(errors="replace")
+        first = re.search(FIRST_NOTICE.format(role=role), log)
+        assert first, log[-2000:]
+        assert float(first.group(1)) == pytest.approx(overload["first_at_s"], abs=0.051)
+    metrics = gather(tmp_path)["metrics"]
+    said = {r: infos[r]["timing"]["overload"]["said"] for r in ("master", "slave", "channel")}
+    assert metrics["overloaded"] == {r: s for r, s in said.items() if s}
+    assert metrics["overload_hint"] == HINT
 
 
 @pytest.mark.skipif(
     os.geteuid() != 0 or not TWO_CPUS, reason="needs root (SCHED_FIFO hog) and CPUs 0 and 1"
 )
 def test_a_starved_channel_backlog_is_dropped_as_late_and_holds_the_slave(tmp_path: Path) -> None:
-    """The channel alone on CPU 1, where a SCHED_FIFO hog above it takes 60 ms in every
-    250: the stations on CPU 0 go on sending, their samples queue for 60 ms at a time."""
+    """The channel alone on CPU 0, where a SCHED_FIFO hog above it takes 60 ms in every
+    250: the stations on CPU 1 go on sending, their samples queue for 60 ms at a time."""
     pins = {
-        "master": ["taskset", "-c", "0"],
-        "slave": ["taskset", "-c", "0"],
-        "channel": ["taskset", "-c", "1"],
+        "master": ["taskset", "-c", "1"],
+        "slave": ["taskset", "-c", "1"],
+        "channel": ["taskset", "-c", "0"],
     }
-    with hogs([1], burst_s=0.06, every_s=0.25, fifo=90):
+    with hogs([0], burst_s=0.06, every_s=0.25, fifo=90):
         codes = run(tmp_path, pins)
     assert codes == {"channel": 0, "master": 0, "slave": 0}
     infos = check_safe_and_complete(tmp_path)
     chan = infos["channel"]
     assert sum(chan["link"][d]["late"] for d in ("m2s", "s2m")) > 0
     assert chan["timing"]["overload"]["overloaded"]
-    assert "[channel] overloaded at t = " in (tmp_path / "logs" / "channel.log").read_text()
+    log = (tmp_path / "logs" / "channel.log").read_text()
+    so_far = [
+        int(n) for n in re.findall(r"dropped as late in the last second \((\d+) so far\)", log)
+    ]
+    late = sum(chan["link"][d]["late"] for d in ("m2s", "s2m"))
+    assert so_far and so_far == sorted(so_far) and so_far[-1] <= late, (so_far, late)
+    assert (
+        gather(tmp_path)["metrics"]["overloaded"]["channel"] == chan["timing"]["overload"]["said"]
+    )
     slave = read_table(tmp_path / "slave.parquet")
     assert np.count_nonzero(np.asarray(slave["mode"]) == Mode.HOLD) > 0

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 from common.errors import ConfigError
-from deploy.process import check_out_dir
+from deploy.run.process import check_out_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,7 +57,7 @@ def test_a_station_refuses_a_bad_out_before_it_starts(tmp_path):
 
 _EXITING_CHILD = """
 import signal, sys, threading, time
-from deploy.process import exit_ignoring_late_signals
+from deploy.run.process import exit_ignoring_late_signals
 stop = threading.Event()
 signal.signal(signal.SIGINT, lambda *_: stop.set())
 print("ready", flush=True)

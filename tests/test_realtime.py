@@ -31,7 +31,7 @@ from deploy import topology
 from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.replay import arrival_rows
 from deploy.realtime import launch, terminate
-from deploy.tables import read_table
+from deploy.run.tables import read_table
 from tests.conftest import check_station_run
 
 pytestmark = pytest.mark.slow
@@ -99,6 +99,41 @@ def _check_station_output(work: Path, role: str, duration_s: float | None = None
     assert check_station_run(work, role, duration_s, PERIOD_NS)["telemetry_dropped"] == 0
 
 
+DROPPED_AT_CHANNEL = (
+    "overflowed",
+    "rate_limited",
+    "rejected",
+    "suspicious",
+    "future",
+    "late",
+    "lost",
+)
+"""The channel's counters of samples it took and did not relay (channel.relay.Direction)."""
+
+
+def check_relayed_count(link: dict, published: int, log: dict) -> None:
+    """The channel relayed every sample its sender published, but those it counted as
+    dropped and, only after a stall of its own loop longer than its Zenoh ring
+    (:data:`channel.relay.RING_DEPTH` periods), those that ring let go unheard.
+
+    ``link``: the channel's summary of one direction; ``published``: the sender's count;
+    ``log``: the channel's table of that direction (every sample it took, by ``t_in``).
+    """
+    from channel.relay import RING_DEPTH
+
+    received = link["received"]
+    assert received <= published, (received, published)
+    # Each sample taken either went out or was counted where it stopped.
+    assert link["relayed"] == received - sum(link[k] for k in DROPPED_AT_CHANNEL), link
+    unheard = published - received
+    if unheard:  # the ring drops its oldest only when the loop left it full
+        gap_s = float(np.max(np.diff(np.sort(log["t_in_s"])), initial=0.0))
+        assert gap_s >= RING_DEPTH * PERIOD_NS * 1e-9 * 0.9, (unheard, gap_s, link)
+    relayed = np.asarray(log["seq"])[np.isfinite(log["t_out_s"])]
+    assert len(np.unique(relayed)) == len(relayed) == link["relayed"]  # none twice
+    assert relayed.min() >= 0 and relayed.max() < published  # none invented
+
+
 @pytest.mark.parametrize("td_s", [0.0, 0.2])
 def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None:
     """What the code guarantees, checked on the run's own logs whatever the VM did.
@@ -125,11 +160,12 @@ def test_short_run_delay_matches_configured(tmp_path: Path, td_s: float) -> None
     for role in ("master", "slave"):
         _check_station_output(tmp_path, role, duration_s=4.0)
     chan = _info(tmp_path, "channel")
-    for d in ("m2s", "s2m"):
+    for d, sender in (("m2s", "master"), ("s2m", "slave")):
         link = chan["link"][d]
-        assert link["relayed"] > 0 and link["lost"] == 0 and link["rejected"] == 0
+        assert link["lost"] == 0 and link["rejected"] == 0
         assert link["measured_delay_ms"]["min"] >= td_s * 1e3 - 1e-6
         log = read_table(tmp_path / f"channel_{d}.parquet")
+        check_relayed_count(link, _info(tmp_path, sender)["link"]["published"], log)
         # One row per sample taken: relayed (t_out set) or dropped as late (NaN t_out).
         # A VM stall of over max_lateness_s may make a few late; none is ever relayed late.
         assert np.isfinite(log["t_out_s"]).sum() == link["relayed"]

@@ -20,12 +20,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.live import LiveRates
 from deploy.analysis.delivery_audit import audit_delivery
 from deploy.analysis.replay import arrival_rows
+from deploy.live.stream import LiveRates
 from deploy.realtime import gather, launch, main_demo, terminate
+from deploy.run.tables import read_table
 from deploy.scenarios import resolve
-from deploy.tables import read_table
 from tests.conftest import check_follows_master, check_station_run, station_json
 
 pytestmark = pytest.mark.slow
@@ -337,12 +337,15 @@ def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:
       lockstep agree on x_m at the same grid times, within 2 mm over a 6 cm path;
     - the slave's reference is exactly k_p times the master sample it says it used
       (``rx_seq``), bit for bit: what crossed the channel arrived unaltered;
-    - the operator presses until it feels the plane, so both runs make contact.
+    - the operator presses until it feels the plane, and keeps pressing: in both runs
+      the slave touched the plane at least the s2m delay before the operator's PRESS
+      phase, and stays on it on every tick from then to the end
+      (:func:`check_contact_held`).
 
     How closely the two runs' tracking, contact share and forces agree is a figure of
     delivery: ``benchmarks/realtime_agreement.py`` measures it.
     """
-    (m_ls, _, met_ls), (m_rt, s_rt, met_rt) = rt_and_ls["ls"], rt_and_ls["rt"]
+    (m_ls, _, _), (m_rt, s_rt, _) = rt_and_ls["ls"], rt_and_ls["rt"]
     period = rt_and_ls["config"].period_s
     free = 3.0  # s, free motion
     k_ls = np.round(m_ls["t"] / period).astype(np.int64)
@@ -354,7 +357,33 @@ def test_realtime_delivers_what_lockstep_delivers(rt_and_ls: dict) -> None:
     assert keep.sum() > 0 and np.max(np.linalg.norm(a - b, axis=1)) < 2e-3
     kp = rt_and_ls["config"].slave.position_scale
     check_follows_master(s_rt, m_rt, kp)
-    assert met_ls["contact"]["fraction"] > 0.1 and met_rt["contact"]["fraction"] > 0.0
+    td_s2m = rt_and_ls["config"].channel.s2m.delay_s
+    for master, slave, met in (rt_and_ls["ls"], rt_and_ls["rt"]):
+        check_contact_held(master, slave, met, td_s2m)
+
+
+def check_contact_held(master: dict, slave: dict, metrics: dict, td_s2m: float) -> None:
+    """The share of the task in contact, derived from the run: the operator enters PRESS
+    on the tick it feels the plane (``phase``, logged by the master), which it can only
+    feel ``td_s2m`` after the slave touched it; from then on it presses, so every slave
+    tick from the master's first PRESS tick to the end is in contact (f_e_z != 0). The
+    contact share of the metrics is at least that share of the slave's ticks."""
+    from master_station.operator import Phase
+
+    phase, t_m = np.asarray(master["phase"]), np.asarray(master["t"])
+    pressing = phase >= Phase.PRESS
+    assert pressing.any(), "the operator never felt the plane"
+    t_press = float(t_m[np.argmax(pressing)])
+    t_s = np.asarray(slave["t"])
+    contact = np.asarray(slave["f_e_z"]) != 0.0
+    assert contact.any() and t_s[contact][0] <= t_press - td_s2m + 1e-9, (t_s[contact][0], t_press)
+    after = t_s >= t_press
+    assert after.sum() > 0.3 * len(t_s)  # the run reaches well into the task
+    assert np.count_nonzero(contact[after]) == np.count_nonzero(after), (
+        "off the plane after the press began at t = "
+        f"{t_s[after][~contact[after]][:5]} (press at {t_press} s)"
+    )
+    assert metrics["contact"]["fraction"] >= np.count_nonzero(after) / len(t_s) - 1e-12
 
 
 def test_replay_reproduces_the_realtime_run_bit_for_bit(rt_and_ls: dict) -> None:

@@ -146,11 +146,11 @@ def test_period_column_has_one_row_per_cycle_and_nan_where_unknown():
 
 _REALTIME_CHILD = """
 import ctypes, json, os, zenoh
-from common.runner import acquire_realtime, release_realtime
+from deploy.run.realtime_os import acquire_realtime, release_realtime
 from common.transport import session_config
 libc = ctypes.CDLL(None)
 import time
-from common.runner import _io_thread_ids
+from deploy.run.realtime_os import _io_thread_ids
 session = zenoh.open(session_config(None, [], []))  # Zenoh's runtime threads start
 deadline = time.monotonic() + 30.0  # they are spawned, then named, in their own time
 while not _io_thread_ids() and time.monotonic() < deadline:
@@ -187,32 +187,56 @@ def _in_child(code: str) -> dict:
     return json.loads(out.stdout)
 
 
-def test_realtime_setup_is_granted_or_reported_and_undone():
-    """In a child process (the test runner keeps its scheduler): what is granted holds."""
+_CAN_CHILD = """
+import json, os
+out = {}
+try:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(17))
+    out["fifo"] = None
+except OSError as exc:
+    out["fifo"] = f"{exc.__class__.__name__}: {exc}"
+try:
+    os.sched_setaffinity(0, {0})
+    out["cpu0"] = None
+except (OSError, ValueError) as exc:
+    out["cpu0"] = f"{exc.__class__.__name__}: {exc}"
+print(json.dumps(out))
+"""
+
+
+def _os_refuses() -> dict[str, str | None]:
+    """What the OS refuses a fresh process, asked directly (not through the code under
+    test): ``fifo`` (SCHED_FIFO at 17) and ``cpu0`` (affinity to CPU 0), each ``None``
+    where granted, else the error. A refusal is a reason to skip, never to pass."""
+    return _in_child(_CAN_CHILD)
+
+
+def test_realtime_setup_is_granted_and_undone():
+    """In a child process (the test runner keeps its scheduler): SCHED_FIFO, the Zenoh
+    threads below it, 1 ns timer slack and the CPU pin are granted where the OS allows
+    them, and hold; after the loop the process is back to the normal scheduler."""
     import os
 
+    refused = _os_refuses()
+    if refused["fifo"] or refused["cpu0"]:
+        pytest.skip(f"the OS refuses SCHED_FIFO or CPU 0 to this user: {refused}")
     r = _in_child(_REALTIME_CHILD)
     got, during, after = r["got"], r["during"], r["after"]
-    if got["sched_fifo"] == 17:
-        assert during["policy"] == os.SCHED_FIFO
-        # Zenoh's threads run SCHED_FIFO too, below the loop (no GIL holder preemptible
-        # by best-effort work), and go back with it.
-        assert during["io"] and all(io == [os.SCHED_FIFO, 7] for io in during["io"])
-        assert set(during["names"]) <= {"app", "net", "acc", "rx", "tx"}
-        assert after["io"] == [os.SCHED_OTHER]
-    else:  # refused (no root, no CAP_SYS_NICE): said so, and the policy is untouched
-        assert got["sched_fifo"].startswith("refused") and during["policy"] == os.SCHED_OTHER
-        assert got["io_threads"] == []
-    if got["timerslack_ns"] == 1:  # (a SCHED_FIFO thread gets 0 from recent kernels)
-        assert during["slack_ns"] <= 1  # down from the default 50 us
-    if got["cpu"] == 0:
-        assert during["cpus"] == [0]
+    assert got["sched_fifo"] == 17 and during["policy"] == os.SCHED_FIFO
+    # Zenoh's threads run SCHED_FIFO too, below the loop (no GIL holder preemptible
+    # by best-effort work), and go back with it.
+    assert during["io"] and all(io == [os.SCHED_FIFO, 7] for io in during["io"])
+    assert set(during["names"]) <= {"app", "net", "acc", "rx", "tx"}
+    assert after["io"] == [os.SCHED_OTHER]
+    assert got["timerslack_ns"] == 1  # (a SCHED_FIFO thread gets 0 from recent kernels)
+    assert during["slack_ns"] <= 1  # down from the default 50 us
+    assert got["cpu"] == 0 and during["cpus"] == [0]
     # After the loop: back to the normal scheduler, at a lower priority.
     assert after["policy"] == os.SCHED_OTHER and after["nice"] >= 10
 
 
 def test_a_refused_scheduler_is_reported_and_never_undone(monkeypatch):
-    from common import runner as R
+    from deploy.run import realtime_os as R
 
     calls = []
 
@@ -255,8 +279,9 @@ def test_a_loop_within_its_budget_says_nothing():
 _RUNNER_CPU_CHILD = """
 import json, os
 from common.runner import RealtimeRunner
-runner = RealtimeRunner(1e-3, lambda t: None, cpu=0)
-got = runner.setup_os()
+from deploy.run.realtime_os import acquire_realtime
+runner = RealtimeRunner(1e-3, lambda t: None)
+runner.obtained = got = acquire_realtime(None, 0)
 pinned = sorted(os.sched_getaffinity(0))
 runner.run(max_cycles=20)
 print(json.dumps({"got": got, "pinned": pinned, "used": runner.timing_summary()["cpu"]}))
@@ -264,12 +289,13 @@ print(json.dumps({"got": got, "pinned": pinned, "used": runner.timing_summary()[
 
 
 def test_the_cpu_asked_of_the_runner_is_the_cpu_it_runs_on():
-    """``cpu=`` through the runner itself (it was once overwritten by the CPU accounting)."""
+    """The CPU asked for is the CPU the loop runs on (it was once overwritten by the
+    runner's CPU accounting)."""
+    refused = _os_refuses()["cpu0"]
+    if refused:
+        pytest.skip(f"the OS refuses CPU 0 to this process (a container without it): {refused}")
     r = _in_child(_RUNNER_CPU_CHILD)
-    if r["got"]["cpu"] == 0:
-        assert r["pinned"] == [0]
-    else:  # refused (a container without CPU 0): said so
-        assert str(r["got"]["cpu"]).startswith("refused")
+    assert r["got"]["cpu"] == 0 and r["pinned"] == [0]
     assert set(r["used"]) == {"user_s", "system_s", "core_share"}
 
 

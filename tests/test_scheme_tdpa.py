@@ -164,19 +164,16 @@ def test_long_delay_run_bounded_and_observer_nonnegative() -> None:
     off = _summary(_config(td, duration, passivity_control=False))  # plain position-force
     # without its PC the law bounces on the plane and the channel makes energy
     assert off["observer_min"] < -0.1 and off["peak_force"] > 10.0
-    try:  # the other engineer's plain position-force, where it is there
-        pf_cfg = scenarios.with_overrides(
-            scenarios.resolve("paper-td0"),
-            td_s=td,
-            duration_s=duration,
-            scheme="pf",
-            unsafe_gains=True,
-        )
-        pf = _summary(pf_cfg)
-    except ImportError:
-        pf = None
-    if pf is not None:
-        assert pf["peak_force"] > 10.0
+    # Plain position-force, a registered scheme: it must import and run (a broken
+    # module fails this test, never shortens it), and it bounces as the PC's off does.
+    pf_cfg = scenarios.with_overrides(
+        scenarios.resolve("paper-td0"),
+        td_s=td,
+        duration_s=duration,
+        scheme="pf",
+        unsafe_gains=True,
+    )
+    assert _summary(pf_cfg)["peak_force"] > 10.0
     # with it: bounded, and the logged observers stay >= 0, exactly
     assert on["finite"]
     assert on["peak_force"] < 5.0

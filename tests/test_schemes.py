@@ -26,8 +26,8 @@ from common.messages import SCHEMA_VERSION, SCHEMA_VERSION_AUX, encode
 from common.safety import Mode
 from deploy.lockstep import run_lockstep
 from deploy.realtime import launch, terminate
+from deploy.run.tables import read_table
 from deploy.scenarios import resolve, with_overrides
-from deploy.tables import read_table
 from master_station.node import MasterNode
 from slave_station.node import SlaveNode
 

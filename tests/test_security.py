@@ -40,9 +40,10 @@ from common.transport import (
     key,
     session_config,
 )
-from deploy import keys, topology
+from deploy import topology
 from deploy.realtime import launch, terminate
-from deploy.tables import read_table
+from deploy.run.tables import read_table
+from deploy.security import keys
 from tests.conftest import check_follows_master, check_station_run
 
 pytestmark = pytest.mark.slow

@@ -16,10 +16,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from common.live import SharedBlock
-from deploy.child import START_DELAY_ENV
-from deploy.log_writer import FINISH, LogWriter
-from deploy.parts import log_files, read_log
+from deploy.live.stream import SharedBlock
+from deploy.run.child import START_DELAY_ENV
+from deploy.run.log_writer import FINISH, LogWriter
+from deploy.run.parts import log_files, read_log
 from master_station.node import COLUMNS as MASTER_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -229,10 +229,10 @@ def test_a_full_disk_stops_the_log_not_the_loops(small_disk: Path) -> None:
 
 
 def test_a_run_directory_in_parts_reads_as_one_run(tmp_path: Path) -> None:
-    """A long run's tables are written in parts (deploy.parts.write_log); the metrics,
+    """A long run's tables are written in parts (deploy.run.parts.write_log); the metrics,
     ``report`` and ``replay`` read them as the one table they were."""
     from deploy.analysis.metrics import load_tables
-    from deploy.parts import write_log
+    from deploy.run.parts import write_log
 
     run = tmp_path / "run"
     sim = _teleop("sim", "--duration", "1.5", "--no-figures", "--out", str(run))
@@ -260,8 +260,8 @@ def test_a_long_runs_recording_is_decimated_to_its_bound(tmp_path: Path) -> None
 
     from rerun.chunk import RrdReader
 
-    from common.recording import SCENE_STRIDE, recording_bucket, write_recording
     from deploy.analysis.metrics import load_tables
+    from deploy.live.recording import SCENE_STRIDE, recording_bucket, write_recording
     from slave_station.catalyst import CATALYST_5
 
     run = tmp_path / "run"

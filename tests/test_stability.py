@@ -7,8 +7,7 @@ import pytest
 
 from common.config import ScenarioConfig, to_toml
 from common.telemetry import vector_columns
-from deploy import compare
-from deploy.analysis import stability
+from deploy.analysis import compare, stability
 from deploy.analysis.stability import classify
 
 DT = 1e-3

@@ -1,2 +1,4 @@
-"""What a run's files are made into: metrics, figures, the delivery audit, replay, the
-summary tables. Reads tables and writes files; runs no loop and starts no process."""
+"""What a run's files become: metrics, figures, summaries, the delivery audit, replay, and
+the scheme comparison (``compare``, ``comparison``, ``energy``, ``stability``,
+``tuning``). Reads tables; runs lockstep cells for the comparison; starts no real-time
+process."""

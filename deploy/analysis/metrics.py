@@ -19,7 +19,7 @@ import numpy as np
 
 from common.errors import TeleopError
 from common.telemetry import joint_columns, stack_columns, vector_columns
-from deploy.parts import read_log
+from deploy.run.parts import read_log
 
 CHATTER_WINDOW_S = 0.021
 """Length of the centred moving average whose residual is the torque "chatter"."""

@@ -31,7 +31,7 @@ from deploy.analysis.metrics import (
     stack,
     vec,
 )
-from deploy.tables import RunTableError
+from deploy.run.tables import RunTableError
 
 MAX_POINTS = 20_000
 """Largest number of points drawn per line."""
@@ -965,16 +965,7 @@ def start_figures(
     return FigureJob(draws, workers, warm=_warm_matplotlib)
 
 
-def make_figures(
-    run_dir: str | Path,
-    *,
-    title: str | None = None,
-    plane_z_m: float | None = None,
-    force_scale: float | None = None,
-    transient_s: float = 0.5,
-    tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
-    workers: int | None = None,
-) -> list[Path]:
+def make_figures(run_dir: str | Path, **options: Any) -> list[Path]:
     """Draw the run's figures into ``run_dir/figures/`` and return their paths.
 
     ``delivery.png`` is left out for a run without the delivery columns, and
@@ -985,22 +976,14 @@ def make_figures(
     (a run writing its own directory): they are drawn without reading the Parquet
     files back, which would double the memory of a long run.
 
-    ``title`` replaces the "scenario, T_d" heading otherwise built from metrics.json /
+    ``options`` are :func:`start_figures`'s: ``title`` replaces the "scenario, T_d"
+    heading otherwise built from metrics.json /
     config.toml. ``plane_z_m`` and ``force_scale`` default to the run's config, then to
     a fit of the contact samples and to 1.0. ``workers``: processes drawing (default 2
     where there are two cores; 1 draws here only). Raises :class:`RunTableError`
     naming the file and column when a table or a column the figures need is missing.
     """
-    job = start_figures(
-        run_dir,
-        title=title,
-        plane_z_m=plane_z_m,
-        force_scale=force_scale,
-        transient_s=transient_s,
-        tables=tables,
-        workers=workers,
-    )
-    return job.finish()
+    return start_figures(run_dir, **options).finish()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

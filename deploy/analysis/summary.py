@@ -344,7 +344,7 @@ def add_json_arg(parser: argparse.ArgumentParser) -> None:
 
 def to_json(metrics: Any) -> str:
     """The metrics as JSON text (NaN and inf as null, as in the files they come from)."""
-    from deploy.tables import json_clean  # numpy: not loaded before a table is printed
+    from deploy.run.tables import json_clean  # numpy: not loaded before a table is printed
 
     return json.dumps(json_clean(metrics), indent=2)
 

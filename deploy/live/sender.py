@@ -1,10 +1,10 @@
 """The live sender's work over a process's shared block: what its child runs.
 
-:class:`SenderJob` is the job ``live_sender`` of :mod:`deploy.child` (which knows the
+:class:`SenderJob` is the job ``live_sender`` of :mod:`deploy.run.child` (which knows the
 process: start, ready flag, stop, summary); here only the feed over the block's arrays
-and the sends: new rows every ``interval_s``, decimated (:class:`common.live.LiveRates`),
+and the sends: new rows every ``interval_s``, decimated (:class:`deploy.live.stream.LiveRates`),
 then the rest, a flush and the summary. Rows count as sent once a flush confirms them; a
-lost sink's rows are counted as dropped (:class:`common.live.LiveTelemetry`).
+lost sink's rows are counted as dropped (:class:`deploy.live.stream.LiveTelemetry`).
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ from collections.abc import Callable
 from typing import Any
 
 from common.arm import ArmParameters
-from common.live import (
+from common.telemetry import CycleLog
+from deploy.live.stream import (
     ChannelFeed,
     DirectionLog,
     LiveRates,
@@ -21,7 +22,6 @@ from common.live import (
     SharedBlock,
     StationFeed,
 )
-from common.telemetry import CycleLog
 
 
 def build_feed(cfg: dict[str, Any], block: SharedBlock) -> tuple[Any, Callable[[], None]]:

@@ -23,10 +23,10 @@ from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
 from deploy.analysis.metrics import compute_metrics, slave_impedance
 from deploy.analysis.report import FigureJob, start_figures
-from deploy.parts import LOG_PART_S, write_log
+from deploy.run.parts import LOG_PART_S, write_log
 from slave_station.catalyst import CATALYST_5
 
-# pyarrow and rerun (common.recording) are imported where used: ~0.4 s that a forked
+# pyarrow and rerun (deploy.live.recording) are imported where used: ~0.4 s that a forked
 # figure helper, started first, overlaps, instead of the CLI paying it before the loop.
 
 
@@ -133,7 +133,7 @@ def _write_data(
         text = json.dumps(metrics, indent=2) + "\n"
         (partial / "metrics.json").write_text(text, encoding="utf-8")
     with _timed(timings, "recording"):
-        from common.recording import write_recording
+        from deploy.live.recording import write_recording
 
         write_recording(
             str(partial / "recording.rrd"),

@@ -19,7 +19,7 @@ from common.telemetry import joint_columns, stack_columns, vector_columns
 
 
 class Rates(Protocol):
-    """How finely rows are sent live (:class:`common.live.LiveRates`): rows per min/max
+    """How finely rows are sent live (:class:`deploy.live.stream.LiveRates`): rows per min/max
     pair of the series, rows per frame of the scene."""
 
     bucket: int

@@ -4,7 +4,7 @@ The loop's logs live in one shared-memory block per process (:class:`SharedBlock
 int64 header (``done`` flag, then each log's row count, one aligned store by the loop
 after each append) and the arrays themselves (a station's :class:`~common.telemetry.CycleLog`
 rows and the runner's loop periods; the channel's two delay logs). The sender child
-(started by :mod:`deploy.child`; its work is :mod:`common.live_sender`, its own
+(started by :mod:`deploy.run.child`; its work is :mod:`deploy.live.sender`, its own
 interpreter and GIL) maps the block, and every ``interval_s`` (100 ms) sends the rows
 appended since its last pass (rows below a count are complete: the loop writes a row
 before it bumps the count) with ``send_columns`` -- one call per entity per batch, never
@@ -22,7 +22,7 @@ or that a severed sink lost, is counted in :attr:`LiveTelemetry.dropped` (rows),
 is every row after the sink is lost; the loop is never told and never waits. At exit the
 parent sets ``done``; the sender sends the rest, flushes and reports
 (:meth:`LiveTelemetry.finish`). The same block feeds the disk log writer
-(:mod:`deploy.log_writer`), which has its own ``done`` and ready slots.
+(:mod:`deploy.run.log_writer`), which has its own ``done`` and ready slots.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def open_stream(url: str, recording_id: str, application_id: str = "teleop") -> 
     """A rerun recording stream for one process, connected to ``url`` (gRPC or file)."""
     import rerun as rr
 
-    from common.recording import blueprint
+    from deploy.live.recording import blueprint
 
     rec = rr.RecordingStream(application_id, recording_id=recording_id)
     if url.startswith("file://"):
@@ -176,7 +176,7 @@ class StationFeed:
     def poll(self, rec: Any) -> int:
         """Send the rows appended since the last call, in whole buckets (the rest too once
         the loop has ended); returns rows sent."""
-        from common import recording as R
+        from deploy.live import recording as R
 
         self._catch_up()
         if not self.started:
@@ -212,7 +212,7 @@ class StationFeed:
         a = self.period_cursor
         if buf is None or b <= a:
             return
-        from common import recording as R
+        from deploy.live import recording as R
 
         idx = np.arange(a, b) % buf.shape[0]
         t = self.log.column("t", a, b)
@@ -274,7 +274,7 @@ class ChannelFeed:
 
     def poll(self, rec: Any) -> int:
         """Send the new delay-log rows of both directions; return how many were sent."""
-        from common import recording as R
+        from deploy.live import recording as R
 
         sent = 0
         for i, d in enumerate(self.dirs):

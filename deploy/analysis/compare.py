@@ -348,7 +348,7 @@ def run_cell(config_toml: str, tables_dir: str | None = None) -> dict[str, Any]:
         row.update(cell_metrics(result.master, result.slave, config, stopped=result.stopped))
         row.update(stopped=result.stopped, simulated_s=result.cycles * config.period_s)
         if tables_dir is not None:
-            from deploy.tables import write_table
+            from deploy.run.tables import write_table
 
             folder = Path(tables_dir)
             folder.mkdir(parents=True, exist_ok=True)
@@ -426,7 +426,7 @@ def _cached(path: Path, key: str) -> dict[str, Any] | None:
 
 def _save(path: Path, cell: Cell, result: dict[str, Any]) -> None:
     tmp = path.with_suffix(".json.tmp")
-    from deploy.tables import json_clean
+    from deploy.run.tables import json_clean
 
     tmp.write_text(
         json.dumps(json_clean({"key": cell.key, "config": cell.toml, "result": result}), indent=1)

@@ -11,10 +11,10 @@ Their tests are in ``tests/test_children.py`` (the writer's kill tests in
 
 The helper children of a real-time process (the log writer and the live sender):
 
-A process logs into a :class:`common.live.SharedBlock`; its helpers -- the disk log
-writer (job ``log_writer``: :class:`deploy.log_writer.WriterJob`) and the live sender
-(job ``live_sender``: :class:`common.live_sender.SenderJob`) -- each run as ``python -m
-deploy.child JOB CONFIG_JSON``, in their own interpreter, never on the loop's. The
+A process logs into a :class:`deploy.live.stream.SharedBlock`; its helpers -- the disk log
+writer (job ``log_writer``: :class:`deploy.run.log_writer.WriterJob`) and the live sender
+(job ``live_sender``: :class:`deploy.live.sender.SenderJob`) -- each run as ``python -m
+deploy.run.child JOB CONFIG_JSON``, in their own interpreter, never on the loop's. The
 protocol, the same for both:
 
 * start (:meth:`Child.start`): the child inherits the block's descriptor and maps it, not
@@ -57,17 +57,20 @@ from typing import TYPE_CHECKING, Any, Protocol
 if TYPE_CHECKING:
     import numpy as np
 
-    from common.live import ArraySpec, SharedBlock
+    from deploy.live.stream import ArraySpec, SharedBlock
 
 SUMMARY_PREFIX = "CHILD_SUMMARY "
 POLL_S = 0.05
 """How often a child looks at its stop slot and its parent (the parent's final wait)."""
 START_DELAY_ENV = "TELEOP_CHILD_START_DELAY_S"
 """Test hook: seconds every child sleeps first (a slow start, on purpose)."""
-JOBS = {"log_writer": "deploy.log_writer:WriterJob", "live_sender": "common.live_sender:SenderJob"}
+JOBS = {
+    "log_writer": "deploy.run.log_writer:WriterJob",
+    "live_sender": "deploy.live.sender:SenderJob",
+}
 """What a child can run: ``module:class``, built as ``class(cfg, block)``."""
 SENDER_STOP_TIMEOUT_S = 5.0
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class Job(Protocol):
@@ -179,7 +182,7 @@ class Child:
         env = dict(os.environ)
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.child", self.job, json.dumps(cfg)],
+            [sys.executable, "-m", "deploy.run.child", self.job, json.dumps(cfg)],
             stdin=subprocess.DEVNULL,
             stdout=subprocess.PIPE,
             text=True,
@@ -253,7 +256,7 @@ class LiveSender(Child):
     ``feed`` describes the child's feed (``{"kind": "station", "columns": [...], "kp": ..,
     "plane_z_m": ..}`` or ``{"kind": "channel", "directions": ["m2s", "s2m"]}``); ``arrays``
     the shared arrays (station: ``rows``, ``period_ns``; channel: ``log_<direction>``) to
-    create and own, or an existing :class:`~common.live.SharedBlock` holding them (shared
+    create and own, or an existing :class:`~deploy.live.stream.SharedBlock` holding them (shared
     with the log writer; its creator unlinks it). At the default priority, not nice 10:
     a browser on the same machine (Chromium's GPU process runs at nice -8) starved a
     lower-priority sender for the whole run; a decimated stream costs about 3 % of a core.
@@ -268,7 +271,7 @@ class LiveSender(Child):
         arrays: dict[str, ArraySpec] | SharedBlock,
         interval_s: float = 0.1,
     ) -> None:
-        from common.live import DONE, LIVE_READY, SharedBlock
+        from deploy.live.stream import DONE, LIVE_READY, SharedBlock
 
         self.url = url
         self.recording_id = recording_id
@@ -298,7 +301,7 @@ class LiveSender(Child):
         """Tell the child to finish, wait (5 s, then kill), unlink an own block; its summary."""
         if self.result is not None:
             return self.result
-        from common.live import MAX_LOGS
+        from deploy.live.stream import MAX_LOGS
 
         self.signal(1)
         got, errors = self.wait()
@@ -342,14 +345,14 @@ def serve(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m deploy.child JOB CONFIG_JSON``: the child's side of the protocol."""
+    """``python -m deploy.run.child JOB CONFIG_JSON``: the child's side of the protocol."""
     name, text = (sys.argv[1:] if argv is None else argv)[:2]
     delay_s = float(os.environ.get(START_DELAY_ENV) or 0.0)
     if delay_s > 0:  # the test hook: before anything is read or mapped
         time.sleep(delay_s)
     cfg = json.loads(text)
     parent = Parent(**cfg["parent"])
-    from common.live import SharedBlock
+    from deploy.live.stream import SharedBlock
 
     block = SharedBlock(cfg["arrays"], fd=int(cfg["fd"]), name=cfg["shm"])
     try:

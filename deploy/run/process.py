@@ -23,9 +23,9 @@ from typing import Any
 
 from common.config import ScenarioConfig
 from common.errors import ConfigError
-from deploy import keys
-from deploy.parts import LOG_PART_S
+from deploy.run.parts import LOG_PART_S
 from deploy.scenarios import resolve, scheme_args, with_overrides
+from deploy.security import keys
 
 DEFAULT_FIFO_PRIORITY = 50
 """Asked for by every real-time process; without root or CAP_SYS_NICE it is refused and
@@ -40,7 +40,7 @@ EXIT_PEER_TIMEOUT = 3
 MIN_FREE_OUT_BYTES = 2**20
 """Space ``--out`` must have at start: a few seconds of logs and the summaries. Less
 than the run needs is said, not refused: the log stops when the disk is full, the loop
-goes on (:class:`deploy.log_writer.Writer`)."""
+goes on (:class:`deploy.run.log_writer.Writer`)."""
 LOG_BYTES_PER_S = {"master": 300_000, "slave": 380_000, "channel": 70_000}
 """What each process's Parquet logs take on disk, bytes a second of run (measured on
 paper-td0, zstd: 230, 290 and 53 kB/s; a margin of about 1.3x): the start-up check's
@@ -282,6 +282,24 @@ def process_config(args: argparse.Namespace, td_s: float | None = None) -> Scena
     )
 
 
+def prepare(
+    args: argparse.Namespace, role: str, td_s: float | None = None
+) -> tuple[ScenarioConfig, Any, float]:
+    """What every real-time process checks before anything starts (a
+    :class:`~common.errors.TeleopError` if refused): its config (with ``--duration`` and
+    the channel's ``td_s``), its Zenoh config (``--keys``, no SHM), its run length (s,
+    inf: until stopped) and its ``--out`` against that length."""
+    from common.transport import session_config
+
+    config = process_config(args, td_s)
+    zcfg = session_config(
+        args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
+    )
+    length_s = run_length_s(args, config)
+    check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
+    return config, zcfg, length_s
+
+
 def check_out_dir(
     out: str | None, role: str = "", length_s: float = 0.0, bytes_per_s: float = 0.0
 ) -> str | None:
@@ -381,7 +399,7 @@ def open_block(args: argparse.Namespace, arrays: dict[str, Any]) -> Any:
     """
     if not (args.out or args.rerun_url):
         return None
-    from common.live import SharedBlock
+    from deploy.live.stream import SharedBlock
 
     need = SharedBlock.layout(arrays)[1]
     shm = Path("/dev/shm")
@@ -418,12 +436,12 @@ def positive(text: str) -> float:
 
 
 def start_live(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
-    """The live telemetry sender child of one process (:class:`deploy.child.LiveSender`),
+    """The live telemetry sender child of one process (:class:`deploy.run.child.LiveSender`),
     or None without ``--rerun-url``."""
     if not args.rerun_url:
         return None
-    from common.live import LiveRates
-    from deploy.child import LiveSender
+    from deploy.live.stream import LiveRates
+    from deploy.run.child import LiveSender
 
     rid = args.recording_id or f"teleop-{args.id}"
     rates = LiveRates.from_hz(feed["period_s"], args.live_hz, args.live_scene_hz)
@@ -432,11 +450,11 @@ def start_live(args: argparse.Namespace, role: str, feed: dict[str, Any], block:
 
 
 def start_writer(args: argparse.Namespace, role: str, feed: dict[str, Any], block: Any) -> Any:
-    """The disk log writer child of one process (:mod:`deploy.log_writer`), or None
+    """The disk log writer child of one process (:mod:`deploy.run.log_writer`), or None
     without ``--out``."""
     if not args.out:
         return None
-    from deploy.log_writer import LogWriter
+    from deploy.run.log_writer import LogWriter
 
     period_s = float(feed.get("period_s", 1e-3))
     part_rows = max(1, round(args.log_part_s / period_s))
@@ -458,6 +476,18 @@ def say_crashed(role: str, exc: BaseException, debug: bool) -> None:
     print(f"[{role}] crashed: {type(exc).__name__}: {reason}", file=sys.stderr, flush=True)
 
 
+def start_children(
+    args: argparse.Namespace, role: str, block: Any, writer_feed: dict, live_feed: dict
+) -> Children:
+    """The log writer and the live sender of one process over its ``block``, started
+    before its loop (either None where not asked for: no ``--out``, no ``--rerun-url``)."""
+    return Children(
+        start_writer(args, role, writer_feed, block),
+        start_live(args, role, live_feed, block),
+        block,
+    )
+
+
 class Children:
     """A process's log writer and live sender (either may be None) over one shared block.
 
@@ -475,7 +505,7 @@ class Children:
 
     def discard(self) -> None:
         """No run happened: stop both, write no file, unlink the block."""
-        from deploy.log_writer import DISCARD
+        from deploy.run.log_writer import DISCARD
 
         if self.writer is not None:
             self.writer.stop(DISCARD)
@@ -488,8 +518,8 @@ class Children:
         live sender's stream to be open. A child not ready by then is said on stderr and
         the loop starts without it (the writer still maps the block when it gets there;
         a sender streams late). ``stop`` set (SIGINT, SIGTERM) ends the wait at once."""
-        from common.live import READY_TIMEOUT_S
-        from deploy.child import wait_ready
+        from deploy.live.stream import READY_TIMEOUT_S
+        from deploy.run.child import wait_ready
 
         names = {"writer": "log writer", "sender": "live telemetry"}
         children = [c for c in (self.writer, self.live) if c is not None]

@@ -2,7 +2,7 @@
 
 A long run's logs are rolled into Parquet parts (``master.part0000.parquet``,
 ``master.part0001.parquet``, ...), so that no single file grows with the run: the
-processes' logs as they are written (:class:`deploy.log_writer.ParquetSink`), the run
+processes' logs as they are written (:class:`deploy.run.log_writer.ParquetSink`), the run
 directory's tables when they are gathered (:func:`write_log`). A log of one part is
 ``master.parquet`` as before. :func:`read_log` reads either as one table, :func:`log_files`
 lists the files.
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from deploy.tables import RunTableError, Table, read_table, write_table
+from deploy.run.tables import RunTableError, Table, read_table, write_table
 
 LOG_PART_S = 600.0
 """A log is rolled into a new part every this many seconds of rows (``--log-part-s``)."""

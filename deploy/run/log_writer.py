@@ -1,8 +1,8 @@
 """The disk log writer: a low-priority child that streams a process's logs to Parquet.
 
-Job ``log_writer`` of :mod:`deploy.child` (the protocol: start, ready, stop, summary),
+Job ``log_writer`` of :mod:`deploy.run.child` (the protocol: start, ready, stop, summary),
 started by :class:`LogWriter`. A real-time process logs into a shared-memory block
-(:class:`common.live.SharedBlock`: the station's cycle rows, its delivery audit and the
+(:class:`deploy.live.stream.SharedBlock`: the station's cycle rows, its delivery audit and the
 runner's loop periods; the channel's two delay logs) and bumps a row count after each
 row; this child, in its own interpreter (no GIL shared with the loop, no file I/O on
 the 1 ms path), maps the block (then says ``WRITER_READY``: the parent's loop starts
@@ -13,7 +13,7 @@ as one Parquet row group every ``interval_s`` (1 s) to a hidden
 the start, no longer name a live process: kill -9, a crash in C -- seen however late
 the writer got going), it writes every row still committed, closes the file (footer)
 and renames it to ``<name>`` -- the same file, columns and types
-:func:`deploy.tables.write_table` writes -- so a crash loses at most the rows staged in
+:func:`deploy.run.tables.write_table` writes -- so a crash loses at most the rows staged in
 the log (64 cycles), never more than a second. After a parent's death it also leaves
 ``<role>.json`` with a ``crashed`` record (the parent writes its own summary only once
 the log is closed).
@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from common.live import WRITER_DONE, WRITER_READY, SharedBlock
 from common.telemetry import STAGE_ROWS
-from deploy.child import Child
-from deploy.parts import part_path
+from deploy.live.stream import WRITER_DONE, WRITER_READY, SharedBlock
+from deploy.run.child import Child
+from deploy.run.parts import part_path
 
 FINISH = 1
 """``WRITER_DONE`` value: the loop ended; write the rest and close the files."""
@@ -185,7 +185,7 @@ class ParquetSink:
 
     ``part_rows``: roll into a new part after this many rows (None: one file). A log of
     one part is ``<name>``; one of several is ``<stem>.partNNNN.parquet`` (each a whole
-    Parquet file, readable as soon as it is closed: :func:`deploy.parts.read_log`).
+    Parquet file, readable as soon as it is closed: :func:`deploy.run.parts.read_log`).
     """
 
     def __init__(self, path: Path, part_rows: int | None = None) -> None:
@@ -247,7 +247,7 @@ class ParquetSink:
 def _arrow_table(columns: dict[str, np.ndarray]) -> Any:
     import pyarrow as pa
 
-    # As deploy.tables.write_table: ``phase`` is an integer column, the rest as they are.
+    # As deploy.run.tables.write_table: ``phase`` is an integer column, the rest as they are.
     return pa.table(
         {
             name: (v.astype(np.int8) if name == "phase" else np.ascontiguousarray(v))
@@ -397,7 +397,7 @@ def _crash_stub(out: Path, role: str, writer: Writer) -> None:
         },
         "log": writer.summary(),
     }
-    from deploy.tables import write_json
+    from deploy.run.tables import write_json
 
     write_json(out / f"{role}.json", stub)
 
