@@ -14,6 +14,7 @@ the run from what they left.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import functools
 import json
@@ -562,6 +563,19 @@ def _supervise(procs: dict[str, subprocess.Popen], length_s: float, slack_s: flo
         return True
 
 
+def stop_viewer(server: subprocess.Popen, timeout_s: float = 5.0) -> None:
+    """Stop the web viewer's process group: SIGTERM, then SIGKILL what outlives
+    ``timeout_s`` (a loaded host can take longer than that to let go of its sockets)."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(server.pid, signal.SIGTERM)
+    try:
+        server.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(server.pid, signal.SIGKILL)
+        server.wait(timeout_s)
+
+
 def _linger(seconds: float) -> None:
     """Keep serving the web viewer (the run is written): SIGINT or SIGTERM end it."""
     for sig in (signal.SIGINT, signal.SIGTERM):  # ignored while the run was written
@@ -643,9 +657,8 @@ def _main_demo(args: argparse.Namespace) -> int:
     try:
         return _run_demo(run, rerun_url, keys_dir, viewer_handle)
     finally:
-        if isinstance(viewer_handle, subprocess.Popen):  # the web viewer's process group
-            os.killpg(viewer_handle.pid, signal.SIGTERM)
-            viewer_handle.wait(5)
+        if isinstance(viewer_handle, subprocess.Popen):
+            stop_viewer(viewer_handle)
 
 
 EXIT_STOPPED = 130

@@ -20,6 +20,7 @@ from common.telemetry import vector_columns
 from deploy import cli
 from deploy.analysis import compare
 from deploy.analysis.comparison import METRICS, TRACKING_BOUND_M, cell_metrics
+from deploy.scenarios import path_of
 from tests.conftest import ROOT, run_cli
 
 ISSUE_COLUMNS = (
@@ -103,7 +104,7 @@ def test_a_diverging_cell_stops_early_and_the_grid_goes_on(tmp_path):
     # The paper's slave with a 1000 times lighter impedance mass: its explicit impedance
     # model blows up within a few ticks (absurd gains, run with --unsafe-gains).
     bad = tmp_path / "absurd.toml"
-    base = (Path(compare.__file__).parent / "scenarios" / "paper-td0.toml").read_text()
+    base = path_of("paper-td0").read_text()
     bad.write_text(base.replace("[slave]\n", "[slave]\nmass_kg = [0.01, 0.01, 0.01]\n"))
     out = tmp_path / "cmp"
     proc = run_cli(

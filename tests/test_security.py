@@ -412,9 +412,8 @@ def test_a_flood_from_an_authorised_peer_is_cut_and_adopts_nothing_out_of_order(
 
 
 def test_the_web_viewer_listens_on_loopback_only():
-    import signal
 
-    from deploy.realtime import start_viewer
+    from deploy.realtime import start_viewer, stop_viewer
 
     url, proc = start_viewer("web")
     try:
@@ -425,8 +424,8 @@ def test_the_web_viewer_listens_on_loopback_only():
         ]
         seen = [s for pid in group for s in _listening(pid)]
     finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(10)
+        stop_viewer(proc)
+    assert proc.poll() is not None  # the group is gone, whatever the load
     assert len(seen) >= 2, seen  # the gRPC proxy and the web server
     assert all(a in ("127.0.0.1", "::1") for a, _ in seen), seen
     assert url.startswith("rerun+http://127.0.0.1:")
