@@ -44,6 +44,12 @@ every held sample still within ``[safety] max_lateness_s`` at once (up to 20 at 
 defaults). A config file's own value is replaced; the overrides may set another."""
 
 
+NO_SHM = ("transport/shared_memory/enabled", False)
+"""Zenoh's shared-memory transport off in every session: the control samples are far
+under its 3 kB threshold, and each session left a ``/dev/shm/<n>.zenoh`` file behind at
+its exit."""
+
+
 def session_config(
     config_file: str | None,
     listen: list[str],
@@ -71,7 +77,7 @@ def session_config(
         cfg = zenoh.Config()
     if mode is not None and mode not in _MODES:
         raise ConfigError(source, "mode", f"must be one of {list(_MODES)}, got {mode!r}")
-    changes: list[tuple[str, object]] = [(TX_QUEUE_PATH, TX_QUEUE_BATCHES)]
+    changes: list[tuple[str, object]] = [(TX_QUEUE_PATH, TX_QUEUE_BATCHES), NO_SHM]
     if mode is not None:
         changes.append(("mode", mode))
     if listen or not config_file:

@@ -257,16 +257,6 @@ def run_length_s(args: argparse.Namespace, config: ScenarioConfig) -> float:
     return config.duration_s if args.duration is None else float(args.duration)
 
 
-NO_ZENOH_SHM = {"transport/shared_memory/enabled": False}
-"""Zenoh's shared-memory transport off: the control samples are far under its 3 kB
-threshold, and each session left a ``/dev/shm/<n>.zenoh`` file behind at its exit."""
-
-
-def zenoh_overrides(args: argparse.Namespace, role: str) -> dict[str, Any]:
-    """What every process sets on its Zenoh config: :func:`zenoh_security`, and no SHM."""
-    return {**NO_ZENOH_SHM, **(zenoh_security(args, role) or {})}
-
-
 def process_config(args: argparse.Namespace, td_s: float | None = None) -> ScenarioConfig:
     """The scenario of ``--scenario`` with ``--duration`` (and the channel's ``--td``);
     ``--duration inf`` keeps the scenario's (finite) duration in the config: the run's
@@ -293,7 +283,7 @@ def prepare(
 
     config = process_config(args, td_s)
     zcfg = session_config(
-        args.zenoh_config, args.listen, args.connect, overrides=zenoh_overrides(args, role)
+        args.zenoh_config, args.listen, args.connect, overrides=zenoh_security(args, role)
     )
     length_s = run_length_s(args, config)
     check_out_dir(args.out, role, length_s, LOG_BYTES_PER_S[role])
