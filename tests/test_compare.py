@@ -223,6 +223,9 @@ def test_cells_are_seeded_from_their_config_and_set_both_links():
     other = replace_path(constant, "scheme.unsafe_gains", True)
     other = replace_path(other, "scheme.wave.impedance_n_s_per_m", 77.0)
     assert compare.channel_seed(other) == constant.channel.seed
+    # Nor does a key that does not shape the channel (a device's, the hand's).
+    other = replace_path(constant, "master.openhaptics.stall_periods", 99)
+    assert compare.channel_seed(other) == constant.channel.seed
     assert compare.channel_seed(replace_path(constant, "duration_s", 3.0)) != constant.channel.seed
 
 

@@ -243,12 +243,14 @@ def check_grid(grid: Grid, sources: dict[str, str] | None = None) -> None:
 
 
 def channel_seed(config: ScenarioConfig) -> int:
-    """The cell's channel seed: a hash of its config without the ``[scheme]`` table and
-    the seed itself (every scheme sees the same channel, whatever the schemes' tables)."""
+    """The cell's channel seed: a hash of what shapes its channel -- the task, its length,
+    period and seed, the ``[channel]`` table without the seed itself. Every scheme sees the
+    same channel whatever its tables, and a key added elsewhere (a device's, a scheme's)
+    leaves every cell's channel as it was."""
     data = to_dict(config)
-    data.pop("scheme")
     data["channel"].pop("seed")
-    text = json.dumps(data, sort_keys=True)
+    shaping = {k: data[k] for k in ("name", "duration_s", "period_s", "seed", "channel")}
+    text = json.dumps(shaping, sort_keys=True)
     return int(hashlib.sha256(text.encode()).hexdigest()[:8], 16) & 0x7FFFFFFF
 
 
