@@ -40,7 +40,7 @@ from deploy.live.stream import READY_TIMEOUT_S
 from deploy.run.child import Parent, die_with_parent
 from deploy.run.log_writer import STOP_TIMEOUT_S
 from deploy.run.overload import HINT, overloaded_processes
-from deploy.run.parts import read_log
+from deploy.run.parts import gather_problem, read_log
 from deploy.run.process import (
     LOG_BYTES_PER_S,
     PEER_TIMEOUT_S,
@@ -435,6 +435,11 @@ def save_run(
 ) -> str | None:
     """:func:`write_outputs`; None, or why it could not gather (the processes' files
     then stay where they are, in ``work_dir``: nothing is copied onto a full disk)."""
+    logs = ["master.parquet", "slave.parquet"]
+    logs += [f"channel_{d.name}.parquet" for d in topology.load().directions]
+    problem = gather_problem(work_dir, logs)
+    if problem:
+        return problem
     try:
         write_outputs(out, config, work_dir, figures, interrupted)
         return None

@@ -280,3 +280,27 @@ def test_a_long_runs_recording_is_decimated_to_its_bound(tmp_path: Path) -> None
             rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
     assert rows["/slave/f_e"] == rows["/master/x_m"] == 2 * -(-n // bucket) <= most
     assert rows["/world/slave/arm"] == -(-n // (SCENE_STRIDE * bucket))
+
+
+def test_a_run_too_large_for_memory_keeps_its_logs_and_says_so(tmp_path: Path, monkeypatch):
+    """The gather reads a run's whole tables: where they would not fit in memory, the
+    demo says so and leaves the logs (in parts) where they are, rather than being killed
+    half-way (the machine's memory is what the footers say against MemAvailable)."""
+    from deploy import realtime
+    from deploy.run import parts
+    from deploy.scenarios import resolve
+
+    work = tmp_path / "run.processes"
+    rows = {"t": np.arange(4000) * 1e-3, "x": np.zeros(4000)}
+    for name in ("master", "slave", "channel_m2s", "channel_s2m"):
+        parts.write_log(work / f"{name}.parquet", rows, part_rows=1000)
+    need = parts.GATHER_FACTOR * 4 * 4000 * 2 * 8
+    names = ["master.parquet", "slave.parquet", "channel_m2s.parquet", "channel_s2m.parquet"]
+    assert parts.gather_problem(work, names, available_b=int(need) + 1) is None
+    said = parts.gather_problem(work, names, available_b=int(need) - 1)
+    assert said is not None and "GiB of memory" in said
+    monkeypatch.setattr(parts, "available_memory_bytes", lambda: 1000)
+    out = tmp_path / "run"
+    problem = realtime.save_run(out, resolve("paper-td0"), work, figures=False)
+    assert problem is not None and "GiB of memory" in problem
+    assert not out.exists() and len(parts.log_files(work, "master.parquet")) == 4

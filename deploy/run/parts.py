@@ -59,3 +59,48 @@ def write_log(path: Path, table: Mapping[str, np.ndarray], part_rows: int) -> li
         files.append(part_path(path, k))
         write_table(files[-1], {c: v[a : a + part_rows] for c, v in table.items()})
     return files
+
+
+GATHER_FACTOR = 3.0
+"""Memory a run's gather takes per byte of its tables in memory: the tables, the run
+directory's copy of a column at a time, the metrics' and the recording's work arrays
+(measured on a one-hour demo: about 2.2 GB of tables, under 7 GB at the peak)."""
+
+
+def table_bytes(directory: str | Path, name: str) -> int:
+    """Bytes log ``name`` of ``directory`` takes in memory, float64 columns (from the
+    Parquet footers: nothing is read)."""
+    import pyarrow.parquet as pq
+
+    total = 0
+    for f in log_files(directory, name):
+        meta = pq.ParquetFile(f).metadata
+        total += meta.num_rows * meta.num_columns * 8
+    return total
+
+
+def available_memory_bytes() -> int | None:
+    """``MemAvailable`` of ``/proc/meminfo`` (None where there is none)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
+def gather_problem(
+    directory: str | Path, names: Iterable[str], available_b: int | None = None
+) -> str | None:
+    """Why the logs ``names`` of ``directory`` cannot be gathered in this machine's
+    memory (None: they can). A run longer than memory allows keeps its logs, in parts,
+    readable one part at a time, rather than being killed half-way through its gather."""
+    need = GATHER_FACTOR * sum(table_bytes(directory, n) for n in names)
+    free = available_memory_bytes() if available_b is None else available_b
+    if free is None or need <= free:
+        return None
+    return (
+        f"gathering its tables needs about {need / 2**30:.1f} GiB of memory, "
+        f"{free / 2**30:.1f} GiB is available (each part reads alone: deploy.run.parts)"
+    )
