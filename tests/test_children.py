@@ -24,24 +24,15 @@ import time
 from pathlib import Path
 
 from deploy.run.child import Parent
+from tests.tools.procs import stat
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _stat(pid: int) -> tuple[int, str, int] | None:
-    """Parent pid, state and start time of ``pid``, or None."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text[text.rindex(")") + 2 :].split()
-    return int(fields[1]), fields[0], int(fields[19])
 
 
 def _ends_within(pid: int, timeout_s: float) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        got = _stat(pid)
+        got = stat(pid)
         if got is None or got[1] in ("Z", "X"):
             return True
         time.sleep(0.05)
@@ -58,7 +49,7 @@ def _killed_parent(script: str, timeout_s: float = 60.0) -> int:
         line = parent.stdout.readline() if parent.stdout else ""
         assert line.strip().isdigit(), line
         child = int(line)
-        assert _stat(child) is not None
+        assert stat(child) is not None
     finally:
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout_s)
@@ -69,16 +60,16 @@ def test_a_dead_or_recycled_parent_is_seen_as_gone() -> None:
     me = Parent.me()
     assert me.alive() and not Parent(me.pid, (me.start or 0) + 1).alive()  # a recycled pid
     child = subprocess.Popen([sys.executable, "-c", "pass"])
-    stat = _stat(child.pid)
-    assert stat is not None
+    first = stat(child.pid)
+    assert first is not None
     deadline = time.monotonic() + 30.0
-    while (_stat(child.pid) or (0, "Z"))[1] != "Z" and time.monotonic() < deadline:
+    while (stat(child.pid) or (0, "Z"))[1] != "Z" and time.monotonic() < deadline:
         time.sleep(0.01)
     try:
-        assert not Parent(child.pid, stat[2]).alive()  # a zombie has ended
+        assert not Parent(child.pid, first[2]).alive()  # a zombie has ended
     finally:
         child.wait()
-    assert not Parent(child.pid, stat[2]).alive()
+    assert not Parent(child.pid, first[2]).alive()
 
 
 SPAWNING_PARENT = """
@@ -95,7 +86,7 @@ def test_a_launched_process_gets_sigterm_when_its_launcher_dies() -> None:
     try:
         assert _ends_within(child, 10.0), "the child outlived its launcher"
     finally:
-        if _stat(child):
+        if stat(child):
             os.kill(child, signal.SIGKILL)
 
 
@@ -112,10 +103,10 @@ def _forked_child(parent: int, timeout_s: float) -> int:
     """The first child of ``parent`` seen in /proc within ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        for stat in Path("/proc").glob("[0-9]*/stat"):
-            got = _stat(int(stat.parent.name))
+        for path in Path("/proc").glob("[0-9]*/stat"):
+            got = stat(int(path.parent.name))
             if got is not None and got[0] == parent:
-                return int(stat.parent.name)
+                return int(path.parent.name)
         time.sleep(0.05)
     raise AssertionError(f"process {parent} forked no child in {timeout_s:g} s")
 
@@ -129,12 +120,12 @@ def test_the_split_lockstep_child_stops_when_its_parent_dies() -> None:
         pid = int(parent.stdout.readline()) if parent.stdout else 0
         child = _forked_child(pid, 60.0)
         time.sleep(1.0)  # both sides are ticking
-        assert _stat(child) is not None and parent.poll() is None
+        assert stat(child) is not None and parent.poll() is None
     finally:
         parent.send_signal(signal.SIGKILL)
         parent.wait(60)
     try:
         assert _ends_within(child, 20.0), "the lockstep master side outlived its parent"
     finally:
-        if _stat(child):
+        if stat(child):
             os.kill(child, signal.SIGKILL)

@@ -35,6 +35,7 @@ from deploy.run.tables import read_table
 from master_station.node import COLUMNS as MASTER_COLUMNS
 from slave_station.node import COLUMNS as SLAVE_COLUMNS
 from tests.conftest import check_station_run
+from tests.tools.procs import descendants, processes, stat
 
 ROOT = Path(__file__).resolve().parents[1]
 PEER_TIMEOUT_S = 30.0  # start-up under a loaded VM: imports alone take seconds
@@ -103,19 +104,9 @@ def _check_killed_log(t: np.ndarray, t_kill: float, t_dead: float) -> None:
     assert t_kill - 1.0 <= t[-1] <= t_dead + 0.1, (t[-1], t_kill, t_dead)
 
 
-def _stat(pid: int) -> tuple[int, str, int] | None:
-    """Parent pid, state and start time (clock ticks since boot) of ``pid``, or None."""
-    try:
-        text = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return None
-    fields = text[text.rindex(")") + 2 :].split()
-    return int(fields[1]), fields[0], int(fields[19])
-
-
 def _running(pid: int, start: int) -> bool:
     """Whether the process ``pid`` that started at ``start`` still runs (not a zombie)."""
-    got = _stat(pid)
+    got = stat(pid)
     return got is not None and got[1] != "Z" and got[2] == start
 
 
@@ -123,12 +114,12 @@ def _writer_of(proc: subprocess.Popen, timeout_s: float = 60.0) -> dict:
     """The log writer child of ``proc`` once it runs: pid, start time, block name."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
-        for pid in _descendants(proc.pid):
+        for pid in descendants(proc.pid):
             try:
                 argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[:-1]
             except OSError:
                 continue
-            got = _stat(pid)
+            got = stat(pid)
             if got is not None and any(
                 a in (b"log_writer", b"deploy.run.log_writer") for a in argv
             ):
@@ -274,8 +265,8 @@ def test_a_writer_that_starts_after_its_parent_died_writes_every_row(
     out, _ = parent.communicate(timeout=60)
     assert parent.returncode == -signal.SIGKILL
     got = json.loads(out)
-    stat = _stat(got["pid"])
-    writer = {**got, "start": stat[2] if stat else 0}
+    st = stat(got["pid"])
+    writer = {**got, "start": st[2] if st else 0}
     _check_writers_end([writer], 60.0)
     table = read_table(tmp_path / "master.parquet")
     assert np.array_equal(table["t"], np.arange(n) * 1e-3)
@@ -467,32 +458,8 @@ def test_the_log_writer_streams_the_table_the_process_wrote(tmp_path: Path) -> N
     assert not (SHM / block.name).exists()
 
 
-def _processes() -> dict[int, tuple[int, str]]:
-    """pid -> (parent pid, state) of every live process."""
-    out = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:
-            continue
-        fields = text[text.rindex(")") + 2 :].split()
-        out[int(stat.parent.name)] = (int(fields[1]), fields[0])
-    return out
-
-
-def _descendants(pid: int) -> set[int]:
-    procs, found, todo = _processes(), set(), [pid]
-    while todo:
-        parent = todo.pop()
-        for child, (ppid, _) in procs.items():
-            if ppid == parent and child not in found:
-                found.add(child)
-                todo.append(child)
-    return found
-
-
 def _alive(pids: set[int]) -> set[int]:
-    procs = _processes()
+    procs = processes()
     return {p for p in pids if p in procs and procs[p][1] != "Z"}  # a zombie has ended
 
 
@@ -521,7 +488,7 @@ def _start_demo(out: Path, tid: str) -> tuple[subprocess.Popen, Path]:
     )
     deadline = time.monotonic() + 40.0
     while time.monotonic() < deadline:
-        for child in _descendants(demo.pid):
+        for child in descendants(demo.pid):
             try:
                 argv = Path(f"/proc/{child}/cmdline").read_bytes().split(b"\0")
             except OSError:
@@ -540,7 +507,7 @@ def _start_demo(out: Path, tid: str) -> tuple[subprocess.Popen, Path]:
 @pytest.mark.slow
 def test_the_demo_s_processes_die_with_it(tmp_path: Path) -> None:
     demo, _ = _start_demo(tmp_path / "out", "orph")
-    children = _descendants(demo.pid)
+    children = descendants(demo.pid)
     try:
         assert len(children) >= 3  # channel, slave, master (and their helpers)
         demo.kill()

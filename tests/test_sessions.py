@@ -21,6 +21,7 @@ from deploy.run.child import START_DELAY_ENV
 from deploy.run.log_writer import FINISH, LogWriter
 from deploy.run.parts import log_files, read_log
 from master_station.node import COLUMNS as MASTER_COLUMNS
+from tests.tools.procs import descendants
 
 ROOT = Path(__file__).resolve().parents[1]
 SHM = Path("/dev/shm")
@@ -39,27 +40,6 @@ def _teleop(*args: str, env: dict[str, str] | None = None) -> subprocess.Popen:
 
 def _shm_names() -> set[str]:
     return {p.name for p in SHM.iterdir()} if SHM.is_dir() else set()
-
-
-def _descendants(pid: int) -> list[int]:
-    """Live processes whose ancestry reaches ``pid``."""
-    parent = {}
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            text = stat.read_text()
-        except OSError:
-            continue
-        fields = text[text.rindex(")") + 2 :].split()
-        if fields[0] not in ("Z", "X"):
-            parent[int(stat.parent.name)] = int(fields[1])
-    found = []
-    for p in parent:
-        q = p
-        while q in parent and q != pid:
-            q = parent[q]
-        if q == pid and p != pid:
-            found.append(p)
-    return found
 
 
 def _shm_mapped_bytes(pid: int) -> int:
@@ -162,7 +142,7 @@ def test_duration_inf_runs_until_sigint_and_writes_the_run_in_parts(tmp_path: Pa
     assert np.all(np.diff(t) > 0)  # one run, in order, across the parts
     assert np.array_equal(pq.read_table(out / "master.parquet").column("t").to_numpy(), t)
     assert metrics["duration_s"] == pytest.approx(t[-1] - t[0] + 1e-3)
-    assert not _descendants(demo.pid)
+    assert not descendants(demo.pid, live=True)
 
 
 @pytest.mark.slow
@@ -176,7 +156,7 @@ def test_a_stop_during_start_up_leaves_nothing_and_says_so(tmp_path: Path, sig: 
         env={START_DELAY_ENV: "10"},
     )  # fmt: skip
     time.sleep(3.0)
-    kids = _descendants(demo.pid)
+    kids = descendants(demo.pid, live=True)
     demo.send_signal(sig)
     _, err = demo.communicate(timeout=60)
     assert demo.returncode == 130, err
@@ -185,7 +165,7 @@ def test_a_stop_during_start_up_leaves_nothing_and_says_so(tmp_path: Path, sig: 
     assert "stopped during start-up" in err.splitlines()[-1]
     assert not out.exists() and not (tmp_path / "run.processes").exists()
     time.sleep(0.5)
-    assert not [p for p in kids if Path(f"/proc/{p}").exists() and _descendants(1).count(p)]
+    assert not [p for p in kids if Path(f"/proc/{p}").exists() and p in descendants(1, live=True)]
     left = {n for n in _shm_names() - before if n.startswith("teleop_") or n.endswith(".zenoh")}
     assert not left
 
