@@ -24,7 +24,7 @@ import pytest
 from common.config import MasterConfig, OpenHapticsConfig, ScenarioConfig, from_mapping
 from common.errors import ConfigError, DeviceError
 from common.safety import Mode
-from deploy.scenarios import resolve, with_overrides
+from deploy.scenarios import path_of, resolve, with_overrides
 from master_station.node import MasterNode
 from master_station.openhaptics import OpenHapticsDevice, find_library
 from master_station.station import COLUMNS
@@ -345,7 +345,9 @@ def _demo(
     # A stall is a FAULT after stall_periods (its own test, above); this VM stalls for
     # tens of ms at times, so the demo allows 250 ms before it calls the fake stalled.
     scenario = tmp_path / f"{name}.toml"
-    scenario.write_text("[master.openhaptics]\nstall_periods = 250\n")
+    scenario.write_text(
+        path_of("paper-td0").read_text() + "\n[master.openhaptics]\nstall_periods = 250\n"
+    )
     cmd = [sys.executable, "-m", "deploy.realtime", "--device", "openhaptics", "--insecure"]
     cmd += ["--scenario", str(scenario)]
     cmd += ["--no-figures", "--out", str(out), "--fifo", "0"]
@@ -373,9 +375,11 @@ def test_the_demo_runs_the_task_through_the_driver(libhd: Path, tmp_path: Path) 
     lag = master["device"]["command_lag_ticks"]  # the slot pair's: one servo period
     assert lag["0"] == 0 and lag["1"] >= 0.99 * sum(lag.values())
     assert run["events"] == ["init", "disable", "enable", "disable", "stop", "close"]
+    # What follows needs the CPU the task assumes: the fake's hand moves on its own
+    # clock, and a master starved of its cycles follows it late (it stays safe: above).
+    if metrics["cycles"]["master"] < 0.9 * metrics["duration_s"] / 1e-3:
+        pytest.skip(f"host overloaded, tracking and contact not judged: {metrics['overloaded']}")
     assert metrics["contact"]["fraction"] > 0.2 and metrics["contact"]["mean_force_n"] > 0.3
-    if metrics["cycles"]["master"] < 0.9 * 25_000:  # the tracking needs the CPU it assumes
-        pytest.skip(f"host overloaded, tracking not judged: {metrics['overloaded']}")
     assert metrics["tracking"]["rmse_free_m"] < 2 * SIMULATED_FREE_RMS_M
 
 
