@@ -318,19 +318,6 @@ class RealtimeRunner:
             "said": said,
         }
 
-    def period_column_ms(self, n_rows: int) -> np.ndarray:
-        """Per-row loop period (ms) for a table of ``n_rows`` rows (row j = cycle j).
-
-        Row 0 has no previous cycle: NaN. Rows beyond the recorded periods (past the
-        run, or older than the ring) are NaN too.
-        """
-        out = np.full(n_rows, np.nan)
-        cap = self._period.shape[0]
-        a, b = max(1, self.cycles - cap), min(n_rows, self.cycles)
-        if b > a:
-            out[a:b] = self._period[np.arange(a, b) % cap] * 1e-6
-        return out
-
 
 @functools.cache
 def host_clock_id() -> str:

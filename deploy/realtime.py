@@ -418,18 +418,6 @@ def _ran_s(master: dict[str, np.ndarray], period_s: float) -> float | None:
     return float(t[-1] - t[0] + period_s) if t is not None and t.size else None
 
 
-def copy_raw(out: Path, work_dir: Path) -> Path:
-    """The processes' own files (tables, summaries, logs) under ``out/processes``."""
-    raw = out / "processes"
-    raw.mkdir(parents=True, exist_ok=True)
-    for f in work_dir.iterdir():
-        if f.is_file() and not f.name.startswith("."):  # not a writer's .partial file
-            shutil.copy2(f, raw / f.name)
-        elif f.name == "logs":
-            shutil.copytree(f, raw / "logs", dirs_exist_ok=True)
-    return raw
-
-
 def save_run(
     out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, interrupted: bool = False
 ) -> str | None:

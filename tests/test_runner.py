@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 import pytest
 
 from common.runner import RealtimeRunner
@@ -133,15 +132,6 @@ def test_late_periods_are_counted_against_the_nominal_period():
     assert runner.skipped == 3  # 2 after tick 5, 1 after tick 12
     assert summary["late"] == 1
     assert summary["period_ms"]["max"] == pytest.approx(1.5, abs=0.01)
-
-
-def test_period_column_has_one_row_per_cycle_and_nan_where_unknown():
-    runner, _, _ = make({3: 1_500_000})
-    runner.run(max_cycles=10)
-    col = runner.period_column_ms(runner.cycles + 2)
-    assert np.isnan(col[0]) and np.isnan(col[-2:]).all()
-    assert col[4] == pytest.approx(2.0, abs=0.01)  # the skip after tick 3
-    assert np.allclose(np.delete(col[1 : runner.cycles], 3), 1.0, atol=0.01)
 
 
 _REALTIME_CHILD = """
