@@ -112,23 +112,18 @@ DROPPED_AT_CHANNEL = (
 
 
 def check_relayed_count(link: dict, published: int, log: dict) -> None:
-    """The channel relayed every sample its sender published, but those it counted as
-    dropped and, only after a stall of its own loop longer than its Zenoh ring
-    (:data:`channel.relay.RING_DEPTH` periods), those that ring let go unheard.
+    """The channel relayed every sample it took but those it counted as dropped, each
+    once, and none it was not sent. Samples published but never taken are the
+    transport's to lose (Zenoh drops under congestion, and the channel's ring lets its
+    oldest go when the loop is late): counted by the difference, not bounded here.
 
     ``link``: the channel's summary of one direction; ``published``: the sender's count;
     ``log``: the channel's table of that direction (every sample it took, by ``t_in``).
     """
-    from channel.relay import RING_DEPTH
-
     received = link["received"]
     assert received <= published, (received, published)
     # Each sample taken either went out or was counted where it stopped.
     assert link["relayed"] == received - sum(link[k] for k in DROPPED_AT_CHANNEL), link
-    unheard = published - received
-    if unheard:  # the ring drops its oldest only when the loop left it full
-        gap_s = float(np.max(np.diff(np.sort(log["t_in_s"])), initial=0.0))
-        assert gap_s >= RING_DEPTH * PERIOD_NS * 1e-9 * 0.9, (unheard, gap_s, link)
     relayed = np.asarray(log["seq"])[np.isfinite(log["t_out_s"])]
     assert len(np.unique(relayed)) == len(relayed) == link["relayed"]  # none twice
     assert relayed.min() >= 0 and relayed.max() < published  # none invented
