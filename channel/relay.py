@@ -112,6 +112,11 @@ class Admission:
         return False
 
 
+DROPPED = ("overflowed", "rate_limited", "rejected", "suspicious", "future", "late", "lost")
+"""The :attr:`Direction.counts` of samples taken and not relayed: with ``relayed``, they
+add up to ``received``."""
+
+
 class Direction:
     """One direction of the relay: arrival queue, validation, publishing, log and counters.
 

@@ -18,6 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from channel.relay import DROPPED
 from common.config import SafetyConfig
 from common.messages import MasterState, SlaveForce, encode
 from common.transport import (
@@ -99,18 +100,6 @@ def _check_station_output(work: Path, role: str, duration_s: float | None = None
     assert check_station_run(work, role, duration_s, PERIOD_NS)["telemetry_dropped"] == 0
 
 
-DROPPED_AT_CHANNEL = (
-    "overflowed",
-    "rate_limited",
-    "rejected",
-    "suspicious",
-    "future",
-    "late",
-    "lost",
-)
-"""The channel's counters of samples it took and did not relay (channel.relay.Direction)."""
-
-
 def check_relayed_count(link: dict, published: int, log: dict) -> None:
     """The channel relayed every sample it took but those it counted as dropped, each
     once, and none it was not sent. Samples published but never taken are the
@@ -123,7 +112,7 @@ def check_relayed_count(link: dict, published: int, log: dict) -> None:
     received = link["received"]
     assert received <= published, (received, published)
     # Each sample taken either went out or was counted where it stopped.
-    assert link["relayed"] == received - sum(link[k] for k in DROPPED_AT_CHANNEL), link
+    assert link["relayed"] == received - sum(link[k] for k in DROPPED), link
     relayed = np.asarray(log["seq"])[np.isfinite(log["t_out_s"])]
     assert len(np.unique(relayed)) == len(relayed) == link["relayed"]  # none twice
     assert relayed.min() >= 0 and relayed.max() < published  # none invented
