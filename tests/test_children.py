@@ -73,8 +73,12 @@ def test_a_dead_or_recycled_parent_is_seen_as_gone() -> None:
 
 
 SPAWNING_PARENT = """
-import functools, subprocess, sys, time
+import functools, signal, subprocess, sys, time
 from deploy.run.child import Parent, die_with_parent
+# A launcher that itself ignores and blocks SIGTERM (both inherited across exec): the
+# child must still get it when the launcher dies.
+signal.signal(signal.SIGTERM, signal.SIG_IGN)
+signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
 p = subprocess.Popen(["sleep", "120"], preexec_fn=functools.partial(die_with_parent, Parent.me()))
 print(p.pid, flush=True)
 time.sleep(120)

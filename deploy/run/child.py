@@ -118,6 +118,7 @@ class Parent:
 
 
 PR_SET_PDEATHSIG = 1
+SIG_DFL = 0  # <signal.h>: the default action, for libc's signal()
 
 
 def _libc() -> Any:
@@ -135,8 +136,14 @@ def die_with_parent(parent: Parent, sig: int = signal.SIGTERM) -> None:
     when ``parent`` dies, kill -9 too (``PR_SET_PDEATHSIG``); a parent already gone ends
     the child at once. For a child whose ``sig`` handler stops it cleanly (the real-time
     processes: SIGTERM ends their loop and writes their outputs); a helper child, which
-    must finish its job when its parent dies, polls :meth:`Parent.alive` instead."""
+    must finish its job when its parent dies, polls :meth:`Parent.alive` instead.
+
+    ``sig`` is unblocked and set to its default action first: an ignored or blocked
+    signal is inherited across exec, and the parent's death would then go unseen until
+    the child sets its own handler (or for ever, where it never does)."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {sig})
     if _LIBC is not None:
+        _LIBC.signal(sig, SIG_DFL)
         _LIBC.prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
     if os.getppid() != parent.pid:
         os._exit(1)
