@@ -109,3 +109,66 @@ def fold_ring(hist: LogHistogram, ring: np.ndarray, start: int, stop: int) -> in
     if stop > a:
         hist.fold(ring[np.arange(a, stop) % ring.shape[0]])
     return stop
+
+
+EXACT_VALUES = 2_000_000
+"""Values a :class:`Quantiles` holds for exact percentiles (33 min of rows at 1 kHz)."""
+
+
+class Quantiles:
+    """Percentiles of a stream of values, fed in batches, in bounded memory.
+
+    Exact (``np.percentile``'s linear interpolation) while at most ``cap`` finite values
+    have come; past that, from a :class:`LogHistogram` over ``[low, high]`` (within
+    0.3 %, clamped to the exact min and max: positive values). Short runs read exactly
+    as before, a day-long run in the memory of a half-hour one.
+    """
+
+    def __init__(self, cap: int = EXACT_VALUES, low: float = 1e-9, high: float = 1e6) -> None:
+        self.cap = cap
+        self._held: list[np.ndarray] | None = []
+        self._n_held = 0
+        self._hist = LogHistogram(low, high)
+
+    def add(self, values: np.ndarray) -> None:
+        """Add a batch (non-finite values are left out)."""
+        v = np.asarray(values, dtype=np.float64)
+        v = v[np.isfinite(v)]
+        if not v.size:
+            return
+        self._hist.fold(v)
+        if self._held is not None:
+            self._held.append(v.copy())
+            self._n_held += v.size
+            if self._n_held > self.cap:
+                self._held, self._n_held = None, 0
+
+    @property
+    def n(self) -> int:
+        """Finite values added."""
+        return self._hist.n
+
+    @property
+    def exact(self) -> bool:
+        """Whether :meth:`percentile` is exact (all values still held)."""
+        return self._held is not None
+
+    def percentile(self, q: float) -> float | None:
+        """The ``q``-th percentile (0-100), or None when empty."""
+        if not self.n:
+            return None
+        if self._held is not None:
+            if len(self._held) > 1:
+                self._held = [np.concatenate(self._held)]
+            return float(np.percentile(self._held[0], q))
+        return self._hist.percentile(q)
+
+    @property
+    def min(self) -> float | None:
+        """The exact smallest value, or None when empty."""
+        return self._hist.min if self.n else None
+
+    @property
+    def max(self) -> float | None:
+        """The exact largest value, or None when empty."""
+        return self._hist.max if self.n else None

@@ -10,7 +10,7 @@ lists the files.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +45,80 @@ def read_log(directory: str | Path, name: str, required: Iterable[str] = ()) -> 
     if len(tables) == 1:
         return tables[0]
     return {c: np.concatenate([t[c] for t in tables]) for c in tables[0]}
+
+
+CHUNK_ROWS = 600_000
+"""Rows a log is read in by :func:`iter_log` (10 min at 1 kHz, ~0.4 GB for a station)."""
+
+
+def log_rows(directory: str | Path, name: str) -> int:
+    """Rows of log ``name`` of ``directory`` (from the Parquet footers: nothing is read)."""
+    import pyarrow.parquet as pq
+
+    return sum(pq.ParquetFile(f).metadata.num_rows for f in log_files(directory, name))
+
+
+def log_columns(directory: str | Path, name: str) -> list[str]:
+    """The columns of log ``name`` (of its first part); raises if it has no file."""
+    import pyarrow.parquet as pq
+
+    files = log_files(directory, name)
+    if not files:
+        raise RunTableError(Path(directory) / name, "run table not found (nor its parts)")
+    try:
+        return list(pq.read_schema(files[0]).names)
+    except Exception as exc:  # pyarrow raises several types for a corrupt file
+        raise RunTableError(files[0], f"cannot read parquet: {exc}") from None
+
+
+def iter_log(
+    directory: str | Path,
+    name: str,
+    rows: int = CHUNK_ROWS,
+    columns: Iterable[str] | None = None,
+    required: Iterable[str] = (),
+) -> Iterator[Table]:
+    """Log ``name`` of ``directory`` in chunks of exactly ``rows`` rows (the last one
+    shorter; none for an empty log), across its parts: a run of any length read in the
+    memory of one chunk. ``columns``: those to read (default all); ``required`` are
+    checked first, naming the file."""
+    import pyarrow.parquet as pq
+
+    have = log_columns(directory, name)
+    missing = [c for c in required if c not in have]
+    if missing:
+        raise RunTableError(
+            log_files(directory, name)[0],
+            f"missing required column(s): {', '.join(missing)}",
+            columns=missing,
+        )
+    names = have if columns is None else [c for c in columns if c in have]
+    held: list[Table] = []
+    n_held = 0
+    for f in log_files(directory, name):
+        try:
+            batches = pq.ParquetFile(f).iter_batches(batch_size=rows, columns=names)
+            for batch in batches:
+                held.append({c: batch.column(i).to_numpy() for i, c in enumerate(names)})
+                n_held += batch.num_rows
+                while n_held >= rows:
+                    chunk, held, n_held = _split(held, rows)
+                    yield chunk
+        except OSError as exc:  # pyarrow's errors of a corrupt part are OSErrors
+            raise RunTableError(f, f"cannot read parquet: {exc}") from None
+    if n_held:
+        yield _split(held, n_held)[0]
+
+
+def _split(held: list[Table], rows: int) -> tuple[Table, list[Table], int]:
+    """The first ``rows`` rows of the tables ``held`` as one, and what is left."""
+    whole = held[0]
+    if len(held) > 1:
+        whole = {c: np.concatenate([t[c] for t in held]) for c in held[0]}
+    n = len(next(iter(whole.values())))
+    chunk = {c: v[:rows] for c, v in whole.items()}
+    rest = [{c: v[rows:] for c, v in whole.items()}] if n > rows else []
+    return chunk, rest, n - rows
 
 
 def write_log(path: Path, table: Mapping[str, np.ndarray], part_rows: int) -> list[Path]:
