@@ -150,14 +150,16 @@ def _link_counters(link) -> dict:
     }
 
 
-def _channel_table(result) -> dict:
-    """Per-sample delay logs of both links, for the recording's /channel entities."""
+def _channel_table(result) -> dict[str, dict]:
+    """Per direction the delay of each sample (``t_in_s``: taken in at its send time;
+    ``delay_s``, NaN where lost), for the recording's /channel entities."""
+    import numpy as np
+
     out = {}
     for name, link in (("m2s", result.m2s), ("s2m", result.s2m)):
         _, t_send_ns, delay_ns = link.log_arrays()
-        keep = delay_ns >= 0
-        out[f"{name}_t"] = t_send_ns[keep] * 1e-9
-        out[f"{name}_delay_s"] = delay_ns[keep] * 1e-9
+        delay_s = np.where(delay_ns >= 0, delay_ns * 1e-9, np.nan)
+        out[name] = {"t_in_s": t_send_ns * 1e-9, "delay_s": delay_s}
     return out
 
 

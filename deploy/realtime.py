@@ -25,22 +25,24 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from common.bounded import Quantiles
 from common.config import SafetyConfig, ScenarioConfig
 from common.errors import TeleopError
 from common.transport import free_tcp_endpoint
 from deploy import topology
-from deploy.analysis.delivery_audit import audit_delivery
+from deploy.analysis.delivery_audit import audit_delivery_stream
 from deploy.analysis.summary import add_json_arg, emit
 from deploy.live.stream import READY_TIMEOUT_S
 from deploy.run.child import Parent, die_with_parent
 from deploy.run.log_writer import STOP_TIMEOUT_S
 from deploy.run.overload import HINT, overloaded_processes
-from deploy.run.parts import gather_problem, read_log
+from deploy.run.parts import CHUNK_ROWS, LOG_PART_S, LogSource, iter_log, read_log
 from deploy.run.process import (
     LOG_BYTES_PER_S,
     PEER_TIMEOUT_S,
@@ -302,74 +304,118 @@ def effective_config(
     )
 
 
-def _e2e(table: dict[str, np.ndarray]) -> dict[str, float | None]:
-    d = table["rx_delay_s"]
-    d = d[np.isfinite(d)] * 1e3
-    if not d.size:
-        return {"p50": None, "p99": None, "max": None}
-    p = np.percentile(d, [50, 99])
-    return {"p50": float(p[0]), "p99": float(p[1]), "max": float(d.max())}
-
-
 def gather(work_dir: Path, max_late_s: float = SafetyConfig().max_lateness_s) -> dict[str, Any]:
-    """Read every process's output: tables and the real-time metrics block (the delivery
-    audit with the stations' ``[safety] max_lateness_s``)."""
-    info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
+    """The processes' tables, held in memory, and :func:`realtime_metrics` (a short
+    run's look at its outputs, for tests and benchmarks; a run directory is written
+    from the logs on disk, a chunk at a time, by :func:`write_outputs`)."""
     master = read_log(work_dir, "master.parquet")
     slave = read_log(work_dir, "slave.parquet")
-    topo = topology.load()
-    chan = {d.name: read_log(work_dir, f"channel_{d.name}.parquet") for d in topo.directions}
-    link = {}
-    tables = {"master": master, "slave": slave}
-    logs = log_record(info)
-    for d, (sender, receiver) in ((d.name, topo.ends(d)) for d in topo.directions):
-        table = tables[receiver]
-        block = dict(info["channel"]["link"][d])
-        block["rejected_by_channel"] = block.pop("rejected")
-        block["rejected_by_station"] = info[receiver]["link"]["rejected"]
-        block["rejected"] = block["rejected_by_channel"] + block["rejected_by_station"]
-        block["stale_at_station"] = info[receiver]["link"]["stale"]
-        # Past its time at the station (older than the hold plus max_lateness): not used.
-        block["late_at_station"] = info[receiver]["link"].get("late", 0)
-        # The receiving station's playout buffer: the hold it settled on (smallest delay
-        # seen plus the extra) and the samples it passed over when two fell due at once.
-        block["playout_hold_ms"] = info[receiver]["link"]["playout_hold_ms"]
-        block["superseded_at_station"] = info[receiver]["link"]["superseded"]
-        # Station stamp to station use: network + channel + waiting for the next tick.
-        block["end_to_end_delay_ms"] = _e2e(table)
-        # The playout rule, audited tick by tick.
-        period_ns = round(float(np.min(np.diff(table["t"]))) * 1e9)  # skips only widen
-        floor_s = (block["measured_delay_ms"]["min"] or 0.0) * 1e-3
-        # The audit matches every row of both ends and the channel: not on partial logs.
-        block["delivery"] = (
-            audit_delivery(tables[sender], table, chan[d], period_ns, floor_s, max_late_s)
-            if logs["complete"]
-            else None
-        )
-        link[d] = block
-    channel_table = {}
-    for d, t in chan.items():
-        keep = np.isfinite(t["delay_s"])
-        channel_table[f"{d}_t"] = t["t_in_s"][keep]
-        channel_table[f"{d}_delay_s"] = t["delay_s"][keep]
-    timing = {r: info[r]["timing"] for r in ROLES}
-    overloaded = overloaded_processes(timing)
+    period_s = float(np.min(np.diff(master["t"])))  # the grid period: skips only widen
     return {
         "master": master,
         "slave": slave,
-        "channel": channel_table,
-        "metrics": {
-            "mode": "realtime",
-            "timing": timing,
-            "overloaded": overloaded,
-            "overload_hint": HINT if overloaded else None,
-            "link": link,
-            "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ROLES},
-            "live": {r: info[r]["live"] for r in ROLES},
-            "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
-            "log": logs,
-        },
+        "metrics": realtime_metrics(work_dir, period_s, max_late_s),
     }
+
+
+def realtime_metrics(
+    work_dir: Path, period_s: float, max_late_s: float, chunk_rows: int = CHUNK_ROWS
+) -> dict[str, Any]:
+    """The real-time metrics block of a run from its processes' outputs in ``work_dir``:
+    timing, per direction the link (with the delivery audit against the stations'
+    ``[safety] max_lateness_s``), what each log kept. The logs are read ``chunk_rows``
+    at a time: the memory of a run of any length is that of a chunk."""
+    info = {r: json.loads((work_dir / f"{r}.json").read_text()) for r in ROLES}
+    logs = log_record(info)
+    topo = topology.load()
+    link = {
+        d.name: _link_block(
+            work_dir, info, d.name, topo.ends(d), logs["complete"], period_s, max_late_s, chunk_rows
+        )
+        for d in topo.directions
+    }
+    timing = {r: info[r]["timing"] for r in ROLES}
+    overloaded = overloaded_processes(timing)
+    return {
+        "mode": "realtime",
+        "timing": timing,
+        "overloaded": overloaded,
+        "overload_hint": HINT if overloaded else None,
+        "link": link,
+        "telemetry_dropped": {r: info[r]["telemetry_dropped"] for r in ROLES},
+        "live": {r: info[r]["live"] for r in ROLES},
+        "cycles": {r: info[r]["cycles"] for r in ("master", "slave")},
+        "log": logs,
+    }
+
+
+AUDIT_COLUMNS = {
+    "sender": ("t",),
+    "receiver": ("t", "rx_seq", "rx_newest_seq", "playout_hold_ms", "rx_delay_s"),
+    "channel": ("seq", "t_out_s"),
+}
+"""What the delivery audit reads of each log."""
+
+
+def _link_block(
+    work_dir: Path,
+    info: dict[str, dict[str, Any]],
+    direction: str,
+    ends: tuple[str, str],
+    complete: bool,
+    period_s: float,
+    max_late_s: float,
+    chunk_rows: int,
+) -> dict[str, Any]:
+    """One direction's link block: the channel's counts, the receiver's, its delays."""
+    sender, receiver = ends
+    rx = info[receiver]["link"]
+    block = dict(info["channel"]["link"][direction])
+    block["rejected_by_channel"] = block.pop("rejected")
+    block["rejected_by_station"] = rx["rejected"]
+    block["rejected"] = block["rejected_by_channel"] + block["rejected_by_station"]
+    block["stale_at_station"] = rx["stale"]
+    # Past its time at the station (older than the hold plus max_lateness): not used.
+    block["late_at_station"] = rx.get("late", 0)
+    # The receiving station's playout buffer: the hold it settled on (smallest delay
+    # seen plus the extra) and the samples it passed over when two fell due at once.
+    block["playout_hold_ms"] = rx["playout_hold_ms"]
+    block["superseded_at_station"] = rx["superseded"]
+
+    def log(role: str, name: str) -> Any:
+        return iter_log(work_dir, name, chunk_rows, columns=AUDIT_COLUMNS[role])
+
+    # Station stamp to station use: network + channel + waiting for the next tick.
+    block["end_to_end_delay_ms"] = _e2e(
+        c["rx_delay_s"]
+        for c in iter_log(work_dir, f"{receiver}.parquet", chunk_rows, ["rx_delay_s"])
+    )
+    # The playout rule, audited tick by tick; it matches every row of both ends and the
+    # channel: not on partial logs, nor where the link reorders (the rule's "newest due"
+    # assumes the channel relays in seq order).
+    block["delivery"], block["delivery_not_audited"] = None, "the logs are not complete"
+    if complete:
+        try:
+            block["delivery"] = audit_delivery_stream(
+                log("sender", f"{sender}.parquet"),
+                log("receiver", f"{receiver}.parquet"),
+                log("channel", f"channel_{direction}.parquet"),
+                round(period_s * 1e9),
+                (block["measured_delay_ms"]["min"] or 0.0) * 1e-3,
+                max_late_s,
+            )
+            block["delivery_not_audited"] = None
+        except ValueError as exc:
+            block["delivery_not_audited"] = str(exc)
+    return block
+
+
+def _e2e(delays_s: Iterable[np.ndarray]) -> dict[str, float | None]:
+    """p50, p99 and max (ms) of the finite delays, fed in chunks."""
+    q = Quantiles()
+    for d in delays_s:
+        q.add(np.asarray(d) * 1e3)
+    return {"p50": q.percentile(50), "p99": q.percentile(99), "max": q.max}
 
 
 def log_record(info: dict[str, dict[str, Any]]) -> dict[str, Any]:
@@ -384,12 +430,22 @@ def log_record(info: dict[str, dict[str, Any]]) -> dict[str, Any]:
 
 
 def write_outputs(
-    out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, interrupted: bool = False
+    out: Path,
+    config: ScenarioConfig,
+    work_dir: Path,
+    figures: bool,
+    interrupted: bool = False,
+    part_s: float = LOG_PART_S,
+    chunk_rows: int = CHUNK_ROWS,
 ) -> Path:
-    """Gather ``work_dir`` into the run directory ``out``; the processes' own files are
-    then moved (same disk: renamed, not copied) to ``out/processes``."""
-    got = gather(work_dir, config.safety.max_lateness_s)
-    ran_s = _ran_s(got["master"], config.period_s)
+    """Write the run directory ``out`` (its tables in parts of ``part_s`` of rows) from
+    the processes' outputs in ``work_dir``, read ``chunk_rows`` rows at a time: the
+    memory of a run of any length is that of a chunk. The processes' own files are then
+    moved (same disk: renamed, not copied) to ``out/processes``."""
+    limits = (config.period_s, config.safety.max_lateness_s, chunk_rows)
+    facts = realtime_metrics(work_dir, *limits)
+    master = LogSource(directory=work_dir, name="master.parquet")
+    ran_s = _ran_s(master, config.period_s)
     if ran_s is not None:  # the config of the run directory says how long it ran
         config = dataclasses.replace(config, duration_s=ran_s)
     run_metrics = {
@@ -397,39 +453,49 @@ def write_outputs(
         "td_s": {"m2s": config.channel.m2s.delay_s, "s2m": config.channel.s2m.delay_s},
         "duration_s": config.duration_s,
         "interrupted": interrupted,
-        **got["metrics"],
+        **facts,
+    }
+    channel = {
+        d.name: LogSource(directory=work_dir, name=f"channel_{d.name}.parquet")
+        for d in topology.load().directions
     }
     write_run_dir(
         out,
         config,
-        got["master"],
-        got["slave"],
+        master,
+        LogSource(directory=work_dir, name="slave.parquet"),
         run_metrics,
-        channel=got["channel"],
+        channel=channel,
         figures=figures,
+        part_s=part_s,
+        chunk_rows=chunk_rows,
     )
     os.replace(work_dir, out / "processes")
     return out
 
 
-def _ran_s(master: dict[str, np.ndarray], period_s: float) -> float | None:
+def _ran_s(master: LogSource, period_s: float) -> float | None:
     """How long the master's log spans (s), one period per row included."""
-    t = master.get("t")
-    return float(t[-1] - t[0] + period_s) if t is not None and t.size else None
+    first = last = None
+    for chunk in master.chunks(columns=["t"]):
+        if chunk["t"].size:
+            first = chunk["t"][0] if first is None else first
+            last = chunk["t"][-1]
+    return None if first is None else float(last - first + period_s)
 
 
 def save_run(
-    out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, interrupted: bool = False
+    out: Path,
+    config: ScenarioConfig,
+    work_dir: Path,
+    figures: bool,
+    interrupted: bool = False,
+    part_s: float = LOG_PART_S,
 ) -> str | None:
-    """:func:`write_outputs`; None, or why it could not gather (the processes' files
-    then stay where they are, in ``work_dir``: nothing is copied onto a full disk)."""
-    logs = ["master.parquet", "slave.parquet"]
-    logs += [f"channel_{d.name}.parquet" for d in topology.load().directions]
-    problem = gather_problem(work_dir, logs)
-    if problem:
-        return problem
+    """:func:`write_outputs`; None, or why it could not (the processes' files then stay
+    where they are, in ``work_dir``: nothing is copied onto a full disk)."""
     try:
-        write_outputs(out, config, work_dir, figures, interrupted)
+        write_outputs(out, config, work_dir, figures, interrupted, part_s)
         return None
     except (TeleopError, OSError, KeyError, ValueError, IndexError) as exc:
         return f"{type(exc).__name__}: {exc}"
@@ -748,7 +814,7 @@ def _conclude(run: DemoRun, codes: dict[str, int], interrupted: bool, viewer: ob
         )
         return EXIT_STOPPED
     bad = {r: c for r, c in codes.items() if c != 0}
-    problem = save_run(out, run.config, work, not args.no_figures, interrupted)
+    problem = save_run(out, run.config, work, not args.no_figures, interrupted, args.log_part_s)
     where = work if problem else out / "processes"
     stopped = _log_stops(where)
     if bad or problem or stopped:

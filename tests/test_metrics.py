@@ -326,3 +326,203 @@ def test_iq_rms_settled_leaves_out_the_first_second():
     slave["iq_x"] = np.where(slave["t"] < 1.0, 5.0, 0.5)
     s = metrics(master, slave)["sliding"]
     assert s["iq_rms_settled"][0] == pytest.approx(0.5) and s["iq_rms"][0] > 2.0
+
+
+# --------------------------------------------------------------------------- chunked
+
+GAINS = ((10.0, 8.0, 12.0), (500.0, 450.0, 520.0), (300.0, 250.0, 320.0))
+EXACT = ("max_", "fraction", "cycles", "peer_losses", "invalid_samples", "sample_age")
+"""Result keys fed chunks must give exactly: counts, maxima, percentiles."""
+
+
+def chunks(table: dict[str, np.ndarray], bounds: list[int]) -> list[dict[str, np.ndarray]]:
+    """``table`` cut at row indices ``bounds`` (copies: nothing may keep a view)."""
+    n = len(table["t"])
+    edges = [0, *sorted(b for b in bounds if 0 < b < n), n]
+    return [{c: v[a:b].copy() for c, v in table.items()} for a, b in zip(edges, edges[1:])]
+
+
+def every(size: int, n: int) -> list[int]:
+    return list(range(size, n, size))
+
+
+def fed(master, slave, master_bounds, slave_bounds, interleave=True, **kw):
+    """RunMetrics fed the tables cut at the given rows, stations interleaved or not."""
+    from deploy.analysis.metrics import RunMetrics
+
+    kw.setdefault("force_scale", 1.0)
+    kw.setdefault("plane_z_m", PLANE_Z)
+    run = RunMetrics(**kw)
+    m, s = chunks(master, master_bounds), chunks(slave, slave_bounds)
+    if interleave:
+        for k in range(max(len(m), len(s))):
+            if k < len(s):
+                run.add_slave(s[k])
+            if k < len(m):
+                run.add_master(m[k])
+    else:
+        for c in m:
+            run.add_master(c)
+        run.add_master({c: v[:0] for c, v in master.items()})  # an empty chunk
+        for c in s:
+            run.add_slave(c)
+    return run.result()
+
+
+def assert_same(got, want, path=""):
+    """Equal: exactly for counts, maxima and percentiles, to 1e-9 relative elsewhere."""
+    if isinstance(want, dict):
+        assert list(got) == list(want), path
+        for k in want:
+            assert_same(got[k], want[k], f"{path}.{k}")
+    elif isinstance(want, list):
+        assert len(got) == len(want), path
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_same(g, w, f"{path}[{i}]")
+    elif want is None or isinstance(want, str) or any(e in path for e in EXACT):
+        assert got == want, path
+    else:
+        assert got == pytest.approx(want, rel=1e-9, abs=1e-15), path
+
+
+def synthetic_run(n: int = 1600, seed: int = 7):
+    """Tables with every block non-trivial: torque chatter, contact, felt force, mode
+    changes (ENGAGED -> HOLD at rows 700 and 1200), invalid samples, NaN sample ages."""
+    rng = np.random.default_rng(seed)
+    master, slave = zero_tables(n)
+    t = slave["t"]
+    for table in (master, slave):
+        for c in table:
+            if c not in ("t", "mode", "rx_invalid"):
+                table[c] = table[c] + 1e-3 * rng.standard_normal(n)
+        table["mode"] = np.zeros(n)
+        table["mode"][700:760] = 1.0
+        table["mode"][1200:1300] = 1.0
+        table["mode"][1500:] = 2.0
+        table["rx_invalid"] = np.cumsum(rng.random(n) < 0.01).astype(float)
+        table["rx_delay_s"] = 1e-3 * (1 + rng.integers(0, 30, n))
+        table["rx_delay_s"][::97] = np.nan
+    contact = (t > 0.9) & (t < 1.3)
+    slave["f_e_z"] = np.where(contact, -5.0 + rng.standard_normal(n), 0.0)
+    slave["x_s_z"][contact] = PLANE_Z - 1e-3 * rng.random(contact.sum())
+    master["f_e_delayed_z"] = np.roll(slave["f_e_z"], 20)
+    for j in (1, 2, 3):
+        slave[f"tau_{j}"] = 3.0 * j + np.sin(3 * t) + 0.1 * rng.standard_normal(n)
+    for a in "xyz":
+        slave[f"xd_ref_{a}"] = 1e-2 * rng.standard_normal(n)
+    return master, slave
+
+
+# Inside the first chatter window, either side of settle_s (t = 1.0 at row 1000: the
+# impedance starts there, tracking after it) and of the ENGAGED -> HOLD at rows 700, 1200.
+SYNTHETIC_BOUNDS = [1, 2, 5, 10, 19, 20, 21, 22, 40, 699, 700, 701, 999, 1000, 1001, 1200]
+
+
+@pytest.mark.parametrize("period_s", [None, PERIOD])
+@pytest.mark.parametrize(
+    "bounds",
+    [SYNTHETIC_BOUNDS, every(1, 1600), every(7, 1600), every(20, 1600), every(333, 1600)],
+    ids=["edges", "1", "7", "20", "333"],
+)
+def test_chunks_give_the_whole_tables_metrics_on_synthetic_tables(bounds, period_s):
+    master, slave = synthetic_run()
+    kw = dict(force_scale=0.8, period_s=period_s, impedance=GAINS)
+    want = metrics(master, slave, **kw)
+    assert want["safety"]["slave"]["peer_losses"] == 2
+    assert want["contact"]["fraction"] > 0 and want["transparency"]["rmse_fh_minus_kf_fe_n"]
+    assert_same(fed(master, slave, bounds, bounds, **kw), want)
+    # The stations apart: all the master first, and cut elsewhere than the slave.
+    assert_same(fed(master, slave, every(13, 1600), bounds, interleave=False, **kw), want)
+
+
+def test_a_peer_loss_across_two_chunks_counts_once():
+    master, slave = synthetic_run()
+    want = metrics(master, slave)["safety"]
+    got = fed(master, slave, [700], [700, 1200])["safety"]
+    assert got == want and got["slave"]["peer_losses"] == 2
+
+
+def test_one_row_and_empty_tables_fed_in_chunks():
+    for n in (0, 1, 2, 25):
+        master, slave = synthetic_run(n) if n else zero_tables(0)
+        assert_same(fed(master, slave, every(1, n), every(1, n)), metrics(master, slave))
+
+
+@pytest.fixture(scope="module")
+def lockstep_run():
+    """A 4 s lockstep run of retuned-td0 with a lossy channel: contact from 3.4 s on,
+    two peer losses on the slave, the target impedance."""
+    from common.config import replace_path
+    from deploy.analysis.metrics import slave_impedance
+    from deploy.lockstep import run_lockstep
+    from deploy.scenarios import resolve
+
+    config = resolve("retuned-td0")
+    for path, value in (
+        ("duration_s", 4.0),
+        ("channel.m2s.loss.model", "bursty"),
+        ("channel.m2s.loss.probability", 0.3),
+        ("channel.s2m.model", "unknown"),
+        ("channel.s2m.range_s", (0.002, 0.03)),
+    ):
+        config = replace_path(config, path, value)
+    run = run_lockstep(config, split=False)
+    kw = dict(
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        impedance=slave_impedance(config),
+    )
+    return run.master, run.slave, kw
+
+
+@pytest.mark.parametrize("size", [1, 7, 20, 333, 4000])
+def test_chunks_give_the_whole_tables_metrics_on_a_lockstep_run(lockstep_run, size):
+    master, slave, kw = lockstep_run
+    n = len(slave["t"])
+    want = compute_metrics(master, slave, **kw)
+    assert want["contact"]["fraction"] > 0.1 and want["safety"]["slave"]["peer_losses"] > 0
+    assert_same(fed(master, slave, every(size, n), every(size, n), **kw), want)
+
+
+def test_chatter_and_impedance_fed_whole_are_the_stream_fed_whole():
+    from deploy.analysis.metrics import impedance_prediction
+
+    master, slave = synthetic_run()
+    got = fed(master, slave, [], [], period_s=PERIOD, impedance=GAINS)
+    assert got["chatter"] == torque_chatter(
+        np.column_stack([slave[f"tau_{j}"] for j in (1, 2, 3)]), PERIOD
+    )
+    t, pred = impedance_prediction(slave, *GAINS, from_s=1.0)
+    e = np.column_stack([slave[f"x_s_{a}"] - slave[f"x_ref_{a}"] for a in "xyz"])[-len(t) :]
+    rms = np.sqrt(np.mean(np.square(e - pred), axis=0))
+    assert got["impedance"]["x_tilde_minus_model_rms_m"] == pytest.approx(rms, rel=1e-12)
+    assert t[0] == 1.0
+
+
+def test_state_does_not_grow_with_the_rows_fed():
+    import pickle
+
+    from deploy.analysis.metrics import RunMetrics
+
+    master, slave = synthetic_run(600)
+    for table in (master, slave):
+        del table["rx_delay_s"]  # the sample ages alone are kept (Quantiles)
+    sizes = []
+    for repeats in (5, 50):
+        run = RunMetrics(force_scale=1.0, plane_z_m=PLANE_Z, impedance=GAINS, period_s=PERIOD)
+        for k in range(repeats):
+            shift = {"t": master["t"] + 0.6 * k}
+            run.add_master({**master, **shift})
+            run.add_slave({**slave, **shift})
+        sizes.append(len(pickle.dumps(run)))
+    assert abs(sizes[1] - sizes[0]) < 2000, sizes  # a chunk pair is ~240 kB
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 500])
+def test_chunks_find_the_period_of_a_2ms_loop_from_the_first_rows(size):
+    master, slave = synthetic_run(1000)
+    for table in (master, slave):
+        table["t"] = table["t"] * 2.0  # 500 Hz: an 11-sample window, not the default 21
+    want = metrics(master, slave)
+    assert "11-sample" in want["chatter"]["definition"]
+    assert_same(fed(master, slave, every(size, 1000), every(size, 1000)), want)

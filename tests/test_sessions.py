@@ -5,7 +5,9 @@ moment, a full disk said. Real processes through the entry points; the measured 
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -132,17 +134,60 @@ def test_duration_inf_runs_until_sigint_and_writes_the_run_in_parts(tmp_path: Pa
     _, err = demo.communicate(timeout=120)
     assert demo.returncode == 0, err
     assert err.strip().splitlines()[-1] == f"teleop demo: wrote {out} (interrupted)"
-    import json
-
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["interrupted"] is True and metrics["log"]["complete"], metrics["log"]
     parts = log_files(out / "processes", "master.parquet")
     assert len(parts) >= 3  # rolled every 1.5 s of rows
     t = read_log(out / "processes", "master.parquet")["t"]
     assert np.all(np.diff(t) > 0)  # one run, in order, across the parts
-    assert np.array_equal(pq.read_table(out / "master.parquet").column("t").to_numpy(), t)
     assert metrics["duration_s"] == pytest.approx(t[-1] - t[0] + 1e-3)
     assert not descendants(demo.pid, live=True)
+    # The run directory's tables are in parts of 1.5 s of rows; made again from the
+    # same logs read 777 rows at a time, in one part, it is the same run.
+    from common.config import load_toml
+    from deploy.realtime import write_outputs
+
+    work = tmp_path / "whole.processes"
+    shutil.copytree(out / "processes", work)
+    config = load_toml(out / "config.toml")
+    whole = write_outputs(tmp_path / "whole", config, work, False, True, chunk_rows=777)
+    assert len(log_files(out, "master.parquet")) == -(-len(t) // 1500)  # 1.5 s of rows each
+    assert log_files(whole, "master.parquet") == [whole / "master.parquet"]
+    for name in ("master.parquet", "slave.parquet"):
+        a, b = read_log(out, name), read_log(whole, name)
+        assert a.keys() == b.keys() and all(np.array_equal(a[c], b[c], equal_nan=True) for c in a)
+    _same(json.loads((whole / "metrics.json").read_text()), metrics)
+    assert _rrd_rows(whole / "recording.rrd") == _rrd_rows(out / "recording.rrd")
+
+
+def _same(a: object, b: object, where: str = "metrics") -> None:
+    """``a`` and ``b`` equal, floats to 1e-9 (sums taken in another order)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        assert a.keys() == b.keys(), where
+        for k in a:
+            _same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list) and isinstance(b, list):
+        assert len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _same(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), where
+    else:
+        assert a == b, where
+
+
+def _rrd_rows(path: Path) -> dict[str, int]:
+    """Rows per entity of a recording, read back."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, int] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for chunk in RrdReader(str(path)).stream():
+            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    return rows
 
 
 @pytest.mark.slow
@@ -236,12 +281,13 @@ def test_a_run_directory_in_parts_reads_as_one_run(tmp_path: Path) -> None:
 def test_a_long_runs_recording_is_decimated_to_its_bound(tmp_path: Path) -> None:
     """Past ``most_rows`` a station's series go into recording.rrd as min/max pairs
     (the whole run, within the bound) and the scene at a stride as long; read back."""
-    import warnings
-
-    from rerun.chunk import RrdReader
-
     from deploy.analysis.metrics import load_tables
-    from deploy.live.recording import SCENE_STRIDE, recording_bucket, write_recording
+    from deploy.live.recording import (
+        SCENE_STRIDE,
+        RecordingWriter,
+        recording_bucket,
+        write_recording,
+    )
     from slave_station.catalyst import CATALYST_5
 
     run = tmp_path / "run"
@@ -253,34 +299,14 @@ def test_a_long_runs_recording_is_decimated_to_its_bound(tmp_path: Path) -> None
     assert bucket == 6
     path = tmp_path / "decimated.rrd"
     write_recording(str(path), master, slave, {}, CATALYST_5, 1.0, 0.0, most_rows=most)
-    rows: dict[str, int] = {}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        for chunk in RrdReader(str(path)).stream():
-            rows[chunk.entity_path] = rows.get(chunk.entity_path, 0) + chunk.num_rows
+    rows = _rrd_rows(path)
     assert rows["/slave/f_e"] == rows["/master/x_m"] == 2 * -(-n // bucket) <= most
     assert rows["/world/slave/arm"] == -(-n // (SCENE_STRIDE * bucket))
-
-
-def test_a_run_too_large_for_memory_keeps_its_logs_and_says_so(tmp_path: Path, monkeypatch):
-    """The gather reads a run's whole tables: where they would not fit in memory, the
-    demo says so and leaves the logs (in parts) where they are, rather than being killed
-    half-way (the machine's memory is what the footers say against MemAvailable)."""
-    from deploy import realtime
-    from deploy.run import parts
-    from deploy.scenarios import resolve
-
-    work = tmp_path / "run.processes"
-    rows = {"t": np.arange(4000) * 1e-3, "x": np.zeros(4000)}
-    for name in ("master", "slave", "channel_m2s", "channel_s2m"):
-        parts.write_log(work / f"{name}.parquet", rows, part_rows=1000)
-    need = parts.GATHER_FACTOR * 4 * 4000 * 2 * 8
-    names = ["master.parquet", "slave.parquet", "channel_m2s.parquet", "channel_s2m.parquet"]
-    assert parts.gather_problem(work, names, available_b=int(need) + 1) is None
-    said = parts.gather_problem(work, names, available_b=int(need) - 1)
-    assert said is not None and "GiB of memory" in said
-    monkeypatch.setattr(parts, "available_memory_bytes", lambda: 1000)
-    out = tmp_path / "run"
-    problem = realtime.save_run(out, resolve("paper-td0"), work, figures=False)
-    assert problem is not None and "GiB of memory" in problem
-    assert not out.exists() and len(parts.log_files(work, "master.parquet")) == 4
+    # Fed a chunk at a time (250 rows: not a whole number of buckets), the same recording.
+    chunked = tmp_path / "chunked.rrd"
+    writer = RecordingWriter(str(chunked), n, CATALYST_5, 1.0, 0.0, most_rows=most)
+    for role, table in (("master", master), ("slave", slave)):
+        for a in range(0, n, 250):
+            writer.add(role, {c: v[a : a + 250] for c, v in table.items()})
+    writer.close()
+    assert _rrd_rows(chunked) == rows

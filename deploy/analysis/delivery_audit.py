@@ -13,6 +13,12 @@ station's own tick came late); that a sample never arrived is the channel's word
 relayed, or lost by its model), never the station's own, so a station that loses
 samples the channel relayed to it is caught.
 
+A run of any length is audited in bounded memory (:func:`audit_delivery_stream`, the
+logs read in chunks): a receiver tick needs the sender's stamps only from its own
+``t - hold`` less ``max_lateness`` (anything older is past its time) to its ``t - hold``,
+and of the relayed seqs older than that only the newest (still due while nothing newer
+is). The channel must relay in order (it does unless its link model reorders).
+
 One loss the logs cannot tell from a station's: a sample Zenoh dropped after the
 channel's put (the control publishers drop when congested, by design). Every session
 queues 16 control samples, the most Zenoh allows (:data:`common.transport.TX_QUEUE_BATCHES`;
@@ -23,12 +29,18 @@ CPU for 16 ms, or not draining a burst of over 16 the channel puts after a long 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 
+from common.bounded import Quantiles
 from deploy.analysis.replay import arrival_rows
+
+LOOKBACK_S = 1.0
+"""Seconds of the sender's stamps :func:`audit_delivery_stream` keeps below the oldest
+its current receiver chunk needs: a station whose hold rose (or whose clock went back)
+by less than this is still audited exactly, chunked; by more, the stream cannot."""
 
 
 def relayed_seqs(channel_log: Any) -> np.ndarray:
@@ -98,7 +110,9 @@ def audit_delivery(
 
     ``channel_log``: the channel's relay log of the direction into ``receiver``
     (``channel_<direction>.parquet``: ``seq``, ``t_in_s``, ``t_out_s``): what it never
-    relayed is not due. ``max_late_s``: the receiver's ``[safety] max_lateness_s``.
+    relayed is not due; a bare array is taken as the seqs relayed. ``max_late_s``: the
+    receiver's ``[safety] max_lateness_s``. Whole tables: :func:`audit_delivery_stream`
+    of one chunk each.
 
     ``violations`` lists each broken guarantee (empty for a correct station):
 
@@ -111,78 +125,371 @@ def audit_delivery(
 
     The rest are figures of the run (they depend on the scheduler: benchmarks print them).
     """
-    rx = np.asarray(receiver["rx_seq"]).astype(np.int64)
-    newest = np.asarray(receiver["rx_newest_seq"]).astype(np.int64)
-    first_use = arrival_rows(rx)
-    delay_at_first_use = np.asarray(receiver["rx_delay_s"])[first_use]
-    log = channel_log if isinstance(channel_log, Mapping) else {"seq": channel_log}
-    relayed = relayed_seqs(channel_log)
-    expected = expected_rx_seq(sender, receiver, relayed, period_ns, max_late_s)
-    due = due_seq(sender, receiver, relayed, period_ns)
-    hold_ms = np.asarray(receiver["playout_hold_ms"])
-    violations = _violations(rx, newest, hold_ms, first_use, delay_at_first_use, td_s, expected)
-    advance = np.diff(rx[rx >= 0])
-    return {
-        "violations": violations,
-        "ticks": int(rx.size),
-        "one_sample_share": float(np.mean(advance == 1)) if advance.size else 0.0,
-        "no_sample_ticks": int(np.count_nonzero(advance == 0)),
-        "late_arrival_ticks": int(np.count_nonzero(newest < due)),
-        "not_relayed": int(len(sender["t"]) - len(relayed)),
-        "lost_by_channel": int(len(log["seq"]) - len(relayed)),
-        "delay_at_first_use_ms": _spread_ms(delay_at_first_use),
-    }
+    if not isinstance(channel_log, Mapping):
+        seq = np.asarray(channel_log)
+        channel_log = {"seq": seq, "t_out_s": np.zeros(seq.shape)}
+    return audit_delivery_stream(
+        [sender], [receiver], [channel_log], period_ns, td_s, max_late_s, lookback_s=0.0
+    )
 
 
-def _violations(
-    rx: np.ndarray,
-    newest: np.ndarray,
-    hold_ms: np.ndarray,
-    first_use: np.ndarray,
-    delay_at_first_use: np.ndarray,
+def audit_delivery_stream(
+    sender_chunks: Iterable[Mapping[str, np.ndarray]],
+    receiver_chunks: Iterable[Mapping[str, np.ndarray]],
+    channel_chunks: Iterable[Mapping[str, np.ndarray]],
+    period_ns: int,
     td_s: float,
-    expected: np.ndarray,
-) -> list[str]:
-    """The guarantees of :func:`audit_delivery` that the receiver's log breaks, in order:
-    never backwards, never ahead of arrivals, never early, the sample the rule names."""
-    violations: list[str] = []
+    max_late_s: float | None = None,
+    *,
+    lookback_s: float = LOOKBACK_S,
+    held: dict[str, int] | None = None,
+) -> dict:
+    """:func:`audit_delivery` of a run of any length, its logs read in chunks.
 
-    def check(ok: bool, what: str) -> None:
-        if not ok:
-            violations.append(what)
+    Each iterable yields the chunks of one log in row order, of any sizes (e.g.
+    ``deploy.run.parts.iter_log``): the sender's ``t``; the receiver's ``t``, ``rx_seq``,
+    ``rx_newest_seq``, ``playout_hold_ms``, ``rx_delay_s``; the channel's ``seq`` and
+    ``t_out_s``. They are read lazily: the receiver a chunk at a time, the sender and
+    the channel as far as that chunk's ticks need. What is held is a receiver chunk,
+    the sender's stamps from the oldest that chunk may use (its smallest ``t - hold``,
+    less ``max_late_s`` and ``lookback_s``) to its newest (plus the sender chunk read
+    past it), the relayed seqs among them (plus a channel chunk), and the newest
+    relayed seq older than that: never more for a longer run. ``held``, when given, is
+    filled with the most sender stamps (``sender``) and relayed seqs (``relayed``) held
+    at once. The result is :func:`audit_delivery`'s, to the bit.
 
-    check(bool(np.all(np.diff(rx) >= 0)), "the sample in force went backwards")
-    check(bool(np.all(rx <= newest)), "a sample in force before it arrived")
-    check(
-        bool(np.all(delay_at_first_use >= hold_ms[first_use] * 1e-3 - 1e-9)),
-        "a sample used before its hold",
-    )
-    check(bool(np.all(delay_at_first_use >= td_s - 1e-9)), "a delay below the configured one")
-    settled = hold_ms[newest >= 0]
-    check(
-        bool(settled.size) and bool(np.all(np.diff(settled) <= 0)),
-        "the hold rose: it is the smallest delay seen plus the extra",
-    )
-    check(bool(np.all(rx <= expected)), "a sample in force before the rule allows")
-    wrong = np.flatnonzero(rx != expected)
-    if wrong.size:
-        k = int(wrong[0])
-        violations.append(
-            f"{wrong.size} ticks broke the playout rule, first at row {k}: "
-            f"rx_seq {rx[k]}, rule says {expected[k]}"
+    Raises ValueError where the logs break what the audit stands on: the channel
+    relayed a seq lower than one before (a reordering link: the audit's rule assumes
+    the link keeps order), or one the sender never sent; the sender's ``t`` went back;
+    a tick needs stamps older than ``lookback_s`` below an earlier chunk's oldest (its
+    hold rose that much: audit it with a larger ``lookback_s``).
+    """
+    sender = _SenderStamps(sender_chunks, period_ns)
+    relayed = _RelayedSeqs(channel_chunks)
+    checks = _Checks(td_s)
+    late_ns = None if max_late_s is None else round(max_late_s * 1e9)
+    lookback_ns = round(lookback_s * 1e9)
+    for chunk in receiver_chunks:
+        if len(chunk["t"]):
+            due, take = _due_and_take(chunk, sender, relayed, late_ns, lookback_ns, checks.rows)
+            checks.add(chunk, due, take)
+    sender.drain()
+    relayed.drain()
+    if relayed.last is not None and relayed.last >= sender.rows:
+        raise ValueError(
+            f"the channel relayed seq {relayed.last}; the sender logged {sender.rows} rows"
         )
-    return violations
-
-
-def _spread_ms(delay_s: np.ndarray) -> dict[str, float | None]:
-    """Min, median and max of some delays (s), in ms; None each where there are none."""
-    if not delay_s.size:
-        return {"min": None, "p50": None, "max": None}
+    if held is not None:
+        held.update(sender=sender.peak, relayed=relayed.peak)
     return {
-        "min": float(delay_s.min() * 1e3),
-        "p50": float(np.median(delay_s) * 1e3),
-        "max": float(delay_s.max() * 1e3),
+        "violations": checks.violations(),
+        "ticks": checks.rows,
+        "one_sample_share": checks.one / checks.advances if checks.advances else 0.0,
+        "no_sample_ticks": checks.zero,
+        "late_arrival_ticks": checks.late,
+        "not_relayed": sender.rows - relayed.relayed,
+        "lost_by_channel": relayed.rows - relayed.relayed,
+        "delay_at_first_use_ms": checks.spread_ms(),
     }
+
+
+class _SenderStamps:
+    """The sender's stamps (grid ns) of seqs ``start`` to ``end - 1`` (row n is seq n),
+    read from its chunks on demand; those below ``floor`` are dropped as they come."""
+
+    def __init__(self, chunks: Iterable[Mapping[str, np.ndarray]], period_ns: int) -> None:
+        self._chunks = iter(chunks)
+        self.period_ns = period_ns
+        self.start = 0
+        self.stamps = np.empty(0, np.int64)
+        self.rows = 0  # rows read so far
+        self.floor: int | None = None
+        self.first_ns: int | None = None  # stamp of seq 0
+        self.last_ns: int | None = None  # stamp of the last row read
+        self.done = False
+        self.peak = 0
+
+    @property
+    def end(self) -> int:
+        """One past the newest seq held (all rows read so far)."""
+        return self.start + self.stamps.size
+
+    def read_past(self, t_ns: float) -> None:
+        """Read on until a row stamped after ``t_ns`` (or the log's end) is held."""
+        while not self.done and (self.last_ns is None or self.last_ns <= t_ns):
+            chunk = next(self._chunks, None)
+            if chunk is None:
+                self.done = True
+            elif len(chunk["t"]):
+                self._take(_ns(chunk["t"], self.period_ns))
+
+    def _take(self, t: np.ndarray) -> None:
+        back = np.diff(t) < 0
+        if (self.last_ns is not None and t[0] < self.last_ns) or back.any():
+            row = self.rows + (int(np.argmax(back)) + 1 if back.any() else 0)
+            raise ValueError(f"the sender's t goes back at row {row}")
+        if self.first_ns is None:
+            self.first_ns = int(t[0])
+        self.last_ns = int(t[-1])
+        self.rows += t.size
+        self.stamps = np.concatenate((self.stamps, t))
+        self.peak = max(self.peak, self.stamps.size)
+        self.trim(self.floor)
+
+    def trim(self, floor_ns: int | None) -> None:
+        """Drop the stamps below ``floor_ns`` (the floor only rises)."""
+        if floor_ns is None:
+            return
+        self.floor = floor_ns if self.floor is None else max(self.floor, floor_ns)
+        k = int(np.searchsorted(self.stamps, self.floor, side="left"))
+        if k:
+            self.start += k
+            self.stamps = self.stamps[k:].copy()
+
+    def last_seq_at(self, t_ns: int) -> int:
+        """Newest seq stamped at or before ``t_ns`` (those below the floor all are)."""
+        return self.start + int(np.searchsorted(self.stamps, t_ns, side="right")) - 1
+
+    def drain(self) -> None:
+        """Count the rows left unread, holding none."""
+        for chunk in self._chunks:
+            self.rows += len(chunk["t"])
+        self.done = True
+
+
+class _RelayedSeqs:
+    """The seqs the channel relayed, ascending, read from its log's chunks on demand;
+    those below the sender's window are dropped, the newest of them kept (``carry``)."""
+
+    def __init__(self, chunks: Iterable[Mapping[str, np.ndarray]]) -> None:
+        self._chunks = iter(chunks)
+        self.seqs = np.empty(0, np.int64)
+        self.carry = -1
+        self.rows = 0  # channel rows read
+        self.relayed = 0  # relayed among them
+        self.last: int | None = None  # last relayed seq read
+        self.done = False
+        self.peak = 0
+
+    def read_past(self, seq: int) -> None:
+        """Read on until a relayed seq above ``seq`` (or the log's end) is held."""
+        while not self.done and (self.last is None or self.last <= seq):
+            self._read(keep=True)
+
+    def drain(self) -> None:
+        """Read the rest of the log for its counts, holding none."""
+        while not self.done:
+            self._read(keep=False)
+
+    def _read(self, keep: bool) -> None:
+        chunk = next(self._chunks, None)
+        if chunk is None:
+            self.done = True
+            return
+        got = relayed_seqs(chunk)
+        rows = self.rows + np.flatnonzero(np.isfinite(np.asarray(chunk["t_out_s"])))
+        self.rows += len(chunk["seq"])
+        if not got.size:
+            return
+        back = np.flatnonzero(np.diff(got) < 0) + 1
+        if self.last is not None and got[0] < self.last:
+            back = np.concatenate(([0], back))
+        if back.size:
+            raise ValueError(
+                f"the channel relayed seq {got[back[0]]} after a higher one (its row "
+                f"{rows[back[0]]}): the audit's rule assumes a link that keeps order"
+            )
+        self.last = int(got[-1])
+        self.relayed += got.size
+        if keep:
+            self.seqs = np.concatenate((self.seqs, got))
+            self.peak = max(self.peak, self.seqs.size)
+
+    def trim(self, start: int) -> None:
+        """Drop the seqs below ``start``, keeping the newest of them as ``carry``."""
+        k = int(np.searchsorted(self.seqs, start, side="left"))
+        if k:
+            self.carry = int(self.seqs[k - 1])
+            self.seqs = self.seqs[k:].copy()
+
+    def due(self, thr: np.ndarray, sender: _SenderStamps) -> np.ndarray:
+        """Newest relayed seq stamped at or before each of ``thr`` (-1: none).
+
+        Exact for every ``thr`` at or above the sender's floor, once every relayed seq
+        stamped at or before the largest ``thr`` has been read.
+        """
+        held = self.seqs[: int(np.searchsorted(self.seqs, sender.end, side="left"))]
+        if not held.size:
+            return np.full(thr.shape, self.carry, np.int64)
+        j = np.searchsorted(sender.stamps[held - sender.start], thr, side="right") - 1
+        return np.where(j >= 0, held[np.maximum(j, 0)], self.carry)
+
+
+def _due_and_take(
+    chunk: Mapping[str, np.ndarray],
+    sender: _SenderStamps,
+    relayed: _RelayedSeqs,
+    late_ns: int | None,
+    lookback_ns: int,
+    row0: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Due seq and the seq the rule takes (before the running maximum) on each tick of
+    a receiver chunk whose first row is ``row0``; the sender and channel read as far
+    as its ticks need, and dropped below what they can still need."""
+    newest = np.asarray(chunk["rx_newest_seq"]).astype(np.int64)
+    hold = np.round(np.asarray(chunk["playout_hold_ms"]) * 1e6).astype(np.int64)
+    thr = _ns(chunk["t"], sender.period_ns) - hold
+    settled = newest >= 0  # nothing arrived yet: nothing is due
+    due = np.full(newest.shape, -1, np.int64)
+    if settled.any():
+        lo, hi = int(thr[settled].min()), int(thr[settled].max())
+        old = lo - (late_ns or 0)
+        if sender.floor is not None and old < sender.floor:
+            k = row0 + int(np.argmax(settled & (thr - (late_ns or 0) < sender.floor)))
+            raise ValueError(
+                f"receiver row {k} needs the sender's stamps from {old * 1e-9:.6f} s, "
+                f"past the audit's lookback (its hold rose): audit with a larger lookback_s"
+            )
+        sender.trim(old - lookback_ns)
+        sender.read_past(hi)
+        relayed.read_past(sender.last_seq_at(hi))
+        relayed.trim(sender.start)
+        due = np.where(settled, relayed.due(thr, sender), -1)
+    take = np.minimum(newest, due)
+    if late_ns is not None:
+        take = _not_late(take, thr, sender, late_ns)
+    return due, take
+
+
+def _not_late(take: np.ndarray, thr: np.ndarray, sender: _SenderStamps, late_ns: int) -> np.ndarray:
+    """``take``, -1 wherever its stamp is older than ``thr`` less ``late_ns``.
+
+    A seq below the sender's window is (its stamp is below the floor, at least
+    ``late_ns`` below every ``thr`` of the chunk); a negative one is weighed, as the
+    whole-table rule does, by the stamp of seq 0.
+    """
+    sender.read_past(-np.inf)  # the stamp of seq 0
+    late = take >= 0  # below the window unless found inside
+    inside = take >= sender.start
+    late[inside] = thr[inside] - sender.stamps[take[inside] - sender.start] > late_ns
+    if sender.first_ns is not None:
+        neg = take < 0
+        late[neg] = thr[neg] - sender.first_ns > late_ns
+    return np.where(late, -1, take)
+
+
+_MESSAGES = {
+    "backwards": "the sample in force went backwards",
+    "ahead": "a sample in force before it arrived",
+    "hold": "a sample used before its hold",
+    "td": "a delay below the configured one",
+    "rose": "the hold rose: it is the smallest delay seen plus the extra",
+    "allows": "a sample in force before the rule allows",
+}
+"""The guarantees :func:`audit_delivery` checks, in the order it names them."""
+
+
+class _Checks:
+    """The receiver's side of the audit, fed a chunk at a time: the checks of
+    :func:`audit_delivery` and the run's figures, with what each carries across chunks
+    (the last rx, the last settled hold, the last sample used, the running maximum)."""
+
+    def __init__(self, td_s: float) -> None:
+        self.td_s = td_s
+        self.rows = 0
+        self.broken: set[str] = set()
+        self.prev_rx: int | None = None
+        self.last_hold: float | None = None  # last hold in force once a sample arrived
+        self.last_used: int | None = None  # last non-negative rx
+        self.advances = self.one = self.zero = self.late = 0
+        self.top: int | None = None  # running maximum of the rule's take
+        self.wrong = 0
+        self.first_wrong: tuple[int, int, int] | None = None
+        self.delays = Quantiles()
+        self.delay_nan = False
+
+    def add(self, chunk: Mapping[str, np.ndarray], due: np.ndarray, take: np.ndarray) -> None:
+        """Check the next chunk of the receiver's log against the rule's ``due`` and
+        ``take`` (:func:`_due_and_take`)."""
+        rx = np.asarray(chunk["rx_seq"]).astype(np.int64)
+        newest = np.asarray(chunk["rx_newest_seq"]).astype(np.int64)
+        hold_ms = np.asarray(chunk["playout_hold_ms"])
+        prev = -1 if self.prev_rx is None else self.prev_rx
+        first_use = arrival_rows(np.concatenate(([prev], rx)))  # carried across chunks
+        first_use = first_use[first_use > 0] - 1
+        self._first_uses(hold_ms[first_use], np.asarray(chunk["rx_delay_s"])[first_use])
+        before = [] if self.prev_rx is None else [self.prev_rx]
+        self._check("backwards", np.all(np.diff(np.concatenate((before, rx))) >= 0))
+        self._check("ahead", np.all(rx <= newest))
+        self._settled(hold_ms[newest >= 0])
+        self._advance(rx[rx >= 0])
+        self.late += int(np.count_nonzero(newest < due))
+        self._rule(rx, take)
+        self.prev_rx = int(rx[-1])
+        self.rows += rx.size
+
+    def _check(self, ok: Any, name: str) -> None:
+        if not ok:
+            self.broken.add(name)
+
+    def _first_uses(self, hold_ms: np.ndarray, delay_s: np.ndarray) -> None:
+        """Delays of the samples that came into force: never below the hold, nor ``td_s``."""
+        self._check(np.all(delay_s >= hold_ms * 1e-3 - 1e-9), "hold")
+        self._check(np.all(delay_s >= self.td_s - 1e-9), "td")
+        self.delay_nan |= bool(np.isnan(delay_s).any())
+        self.delays.add(delay_s)
+
+    def _settled(self, hold_ms: np.ndarray) -> None:
+        """The holds in force once a sample had arrived: never rising."""
+        if hold_ms.size:
+            before = [] if self.last_hold is None else [self.last_hold]
+            self._check(np.all(np.diff(np.concatenate((before, hold_ms))) <= 0), "rose")
+            self.last_hold = float(hold_ms[-1])
+
+    def _advance(self, used: np.ndarray) -> None:
+        """Count the advances of the sample in force between ticks that had one."""
+        if used.size:
+            before = [] if self.last_used is None else [self.last_used]
+            advance = np.diff(np.concatenate((before, used)).astype(np.int64))
+            self.advances += advance.size
+            self.one += int(np.count_nonzero(advance == 1))
+            self.zero += int(np.count_nonzero(advance == 0))
+            self.last_used = int(used[-1])
+
+    def _rule(self, rx: np.ndarray, take: np.ndarray) -> None:
+        """The seq in force against the rule's: its running maximum of ``take``."""
+        if self.top is not None:
+            take = np.concatenate(([self.top], take))
+        expected = np.maximum.accumulate(take)[-rx.size :]
+        self.top = int(expected[-1])
+        self._check(np.all(rx <= expected), "allows")
+        wrong = np.flatnonzero(rx != expected)
+        if wrong.size and self.first_wrong is None:
+            k = int(wrong[0])
+            self.first_wrong = (self.rows + k, int(rx[k]), int(expected[k]))
+        self.wrong += wrong.size
+
+    def violations(self) -> list[str]:
+        """Each broken guarantee, in :data:`_MESSAGES`'s order, then the rule's lapses."""
+        broken = self.broken | ({"rose"} if self.last_hold is None else set())
+        got = [what for name, what in _MESSAGES.items() if name in broken]
+        if self.first_wrong is not None:
+            k, rx, expected = self.first_wrong
+            got.append(
+                f"{self.wrong} ticks broke the playout rule, first at row {k}: "
+                f"rx_seq {rx}, rule says {expected}"
+            )
+        return got
+
+    def spread_ms(self) -> dict[str, float | None]:
+        """Min, median and max of the delays at first use, in ms (None each where there
+        are none, NaN each where one was NaN)."""
+        if self.delay_nan:
+            return {"min": np.nan, "p50": np.nan, "max": np.nan}
+        q = self.delays
+        if not q.n:
+            return {"min": None, "p50": None, "max": None}
+        return {"min": q.min * 1e3, "p50": q.percentile(50.0) * 1e3, "max": q.max * 1e3}
 
 
 def _on_grid(table: dict, names: list[str], period_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -27,11 +27,11 @@ from deploy.analysis.metrics import (
     SLAVE_COLUMNS,
     impedance_prediction,
     joints,
-    load_tables,
     stack,
     vec,
 )
-from deploy.run.tables import RunTableError
+from deploy.run.parts import CHUNK_ROWS, LogSource
+from deploy.run.tables import RunTableError, Table
 
 MAX_POINTS = 20_000
 """Largest number of points drawn per line."""
@@ -628,28 +628,51 @@ def thin_for_plots(table: dict[str, np.ndarray], rows: int = PLOT_ROWS) -> dict[
     return {c: v[::k] for c, v in table.items()}
 
 
+def thin_log(
+    log: LogSource | Table, rows: int = PLOT_ROWS, chunk_rows: int = CHUNK_ROWS
+) -> Table:
+    """:func:`thin_for_plots` of a log of any length, read ``chunk_rows`` at a time: the
+    same rows (every k-th of the run), in the memory of one chunk and the thinned rows."""
+    log = LogSource.of(log)
+    if log.table is not None:
+        return thin_for_plots(dict(log.table), rows)
+    k = max(1, -(-log.rows // rows))
+    kept: list[Table] = []
+    first = 0
+    for chunk in log.chunks(chunk_rows):
+        n = len(chunk["t"])
+        kept.append({c: v[(-first) % k :: k].copy() for c, v in chunk.items()})
+        first += n
+    if len(kept) == 1:
+        return kept[0]
+    return {c: np.concatenate([t[c] for t in kept]) for c in kept[0]} if kept else {}
+
+
 def _report_tables(
-    run_dir: Path, tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None
-) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
-    """The run's (master, slave) tables: ``tables`` checked for the report's columns, or read."""
+    run_dir: Path, tables: tuple[LogSource | Table, LogSource | Table] | None
+) -> tuple[Table, Table]:
+    """The run's (master, slave) tables thinned for plots, checked for the report's
+    columns (naming the file): ``tables`` (held or on disk), or the run directory's."""
     if tables is None:
-        return load_tables(
-            run_dir, master_columns=REPORT_MASTER_COLUMNS, slave_columns=REPORT_SLAVE_COLUMNS
+        tables = (
+            LogSource(directory=run_dir, name="master.parquet"),
+            LogSource(directory=run_dir, name="slave.parquet"),
         )
-    master, slave = tables
-    # Held tables are not read back, so check here what load_tables would, naming its file.
-    for name, table, needed in (
-        ("master", master, REPORT_MASTER_COLUMNS),
-        ("slave", slave, REPORT_SLAVE_COLUMNS),
+    thinned = []
+    for name, log, needed in (
+        ("master", tables[0], REPORT_MASTER_COLUMNS),
+        ("slave", tables[1], REPORT_SLAVE_COLUMNS),
     ):
-        missing = [c for c in needed if c not in table]
+        have = set(LogSource.of(log).columns())
+        missing = [c for c in needed if c not in have]
         if missing:
             raise RunTableError(
                 run_dir / f"{name}.parquet",
                 f"missing required column(s): {', '.join(missing)}",
                 columns=missing,
             )
-    return master, slave
+        thinned.append(thin_log(log))
+    return thinned[0], thinned[1]
 
 
 def _sliding(path: Path, slave: dict[str, np.ndarray], head: str) -> Path:
@@ -922,7 +945,7 @@ def start_figures(
     plane_z_m: float | None = None,
     force_scale: float | None = None,
     transient_s: float = 0.5,
-    tables: tuple[dict[str, np.ndarray], dict[str, np.ndarray]] | None = None,
+    tables: tuple[LogSource | Table, LogSource | Table] | None = None,
     workers: int | None = None,
 ) -> FigureJob:
     """Start drawing the figures of :func:`make_figures`; ``.finish()`` returns the paths.
@@ -932,7 +955,7 @@ def start_figures(
     directory); the caller itself draws only where it cannot fork (see FigureJob).
     """
     run_dir = Path(run_dir)
-    master, slave = (thin_for_plots(t) for t in _report_tables(run_dir, tables))
+    master, slave = _report_tables(run_dir, tables)
     info = run_info(run_dir)
     head = heading(run_dir, title, info)
     plane = _first(plane_z_m, info["plane_z_m"])
@@ -972,9 +995,10 @@ def make_figures(run_dir: str | Path, **options: Any) -> list[Path]:
     ``impedance.png`` (x~ against the target impedance (16)) for one without ``xd_ref``
     or the slave's gains in ``config.toml``.
 
-    ``tables`` (master, slave) are the run's tables when the caller still holds them
-    (a run writing its own directory): they are drawn without reading the Parquet
-    files back, which would double the memory of a long run.
+    ``tables`` (master, slave) are the run's tables, held or as :class:`LogSource`
+    (a run writing its own directory: not read back from it). Either way a run of any
+    length is drawn from every k-th row (:data:`PLOT_ROWS` at most), read a chunk at a
+    time.
 
     ``options`` are :func:`start_figures`'s: ``title`` replaces the "scenario, T_d"
     heading otherwise built from metrics.json /

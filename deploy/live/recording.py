@@ -189,102 +189,160 @@ def arm_points(params: ArmParameters, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def send_scene(
-    rec: rr.RecordingStream,
-    master: Mapping[str, np.ndarray],
-    slave: Mapping[str, np.ndarray],
-    slave_params: ArmParameters,
-    position_scale: float,
-    stride: int = SCENE_STRIDE,
-) -> None:
-    """3D scene: slave arm, both tool paths (master scaled by k_p) and the contact force,
-    every ``stride`` cycles."""
-    s = slice(None, None, stride)
-    t_s = slave["t"][s]
-    idx = [rr.TimeColumn(TIMELINE, duration=t_s)]
-    pts = arm_points(slave_params, _joints(slave, "q_s")[s])
-    rec.send_columns(
-        "/world/slave/arm", indexes=idx, columns=rr.LineStrips3D.columns(strips=list(pts))
-    )
-    rec.send_columns(
-        "/world/slave/tool",
-        indexes=idx,
-        columns=rr.Points3D.columns(positions=_vectors(slave, "x_s")[s]),
-    )
-    x_m = _vectors(master, "x_m")[s] * position_scale
-    master_index = [rr.TimeColumn(TIMELINE, duration=master["t"][s])]
-    rec.send_columns(
-        "/world/master/tool_scaled",
-        indexes=master_index,
-        columns=rr.Points3D.columns(positions=x_m),
-    )
-    rec.send_columns(
-        "/world/slave/contact_force",
-        indexes=idx,
-        columns=rr.Arrows3D.columns(
-            origins=_vectors(slave, "x_s")[s], vectors=-_vectors(slave, "f_e")[s] * 0.01
-        ),
-    )
-    # Whole paths, static, for the overview.
-    slave_path = rr.LineStrips3D([_vectors(slave, "x_s")[s]], colors=[[230, 120, 40]])
-    rec.log("/world/slave/path", slave_path, static=True)
-    master_path = rr.LineStrips3D([x_m], colors=[[40, 120, 230]])
-    rec.log("/world/master/path_scaled", master_path, static=True)
-
-
 def write_recording(
     path: str,
     master: Mapping[str, np.ndarray],
     slave: Mapping[str, np.ndarray],
-    channel: Mapping[str, np.ndarray],
+    channel: Mapping[str, Mapping[str, np.ndarray]],
     slave_params: ArmParameters,
     position_scale: float,
     plane_z_m: float,
     most_rows: int = RECORDING_ROWS,
 ) -> None:
-    """A whole run into one .rrd: /master, /slave, /channel series and the /world scene.
+    """A whole run held in memory into one .rrd (:class:`RecordingWriter` fed once)."""
+    writer = RecordingWriter(
+        path, len(slave["t"]), slave_params, position_scale, plane_z_m, most_rows
+    )
+    writer.add("master", master)
+    writer.add("slave", slave)
+    for direction, log in channel.items():
+        writer.add_channel(direction, log)
+    writer.close()
 
-    Each group is flushed to the file before the next is sent, so that a long run does
-    not hold the whole recording in rerun's buffers (it would add ~1 kB per cycle). A
-    run of more than ``most_rows`` rows is sent decimated (a one-hour run in
-    a sixth of the time, and a sixth of the file).
+
+class RecordingWriter:
+    """A run into one .rrd, fed its rows a chunk at a time: /master, /slave, /channel
+    series and the /world scene.
+
+    Memory does not grow with the run: each chunk is flushed to the file before the
+    next (rerun would otherwise hold ~1 kB per cycle), and what is kept is bounded by
+    ``most_rows``. A run of more than ``most_rows`` rows (``rows``: the slave's, known
+    up front) is sent decimated: series as min/max pairs of buckets
+    (:func:`decimate`), the scene at a stride as long. Buckets and the stride follow
+    the run's rows, not the chunks: rows short of a whole bucket wait for the next
+    chunk, so the recording is the same however the run is cut.
     """
-    rec = open_recording(path)
-    bucket = recording_bucket(len(slave["t"]), most_rows)
-    whole = (master, slave)  # the scene: rows at a stride, not min/max pairs
-    master, slave = decimate(master, bucket), decimate(slave, bucket)
-    steps = [
-        lambda: log_static_scene(rec, plane_z_m),
-        *(lambda g=g: send_series(rec, "/master", master, (g,)) for g in MASTER_SERIES),
-        lambda: send_joint_series(rec, "/master/tau_m", master, "tau_m"),
-        lambda: send_scalar(rec, "/master/phase", master["t"], master["phase"]),
-        *(lambda g=g: send_series(rec, "/slave", slave, (g,)) for g in SLAVE_SERIES),
-        lambda: send_joint_series(rec, "/slave/tau", slave, "tau"),
-        lambda: send_joint_series(rec, "/slave/q_s", slave, "q_s"),
-        *(
-            lambda p=p, t=t: _send_optional(rec, p, t, ("rx_delay_s", "period_ms", "mode"))
-            for p, t in (("/master", master), ("/slave", slave))
-        ),
-        *(lambda d=d: _send_channel(rec, channel, d) for d in ("m2s", "s2m")),
-        lambda: send_scene(rec, *whole, slave_params, position_scale, SCENE_STRIDE * bucket),
-    ]
-    for step in steps:
-        step()
-        rec.flush()
-    rec.disconnect()
+
+    def __init__(
+        self,
+        path: str,
+        rows: int,
+        slave_params: ArmParameters,
+        position_scale: float,
+        plane_z_m: float,
+        most_rows: int = RECORDING_ROWS,
+    ) -> None:
+        self.rec = open_recording(path)
+        self.bucket = recording_bucket(rows, most_rows)
+        self.stride = SCENE_STRIDE * self.bucket
+        self.slave_params = slave_params
+        self.position_scale = position_scale
+        self._rows = {"master": 0, "slave": 0}  # rows sent so far, per station
+        self._waiting: dict[str, list[Mapping[str, np.ndarray]]] = {"master": [], "slave": []}
+        self._paths: dict[str, list[np.ndarray]] = {"master": [], "slave": []}
+        log_static_scene(self.rec, plane_z_m)
+
+    def add(self, role: str, chunk: Mapping[str, np.ndarray]) -> None:
+        """The next rows of station ``role`` ("master" or "slave"), in order."""
+        table = _joined([*self._waiting[role], chunk])
+        n = len(table["t"])
+        whole = n - n % self.bucket
+        self._waiting[role] = [{c: v[whole:] for c, v in table.items()}] if whole < n else []
+        if whole:
+            self._send(role, {c: v[:whole] for c, v in table.items()})
+
+    def add_channel(self, direction: str, log: Mapping[str, np.ndarray]) -> None:
+        """The next rows of a channel's log of one direction (``t_in_s``, ``delay_s``:
+        NaN where not relayed), as min/max pairs where the run is decimated."""
+        keep = np.isfinite(log["delay_s"])
+        table = decimate({"t": log["t_in_s"][keep], "delay_s": log["delay_s"][keep]}, self.bucket)
+        if len(table["t"]):
+            send_scalar(self.rec, f"/channel/{direction}/delay_s", table["t"], table["delay_s"])
+            self.rec.flush()
+
+    def close(self) -> None:
+        """Send the rows still waiting and the whole tool paths; close the file."""
+        for role, waiting in self._waiting.items():
+            if waiting:
+                self._send(role, _joined(waiting))
+        colors = {"master": [40, 120, 230], "slave": [230, 120, 40]}
+        for role, name in (("slave", "/world/slave/path"), ("master", "/world/master/path_scaled")):
+            points = np.concatenate(self._paths[role]) if self._paths[role] else np.empty((0, 3))
+            self.rec.log(name, rr.LineStrips3D([points], colors=[colors[role]]), static=True)
+        self.rec.flush()
+        self.rec.disconnect()
+
+    def _send(self, role: str, table: Mapping[str, np.ndarray]) -> None:
+        """Rows of a whole number of buckets (the last chunk: what is left)."""
+        first = self._rows[role]
+        self._rows[role] += len(table["t"])
+        rows = _stride_rows(first, len(table["t"]), self.stride)
+        series = decimate(table, self.bucket)
+        if role == "master":
+            for group in MASTER_SERIES:
+                send_series(self.rec, "/master", series, (group,))
+            send_joint_series(self.rec, "/master/tau_m", series, "tau_m")
+            send_scalar(self.rec, "/master/phase", series["t"], series["phase"])
+            _send_optional(self.rec, "/master", series, ("rx_delay_s", "period_ms", "mode"))
+            self._paths["master"].append(_master_scene(self.rec, table, rows, self.position_scale))
+        else:
+            for group in SLAVE_SERIES:
+                send_series(self.rec, "/slave", series, (group,))
+            send_joint_series(self.rec, "/slave/tau", series, "tau")
+            send_joint_series(self.rec, "/slave/q_s", series, "q_s")
+            _send_optional(self.rec, "/slave", series, ("rx_delay_s", "period_ms", "mode"))
+            self._paths["slave"].append(_slave_scene(self.rec, table, rows, self.slave_params))
+        self.rec.flush()
+
+
+def _joined(tables: Sequence[Mapping[str, np.ndarray]]) -> Mapping[str, np.ndarray]:
+    """Tables of the same columns, one after the other, as one."""
+    if len(tables) == 1:
+        return tables[0]
+    return {c: np.concatenate([t[c] for t in tables]) for c in tables[0]}
+
+
+def _master_scene(
+    rec: rr.RecordingStream, table: Mapping[str, np.ndarray], rows: np.ndarray, scale: float
+) -> np.ndarray:
+    """The master's tool (scaled by k_p) on ``rows`` into /world; its points."""
+    x_m = _vectors(table, "x_m")[rows] * scale
+    if rows.size:
+        rec.send_columns(
+            "/world/master/tool_scaled",
+            indexes=[rr.TimeColumn(TIMELINE, duration=table["t"][rows])],
+            columns=rr.Points3D.columns(positions=x_m),
+        )
+    return x_m
+
+
+def _slave_scene(
+    rec: rr.RecordingStream,
+    table: Mapping[str, np.ndarray],
+    rows: np.ndarray,
+    params: ArmParameters,
+) -> np.ndarray:
+    """The slave's arm, tool and contact force on ``rows`` into /world; the tool points."""
+    x_s = _vectors(table, "x_s")[rows]
+    if not rows.size:
+        return x_s
+    idx = [rr.TimeColumn(TIMELINE, duration=table["t"][rows])]
+    pts = arm_points(params, _joints(table, "q_s")[rows])
+    rec.send_columns(
+        "/world/slave/arm", indexes=idx, columns=rr.LineStrips3D.columns(strips=list(pts))
+    )
+    rec.send_columns("/world/slave/tool", indexes=idx, columns=rr.Points3D.columns(positions=x_s))
+    rec.send_columns(
+        "/world/slave/contact_force",
+        indexes=idx,
+        columns=rr.Arrows3D.columns(origins=x_s, vectors=-_vectors(table, "f_e")[rows] * 0.01),
+    )
+    return x_s
 
 
 def recording_bucket(rows: int, most: int = RECORDING_ROWS) -> int:
     """Rows per min/max pair that keep a run of ``rows`` rows within ``most`` (1: all)."""
     return 1 if rows <= most else -(-2 * rows // most)
-
-
-def _send_channel(
-    rec: rr.RecordingStream, channel: Mapping[str, np.ndarray], direction: str
-) -> None:
-    t = channel.get(f"{direction}_t")
-    if t is not None and len(t):
-        send_scalar(rec, f"/channel/{direction}/delay_s", t, channel[f"{direction}_delay_s"])
 
 
 # ----------------------------------------------------------- live (chunks of rows)
@@ -316,16 +374,10 @@ def send_master_rows(
     series = decimate(table, rates.bucket)
     send_series(rec, "/master", series, LIVE_MASTER_SERIES)
     _send_optional(rec, "/master", series, ("mode",))
-    s = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
-    if s.size:
-        x_m = _vectors(table, "x_m")[s] * position_scale
-        rec.send_columns(
-            "/world/master/tool_scaled",
-            indexes=[rr.TimeColumn(TIMELINE, duration=table["t"][s])],
-            columns=rr.Points3D.columns(positions=x_m),
-        )
-        if path is not None:
-            path.append(x_m)
+    rows = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
+    x_m = _master_scene(rec, table, rows, position_scale)
+    if path is not None and rows.size:
+        path.append(x_m)
 
 
 def send_slave_rows(
@@ -338,24 +390,10 @@ def send_slave_rows(
     send_series(rec, "/slave", series, LIVE_SLAVE_SERIES)
     send_joint_series(rec, "/slave/tau", series, "tau")
     _send_optional(rec, "/slave", series, ("rx_delay_s", "mode"))
-    s = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
-    if s.size:
-        idx = [rr.TimeColumn(TIMELINE, duration=table["t"][s])]
-        pts = arm_points(slave_params, _joints(table, "q_s")[s])
-        x_s = _vectors(table, "x_s")[s]
-        rec.send_columns(
-            "/world/slave/arm", indexes=idx, columns=rr.LineStrips3D.columns(strips=list(pts))
-        )
-        rec.send_columns(
-            "/world/slave/tool", indexes=idx, columns=rr.Points3D.columns(positions=x_s)
-        )
-        rec.send_columns(
-            "/world/slave/contact_force",
-            indexes=idx,
-            columns=rr.Arrows3D.columns(origins=x_s, vectors=-_vectors(table, "f_e")[s] * 0.01),
-        )
-        if path is not None:
-            path.append(x_s)
+    rows = _stride_rows(first_row, len(table["t"]), rates.scene_stride)
+    x_s = _slave_scene(rec, table, rows, slave_params)
+    if path is not None and rows.size:
+        path.append(x_s)
 
 
 def send_path(

@@ -25,7 +25,7 @@ import contextlib
 import os
 import shutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,7 @@ from common.telemetry import STAGE_ROWS
 from deploy.live.stream import WRITER_DONE, WRITER_READY, SharedBlock
 from deploy.run.child import Child
 from deploy.run.parts import part_path
+from deploy.run.tables import arrow_table
 
 FINISH = 1
 """``WRITER_DONE`` value: the loop ended; write the rest and close the files."""
@@ -198,11 +199,18 @@ class ParquetSink:
         self.parts: list[Path] = []  # closed parts
         self.part_rows_now = 0  # rows in the open part
 
-    def write(self, columns: dict[str, np.ndarray]) -> None:
-        """Append one row group (opens the file on the first); rolls a full part."""
+    def write(self, columns: Mapping[str, np.ndarray]) -> None:
+        """Append one row group (opens the file on the first); a part is rolled at
+        exactly ``part_rows`` rows (rows past it go into the next part)."""
         import pyarrow.parquet as pq
 
-        table = _arrow_table(columns)
+        n = len(next(iter(columns.values()), ()))
+        room = None if self.part_rows is None else self.part_rows - self.part_rows_now
+        if room is not None and 0 < room < n:
+            self.write({c: v[:room] for c, v in columns.items()})
+            self.write({c: v[room:] for c, v in columns.items()})
+            return
+        table = arrow_table(columns)
         if self.writer is None:
             self.writer = pq.ParquetWriter(self.partial, table.schema, compression="zstd")
         self.writer.write_table(table)
@@ -242,18 +250,6 @@ class ParquetSink:
             lost, self.part_rows_now = self.part_rows_now, 0
             self.rows -= lost
             return lost
-
-
-def _arrow_table(columns: dict[str, np.ndarray]) -> Any:
-    import pyarrow as pa
-
-    # As deploy.run.tables.write_table: ``phase`` is an integer column, the rest as they are.
-    return pa.table(
-        {
-            name: (v.astype(np.int8) if name == "phase" else np.ascontiguousarray(v))
-            for name, v in columns.items()
-        }
-    )
 
 
 def build_sources(cfg: dict[str, Any], block: SharedBlock) -> list[Source]:

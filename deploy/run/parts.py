@@ -47,8 +47,8 @@ def read_log(directory: str | Path, name: str, required: Iterable[str] = ()) -> 
     return {c: np.concatenate([t[c] for t in tables]) for c in tables[0]}
 
 
-CHUNK_ROWS = 600_000
-"""Rows a log is read in by :func:`iter_log` (10 min at 1 kHz, ~0.4 GB for a station)."""
+CHUNK_ROWS = 60_000
+"""Rows a log is read in by :func:`iter_log` (1 min at 1 kHz, ~45 MB of a station)."""
 
 
 def log_rows(directory: str | Path, name: str) -> int:
@@ -110,6 +110,59 @@ def iter_log(
         yield _split(held, n_held)[0]
 
 
+class LogSource:
+    """One log read in chunks: a table held in memory, or a log on disk (a file or parts).
+
+    What post-processing takes, so that a lockstep run's tables (held) and a real-time
+    run of any length (on disk, read :data:`CHUNK_ROWS` at a time) go the same way.
+    """
+
+    def __init__(
+        self,
+        table: Mapping[str, np.ndarray] | None = None,
+        directory: str | Path | None = None,
+        name: str = "",
+    ) -> None:
+        if (table is None) == (directory is None):
+            raise ValueError("a LogSource is a table or a directory and a name, not both")
+        self.table = table
+        self.directory = None if directory is None else Path(directory)
+        self.name = name
+
+    @classmethod
+    def of(cls, log: LogSource | Mapping[str, np.ndarray]) -> LogSource:
+        """``log`` itself, or a held table as a LogSource."""
+        return log if isinstance(log, LogSource) else cls(table=log)
+
+    @property
+    def rows(self) -> int:
+        """Rows of the log (from the footers, for one on disk)."""
+        if self.table is not None:
+            return len(next(iter(self.table.values()), ()))
+        return log_rows(self.directory, self.name)
+
+    def columns(self) -> list[str]:
+        """The log's columns."""
+        if self.table is not None:
+            return list(self.table)
+        return log_columns(self.directory, self.name)
+
+    def chunks(
+        self, rows: int = CHUNK_ROWS, columns: Iterable[str] | None = None
+    ) -> Iterator[Table]:
+        """The log in chunks of ``rows`` rows (views of a held table; read from disk)."""
+        if self.table is None:
+            yield from iter_log(self.directory, self.name, rows, columns)
+            return
+        names = list(self.table) if columns is None else [c for c in columns if c in self.table]
+        for a in range(0, self.rows, rows):
+            yield {c: np.asarray(self.table[c])[a : a + rows] for c in names}
+
+    def __repr__(self) -> str:
+        where = "held" if self.table is not None else str(self.directory / self.name)
+        return f"LogSource({where})"
+
+
 def _split(held: list[Table], rows: int) -> tuple[Table, list[Table], int]:
     """The first ``rows`` rows of the tables ``held`` as one, and what is left."""
     whole = held[0]
@@ -133,48 +186,3 @@ def write_log(path: Path, table: Mapping[str, np.ndarray], part_rows: int) -> li
         files.append(part_path(path, k))
         write_table(files[-1], {c: v[a : a + part_rows] for c, v in table.items()})
     return files
-
-
-GATHER_FACTOR = 3.0
-"""Memory a run's gather takes per byte of its tables in memory: the tables, the run
-directory's copy of a column at a time, the metrics' and the recording's work arrays
-(measured on a one-hour demo: about 2.2 GB of tables, under 7 GB at the peak)."""
-
-
-def table_bytes(directory: str | Path, name: str) -> int:
-    """Bytes log ``name`` of ``directory`` takes in memory, float64 columns (from the
-    Parquet footers: nothing is read)."""
-    import pyarrow.parquet as pq
-
-    total = 0
-    for f in log_files(directory, name):
-        meta = pq.ParquetFile(f).metadata
-        total += meta.num_rows * meta.num_columns * 8
-    return total
-
-
-def available_memory_bytes() -> int | None:
-    """``MemAvailable`` of ``/proc/meminfo`` (None where there is none)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        return None
-    return None
-
-
-def gather_problem(
-    directory: str | Path, names: Iterable[str], available_b: int | None = None
-) -> str | None:
-    """Why the logs ``names`` of ``directory`` cannot be gathered in this machine's
-    memory (None: they can). A run longer than memory allows keeps its logs, in parts,
-    readable one part at a time, rather than being killed half-way through its gather."""
-    need = GATHER_FACTOR * sum(table_bytes(directory, n) for n in names)
-    free = available_memory_bytes() if available_b is None else available_b
-    if free is None or need <= free:
-        return None
-    return (
-        f"gathering its tables needs about {need / 2**30:.1f} GiB of memory, "
-        f"{free / 2**30:.1f} GiB is available (each part reads alone: deploy.run.parts)"
-    )

@@ -1,6 +1,7 @@
 """The run directory contract of DESIGN.md, written atomically.
 
-``metrics.json``, ``master.parquet``, ``slave.parquet`` (every cycle), ``recording.rrd``,
+``metrics.json``, ``master.parquet``, ``slave.parquet`` (every cycle; a long run's in
+parts, :mod:`deploy.run.parts`), ``recording.rrd``,
 ``config.toml`` (the effective config) and ``figures/*.png``. Everything is written into
 a sibling ``.partial`` directory first and renamed into place at the end, so a failed
 or interrupted run never leaves a half-written run directory behind.
@@ -21,9 +22,10 @@ import numpy as np
 from common import schemes
 from common.arm import ik_yaw_pitch_pitch
 from common.config import ScenarioConfig, to_toml
-from deploy.analysis.metrics import compute_metrics, slave_impedance
-from deploy.analysis.report import FigureJob, start_figures
-from deploy.run.parts import LOG_PART_S, write_log
+from deploy.analysis.metrics import RunMetrics, slave_impedance
+from deploy.analysis.report import FigureJob, start_figures, thin_log
+from deploy.run.log_writer import ParquetSink
+from deploy.run.parts import CHUNK_ROWS, LOG_PART_S, LogSource
 from slave_station.catalyst import CATALYST_5
 
 # pyarrow and rerun (deploy.live.recording) are imported where used: ~0.4 s that a forked
@@ -54,34 +56,43 @@ def _timed(timings: dict[str, float] | None, stage: str) -> Iterator[None]:
 def write_run_dir(
     out_dir: str | Path,
     config: ScenarioConfig,
-    master: Mapping[str, np.ndarray],
-    slave: Mapping[str, np.ndarray],
+    master: LogSource | Mapping[str, np.ndarray],
+    slave: LogSource | Mapping[str, np.ndarray],
     run_metrics: Mapping[str, Any],
-    channel: Mapping[str, np.ndarray] | None = None,
+    channel: Mapping[str, LogSource | Mapping[str, np.ndarray]] | None = None,
     figures: bool = True,
     timings: dict[str, float] | None = None,
+    part_s: float = LOG_PART_S,
+    chunk_rows: int = CHUNK_ROWS,
 ) -> Path:
     """Write the whole run directory and return its path.
 
+    ``master`` and ``slave``: the stations' tables, held or on disk (a real-time run's
+    logs, in parts); ``channel``: per direction the channel's log (``t_in_s``,
+    ``delay_s``). Everything is made in one pass over ``chunk_rows`` rows at a time
+    (the tables, in parts of ``part_s`` of rows; the metrics; the recording), the
+    figures from every k-th row: the memory of a run of any length is that of a chunk.
     ``run_metrics`` holds the run's own facts (scenario, mode, td_s, wall_s, ...); the
-    data-derived blocks are added here. ``timings``, when given, receives the wall
-    seconds of each stage (tables, metrics, recording, figures: the wait for them after
-    the rest, which they overlap).
+    data-derived blocks are added here.
+    ``timings``, when given, receives the wall seconds of each stage (tables, metrics,
+    recording, figures: the wait for them after the rest, which they overlap).
     """
     final = Path(out_dir)
     partial = final.with_name(final.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
     partial.mkdir(parents=True)
+    master, slave = LogSource.of(master), LogSource.of(slave)
     job: FigureJob | None = None
     try:
-        slave = with_joint_reference(slave)
         # The figures read their heading and the plane from config.toml: it goes first.
         (partial / "config.toml").write_text(to_toml(config), encoding="utf-8")
         if figures:
             with _timed(timings, "figures"):
-                job = start_figures(partial, tables=(master, slave))
-        _write_data(partial, config, master, slave, run_metrics, channel or {}, timings)
+                thinned = (thin_log(master), with_joint_reference(thin_log(slave)))
+                job = start_figures(partial, tables=thinned)
+        rows = (chunk_rows, max(1, round(part_s / config.period_s)))
+        _write_data(partial, config, (master, slave), run_metrics, channel or {}, rows, timings)
         if job is not None:
             with _timed(timings, "figures"):
                 job.finish()
@@ -99,51 +110,71 @@ def write_run_dir(
 def _write_data(
     partial: Path,
     config: ScenarioConfig,
-    master: Mapping[str, np.ndarray],
-    slave: Mapping[str, np.ndarray],
+    stations: tuple[LogSource, LogSource],
     run_metrics: Mapping[str, Any],
-    channel: Mapping[str, np.ndarray],
+    channel: Mapping[str, LogSource | Mapping[str, np.ndarray]],
+    rows: tuple[int, int],
     timings: dict[str, float] | None,
 ) -> None:
-    """The tables, metrics.json and recording.rrd of a run directory."""
-    with _timed(timings, "tables"):
-        import pyarrow as pa
+    """The tables, metrics.json and recording.rrd of a run directory, in one pass over
+    ``rows`` = (chunk_rows, part_rows): read a chunk at a time, the tables in parts."""
+    import pyarrow as pa
 
-        # A long run's tables in parts of LOG_PART_S each: no file grows with the run.
-        part_rows = max(1, round(LOG_PART_S / config.period_s))
-        write_log(partial / "master.parquet", master, part_rows)
-        write_log(partial / "slave.parquet", slave, part_rows)
-        pa.default_memory_pool().release_unused()  # the encoder's buffers, ~70 MB on 180 s
-    with _timed(timings, "metrics"):
-        metrics = dict(run_metrics)
-        metrics.update(
-            compute_metrics(
-                master,
-                slave,
-                force_scale=config.master.force_scale,
-                plane_z_m=config.environment.plane_z_m,
-                period_s=config.period_s,
-                # the target impedance (16) is the paper's law's; other schemes have none
-                impedance=slave_impedance(config) if _target_impedance(config) else None,
-            )
-        )
-        metrics["scheme"] = config.scheme.name
-        metrics["plane_z_m"] = config.environment.plane_z_m
-        metrics["force_scale"] = config.master.force_scale
-        text = json.dumps(metrics, indent=2) + "\n"
-        (partial / "metrics.json").write_text(text, encoding="utf-8")
+    from deploy.live.recording import RecordingWriter
+
+    master, slave = stations
+    chunk_rows, part_rows = rows
+    metrics = RunMetrics(
+        force_scale=config.master.force_scale,
+        plane_z_m=config.environment.plane_z_m,
+        period_s=config.period_s,
+        # the target impedance (16) is the paper's law's; other schemes have none
+        impedance=slave_impedance(config) if _target_impedance(config) else None,
+    )
     with _timed(timings, "recording"):
-        from deploy.live.recording import write_recording
-
-        write_recording(
+        recording = RecordingWriter(
             str(partial / "recording.rrd"),
-            master,
-            slave,
-            channel,
+            slave.rows,
             CATALYST_5,
             config.slave.position_scale,
             config.environment.plane_z_m,
         )
+    for role, log, add in (
+        ("master", master, metrics.add_master),
+        ("slave", slave, metrics.add_slave),
+    ):
+        table = ParquetSink(partial / f"{role}.parquet", part_rows)
+        for chunk in log.chunks(chunk_rows):
+            if role == "slave":
+                chunk = with_joint_reference(chunk)
+            with _timed(timings, "tables"):
+                table.write(chunk)
+            with _timed(timings, "metrics"):
+                add(chunk)
+            with _timed(timings, "recording"):
+                recording.add(role, chunk)
+        with _timed(timings, "tables"):
+            table.close({c: np.empty(0) for c in log.columns()})
+    pa.default_memory_pool().release_unused()  # the encoder's buffers, ~70 MB on 180 s
+    with _timed(timings, "recording"):
+        for direction, log in channel.items():
+            for chunk in LogSource.of(log).chunks(chunk_rows, columns=("t_in_s", "delay_s")):
+                recording.add_channel(direction, chunk)
+        recording.close()
+    with _timed(timings, "metrics"):
+        _write_metrics(partial, config, run_metrics, metrics.result())
+
+
+def _write_metrics(
+    partial: Path, config: ScenarioConfig, run_metrics: Mapping[str, Any], derived: dict
+) -> None:
+    """metrics.json: the run's own facts, the data-derived blocks, what the run was."""
+    metrics = {**run_metrics, **derived}
+    metrics["scheme"] = config.scheme.name
+    metrics["plane_z_m"] = config.environment.plane_z_m
+    metrics["force_scale"] = config.master.force_scale
+    text = json.dumps(metrics, indent=2) + "\n"
+    (partial / "metrics.json").write_text(text, encoding="utf-8")
 
 
 def _target_impedance(config: ScenarioConfig) -> bool:

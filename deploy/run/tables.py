@@ -30,18 +30,26 @@ class RunTableError(TeleopError):
         super().__init__(f"{self.path}: {problem}")
 
 
+def arrow_table(table: Mapping[str, np.ndarray]) -> Any:
+    """A table as pyarrow writes it: ``phase`` an integer column, the rest as they are
+    (contiguous float64 columns, as CycleLog's column-major ones, wrapped, not copied)."""
+    import pyarrow as pa
+
+    return pa.table(
+        {
+            name: (v.astype(np.int8) if name == "phase" else np.ascontiguousarray(v))
+            for name, v in table.items()
+        }
+    )
+
+
 def write_table(path: Path, table: Mapping[str, np.ndarray]) -> None:
     """One Parquet file (zstd); ``phase`` stays an integer column."""
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
-    arrays = {}
-    for name, values in table.items():
-        # Contiguous float64 columns (CycleLog is column-major) are wrapped, not copied.
-        arrays[name] = values.astype(np.int8) if name == "phase" else np.ascontiguousarray(values)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(path.suffix + ".tmp")
-    pq.write_table(pa.table(arrays), tmp, compression="zstd")
+    pq.write_table(arrow_table(table), tmp, compression="zstd")
     os.replace(tmp, path)
 
 
