@@ -724,7 +724,9 @@ EXIT_STOPPED = 130
 """``teleop demo`` stopped (SIGINT, SIGTERM) before the run began: nothing written."""
 RUN_DIR_FACTOR = 3.5
 """Disk a demo needs per byte of process logs: the logs, the run directory's tables
-and recording.rrd."""
+and recording.rrd (measured on a 60 s paper-td0 demo: 111.6 MB in all for 31.8 MB of
+logs. Past 10 minutes the recording stops growing (``recording.RECORDING_ROWS``), so a
+long run needs about 2x: the estimate errs on the safe side)."""
 
 
 @dataclasses.dataclass(frozen=True)

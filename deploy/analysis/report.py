@@ -628,9 +628,7 @@ def thin_for_plots(table: dict[str, np.ndarray], rows: int = PLOT_ROWS) -> dict[
     return {c: v[::k] for c, v in table.items()}
 
 
-def thin_log(
-    log: LogSource | Table, rows: int = PLOT_ROWS, chunk_rows: int = CHUNK_ROWS
-) -> Table:
+def thin_log(log: LogSource | Table, rows: int = PLOT_ROWS, chunk_rows: int = CHUNK_ROWS) -> Table:
     """:func:`thin_for_plots` of a log of any length, read ``chunk_rows`` at a time: the
     same rows (every k-th of the run), in the memory of one chunk and the thinned rows."""
     log = LogSource.of(log)

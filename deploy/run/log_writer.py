@@ -35,7 +35,7 @@ from common.telemetry import STAGE_ROWS
 from deploy.live.stream import WRITER_DONE, WRITER_READY, SharedBlock
 from deploy.run.child import Child
 from deploy.run.parts import part_path
-from deploy.run.tables import arrow_table
+from deploy.run.tables import PARQUET_OPTIONS, arrow_table
 
 FINISH = 1
 """``WRITER_DONE`` value: the loop ended; write the rest and close the files."""
@@ -212,7 +212,7 @@ class ParquetSink:
             return
         table = arrow_table(columns)
         if self.writer is None:
-            self.writer = pq.ParquetWriter(self.partial, table.schema, compression="zstd")
+            self.writer = pq.ParquetWriter(self.partial, table.schema, **PARQUET_OPTIONS)
         self.writer.write_table(table)
         self.rows += table.num_rows
         self.part_rows_now += table.num_rows
