@@ -97,3 +97,13 @@ def test_quantiles_are_exact_up_to_their_cap_then_within_the_histogram() -> None
         assert q.percentile(p) == pytest.approx(np.percentile(both, p), rel=0.003)
     assert (q.min, q.max) == (both.min(), both.max())
     assert Quantiles().percentile(50) is None and Quantiles().max is None
+
+
+def test_a_corrupt_part_is_named_not_a_traceback(tmp_path: Path) -> None:
+    write_log(tmp_path / "m.parquet", _table(3000), part_rows=1000)
+    second = log_files(tmp_path, "m.parquet")[1]
+    data = second.read_bytes()
+    second.write_bytes(data[: len(data) // 2] + bytes(len(data) - len(data) // 2))
+    with pytest.raises(RunTableError, match=second.name):
+        for _ in iter_log(tmp_path, "m.parquet", rows=500):
+            pass

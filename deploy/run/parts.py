@@ -104,7 +104,7 @@ def iter_log(
                 while n_held >= rows:
                     chunk, held, n_held = _split(held, rows)
                     yield chunk
-        except OSError as exc:  # pyarrow's errors of a corrupt part are OSErrors
+        except Exception as exc:  # pyarrow raises several types for a corrupt part
             raise RunTableError(f, f"cannot read parquet: {exc}") from None
     if n_held:
         yield _split(held, n_held)[0]
