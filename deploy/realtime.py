@@ -485,17 +485,13 @@ def _ran_s(master: LogSource, period_s: float) -> float | None:
 
 
 def save_run(
-    out: Path,
-    config: ScenarioConfig,
-    work_dir: Path,
-    figures: bool,
-    interrupted: bool = False,
-    part_s: float = LOG_PART_S,
+    out: Path, config: ScenarioConfig, work_dir: Path, figures: bool, **options: Any
 ) -> str | None:
-    """:func:`write_outputs`; None, or why it could not (the processes' files then stay
-    where they are, in ``work_dir``: nothing is copied onto a full disk)."""
+    """:func:`write_outputs` (``options``: its ``interrupted``, ``part_s``,
+    ``chunk_rows``); None, or why it could not (the processes' files then stay where
+    they are, in ``work_dir``: nothing is copied onto a full disk)."""
     try:
-        write_outputs(out, config, work_dir, figures, interrupted, part_s)
+        write_outputs(out, config, work_dir, figures, **options)
         return None
     except (TeleopError, OSError, KeyError, ValueError, IndexError) as exc:
         return f"{type(exc).__name__}: {exc}"
@@ -816,7 +812,9 @@ def _conclude(run: DemoRun, codes: dict[str, int], interrupted: bool, viewer: ob
         )
         return EXIT_STOPPED
     bad = {r: c for r, c in codes.items() if c != 0}
-    problem = save_run(out, run.config, work, not args.no_figures, interrupted, args.log_part_s)
+    problem = save_run(
+        out, run.config, work, not args.no_figures, interrupted=interrupted, part_s=args.log_part_s
+    )
     where = work if problem else out / "processes"
     stopped = _log_stops(where)
     if bad or problem or stopped:

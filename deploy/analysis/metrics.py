@@ -614,17 +614,13 @@ def _squared_norms(rows: np.ndarray) -> np.ndarray:
 
 
 def compute_metrics(
-    master: dict[str, np.ndarray],
-    slave: dict[str, np.ndarray],
-    *,
-    force_scale: float,
-    plane_z_m: float,
-    settle_s: float = 1.0,
-    transient_s: float = 0.5,
-    period_s: float | None = None,
-    impedance: tuple[Sequence[float], Sequence[float], Sequence[float]] | None = None,
+    master: dict[str, np.ndarray], slave: dict[str, np.ndarray], **options: Any
 ) -> dict[str, Any]:
     """Metrics blocks: tracking, contact, transparency, differentiator, sliding, chatter, safety.
+
+    ``options`` are :class:`RunMetrics`'s: ``force_scale`` and ``plane_z_m`` (required),
+    ``settle_s`` (1.0), ``transient_s`` (0.5), ``period_s`` (None: from ``t``) and
+    ``impedance`` (None, or (Ms, Bs, Ks)).
 
     - tracking: RMS / max of |x_s - x_ref| over slave samples with f_e == 0 (all axes)
       and t > ``settle_s`` (free motion).
@@ -644,14 +640,7 @@ def compute_metrics(
     None marks an empty set; NaN never appears. The tables are fed once to a
     :class:`RunMetrics`, which computes the same from chunks.
     """
-    metrics = RunMetrics(
-        force_scale=force_scale,
-        plane_z_m=plane_z_m,
-        settle_s=settle_s,
-        transient_s=transient_s,
-        period_s=period_s,
-        impedance=impedance,
-    )
+    metrics = RunMetrics(**options)
     metrics.add_master(master)
     metrics.add_slave(slave)
     return metrics.result()
