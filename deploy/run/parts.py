@@ -2,10 +2,11 @@
 
 A long run's logs are rolled into Parquet parts (``master.part0000.parquet``,
 ``master.part0001.parquet``, ...), so that no single file grows with the run: the
-processes' logs as they are written (:class:`deploy.run.log_writer.ParquetSink`), the run
-directory's tables when they are gathered (:func:`write_log`). A log of one part is
-``master.parquet`` as before. :func:`read_log` reads either as one table, :func:`log_files`
-lists the files.
+processes' logs and the run directory's tables are both written a row group at a time
+by :class:`deploy.run.log_writer.ParquetSink`; :func:`write_log` writes a table held
+whole the same way. A log of one part is ``master.parquet`` as before. :func:`iter_log`
+(and :class:`LogSource`) read a log of any length a chunk at a time, :func:`read_log`
+whole; :func:`log_files` lists the files.
 """
 
 from __future__ import annotations
